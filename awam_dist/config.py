@@ -1,0 +1,218 @@
+"""Typed configuration: dataclass schema, YAML + ``dotted.key=value`` overrides via omegaconf.
+
+``load_config(path, overrides)`` reads a YAML file (which may list other YAML files under
+``defaults:``, merged first, paths relative to the file), applies overrides, validates
+everything against the schema and returns plain dataclass objects. Every error names the
+offending key: an unknown key also lists the valid keys at its level, a wrong type names the
+expected type, and a required value left out (``???`` in the schema) is reported by path.
+
+Model sizes are required values (each model YAML states them); switches, loss weights and
+numerical constants have the defaults of the paper's configuration.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+
+class ConfigError(ValueError):
+    """A configuration file or override does not fit the schema."""
+
+
+@dataclass
+class WorldConfig:
+    """World Expert (Wan2.2 DiT) sizes."""
+
+    dim: int = MISSING
+    ffn_dim: int = MISSING
+    num_layers: int = MISSING
+    num_heads: int = MISSING
+    freq_dim: int = 256
+    text_dim: int = MISSING
+    eps: float = 1e-6
+    rope_theta: float = 10000.0
+    cross_attn_norm: bool = True
+
+
+@dataclass
+class ActionConfig:
+    """Action Expert sizes. Its joint-attention q/k/v live in the World's heads x head_dim space."""
+
+    enabled: bool = True
+    dim: int = MISSING
+    ffn_dim: int = MISSING
+    num_layers: int = MISSING
+    chunk: int = 12  # T_A
+    action_dim: int = 7  # d_A
+    state_dim: int = 7  # proprio state s (end-effector position 3, orientation 3, gripper 1)
+    freq_dim: int = 256
+    cross_head_dim: int = 128  # text cross-attention heads are dim / cross_head_dim
+
+
+@dataclass
+class CodecConfig:
+    """Scalar Affordance codec: 12 full-frame fields <-> latent slots on the latent grid."""
+
+    latent_channels: int = MISSING  # C_afd
+    channels: list[int] = MISSING  # one stride-2 stage per entry; 2 ** len == image / latent size
+
+
+@dataclass
+class StreamsConfig:
+    """Which World streams exist, and the ablation switches of DESIGN section 2."""
+
+    afd: bool = True
+    heat: bool = True
+    heat_to_action: bool = False  # ablation: action tokens also attend to heat tokens
+    late_fusion: bool = False  # ablation: every Action block reads the last World layer
+    independent_pipeline: bool = False  # ablation: action reads a completed, detached World
+
+
+@dataclass
+class LossConfig:
+    rgb: float = 1.0
+    afd: float = 0.2
+    heat: float = 0.5
+    rec: float = 0.1
+    action: float = 1.0
+    tau_shift: float = 1.0  # timestep shift applied to tau ~ U(0, 1) during training
+
+
+@dataclass
+class ModelConfig:
+    """Shapes follow DESIGN section 1: latent slots = history_slots + future_slots."""
+
+    latent_channels: int = MISSING  # video VAE z_dim
+    latent_height: int = MISSING
+    latent_width: int = MISSING
+    image_height: int = MISSING  # frame size of the affordance fields
+    image_width: int = MISSING
+    history_slots: int = 2  # frame 0 and frames 1-4
+    future_slots: int = 3
+    frames_per_slot: int = 4  # VAE temporal stride
+    history_frames: int = 5  # P observed frames
+    patch_size: list[int] = field(default_factory=lambda: [1, 2, 2])
+    max_text_tokens: int = 512
+    world: WorldConfig = field(default_factory=WorldConfig)
+    action: ActionConfig = field(default_factory=ActionConfig)
+    codec: CodecConfig = field(default_factory=CodecConfig)
+    streams: StreamsConfig = field(default_factory=StreamsConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+
+
+@dataclass
+class Config:
+    """The whole run. Later subsystems (engine, data, training) add their sections here."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    seed: int = 0
+
+
+def _check_keys(node: Any, schema: type, path: str) -> None:
+    """Reject keys the schema does not know, naming the valid ones."""
+    if not isinstance(node, DictConfig):
+        return
+    types = typing.get_type_hints(schema)
+    for key in node.keys():
+        where = f"{path}.{key}" if path else str(key)
+        if key not in types:
+            close = difflib.get_close_matches(str(key), types, n=1)
+            hint = f" (did you mean '{close[0]}'?)" if close else ""
+            level = f" under '{path}'" if path else ""
+            raise ConfigError(f"unknown config key '{where}'{hint}; valid keys{level}: {', '.join(sorted(types))}")
+        if dataclasses.is_dataclass(types[key]):
+            _check_keys(node[key], types[key], where)
+
+
+def _read_yaml(path: Path, seen: tuple[Path, ...] = ()) -> DictConfig:
+    path = path.resolve()
+    if path in seen:
+        raise ConfigError(f"config files include each other in a cycle: {' -> '.join(map(str, seen + (path,)))}")
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        raw = OmegaConf.load(path)
+    except Exception as exc:  # yaml parse errors come in several types
+        raise ConfigError(f"cannot parse config file {path}: {exc}") from exc
+    if not isinstance(raw, DictConfig):
+        raise ConfigError(f"config file {path} must hold a mapping at top level")
+    defaults = raw.pop("defaults", [])
+    if isinstance(defaults, str):
+        defaults = [defaults]
+    if not isinstance(defaults, (list, ListConfig)):
+        raise ConfigError(f"'defaults' in {path} must be a list of YAML paths relative to the file")
+    merged = OmegaConf.create()
+    for item in defaults:
+        merged = OmegaConf.merge(merged, _read_yaml(path.parent / str(item), seen + (path,)))
+    return OmegaConf.merge(merged, raw)
+
+
+def _overrides(items: list[str]) -> DictConfig:
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"override '{item}' is not of the form dotted.key=value")
+    try:
+        return OmegaConf.from_dotlist(list(items))
+    except OmegaConfBaseException as exc:
+        raise ConfigError(f"cannot parse overrides {items}: {exc}") from exc
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Load ``path`` (optional) plus ``overrides`` into a validated :class:`Config`."""
+    user = _read_yaml(Path(path)) if path is not None else OmegaConf.create()
+    user = OmegaConf.merge(user, _overrides(list(overrides)))
+    _check_keys(user, Config, "")
+    schema = OmegaConf.structured(Config)
+    try:
+        merged = OmegaConf.merge(schema, user)
+    except OmegaConfBaseException as exc:
+        key = getattr(exc, "full_key", None) or "?"
+        raise ConfigError(f"invalid value for config key '{key}': {exc.msg if hasattr(exc, 'msg') else exc}") from exc
+    missing = sorted(OmegaConf.missing_keys(merged))
+    if missing:
+        raise ConfigError(f"required config values missing: {', '.join(missing)}")
+    config = OmegaConf.to_object(merged)
+    _validate(config)
+    return config
+
+
+def _validate(cfg: Config) -> None:
+    """Cross-field checks that types alone cannot express."""
+    m = cfg.model
+    if m.world.dim % m.world.num_heads:
+        raise ConfigError("model.world.dim must be divisible by model.world.num_heads")
+    if len(m.patch_size) != 3:
+        raise ConfigError("model.patch_size must have three entries (t, h, w)")
+    if m.latent_height % m.patch_size[1] or m.latent_width % m.patch_size[2] or m.patch_size[0] != 1:
+        raise ConfigError("model.latent_height/width must be divisible by model.patch_size[1:]; patch_size[0] must be 1")
+    stride_h, stride_w = m.image_height / m.latent_height, m.image_width / m.latent_width
+    if m.streams.afd and (stride_h != stride_w or stride_h != 2 ** len(m.codec.channels)):
+        raise ConfigError(
+            f"model.codec.channels has {len(m.codec.channels)} stride-2 stages but image/latent size ratio is "
+            f"{stride_h} x {stride_w}; it must be 2 ** len(channels) in both directions"
+        )
+    if m.streams.heat and not m.streams.afd:
+        raise ConfigError("model.streams.heat needs model.streams.afd (the heatmap renders the affordance field)")
+    if m.action.enabled:
+        if m.action.num_layers != m.world.num_layers and not m.streams.late_fusion:
+            raise ConfigError(
+                "model.action.num_layers must equal model.world.num_layers (Action block i reads World block i) "
+                "unless model.streams.late_fusion is on"
+            )
+        if m.action.dim % m.action.cross_head_dim:
+            raise ConfigError("model.action.dim must be divisible by model.action.cross_head_dim")
+    if m.history_frames + m.action.chunk > (m.history_slots + m.future_slots - 1) * m.frames_per_slot + 1:
+        raise ConfigError("model.history_frames + model.action.chunk exceeds the frames covered by the latent slots")
+
+
+def to_yaml(cfg: Config) -> str:
+    """The resolved configuration as YAML (written beside checkpoints and exports)."""
+    return OmegaConf.to_yaml(OmegaConf.structured(cfg))

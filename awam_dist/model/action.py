@@ -1,0 +1,87 @@
+"""Action Expert: a narrower Wan-style DiT that denoises the action chunk.
+
+Tokens: one state token (a linear projection of the proprio state s) followed by T_A
+action tokens (a linear projection of the noisy chunk). It has its own time embedding of
+tau_A (the state token, a clean condition, gets tau = 0, as the World's history tokens do),
+its own text embedding and cross-attention, and its own q/k/v/o into the World's joint
+attention space (heads x head_dim = 24 x 128 at full size). Block i reads World block i's
+keys/values (joint.py, attention (c)).
+
+RoPE positions of action tokens: action step j shows future frame P + j; its temporal
+coordinate is that frame's fractional latent-slot time t(f) = (f + (s - 1) / 2) / s for a
+VAE temporal stride s, so slot k's frames are centred on the World's slot index k (frames
+5-8 -> t = 1.625 .. 2.375 around slot 2). The state token sits at the last observed frame
+(P - 1). Both use the reserved spatial index (h, w) = (-1, -1), just outside the patch grid,
+so no action token shares a spatial position with a World patch.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from awam_dist.config import ModelConfig
+from awam_dist.model.wan import (
+    DiTBlock,
+    Head,
+    TextEmbedding,
+    embed_time_per_token,
+    init_embeddings_,
+    init_linear_,
+    init_modulations_,
+    rope_angles,
+    time_embedding_layers,
+)
+
+RESERVED_SPATIAL_INDEX = -1.0
+
+
+def frame_time(frame: torch.Tensor, frames_per_slot: int) -> torch.Tensor:
+    """Fractional latent-slot time of a video frame index."""
+    return (frame + (frames_per_slot - 1) / 2) / frames_per_slot
+
+
+class ActionExpert(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        a, w = cfg.action, cfg.world
+        self.cfg = cfg
+        self.head_dim = w.dim // w.num_heads  # joint attention space = the World's
+        self.action_embedding = nn.Linear(a.action_dim, a.dim)
+        self.state_embedding = nn.Linear(a.state_dim, a.dim)
+        self.text_embedding = TextEmbedding(w.text_dim, a.dim)
+        self.time_embedding, self.time_projection = time_embedding_layers(a.freq_dim, a.dim)
+        self.blocks = nn.ModuleList(
+            DiTBlock(a.dim, a.ffn_dim, w.num_heads, self.head_dim, a.dim // a.cross_head_dim, w.eps,
+                     w.cross_attn_norm)
+            for _ in range(a.num_layers)
+        )
+        self.head = Head(a.dim, a.action_dim, w.eps)
+
+    def init_weights(self) -> None:
+        init_linear_(self)
+        init_embeddings_(self.text_embedding, self.time_embedding)
+        nn.init.zeros_(self.head.head.weight)
+        init_modulations_(self)
+
+    def positions(self, device) -> torch.Tensor:
+        """(t, h, w) RoPE positions [1 + T_A, 3] of [state, action steps]."""
+        frames = torch.arange(self.cfg.action.chunk + 1, dtype=torch.float32) + self.cfg.history_frames - 1
+        t = frame_time(frames, self.cfg.frames_per_slot)
+        hw = torch.full_like(t, RESERVED_SPATIAL_INDEX)
+        return torch.stack([t, hw, hw], dim=-1).to(device)
+
+    def forward(self, action: torch.Tensor, tau_a: torch.Tensor, state: torch.Tensor,
+                world_kv: list[tuple[torch.Tensor, torch.Tensor]], text: torch.Tensor,
+                text_mask: torch.Tensor | None) -> torch.Tensor:
+        """Velocity of the noisy chunk. action [B, T_A, d_A]; tau_a [B]; state [B, d_s];
+        world_kv: per block, the World keys/values this block reads ([B, H, L_read, D] each)."""
+        dtype = self.action_embedding.weight.dtype
+        x = torch.cat([self.state_embedding(state.to(dtype))[:, None], self.action_embedding(action.to(dtype))], 1)
+        e, e0 = embed_time_per_token(tau_a, 1, x.shape[1], self.time_embedding, self.time_projection)
+        context = self.text_embedding(text.to(dtype))
+        mask = None if text_mask is None else text_mask[:, None, None, :]
+        rope = rope_angles(self.positions(x.device), self.head_dim, self.cfg.world.rope_theta)
+        for block, kv in zip(self.blocks, world_kv, strict=True):
+            x, _ = block(x, e0, context, mask, rope, world_kv=kv)
+        return self.head(x[:, 1:], e[:, 1:])

@@ -1,0 +1,209 @@
+"""AffordanceWAM: the World Expert, the Action Expert and the affordance codec, and the objective.
+
+Forward modes (DESIGN section 2):
+
+- World-only (``velocities`` without ``action``): human batches; the Action Expert is not
+  called at all.
+- joint (``velocities`` with ``action``): robot batches; Action block i reads the RGB+afd
+  keys/values of World block i computed on the same noisy World at tau_W.
+- fixed-World (``action_velocity_fixed_world``): the World runs on a completed World (clean
+  targets or a predicted World) at tau = 0; its keys/values, optionally detached, condition
+  the action.
+
+Ablations are config switches (``model.streams``): no afd / no heat remove streams;
+``heat_to_action`` lets action read heat keys; ``late_fusion`` feeds every Action block the
+last World layer; ``independent_pipeline`` makes the action read a completed, detached
+World only (the World is never shaped by the action loss).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from awam_dist.config import ModelConfig
+from awam_dist.model import flow
+from awam_dist.model.action import ActionExpert
+from awam_dist.model.codec import AffordanceCodec
+from awam_dist.model.world import WorldExpert
+
+KV = list[tuple[torch.Tensor, torch.Tensor]]
+
+
+class AffordanceWAM(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.world = WorldExpert(cfg)
+        self.action = ActionExpert(cfg) if cfg.action.enabled else None
+        self.codec = AffordanceCodec(cfg) if cfg.streams.afd else None
+        if not torch.empty(0).is_meta:
+            self.init_weights()
+
+    def init_weights(self) -> None:
+        """Fresh initialisation (Wan's scheme); pretrained weights are loaded by weights.py."""
+        self.world.init_weights()
+        if self.action is not None:
+            self.action.init_weights()
+
+    # ----------------------------------------------------------------------------- forward
+    def action_reads(self, world_kv: KV, detach: bool = False) -> KV:
+        """Per Action block, the World keys/values it attends to (masking rule (c), ablations)."""
+        s = self.cfg.streams
+        n = self.world.num_tokens if s.heat_to_action else self.world.visible_tokens
+        reads = [(k[:, :, :n], v[:, :, :n]) for k, v in world_kv]
+        if s.late_fusion:
+            reads = [reads[-1]] * len(self.action.blocks)
+        if detach or s.independent_pipeline:
+            reads = [(k.detach(), v.detach()) for k, v in reads]
+        return reads
+
+    def velocities(self, world, tau_w, history, text, text_mask=None, action=None, tau_a=None, state=None):
+        """Velocities of the noisy World streams (future slots) and, given ``action``, of the chunk."""
+        out, kv = self.world(world, tau_w, history, text, text_mask)
+        if action is not None:
+            if self.action is None:
+                raise ValueError("this model has no Action Expert (model.action.enabled is false)")
+            if tau_a is None or state is None:
+                raise ValueError("the joint forward needs tau_a and state together with action")
+            out["action"] = self.action(action, tau_a, state, self.action_reads(kv), text, text_mask)
+        return out
+
+    def world_features(self, world, history, text, text_mask=None, detach: bool = True) -> KV:
+        """Per-block World keys/values of a completed World at tau = 0 (the fixed condition).
+
+        With ``detach`` the World runs without autograd state. The result can be cached and
+        reused for every Action-only step (inference refinement).
+        """
+        tau0 = torch.zeros(history.shape[0], device=history.device)
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not detach):
+            _, kv = self.world(world, tau0, history, text, text_mask, heads=False)
+        return self.action_reads(kv, detach=detach)
+
+    def action_velocity(self, reads: KV, action, tau_a, state, text, text_mask=None) -> torch.Tensor:
+        """Action velocity from World keys/values already selected by :meth:`action_reads`."""
+        return self.action(action, tau_a, state, reads, text, text_mask)
+
+    def action_velocity_fixed_world(self, world, history, text, text_mask, action, tau_a, state,
+                                    detach: bool = True) -> torch.Tensor:
+        return self.action_velocity(self.world_features(world, history, text, text_mask, detach),
+                                    action, tau_a, state, text, text_mask)
+
+    # ----------------------------------------------------------------------------- objective
+    def loss(self, batch: dict, generator: torch.Generator | None = None, action_path: str = "joint",
+             sync_tau: bool = False, lambda_action: float | None = None, detach_fixed_world: bool = True,
+             condition_world: dict | None = None) -> dict[str, torch.Tensor]:
+        """Flow-matching objective of one micro-batch; returns 'loss' and every term by name.
+
+        batch: 'rgb' [B, C, history+future slots, h, w] clean latents; 'afd' fields
+        [B, T, H, W] in [0, 1]; 'heat' [B, C, future slots, h, w]; 'text' [B, L, text_dim];
+        optional 'text_mask' [B, L]; robot batches add 'action' [B, T_A, d_A] and 'state'.
+        ``action_path`` is 'joint' or 'fixed' (fixed-World: World at tau = 0 on
+        ``condition_world``, default the clean targets, detached if ``detach_fixed_world``).
+        With the independent-pipeline ablation the action always takes the fixed path.
+        """
+        cfg, weights = self.cfg, self.cfg.loss
+        rgb = batch["rgb"]
+        b, device = rgb.shape[0], rgb.device
+        history, clean = rgb[:, :, : cfg.history_slots], {"rgb": rgb[:, :, cfg.history_slots:]}
+        terms: dict[str, torch.Tensor] = {}
+        if self.codec is not None:
+            latent, terms["loss_rec"] = self.codec.reconstruction_loss(batch["afd"])
+            clean["afd"] = latent.detach()
+        if "heat" in self.world.streams:
+            clean["heat"] = batch["heat"]
+
+        def noise_like(x):
+            return torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+
+        tau_w = flow.sample_tau(b, weights.tau_shift, generator, device)
+        noise = {k: noise_like(v) for k, v in clean.items()}
+        noisy = {k: flow.interpolate(clean[k], noise[k], tau_w) for k in clean}
+        text, text_mask = batch["text"], batch.get("text_mask")
+
+        robot = "action" in batch and self.action is not None
+        if robot and action_path not in ("joint", "fixed"):
+            raise ValueError(f"action_path must be 'joint' or 'fixed', got {action_path!r}")
+        joint = robot and action_path == "joint" and not cfg.streams.independent_pipeline
+        if robot:
+            tau_a = tau_w if sync_tau else flow.sample_tau(b, weights.tau_shift, generator, device)
+            action_noise = noise_like(batch["action"])
+            noisy_action = flow.interpolate(batch["action"], action_noise, tau_a)
+
+        if joint:
+            pred = self.velocities(noisy, tau_w, history, text, text_mask, noisy_action, tau_a, batch["state"])
+        else:
+            pred = self.velocities(noisy, tau_w, history, text, text_mask)
+            if robot:
+                pred["action"] = self.action_velocity_fixed_world(
+                    clean if condition_world is None else condition_world, history, text, text_mask,
+                    noisy_action, tau_a, batch["state"], detach=detach_fixed_world or cfg.streams.independent_pipeline)
+
+        total = torch.zeros((), device=device)
+        for stream in self.world.streams:
+            terms[f"loss_{stream}"] = flow.flow_loss(pred[stream], flow.velocity_target(clean[stream], noise[stream]))
+            total = total + getattr(weights, stream) * terms[f"loss_{stream}"]
+        if "loss_rec" in terms:
+            total = total + weights.rec * terms["loss_rec"]
+        if robot:
+            terms["loss_action"] = flow.flow_loss(pred["action"], flow.velocity_target(batch["action"], action_noise))
+            lam = weights.action if lambda_action is None else lambda_action
+            total = total + lam * terms["loss_action"]
+        return {"loss": total, **terms}
+
+    # ----------------------------------------------------------------------------- examples
+    def shapes(self) -> dict[str, tuple[int, ...]]:
+        """Per-sample shapes of every model input (no batch dimension)."""
+        c = self.cfg
+        grid = (c.latent_height, c.latent_width)
+        shapes = {
+            "rgb": (c.latent_channels, c.future_slots, *grid),
+            "history": (c.latent_channels, c.history_slots, *grid),
+            "fields": (c.future_slots * c.frames_per_slot, c.image_height, c.image_width),
+        }
+        if c.streams.afd:
+            shapes["afd"] = (c.codec.latent_channels, c.future_slots, *grid)
+        if c.streams.heat:
+            shapes["heat"] = (c.latent_channels, c.future_slots, *grid)
+        if c.action.enabled:
+            shapes["action"] = (c.action.chunk, c.action.action_dim)
+            shapes["state"] = (c.action.state_dim,)
+        return shapes
+
+    def example_inputs(self, batch_size: int, generator: torch.Generator | None = None,
+                       text_tokens: int = 16, device=None) -> dict:
+        """Random keyword arguments for :meth:`velocities` (all enabled streams and the action)."""
+        shapes = self.shapes()
+
+        def randn(*shape):
+            return torch.randn(batch_size, *shape, generator=generator).to(device)
+
+        inputs = {
+            "world": {s: randn(*shapes[s]) for s in self.world.streams},
+            "tau_w": torch.rand(batch_size, generator=generator).to(device),
+            "history": randn(*shapes["history"]),
+            "text": randn(min(text_tokens, self.cfg.max_text_tokens), self.cfg.world.text_dim),
+            "text_mask": torch.ones(batch_size, min(text_tokens, self.cfg.max_text_tokens), dtype=torch.bool,
+                                    device=device),
+        }
+        if self.action is not None:
+            inputs.update(action=randn(*shapes["action"]), state=randn(*shapes["state"]),
+                          tau_a=torch.rand(batch_size, generator=generator).to(device))
+        return inputs
+
+    def example_batch(self, batch_size: int, robot: bool = True, generator: torch.Generator | None = None,
+                      text_tokens: int = 16, device=None) -> dict:
+        """A random clean batch for :meth:`loss`: a robot batch, or a human one without action/state."""
+        inputs = self.example_inputs(batch_size, generator, text_tokens, device)
+        batch = {
+            "rgb": torch.cat([inputs["history"], inputs["world"]["rgb"]], dim=2),
+            "text": inputs["text"],
+            "text_mask": inputs["text_mask"],
+        }
+        if self.codec is not None:
+            batch["afd"] = torch.rand(batch_size, *self.shapes()["fields"], generator=generator).to(device)
+        if "heat" in inputs["world"]:
+            batch["heat"] = inputs["world"]["heat"]
+        if robot and self.action is not None:
+            batch.update(action=inputs["action"], state=inputs["state"])
+        return batch

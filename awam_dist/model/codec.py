@@ -1,0 +1,60 @@
+"""Scalar Affordance codec: 12 future affordance fields <-> 3 latent slots on the latent grid.
+
+The fields are values in [0, 1] at full frame size. Each latent slot holds the
+``frames_per_slot`` consecutive fields of one future latent slot as input channels; a stack
+of stride-2 convolutions brings them to the latent grid, and the latent is RMS-normalised
+over channels so that it has the unit scale the flow's Gaussian noise assumes. The decoder
+mirrors it with transposed convolutions and a sigmoid. The codec trains with the
+reconstruction MSE; its (detached) latent is the afd stream's flow target.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from awam_dist.config import ModelConfig
+
+
+class AffordanceCodec(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.slots = cfg.future_slots
+        self.frames = cfg.frames_per_slot
+        widths = list(cfg.codec.channels)
+        latent = cfg.codec.latent_channels
+
+        down: list[nn.Module] = [nn.Conv2d(self.frames, widths[0], 3, padding=1), nn.SiLU()]
+        for i, width in enumerate(widths):
+            down += [nn.Conv2d(widths[max(i - 1, 0)], width, 4, stride=2, padding=1), nn.SiLU()]
+        down.append(nn.Conv2d(widths[-1], latent, 1))
+        self.encoder = nn.Sequential(*down)
+
+        up: list[nn.Module] = [nn.Conv2d(latent, widths[-1], 3, padding=1), nn.SiLU()]
+        for i in reversed(range(len(widths))):
+            up += [nn.ConvTranspose2d(widths[i], widths[max(i - 1, 0)], 4, stride=2, padding=1), nn.SiLU()]
+        up.append(nn.Conv2d(widths[0], self.frames, 3, padding=1))
+        self.decoder = nn.Sequential(*up)
+
+    def encode(self, fields: torch.Tensor) -> torch.Tensor:
+        """fields [B, T, H, W] in [0, 1] (T = slots * frames_per_slot) -> latent [B, C_afd, slots, h, w]."""
+        b, t, h, w = fields.shape
+        if t != self.slots * self.frames:
+            raise ValueError(f"expected {self.slots * self.frames} affordance fields, got {t}")
+        x = fields.to(self.encoder[0].weight.dtype).reshape(b * self.slots, self.frames, h, w)
+        z = self.encoder(x)
+        z = F.rms_norm(z.float().transpose(1, -1), (z.shape[1],)).transpose(1, -1).type_as(z)
+        return z.unflatten(0, (b, self.slots)).transpose(1, 2)
+
+    def decode(self, latent: torch.Tensor) -> torch.Tensor:
+        """latent [B, C_afd, slots, h, w] -> fields [B, T, H, W] in [0, 1]."""
+        b = latent.shape[0]
+        x = latent.transpose(1, 2).flatten(0, 1).to(self.decoder[0].weight.dtype)
+        fields = torch.sigmoid(self.decoder(x))
+        return fields.reshape(b, self.slots * self.frames, *fields.shape[-2:])
+
+    def reconstruction_loss(self, fields: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(latent, reconstruction MSE) of a batch of fields."""
+        latent = self.encode(fields)
+        return latent, F.mse_loss(self.decode(latent).float(), fields.float())

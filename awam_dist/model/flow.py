@@ -1,0 +1,59 @@
+"""Flow matching: interpolation, velocity targets, time sampling and shift, the Euler integrator.
+
+Convention (Wan2.2 / rectified flow): tau = 0 is clean data y0, tau = 1 is pure noise eps,
+y_tau = (1 - tau) y0 + tau eps, and the model predicts the velocity d y / d tau = eps - y0.
+Sampling therefore integrates from tau = 1 down to tau = 0.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+
+def shift_tau(tau: torch.Tensor, shift: float) -> torch.Tensor:
+    """Timestep shift s tau / (1 + (s - 1) tau); s > 1 spends more time at high noise."""
+    if shift == 1.0:
+        return tau
+    return shift * tau / (1 + (shift - 1) * tau)
+
+
+def sample_tau(batch: int, shift: float = 1.0, generator: torch.Generator | None = None,
+               device: torch.device | str | None = None) -> torch.Tensor:
+    """tau ~ U(0, 1) per sample [batch] (fp32), then shifted."""
+    return shift_tau(torch.rand(batch, generator=generator, device=device), shift)
+
+
+def _expand(tau: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    return tau.reshape(-1, *([1] * (like.dim() - 1))).to(like.dtype)
+
+
+def interpolate(y0: torch.Tensor, noise: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+    """y_tau = (1 - tau) y0 + tau eps, tau [B] broadcast over the other dims."""
+    t = _expand(tau, y0)
+    return (1 - t) * y0 + t * noise
+
+
+def velocity_target(y0: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+    return noise - y0
+
+
+def flow_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """MSE normalised per entry (mean over every element), in fp32."""
+    return (pred.float() - target.float()).pow(2).mean()
+
+
+def euler_schedule(steps: int, shift: float = 1.0, start: float = 1.0, device=None) -> torch.Tensor:
+    """steps + 1 decreasing times from ``start`` to 0, uniform then shifted."""
+    return shift_tau(torch.linspace(start, 0.0, steps + 1, device=device), shift)
+
+
+def euler_integrate(velocity: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], y: torch.Tensor,
+                    steps: int, shift: float = 1.0, start: float = 1.0) -> torch.Tensor:
+    """Integrate dy/dtau = velocity(y, tau [B]) from tau = ``start`` to 0 in ``steps`` Euler steps."""
+    taus = euler_schedule(steps, shift, start, device=y.device)
+    for tau, tau_next in zip(taus[:-1], taus[1:]):
+        t = tau.expand(y.shape[0])
+        y = y + (tau_next - tau) * velocity(y, t)
+    return y

@@ -1,0 +1,65 @@
+"""Masked Joint Self-Attention: who attends to whom, and the mask-free way to compute it.
+
+The rule (DESIGN section 2), declared once in :func:`attends`:
+RGB and afd tokens attend to RGB and afd; heat tokens attend to RGB, afd and heat; action
+tokens attend to RGB, afd and action (plus heat with the ``heat_to_action`` ablation).
+World tokens never attend to action tokens, so the World computes the same thing with or
+without the Action Expert.
+
+The model never builds the mask. With tokens ordered [RGB, afd | heat] it runs
+(a) RGB+afd queries over RGB+afd keys, (b) heat queries over all World keys, and
+(c) action queries over [the World keys they may read, action keys] in one softmax.
+Each is a plain unmasked ``scaled_dot_product_attention`` (flash-eligible on GPU), and the
+result equals masked attention over the whole sequence. :func:`joint_attention_mask` and
+:func:`dense_masked_attention` are that dense reference, used by the tests and benchmarks.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+ORDER = ("rgb", "afd", "heat", "action")
+
+
+def attends(heat_to_action: bool = False) -> dict[str, set[str]]:
+    """For each query stream, the key streams it attends to."""
+    return {
+        "rgb": {"rgb", "afd"},
+        "afd": {"rgb", "afd"},
+        "heat": {"rgb", "afd", "heat"},
+        "action": {"rgb", "afd", "action"} | ({"heat"} if heat_to_action else set()),
+    }
+
+
+
+def joint_attention_mask(lengths: dict[str, int], heat_to_action: bool = False) -> torch.Tensor:
+    """Dense boolean mask [L, L] (True = may attend) over streams concatenated in :data:`ORDER`."""
+    rules = attends(heat_to_action)
+    streams = [s for s in ORDER if lengths.get(s, 0)]
+    owner = torch.cat([torch.full((lengths[s],), i) for i, s in enumerate(streams)])
+    allowed = torch.tensor([[k in rules[q] for k in streams] for q in streams])
+    return allowed[owner][:, owner]
+
+
+def dense_masked_attention(q, k, v, mask: torch.Tensor) -> torch.Tensor:
+    """Reference: one SDPA over the whole joint sequence with the boolean mask."""
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+
+
+def world_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, visible: int | None) -> torch.Tensor:
+    """(a) and (b). q/k/v [B, H, L_world, D] ordered [RGB, afd, heat]; ``visible`` = RGB+afd count."""
+    if visible is None or visible == q.shape[2]:
+        return F.scaled_dot_product_attention(q, k, v)
+    rgb_afd = F.scaled_dot_product_attention(q[:, :, :visible], k[:, :, :visible], v[:, :, :visible])
+    heat = F.scaled_dot_product_attention(q[:, :, visible:], k, v)
+    return torch.cat([rgb_afd, heat], dim=2)
+
+
+def action_attention(q, k, v, world_k: torch.Tensor, world_v: torch.Tensor) -> torch.Tensor:
+    """(c). Action q/k/v [B, H, L_action, D] over [world_k, k] in one softmax.
+
+    ``world_k``/``world_v`` are the keys/values the action may read (RGB+afd of the same
+    layer, or all World keys with the heat-to-action ablation).
+    """
+    return F.scaled_dot_product_attention(q, torch.cat([world_k, k], dim=2), torch.cat([world_v, v], dim=2))

@@ -1,0 +1,283 @@
+"""Wan2.2 DiT building blocks shared by the World and Action Experts.
+
+Numerics follow Wan2.2 ``wan/modules/model.py``: layer norms, adaLN modulation and the
+residual updates are computed in fp32 and cast back to the stream's dtype; the time
+embedding is the 1000-scaled sinusoidal embedding (cos first) followed by an MLP; RoPE
+rotates adjacent value pairs. Positions for RoPE are given explicitly per token (they may
+be fractional), so the World's three streams and the Action Expert's tokens can share one
+position scheme. Module and parameter names follow the official Wan2.2 key layout.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from awam_dist.model.joint import action_attention, world_attention
+
+# Shapes in comments: B batch, L tokens, C width, H heads, D head dim, G timestep groups.
+
+
+def sinusoidal_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """Wan's 1-D sinusoidal embedding: [..] timesteps (already scaled to [0, 1000]) -> [.., dim] fp32."""
+    half = dim // 2
+    freqs = torch.pow(10000.0, -torch.arange(half, device=t.device, dtype=torch.float64) / half)
+    angles = t.to(torch.float64).unsqueeze(-1) * freqs
+    return torch.cat([torch.cos(angles), torch.sin(angles)], dim=-1).float()
+
+
+def rope_head_split(head_dim: int) -> tuple[int, int, int]:
+    """Real dims of the (t, h, w) RoPE axes: 44/42/42 for a 128-dim head."""
+    hw = 2 * (head_dim // 6)
+    return head_dim - 2 * hw, hw, hw
+
+
+def rope_angles(positions: torch.Tensor, head_dim: int, theta: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """cos/sin tables [L, D/2] (fp32) for token positions [L, 3] = (t, h, w), possibly fractional."""
+    parts = []
+    for axis, dim in enumerate(rope_head_split(head_dim)):
+        inv_freq = 1.0 / theta ** (torch.arange(0, dim, 2, device=positions.device, dtype=torch.float64) / dim)
+        parts.append(positions[:, axis].to(torch.float64).unsqueeze(-1) * inv_freq)
+    angles = torch.cat(parts, dim=-1)
+    return torch.cos(angles).float(), torch.sin(angles).float()
+
+
+def apply_rope(x: torch.Tensor, rope: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """Rotate adjacent pairs of x [B, H, L, D] by the angles of ``rope`` ([L, D/2] each)."""
+    cos, sin = rope
+    pairs = x.float().unflatten(-1, (-1, 2))
+    real, imag = pairs[..., 0], pairs[..., 1]
+    rotated = torch.stack([real * cos - imag * sin, real * sin + imag * cos], dim=-1)
+    return rotated.flatten(-2).type_as(x)
+
+
+def grid_positions(slots: int, height: int, width: int, t_offset: float = 0.0) -> torch.Tensor:
+    """(t, h, w) positions [slots*height*width, 3] of a patch grid in (t, h, w) raster order."""
+    t, h, w = torch.meshgrid(
+        torch.arange(slots, dtype=torch.float32) + t_offset,
+        torch.arange(height, dtype=torch.float32),
+        torch.arange(width, dtype=torch.float32),
+        indexing="ij",
+    )
+    return torch.stack([t, h, w], dim=-1).reshape(-1, 3)
+
+
+class LayerNormFP32(nn.LayerNorm):
+    """LayerNorm evaluated in fp32, result in the input's dtype."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        weight = self.weight.float() if self.weight is not None else None
+        bias = self.bias.float() if self.bias is not None else None
+        return F.layer_norm(x.float(), self.normalized_shape, weight, bias, self.eps).type_as(x)
+
+
+class RMSNormFP32(nn.RMSNorm):
+    """RMSNorm evaluated in fp32 (Wan normalises q and k across all heads)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.rms_norm(x.float(), self.normalized_shape, self.weight.float(), self.eps).type_as(x)
+
+
+def modulate(normed: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """adaLN in fp32: normed * (1 + scale) + shift, cast to ``dtype``. All [B, L, C]."""
+    return (normed.float() * (1 + scale) + shift).to(dtype)
+
+
+def gated_residual(x: torch.Tensor, y: torch.Tensor, gate: torch.Tensor) -> torch.Tensor:
+    """x + y * gate in fp32, back in x's dtype."""
+    return (x.float() + y.float() * gate).type_as(x)
+
+
+def time_embedding_layers(freq_dim: int, dim: int) -> tuple[nn.Sequential, nn.Sequential]:
+    """Wan's ``time_embedding`` (Linear, SiLU, Linear) and ``time_projection`` (SiLU, Linear to 6 C)."""
+    embedding = nn.Sequential(nn.Linear(freq_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+    projection = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))
+    return embedding, projection
+
+
+def embed_time(tau: torch.Tensor, embedding: nn.Sequential, projection: nn.Sequential):
+    """tau [..] in [0, 1] -> e [.., C] (head modulation) and e0 [.., 6, C] (block adaLN), both fp32."""
+    freq = sinusoidal_embedding(tau * 1000.0, embedding[0].in_features)
+    dtype = embedding[0].weight.dtype
+    e = embedding(freq.to(dtype)).float()
+    e0 = projection(e.to(dtype)).float().unflatten(-1, (6, -1))
+    return e, e0
+
+
+def embed_time_per_token(tau: torch.Tensor, clean_tokens: int, num_tokens: int, embedding: nn.Sequential,
+                         projection: nn.Sequential) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-token e [B, L, C] and e0 [B, L, 6, C]: the first ``clean_tokens`` at tau = 0, the rest at tau [B].
+
+    The embedding MLPs run on the two distinct values per sample, not on every token.
+    """
+    e, e0 = embed_time(torch.stack([torch.zeros_like(tau), tau], dim=1), embedding, projection)
+    group = torch.ones(num_tokens, dtype=torch.long, device=tau.device)
+    group[:clean_tokens] = 0
+    return e[:, group], e0[:, group]
+
+
+class TextEmbedding(nn.Sequential):
+    """umT5 features -> model width: Linear, GELU(tanh), Linear (official ``text_embedding.{0,2}``)."""
+
+    def __init__(self, text_dim: int, dim: int):
+        super().__init__(nn.Linear(text_dim, dim), nn.GELU(approximate="tanh"), nn.Linear(dim, dim))
+
+
+class QKVProjection(nn.Module):
+    """q/k/v projections with RMSNorm on q and k across heads, then RoPE; output [B, H, L, D]."""
+
+    def __init__(self, dim: int, inner_dim: int, num_heads: int, eps: float, kv_dim: int | None = None):
+        super().__init__()
+        kv_dim = dim if kv_dim is None else kv_dim
+        self.num_heads = num_heads
+        self.q = nn.Linear(dim, inner_dim)
+        self.k = nn.Linear(kv_dim, inner_dim)
+        self.v = nn.Linear(kv_dim, inner_dim)
+        self.norm_q = RMSNormFP32(inner_dim, eps=eps)
+        self.norm_k = RMSNormFP32(inner_dim, eps=eps)
+
+    def heads(self, x: torch.Tensor) -> torch.Tensor:
+        return x.unflatten(-1, (self.num_heads, -1)).transpose(1, 2)
+
+    def forward(self, x: torch.Tensor, context: torch.Tensor | None = None, rope=None):
+        context = x if context is None else context
+        q = self.heads(self.norm_q(self.q(x)))
+        k = self.heads(self.norm_k(self.k(context)))
+        v = self.heads(self.v(context))
+        if rope is not None:
+            q, k = apply_rope(q, rope), apply_rope(k, rope)
+        return q, k, v
+
+
+def merge_heads(x: torch.Tensor) -> torch.Tensor:
+    """[B, H, L, D] -> [B, L, H*D]."""
+    return x.transpose(1, 2).flatten(2)
+
+
+class CrossAttention(QKVProjection):
+    """Attention from tokens to text features; keys masked by ``text_mask`` ([B, 1, 1, L_text] bool or None)."""
+
+    def __init__(self, dim: int, num_heads: int, eps: float):
+        super().__init__(dim, dim, num_heads, eps)
+        self.o = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor, context: torch.Tensor, text_mask: torch.Tensor | None = None):
+        q, k, v = super().forward(x, context)
+        return self.o(merge_heads(F.scaled_dot_product_attention(q, k, v, attn_mask=text_mask)))
+
+
+class FeedForward(nn.Sequential):
+    """Linear, GELU(tanh), Linear (official ``ffn.{0,2}``)."""
+
+    def __init__(self, dim: int, ffn_dim: int):
+        super().__init__(nn.Linear(dim, ffn_dim), nn.GELU(approximate="tanh"), nn.Linear(ffn_dim, dim))
+
+
+class SelfAttention(QKVProjection):
+    """Self-attention projections; the attention itself is Masked Joint Self-Attention (joint.py)."""
+
+    def __init__(self, dim: int, inner_dim: int, num_heads: int, eps: float):
+        super().__init__(dim, inner_dim, num_heads, eps)
+        self.o = nn.Linear(inner_dim, dim)
+
+
+class DiTBlock(nn.Module):
+    """One Wan2.2 block: adaLN self-attention, text cross-attention, adaLN FFN.
+
+    The World Expert's blocks attend within the World (``visible`` = number of RGB+afd
+    tokens, the rest are heat); the Action Expert's blocks pass ``world_kv`` and attend over
+    [World keys, own keys]. Both return their own post-RoPE keys/values for the readers.
+    Official names: ``norm3`` is the (affine) cross-attention norm, ``norm2`` the FFN norm.
+    """
+
+    def __init__(self, dim: int, ffn_dim: int, num_heads: int, head_dim: int, cross_heads: int, eps: float,
+                 cross_attn_norm: bool = True):
+        super().__init__()
+        self.norm1 = LayerNormFP32(dim, eps=eps, elementwise_affine=False)
+        self.self_attn = SelfAttention(dim, num_heads * head_dim, num_heads, eps)
+        self.norm3 = LayerNormFP32(dim, eps=eps, elementwise_affine=True) if cross_attn_norm else nn.Identity()
+        self.cross_attn = CrossAttention(dim, cross_heads, eps)
+        self.norm2 = LayerNormFP32(dim, eps=eps, elementwise_affine=False)
+        self.ffn = FeedForward(dim, ffn_dim)
+        self.modulation = nn.Parameter(torch.randn(1, 6, dim) / dim**0.5)
+
+    def forward(self, x, e0, context, text_mask, rope, visible: int | None = None, world_kv=None):
+        # x [B, L, C]; e0 [B, L, 6, C] fp32; context [B, L_text, C]; rope: cos/sin [L, D/2]
+        shift, scale, gate, c_shift, c_scale, c_gate = (self.modulation.float().unsqueeze(0) + e0).unbind(2)
+        q, k, v = self.self_attn(modulate(self.norm1(x.float()), shift, scale, x.dtype), rope=rope)
+        if world_kv is None:
+            attn = world_attention(q, k, v, visible)
+        else:
+            attn = action_attention(q, k, v, *world_kv)
+        x = gated_residual(x, self.self_attn.o(merge_heads(attn)), gate)
+        x = x + self.cross_attn(self.norm3(x), context, text_mask)
+        x = gated_residual(x, self.ffn(modulate(self.norm2(x.float()), c_shift, c_scale, x.dtype)), c_gate)
+        return x, (k, v)
+
+
+class Head(nn.Module):
+    """Output head: fp32 norm, two-vector modulation from e, linear to patch values."""
+
+    def __init__(self, dim: int, out_dim: int, eps: float):
+        super().__init__()
+        self.norm = LayerNormFP32(dim, eps=eps, elementwise_affine=False)
+        self.head = nn.Linear(dim, out_dim)
+        self.modulation = nn.Parameter(torch.randn(1, 2, dim) / dim**0.5)
+
+    def forward(self, x: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+        # x [B, L, C]; e [B, L, C] fp32
+        shift, scale = (self.modulation.float().unsqueeze(0) + e.unsqueeze(2)).unbind(2)
+        return self.head(modulate(self.norm(x.float()), shift, scale, x.dtype))
+
+
+def init_linear_(module: nn.Module) -> None:
+    """Wan's initialisation: xavier-uniform weights and zero biases for every Linear."""
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            nn.init.xavier_uniform_(m.weight)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+
+
+def init_embeddings_(*embeddings: nn.Module) -> None:
+    """Wan's initialisation of the time and text embeddings: N(0, 0.02) weights."""
+    for m in (m for e in embeddings for m in e.modules()):
+        if isinstance(m, nn.Linear):
+            nn.init.normal_(m.weight, std=0.02)
+
+
+def init_modulations_(module: nn.Module) -> None:
+    """Wan's initialisation of every adaLN table: N(0, 1 / dim)."""
+    for m in module.modules():
+        if isinstance(m, (DiTBlock, Head)):
+            nn.init.normal_(m.modulation, std=m.modulation.shape[-1] ** -0.5)
+
+
+def init_patch_embedding_(conv: nn.Conv3d) -> None:
+    nn.init.xavier_uniform_(conv.weight.flatten(1))
+    nn.init.zeros_(conv.bias)
+
+
+__all__ = [
+    "CrossAttention",
+    "FeedForward",
+    "Head",
+    "LayerNormFP32",
+    "QKVProjection",
+    "RMSNormFP32",
+    "DiTBlock",
+    "SelfAttention",
+    "TextEmbedding",
+    "apply_rope",
+    "gated_residual",
+    "grid_positions",
+    "merge_heads",
+    "modulate",
+    "rope_angles",
+    "sinusoidal_embedding",
+    "embed_time",
+    "embed_time_per_token",
+    "time_embedding_layers",
+]
+
