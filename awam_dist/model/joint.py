@@ -63,3 +63,27 @@ def action_attention(q, k, v, world_k: torch.Tensor, world_v: torch.Tensor) -> t
     layer, or all World keys with the heat-to-action ablation).
     """
     return F.scaled_dot_product_attention(q, torch.cat([world_k, k], dim=2), torch.cat([world_v, v], dim=2))
+
+
+def joint_layer(world_block, action_block, world: dict, action: dict, lengths: dict[str, int],
+                heat_to_action: bool = False, dense: bool = False):
+    """One World block and one Action block side by side, for the dense-reference tests and benchmarks.
+
+    ``world``/``action`` hold each block's inputs: x, e0, context, text_mask, rope. With
+    ``dense`` the two token sets are concatenated and attend in one masked SDPA; otherwise
+    the model's decomposition runs. Returns the blocks' outputs (world x, action x).
+    """
+    (wq, wk, wv), wmod = world_block.attention_inputs(world["x"], world["e0"], world["rope"])
+    (aq, ak, av), amod = action_block.attention_inputs(action["x"], action["e0"], action["rope"])
+    n_world = wq.shape[2]
+    if dense:
+        mask = joint_attention_mask({**lengths, "action": aq.shape[2]}, heat_to_action).to(wq.device)
+        out = dense_masked_attention(torch.cat([wq, aq], 2), torch.cat([wk, ak], 2), torch.cat([wv, av], 2), mask)
+        world_attn, action_attn = out[:, :, :n_world], out[:, :, n_world:]
+    else:
+        visible = lengths["rgb"] + lengths.get("afd", 0)
+        world_attn = world_attention(wq, wk, wv, visible)
+        read = n_world if heat_to_action else visible
+        action_attn = action_attention(aq, ak, av, wk[:, :, :read], wv[:, :, :read])
+    return (world_block.finish(world["x"], world_attn, wmod, world["context"], world["text_mask"]),
+            action_block.finish(action["x"], action_attn, amod, action["context"], action["text_mask"]))

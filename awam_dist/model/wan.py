@@ -202,19 +202,26 @@ class DiTBlock(nn.Module):
         self.ffn = FeedForward(dim, ffn_dim)
         self.modulation = nn.Parameter(torch.randn(1, 6, dim) / dim**0.5)
 
+    def attention_inputs(self, x, e0, rope):
+        """Post-norm/RoPE q, k, v [B, H, L, D] and the six adaLN vectors. x [B, L, C]; e0 [B, L, 6, C] fp32."""
+        mod = (self.modulation.float().unsqueeze(0) + e0).unbind(2)
+        q, k, v = self.self_attn(modulate(self.norm1(x.float()), mod[0], mod[1], x.dtype), rope=rope)
+        return (q, k, v), mod
+
+    def finish(self, x, attn, mod, context, text_mask):
+        """Everything after the self-attention core: o, gated residual, cross-attention, adaLN FFN."""
+        x = gated_residual(x, self.self_attn.o(merge_heads(attn)), mod[2])
+        x = x + self.cross_attn(self.norm3(x), context, text_mask)
+        return gated_residual(x, self.ffn(modulate(self.norm2(x.float()), mod[3], mod[4], x.dtype)), mod[5])
+
     def forward(self, x, e0, context, text_mask, rope, visible: int | None = None, world_kv=None):
-        # x [B, L, C]; e0 [B, L, 6, C] fp32; context [B, L_text, C]; rope: cos/sin [L, D/2]
-        shift, scale, gate, c_shift, c_scale, c_gate = (self.modulation.float().unsqueeze(0) + e0).unbind(2)
-        q, k, v = self.self_attn(modulate(self.norm1(x.float()), shift, scale, x.dtype), rope=rope)
+        # x [B, L, C]; context [B, L_text, C]; rope: cos/sin [L, D/2]
+        (q, k, v), mod = self.attention_inputs(x, e0, rope)
         if world_kv is None:
             attn = world_attention(q, k, v, visible)
         else:
             attn = action_attention(q, k, v, *world_kv)
-        x = gated_residual(x, self.self_attn.o(merge_heads(attn)), gate)
-        x = x + self.cross_attn(self.norm3(x), context, text_mask)
-        x = gated_residual(x, self.ffn(modulate(self.norm2(x.float()), c_shift, c_scale, x.dtype)), c_gate)
-        return x, (k, v)
-
+        return self.finish(x, attn, mod, context, text_mask), (k, v)
 
 class Head(nn.Module):
     """Output head: fp32 norm, two-vector modulation from e, linear to patch values."""

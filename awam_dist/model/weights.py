@@ -148,6 +148,22 @@ def iter_wan_tensors(path: str | Path) -> Iterator[tuple[str, str | None, torch.
                 yield key, official_name(key, layout), f.get_tensor(key)
 
 
+def _check_shapes(files: list[Path], layout: str, params: dict, backbone: set, prefix: str) -> None:
+    """Compare every checkpoint shape with the model's before anything is copied (headers only)."""
+    wrong = []
+    for file in files:
+        with safe_open(str(file), framework="pt", device="cpu") as f:
+            for key in f.keys():
+                name = official_name(key, layout)
+                if name in backbone:
+                    shape = tuple(f.get_slice(key).get_shape())
+                    if shape != tuple(params[name].shape):
+                        wrong.append(f"{key} -> {prefix}{name}: checkpoint {shape}, model {tuple(params[name].shape)}")
+    if wrong:
+        raise WeightLoadError(f"shape mismatch for {len(wrong)} tensors (is the model config the checkpoint's?): "
+                              + "; ".join(wrong[:10]))
+
+
 def plain_copy(param: torch.Tensor, tensor: torch.Tensor) -> None:
     param.copy_(tensor.to(param.dtype))
 
@@ -162,15 +178,11 @@ def load_wan_weights(model: nn.Module, path: str | Path, strict: bool = True,
     backbone = {n for n in params if not n.startswith(("afd_", "heat_"))}
     files = resolve_files(path)
     report = LoadReport(layout=checkpoint_layout(files), files=[str(f) for f in files])
+    _check_shapes(files, report.layout, params, backbone, prefix)
     for key, name, tensor in iter_wan_tensors(path):
         if name is None or name not in backbone:
             report.unmapped.append(key)
             continue
-        if tuple(tensor.shape) != tuple(params[name].shape):
-            raise WeightLoadError(
-                f"shape mismatch for {key} -> {prefix}{name}: checkpoint {tuple(tensor.shape)}, "
-                f"model {tuple(params[name].shape)} (is the model config the checkpoint's?)"
-            )
         copy(params[name], tensor)
         report.loaded.append(prefix + name)
     loaded = set(report.loaded)

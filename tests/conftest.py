@@ -1,0 +1,30 @@
+"""Shared helpers: toy configs with overrides and models with fully random weights."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from awam_dist.config import load_config
+from awam_dist.model import AffordanceWAM
+
+TOY = "configs/model/toy.yaml"
+
+
+def toy_config(*overrides: str):
+    return load_config(TOY, list(overrides))
+
+
+def random_model(*overrides: str, seed: int = 0) -> AffordanceWAM:
+    """A toy model whose every parameter is random (Wan's init zeroes the heads, which would hide bugs)."""
+    torch.manual_seed(seed)
+    model = AffordanceWAM(toy_config(*overrides).model)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    return model
+
+
+@pytest.fixture
+def generator():
+    return torch.Generator().manual_seed(1234)

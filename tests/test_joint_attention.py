@@ -1,0 +1,131 @@
+"""Masked Joint Self-Attention: information flow through the whole model, and the decomposition
+against the dense boolean-mask reference."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+
+from awam_dist.model.joint import dense_masked_attention, joint_attention_mask, joint_layer
+from awam_dist.model.wan import DiTBlock, grid_positions, rope_angles
+from tests.conftest import random_model
+
+
+def _run(model, inputs):
+    with torch.no_grad():
+        return model.velocities(**inputs)
+
+
+def _perturbed(inputs, key, stream=None):
+    out = copy.deepcopy(inputs)
+    if stream is None:
+        out[key] = out[key] + torch.randn_like(out[key])
+    else:
+        out[key][stream] = out[key][stream] + torch.randn_like(out[key][stream])
+    return out
+
+
+def _changed(a, b):
+    return (a - b).abs().max().item()
+
+
+def test_action_inputs_never_reach_the_world(generator):
+    model = random_model()
+    inputs = model.example_inputs(2, generator)
+    base = _run(model, inputs)
+    for key in ("action", "state", "tau_a"):
+        out = _run(model, _perturbed(inputs, key))
+        assert _changed(out["action"], base["action"]) > 1e-4
+        for stream in ("rgb", "afd", "heat"):
+            assert torch.equal(out[stream], base[stream]), f"{key} changed the World's {stream} output"
+    world_only = _run(model, {k: v for k, v in inputs.items() if k not in ("action", "state", "tau_a")})
+    assert set(world_only) == {"rgb", "afd", "heat"}
+    for stream in world_only:
+        assert torch.equal(world_only[stream], base[stream])
+
+
+def test_heat_reaches_neither_rgb_afd_nor_action(generator):
+    model = random_model()
+    inputs = model.example_inputs(2, generator)
+    base = _run(model, inputs)
+    out = _run(model, _perturbed(inputs, "world", "heat"))
+    assert _changed(out["heat"], base["heat"]) > 1e-4
+    for key in ("rgb", "afd", "action"):
+        assert torch.equal(out[key], base[key]), f"heat leaked into {key}"
+
+
+@pytest.mark.parametrize("source", ["rgb", "afd", "history"])
+def test_rgb_and_afd_reach_the_action(generator, source):
+    model = random_model()
+    inputs = model.example_inputs(2, generator)
+    base = _run(model, inputs)
+    out = _run(model, _perturbed(inputs, "world", source) if source != "history" else _perturbed(inputs, "history"))
+    assert _changed(out["action"], base["action"]) > 1e-4
+    assert _changed(out["heat"], base["heat"]) > 1e-4  # heat reads RGB and afd
+
+
+def test_open_heat_to_action_lets_heat_reach_the_action(generator):
+    model = random_model("model.streams.heat_to_action=true")
+    inputs = model.example_inputs(2, generator)
+    base = _run(model, inputs)
+    out = _run(model, _perturbed(inputs, "world", "heat"))
+    assert _changed(out["action"], base["action"]) > 1e-4
+    assert torch.equal(out["rgb"], base["rgb"]) and torch.equal(out["afd"], base["afd"])
+
+
+def test_mask_rules():
+    mask = joint_attention_mask({"rgb": 3, "afd": 2, "heat": 2, "action": 1})
+    rgb, afd, heat, act = slice(0, 3), slice(3, 5), slice(5, 7), slice(7, 8)
+    assert mask[rgb, :5].all() and not mask[rgb, 5:].any()
+    assert mask[afd, :5].all() and not mask[afd, 5:].any()
+    assert mask[heat, :7].all() and not mask[heat, act].any()
+    assert mask[act, :5].all() and not mask[act, heat].any() and mask[act, act].all()
+    assert joint_attention_mask({"rgb": 3, "afd": 2, "heat": 2, "action": 1}, heat_to_action=True)[act].all()
+
+
+def _layer_inputs(block: DiTBlock, tokens: int, positions, head_dim: int, generator, text_dim: int):
+    dim = block.norm1.normalized_shape[0]
+    return {
+        "x": torch.randn(2, tokens, dim, generator=generator),
+        "e0": 0.3 * torch.randn(2, tokens, 6, dim, generator=generator),
+        "context": torch.randn(2, 5, text_dim, generator=generator),
+        "text_mask": None,
+        "rope": rope_angles(positions, head_dim, 10000.0),
+    }
+
+
+@pytest.mark.parametrize("heat_to_action", [False, True])
+@pytest.mark.parametrize("with_heat", [True, False])
+def test_decomposition_equals_dense_reference(generator, heat_to_action, with_heat):
+    """A World block and an Action block: decomposition vs one dense masked SDPA over all tokens."""
+    torch.manual_seed(0)
+    heads, head_dim, grid = 4, 16, (2, 3)
+    world_block = DiTBlock(64, 128, heads, head_dim, heads, 1e-6)
+    action_block = DiTBlock(32, 64, heads, head_dim, 2, 1e-6)
+    for p in list(world_block.parameters()) + list(action_block.parameters()):
+        p.data.normal_(0, 0.2)
+    per_slot = grid[0] * grid[1]
+    lengths = {"rgb": 5 * per_slot, "afd": 3 * per_slot, "heat": 3 * per_slot if with_heat else 0}
+    rgb_pos = grid_positions(5, *grid)
+    world_pos = torch.cat([rgb_pos] + [rgb_pos[2 * per_slot:]] * (1 + with_heat))
+    action_pos = torch.stack([torch.linspace(1.4, 4.4, 13), -torch.ones(13), -torch.ones(13)], -1)
+    world = _layer_inputs(world_block, sum(lengths.values()), world_pos, head_dim, generator, 64)
+    action = _layer_inputs(action_block, 13, action_pos, head_dim, generator, 32)
+    fast = joint_layer(world_block, action_block, world, action, lengths, heat_to_action, dense=False)
+    dense = joint_layer(world_block, action_block, world, action, lengths, heat_to_action, dense=True)
+    for a, b in zip(fast, dense):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
+
+
+def test_dense_reference_is_a_real_mask():
+    """Sanity check of the reference itself: masked keys have no influence, unmasked ones do."""
+    q, k, v = (torch.randn(1, 2, 4, 8) for _ in range(3))
+    mask = joint_attention_mask({"rgb": 2, "heat": 1, "action": 1})
+    base = dense_masked_attention(q, k, v, mask)
+    v2 = v.clone()
+    v2[:, :, 3] += 1.0  # the action token's value
+    out = dense_masked_attention(q, k, v2, mask)
+    assert torch.equal(out[:, :, :3], base[:, :, :3])
+    assert not torch.equal(out[:, :, 3], base[:, :, 3])
