@@ -175,7 +175,8 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
         merged = OmegaConf.merge(schema, user)
     except OmegaConfBaseException as exc:
         key = getattr(exc, "full_key", None) or "?"
-        raise ConfigError(f"invalid value for config key '{key}': {exc.msg if hasattr(exc, 'msg') else exc}") from exc
+        reason = str(exc).splitlines()[0]
+        raise ConfigError(f"invalid value for config key '{key}': {reason}") from exc
     missing = sorted(OmegaConf.missing_keys(merged))
     if missing:
         raise ConfigError(f"required config values missing: {', '.join(missing)}")

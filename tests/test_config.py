@@ -1,0 +1,66 @@
+"""Config loading: merging, overrides, and errors that name the key."""
+
+from __future__ import annotations
+
+import pytest
+
+from awam_dist.config import ConfigError, load_config, to_yaml
+
+
+def test_model_configs_load():
+    toy = load_config("configs/model/toy.yaml")
+    full = load_config("configs/model/awam_5b.yaml")
+    assert toy.model.world.num_layers <= 4 and full.model.world.dim == 3072
+    assert full.model.action.dim == 1024 and full.model.world.num_heads * 128 == 3072
+    assert "dim: 3072" in to_yaml(full)
+
+
+def test_overrides_are_typed():
+    cfg = load_config("configs/model/toy.yaml", ["model.world.num_layers=3", "model.action.num_layers=3",
+                                                 "model.loss.afd=0.5", "model.streams.heat=false"])
+    assert cfg.model.world.num_layers == 3 and cfg.model.loss.afd == 0.5 and cfg.model.streams.heat is False
+
+
+def test_unknown_key_names_the_valid_ones():
+    with pytest.raises(ConfigError) as err:
+        load_config("configs/model/toy.yaml", ["model.world.dimm=3"])
+    msg = str(err.value)
+    assert "model.world.dimm" in msg and "did you mean 'dim'" in msg and "ffn_dim" in msg and "num_heads" in msg
+
+
+def test_unknown_key_in_a_file(tmp_path):
+    (tmp_path / "bad.yaml").write_text("defaults: [" + str(
+        __import__("pathlib").Path("configs/model/toy.yaml").resolve()) + "]\nmodel:\n  streems: {}\n")
+    with pytest.raises(ConfigError, match=r"unknown config key 'model\.streems'.*did you mean 'streams'"):
+        load_config(tmp_path / "bad.yaml")
+
+
+def test_wrong_type_names_the_key():
+    with pytest.raises(ConfigError, match=r"model\.world\.dim"):
+        load_config("configs/model/toy.yaml", ["model.world.dim=wide"])
+
+
+def test_missing_required_value_names_it(tmp_path):
+    (tmp_path / "partial.yaml").write_text("model:\n  latent_channels: 16\n")
+    with pytest.raises(ConfigError, match=r"required config values missing: .*model\.world\.dim"):
+        load_config(tmp_path / "partial.yaml")
+
+
+def test_defaults_are_merged_in_order(tmp_path):
+    (tmp_path / "child.yaml").write_text(
+        f"defaults: [{__import__('pathlib').Path('configs/model/toy.yaml').resolve()}]\nseed: 5\n"
+        "model:\n  loss:\n    heat: 0.25\n")
+    cfg = load_config(tmp_path / "child.yaml")
+    assert cfg.seed == 5 and cfg.model.loss.heat == 0.25 and cfg.model.world.dim == 64
+
+
+def test_cross_field_checks():
+    with pytest.raises(ConfigError, match="num_layers must equal"):
+        load_config("configs/model/toy.yaml", ["model.action.num_layers=3"])
+    load_config("configs/model/toy.yaml", ["model.action.num_layers=3", "model.streams.late_fusion=true"])
+    with pytest.raises(ConfigError, match="codec.channels"):
+        load_config("configs/model/toy.yaml", ["model.codec.channels=[8,16]"])
+    with pytest.raises(ConfigError, match="not of the form"):
+        load_config("configs/model/toy.yaml", ["model.world.dim"])
+    with pytest.raises(ConfigError, match="not found"):
+        load_config("configs/model/nope.yaml")

@@ -1,0 +1,217 @@
+"""The model's forward modes, objective, ablation switches, codec, flow and sizes."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from awam_dist.config import load_config
+from awam_dist.model import AffordanceWAM, flow
+from awam_dist.model.action import frame_time
+from tests.conftest import random_model, toy_config
+
+WAN_TI2V_5B_PARAMETERS = 4_999_787_712
+
+
+def _count_calls(module):
+    calls = []
+    module.register_forward_hook(lambda *_: calls.append(1))
+    return calls
+
+
+def _world_grads(model, loss):
+    model.zero_grad(set_to_none=True)
+    loss.backward()
+    return [p.grad for p in model.world.parameters() if p.grad is not None and p.grad.abs().sum() > 0]
+
+
+def test_velocity_shapes(generator):
+    model = random_model()
+    inputs = model.example_inputs(3, generator)
+    out = model.velocities(**inputs)
+    for stream, x in inputs["world"].items():
+        assert out[stream].shape == x.shape
+    assert out["action"].shape == (3, 12, 7)
+
+
+def test_human_batch_never_calls_the_action_expert(generator):
+    model = random_model()
+    calls = _count_calls(model.action)
+    terms = model.loss(model.example_batch(2, robot=False, generator=generator), generator)
+    assert not calls and "loss_action" not in terms
+    terms = model.loss(model.example_batch(2, generator=generator), generator)
+    assert calls and "loss_action" in terms
+
+
+def test_total_is_the_weighted_sum(generator):
+    model = random_model("model.loss.afd=0.3")
+    t = model.loss(model.example_batch(2, generator=generator), generator, lambda_action=0.4)
+    expected = t["loss_rgb"] + 0.3 * t["loss_afd"] + 0.5 * t["loss_heat"] + 0.1 * t["loss_rec"] + 0.4 * t["loss_action"]
+    torch.testing.assert_close(t["loss"], expected)
+
+
+def test_joint_path_trains_the_world_through_the_action_loss(generator):
+    model = random_model()
+    t = model.loss(model.example_batch(2, generator=generator), generator, action_path="joint")
+    assert _world_grads(model, t["loss_action"])
+
+
+@pytest.mark.parametrize("detach", [True, False])
+def test_fixed_world_path(generator, detach):
+    model = random_model()
+    calls = _count_calls(model.world)
+    batch = model.example_batch(2, generator=generator)
+    t = model.loss(batch, generator, action_path="fixed", detach_fixed_world=detach)
+    assert len(calls) == 2  # the noisy World for L_W and the completed World at tau = 0
+    assert bool(_world_grads(model, t["loss_action"])) is (not detach)
+
+
+def test_fixed_world_reads_a_world_at_tau_zero(generator):
+    model = random_model()
+    inputs = model.example_inputs(2, generator)
+    fixed = model.action_velocity_fixed_world(inputs["world"], inputs["history"], inputs["text"], None,
+                                              inputs["action"], inputs["tau_a"], inputs["state"])
+    joint = model.velocities(**{**inputs, "tau_w": torch.zeros(2), "text_mask": None})["action"]
+    torch.testing.assert_close(fixed, joint, atol=1e-6, rtol=0)
+
+
+def test_sync_tau_uses_the_world_time(generator, monkeypatch):
+    model = random_model()
+    draws = []
+    real = flow.sample_tau
+    monkeypatch.setattr(flow, "sample_tau", lambda *a, **k: draws.append(1) or real(*a, **k))
+    model.loss(model.example_batch(2, generator=generator), generator, sync_tau=True)
+    assert len(draws) == 1
+    model.loss(model.example_batch(2, generator=generator), generator, sync_tau=False)
+    assert len(draws) == 3
+
+
+def _trains(model, generator):
+    terms = model.loss(model.example_batch(2, generator=generator), generator)
+    terms["loss"].backward()
+    assert torch.isfinite(terms["loss"])
+    return terms
+
+
+def test_ablation_no_affordance(generator):
+    model = random_model("model.streams.afd=false", "model.streams.heat=false")
+    assert model.world.streams == ["rgb"] and model.codec is None
+    assert not any(n.startswith(("world.afd_", "world.heat_")) for n, _ in model.named_parameters())
+    assert set(_trains(model, generator)) == {"loss", "loss_rgb", "loss_action"}
+
+
+def test_ablation_no_heat(generator):
+    model = random_model("model.streams.heat=false")
+    assert model.world.streams == ["rgb", "afd"]
+    assert set(_trains(model, generator)) == {"loss", "loss_rgb", "loss_afd", "loss_rec", "loss_action"}
+
+
+def test_ablation_heat_to_action_reads_heat_keys(generator):
+    model = random_model("model.streams.heat_to_action=true")
+    inputs = model.example_inputs(2, generator)
+    _, kv = model.world(inputs["world"], inputs["tau_w"], inputs["history"], inputs["text"], None)
+    assert model.action_reads(kv)[0][0].shape[2] == model.world.num_tokens
+    assert random_model().action_reads(kv)[0][0].shape[2] == model.world.visible_tokens
+    _trains(model, generator)
+
+
+def test_ablation_late_fusion_reads_the_last_world_layer(generator):
+    model = random_model("model.streams.late_fusion=true", "model.action.num_layers=3")
+    inputs = model.example_inputs(2, generator)
+    _, kv = model.world(inputs["world"], inputs["tau_w"], inputs["history"], inputs["text"], None)
+    reads = model.action_reads(kv)
+    assert len(reads) == 3 and all(torch.equal(k, kv[-1][0][:, :, :k.shape[2]]) for k, _ in reads)
+    _trains(model, generator)
+
+
+def test_ablation_independent_pipeline_keeps_the_world_out_of_the_action_loss(generator):
+    model = random_model("model.streams.independent_pipeline=true")
+    batch = model.example_batch(2, generator=generator)
+    t = model.loss(batch, generator, action_path="joint")
+    assert not _world_grads(model, t["loss_action"])
+    inputs = model.example_inputs(2, generator)
+    assert not _world_grads(model, model.velocities(**inputs)["action"].square().mean())
+
+
+def test_without_action_expert(generator):
+    model = random_model("model.action.enabled=false")
+    assert model.action is None and not any(n.startswith("action.") for n, _ in model.named_parameters())
+    assert "loss_action" not in _trains(model, generator)
+
+
+def test_parameter_names_start_with_the_submodules():
+    prefixes = {n.split(".")[0] for n, _ in random_model().named_parameters()}
+    assert prefixes == {"world", "action", "codec"}
+
+
+def test_codec_round_trip_and_training():
+    torch.manual_seed(0)
+    cfg = toy_config().model
+    codec = AffordanceWAM(cfg).codec
+    fields = torch.zeros(2, 12, cfg.image_height, cfg.image_width)
+    fields[:, :, 20:40, 10:30] = 1.0
+    latent = codec.encode(fields)
+    assert latent.shape == (2, cfg.codec.latent_channels, 3, cfg.latent_height, cfg.latent_width)
+    torch.testing.assert_close(latent.pow(2).mean(1), torch.ones_like(latent[:, 0]), atol=1e-4, rtol=0)
+    decoded = codec.decode(latent)
+    assert decoded.shape == fields.shape and 0 <= decoded.min() and decoded.max() <= 1
+    opt = torch.optim.Adam(codec.parameters(), lr=3e-3)
+    first = codec.reconstruction_loss(fields)[1].item()
+    for _ in range(40):
+        opt.zero_grad()
+        loss = codec.reconstruction_loss(fields)[1]
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.5 * first
+
+
+def test_toy_model_learns(generator):
+    torch.manual_seed(0)
+    model = AffordanceWAM(toy_config().model)
+    batch = model.example_batch(2, generator=generator)
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
+    losses = []
+    for step in range(25):
+        terms = model.loss(batch, torch.Generator().manual_seed(step % 5))
+        opt.zero_grad()
+        terms["loss"].backward()
+        opt.step()
+        losses.append(terms["loss"].item())
+    assert sum(losses[-5:]) < 0.8 * sum(losses[:5])
+
+
+def test_flow_matching_pieces():
+    y0, eps = torch.randn(3, 4), torch.randn(3, 4)
+    torch.testing.assert_close(flow.interpolate(y0, eps, torch.zeros(3)), y0)
+    torch.testing.assert_close(flow.interpolate(y0, eps, torch.ones(3)), eps)
+    tau = torch.linspace(0, 1, 11)
+    shifted = flow.shift_tau(tau, 3.0)
+    assert shifted[0] == 0 and shifted[-1] == 1 and (shifted >= tau).all() and (shifted.diff() > 0).all()
+    sched = flow.euler_schedule(8, shift=5.0)
+    assert sched[0] == 1 and sched[-1] == 0 and (sched.diff() < 0).all()
+    # On the straight path the exact velocity is constant, so Euler recovers y0 from eps.
+    v = flow.velocity_target(y0, eps)
+    torch.testing.assert_close(flow.euler_integrate(lambda y, t: v, eps, steps=7, shift=3.0), y0)
+    # Refinement from strength 0.25 starts from the re-noised point and also lands on y0.
+    start = flow.interpolate(y0, eps, torch.full((3,), 0.25))
+    torch.testing.assert_close(flow.euler_integrate(lambda y, t: v, start, steps=8, start=0.25), y0)
+    assert flow.flow_loss(v, v) == 0
+
+
+def test_action_rope_times_follow_the_future_frames():
+    assert frame_time(torch.tensor(6.5), 4) == 2.0  # the centre of frames 5-8 is latent slot 2
+    model = random_model()
+    pos = model.action.positions("cpu")
+    assert pos.shape == (13, 3) and (pos[:, 1:] == -1).all() and (pos[:, 0].diff() > 0).all()
+    assert pos[1, 0] == frame_time(torch.tensor(5.0), 4)
+
+
+def test_full_size_builds_on_meta():
+    cfg = load_config("configs/model/awam_5b.yaml").model
+    with torch.device("meta"):
+        model = AffordanceWAM(cfg)
+    backbone = sum(p.numel() for n, p in model.world.named_parameters() if not n.startswith(("afd_", "heat_")))
+    assert backbone == WAN_TI2V_5B_PARAMETERS
+    assert model.world.num_tokens == 880 and model.world.visible_tokens == 640
+    assert sum(p.numel() for p in model.action.parameters()) == 768_930_823
+    assert all(p.is_meta for p in model.parameters())
