@@ -17,8 +17,14 @@ import time
 
 import torch
 
-from awam_dist.model.joint import dense_masked_attention, joint_attention_mask, joint_layer, world_attention, \
-    action_attention
+from awam_dist.model.action import frame_time
+from awam_dist.model.joint import (
+    action_attention,
+    dense_masked_attention,
+    joint_attention_mask,
+    joint_layer,
+    world_attention,
+)
 from awam_dist.model.wan import DiTBlock, grid_positions, rope_angles
 
 LENGTHS = {"rgb": 400, "afd": 240, "heat": 240}
@@ -54,8 +60,8 @@ def main() -> None:
     action_block = DiTBlock(1024, 4096, HEADS, HEAD_DIM, 1024 // 128, 1e-6)
     rgb = grid_positions(5, 8, 10)
     world_pos = torch.cat([rgb, rgb[160:], rgb[160:]])
-    action_pos = torch.stack([torch.linspace(1.375, 4.125, ACTION_TOKENS), -torch.ones(ACTION_TOKENS),
-                              -torch.ones(ACTION_TOKENS)], -1)
+    t = frame_time(torch.arange(ACTION_TOKENS, dtype=torch.float32) + 4, 4)  # state at frame 4, then 5..16
+    action_pos = torch.stack([t, -torch.ones_like(t), -torch.ones_like(t)], -1)
     world = layer_inputs(sum(LENGTHS.values()), 3072, world_pos)
     action = layer_inputs(ACTION_TOKENS, 1024, action_pos)
     params = list(world_block.parameters()) + list(action_block.parameters())
@@ -68,23 +74,25 @@ def main() -> None:
             (w.square().mean() + a.square().mean()).backward()
         return run
 
-    # Attention core alone: q/k/v of both token sets, forward + backward.
+    # Attention core alone, fed as in the model: World q/k/v and action q/k/v are separate tensors.
     n_world = sum(LENGTHS.values())
-    q, k, v = (torch.randn(1, HEADS, n_world + ACTION_TOKENS, HEAD_DIM, requires_grad=True) for _ in range(3))
+    world_qkv = [torch.randn(1, HEADS, n_world, HEAD_DIM, requires_grad=True) for _ in range(3)]
+    action_qkv = [torch.randn(1, HEADS, ACTION_TOKENS, HEAD_DIM, requires_grad=True) for _ in range(3)]
     mask = joint_attention_mask({**LENGTHS, "action": ACTION_TOKENS})
     visible = LENGTHS["rgb"] + LENGTHS["afd"]
 
     def core(dense):
         def run():
+            (wq, wk, wv), (aq, ak, av) = world_qkv, action_qkv
             if dense:
-                out = dense_masked_attention(q, k, v, mask)
+                out = dense_masked_attention(torch.cat([wq, aq], 2), torch.cat([wk, ak], 2), torch.cat([wv, av], 2),
+                                             mask)
+                loss = out.square().mean()
             else:
-                w = world_attention(q[:, :, :n_world], k[:, :, :n_world], v[:, :, :n_world], visible)
-                a = action_attention(q[:, :, n_world:], k[:, :, n_world:], v[:, :, n_world:],
-                                     k[:, :, :visible], v[:, :, :visible])
-                out = torch.cat([w, a], dim=2)
-            out.square().mean().backward()
-            return out
+                w = world_attention(wq, wk, wv, visible)
+                a = action_attention(aq, ak, av, wk[:, :, :visible], wv[:, :, :visible])
+                loss = (w.square().sum() + a.square().sum()) / (w.numel() + a.numel())
+            loss.backward()
         return run
 
     with torch.no_grad():
@@ -93,7 +101,7 @@ def main() -> None:
     err = max((a - b).abs().max().item() for a, b in zip(fast_out, dense_out))
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; tokens: {LENGTHS} + {ACTION_TOKENS} action")
     print(f"max |decomposition - dense| over the layer outputs: {err:.2e}")
-    for name, variant, repeats in (("attention core", core, args.repeats * 3), ("whole joint layer", layer, args.repeats)):
+    for name, variant, repeats in (("attention core", core, args.repeats * 5), ("whole joint layer", layer, args.repeats)):
         variant(True)(), variant(False)()  # warm-up
         dense_t, fast_t = [], []
         for _ in range(repeats):  # alternate so that machine noise hits both alike
