@@ -8,6 +8,7 @@ import torch
 from awam_dist.config import load_config
 from awam_dist.model import AffordanceWAM, flow
 from awam_dist.model.action import frame_time
+from awam_dist.model.wan import rope_head_split
 from tests.conftest import random_model, toy_config
 
 WAN_TI2V_5B_PARAMETERS = 4_999_787_712
@@ -215,3 +216,19 @@ def test_full_size_builds_on_meta():
     assert model.world.num_tokens == 880 and model.world.visible_tokens == 640
     assert sum(p.numel() for p in model.action.parameters()) == 768_930_823
     assert all(p.is_meta for p in model.parameters())
+
+
+def test_rope_split_is_wans():
+    assert rope_head_split(128) == (44, 42, 42)
+
+
+def test_bf16_forward_tracks_fp32(generator):
+    """Under FSDP the parameters are bf16; norms, modulation and RoPE stay fp32 inside."""
+    model = random_model()
+    inputs = model.example_inputs(2, generator)
+    with torch.no_grad():
+        ref = model.velocities(**inputs)
+        out = model.to(torch.bfloat16).velocities(**inputs)
+    for key in ref:
+        assert out[key].dtype == torch.bfloat16
+        assert (out[key].float() - ref[key]).abs().mean() < 0.02 * ref[key].abs().mean()

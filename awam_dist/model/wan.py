@@ -16,7 +16,7 @@ from torch import nn
 
 from awam_dist.model.joint import action_attention, world_attention
 
-# Shapes in comments: B batch, L tokens, C width, H heads, D head dim, G timestep groups.
+# Shapes in comments: B batch, L tokens, C width, H heads, D head dim.
 
 
 def sinusoidal_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
