@@ -232,3 +232,20 @@ def test_bf16_forward_tracks_fp32(generator):
     for key in ref:
         assert out[key].dtype == torch.bfloat16
         assert (out[key].float() - ref[key]).abs().mean() < 0.02 * ref[key].abs().mean()
+
+
+def test_meta_build_then_materialise_and_init():
+    """The engine's path: build on meta, allocate with to_empty, then init_weights fills every tensor."""
+    cfg = toy_config().model
+    with torch.device("meta"):
+        model = AffordanceWAM(cfg)
+    model.to_empty(device="cpu")
+    with torch.no_grad():
+        for p in model.parameters():
+            p.fill_(float("nan"))
+    model.init_weights()
+    assert all(torch.isfinite(p).all() for p in model.parameters())
+    norm = model.world.blocks[0].norm3
+    assert torch.equal(norm.weight, torch.ones_like(norm.weight))
+    terms = model.loss(model.example_batch(2, generator=torch.Generator().manual_seed(0)))
+    assert torch.isfinite(terms["loss"])

@@ -37,14 +37,14 @@ class AffordanceWAM(nn.Module):
         self.world = WorldExpert(cfg)
         self.action = ActionExpert(cfg) if cfg.action.enabled else None
         self.codec = AffordanceCodec(cfg) if cfg.streams.afd else None
-        if not torch.empty(0).is_meta:
+        if not torch.empty(0).is_meta:  # under `with torch.device("meta")` the engine initialises later
             self.init_weights()
 
     def init_weights(self) -> None:
         """Fresh initialisation (Wan's scheme); pretrained weights are loaded by weights.py."""
-        self.world.init_weights()
-        if self.action is not None:
-            self.action.init_weights()
+        for part in (self.world, self.action, self.codec):
+            if part is not None:
+                part.init_weights()
 
     # ----------------------------------------------------------------------------- forward
     def action_reads(self, world_kv: KV, detach: bool = False) -> KV:
@@ -60,7 +60,7 @@ class AffordanceWAM(nn.Module):
 
     def velocities(self, world, tau_w, history, text, text_mask=None, action=None, tau_a=None, state=None):
         """Velocities of the noisy World streams (future slots) and, given ``action``, of the chunk."""
-        out, kv = self.world(world, tau_w, history, text, text_mask)
+        out, kv = self.world(world, tau_w, history, text, text_mask, keep_kv=action is not None)
         if action is not None:
             if self.action is None:
                 raise ValueError("this model has no Action Expert (model.action.enabled is false)")

@@ -37,6 +37,12 @@ class AffordanceCodec(nn.Module):
         up.append(nn.Conv2d(widths[0], self.frames, 3, padding=1))
         self.decoder = nn.Sequential(*up)
 
+    def init_weights(self) -> None:
+        """PyTorch's default convolution initialisation (also after meta-device materialisation)."""
+        for m in self.modules():
+            if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
+                m.reset_parameters()
+
     def encode(self, fields: torch.Tensor) -> torch.Tensor:
         """fields [B, T, H, W] in [0, 1] (T = slots * frames_per_slot) -> latent [B, C_afd, slots, h, w]."""
         b, t, h, w = fields.shape

@@ -239,12 +239,18 @@ class Head(nn.Module):
 
 
 def init_linear_(module: nn.Module) -> None:
-    """Wan's initialisation: xavier-uniform weights and zero biases for every Linear."""
+    """Wan's initialisation: xavier-uniform weights and zero biases for every Linear; norms to identity.
+
+    The norms are reset too so that a model built on the meta device and materialised with
+    ``to_empty`` is fully initialised by ``init_weights``.
+    """
     for m in module.modules():
         if isinstance(m, nn.Linear):
             nn.init.xavier_uniform_(m.weight)
             if m.bias is not None:
                 nn.init.zeros_(m.bias)
+        elif isinstance(m, (nn.LayerNorm, nn.RMSNorm)):
+            m.reset_parameters()
 
 
 def init_embeddings_(*embeddings: nn.Module) -> None:

@@ -76,17 +76,23 @@ class WorldExpert(nn.Module):
         self.visible_tokens = self.history_tokens + self.future_tokens * (1 + cfg.streams.afd)
         self.num_tokens = self.history_tokens + self.future_tokens * len(self.streams)
 
+    def stream_modules(self, stream: str) -> tuple[nn.Conv3d, Head]:
+        """(patch embedding, head) of a stream."""
+        if stream == "rgb":
+            return self.patch_embedding, self.head
+        return getattr(self, f"{stream}_patch_embedding"), getattr(self, f"{stream}_head")
+
     def init_weights(self) -> None:
-        """Wan2.2's initialisation; the new streams start as copies of the RGB path's init."""
+        """Wan2.2's initialisation for every stream; stream embeddings start at zero."""
         init_linear_(self)
         init_embeddings_(self.text_embedding, self.time_embedding)
-        for name in ["", "afd_", "heat_"]:
-            if hasattr(self, f"{name}patch_embedding"):
-                init_patch_embedding_(getattr(self, f"{name}patch_embedding"))
-                nn.init.zeros_(getattr(self, f"{name}head").head.weight)
-            if hasattr(self, f"{name}embedding"):
-                nn.init.zeros_(getattr(self, f"{name}embedding"))
         init_modulations_(self)
+        for stream in self.streams:
+            patch_embedding, head = self.stream_modules(stream)
+            init_patch_embedding_(patch_embedding)
+            nn.init.zeros_(head.head.weight)
+            if stream != "rgb":
+                nn.init.zeros_(getattr(self, f"{stream}_embedding"))
 
     def positions(self, device) -> torch.Tensor:
         """(t, h, w) RoPE positions [num_tokens, 3]: afd and heat reuse the RGB future slots'."""
@@ -108,19 +114,20 @@ class WorldExpert(nn.Module):
         return x.permute(0, 7, 1, 4, 2, 5, 3, 6).flatten(6, 7).flatten(4, 5).flatten(2, 3)
 
     def forward(self, world: dict[str, torch.Tensor], tau_w: torch.Tensor, history: torch.Tensor,
-                text: torch.Tensor, text_mask: torch.Tensor | None, heads: bool = True):
+                text: torch.Tensor, text_mask: torch.Tensor | None, heads: bool = True, keep_kv: bool = True):
         """World velocities (one entry per stream, future slots only) and per-block (k, v).
 
         world: {'rgb': [B, C, F, h, w], 'afd': [B, C_afd, F, h, w], 'heat': [B, C, F, h, w]} noisy latents;
         tau_w [B]; history [B, C, history_slots, h, w] clean; text [B, L, text_dim]; text_mask
-        [B, L] bool or None (all valid). ``heads=False`` skips the output heads.
+        [B, L] bool or None (all valid). ``heads=False`` skips the output heads; ``keep_kv=False``
+        returns no keys/values (so activation checkpointing can free them in World-only passes).
         """
         missing = [s for s in self.streams if s not in world]
         if missing:
             raise KeyError(f"world latents lack the enabled streams {missing}; got {sorted(world)}")
         tokens = [self.patchify(self.patch_embedding, torch.cat([history, world["rgb"]], dim=2))]
         for stream in self.streams[1:]:
-            embedded = self.patchify(getattr(self, f"{stream}_patch_embedding"), world[stream])
+            embedded = self.patchify(self.stream_modules(stream)[0], world[stream])
             tokens.append(embedded + getattr(self, f"{stream}_embedding").to(embedded.dtype))
         x = torch.cat(tokens, dim=1)  # [B, L, dim]
 
@@ -133,14 +140,15 @@ class WorldExpert(nn.Module):
         kv = []
         for block in self.blocks:
             x, block_kv = block(x, e0, context, mask, rope, visible=self.visible_tokens)
-            kv.append(block_kv)
+            if keep_kv:
+                kv.append(block_kv)
         if not heads:
             return {}, kv
 
         out = {}
         start = self.history_tokens
         for stream in self.streams:
-            head = self.head if stream == "rgb" else getattr(self, f"{stream}_head")
+            head = self.stream_modules(stream)[1]
             end = start + self.future_tokens
             channels = head.head.out_features // math.prod(self.patch)
             out[stream] = self.unpatchify(head(x[:, start:end], e[:, start:end]), channels)
