@@ -200,6 +200,8 @@ def _validate(cfg: Config) -> None:
             f"model.codec.channels has {len(m.codec.channels)} stride-2 stages but image/latent size ratio is "
             f"{stride_h} x {stride_w}; it must be 2 ** len(channels) in both directions"
         )
+    if m.streams.heat_to_action and not m.streams.heat:
+        raise ConfigError("model.streams.heat_to_action needs model.streams.heat (there are no heat tokens to read)")
     if m.streams.heat and not m.streams.afd:
         raise ConfigError("model.streams.heat needs model.streams.afd (the heatmap renders the affordance field)")
     if m.action.enabled:

@@ -60,6 +60,8 @@ def test_cross_field_checks():
     load_config("configs/model/toy.yaml", ["model.action.num_layers=3", "model.streams.late_fusion=true"])
     with pytest.raises(ConfigError, match="codec.channels"):
         load_config("configs/model/toy.yaml", ["model.codec.channels=[8,16]"])
+    with pytest.raises(ConfigError, match="heat_to_action needs"):
+        load_config("configs/model/toy.yaml", ["model.streams.heat=false", "model.streams.heat_to_action=true"])
     with pytest.raises(ConfigError, match="not of the form"):
         load_config("configs/model/toy.yaml", ["model.world.dim"])
     with pytest.raises(ConfigError, match="not found"):

@@ -75,6 +75,20 @@ def test_open_heat_to_action_lets_heat_reach_the_action(generator):
     assert torch.equal(out["rgb"], base["rgb"]) and torch.equal(out["afd"], base["afd"])
 
 
+@pytest.mark.parametrize("heat_to_action", [False, True])
+def test_the_model_reads_exactly_the_keys_the_mask_allows(generator, heat_to_action):
+    """AffordanceWAM.action_reads selects, per layer, the World key columns of the mask's action row."""
+    model = random_model(f"model.streams.heat_to_action={str(heat_to_action).lower()}")
+    w = model.world
+    inputs = model.example_inputs(2, generator)
+    _, kv = w(inputs["world"], inputs["tau_w"], inputs["history"], inputs["text"], None)
+    lengths = {"rgb": w.history_tokens + w.future_tokens, "afd": w.future_tokens, "heat": w.future_tokens,
+               "action": 1 + model.cfg.action.chunk}
+    allowed = joint_attention_mask(lengths, heat_to_action)[-1, : w.num_tokens]
+    for (k, v), (read_k, read_v) in zip(kv, model.action_reads(kv), strict=True):
+        assert torch.equal(read_k, k[:, :, allowed]) and torch.equal(read_v, v[:, :, allowed])
+
+
 def test_mask_rules():
     mask = joint_attention_mask({"rgb": 3, "afd": 2, "heat": 2, "action": 1})
     rgb, afd, heat, act = slice(0, 3), slice(3, 5), slice(5, 7), slice(7, 8)

@@ -76,15 +76,19 @@ def test_fixed_world_reads_a_world_at_tau_zero(generator):
     torch.testing.assert_close(fixed, joint, atol=1e-6, rtol=0)
 
 
-def test_sync_tau_uses_the_world_time(generator, monkeypatch):
+@pytest.mark.parametrize("sync", [True, False])
+def test_sync_tau_uses_the_world_time(generator, monkeypatch, sync):
     model = random_model()
-    draws = []
-    real = flow.sample_tau
-    monkeypatch.setattr(flow, "sample_tau", lambda *a, **k: draws.append(1) or real(*a, **k))
-    model.loss(model.example_batch(2, generator=generator), generator, sync_tau=True)
-    assert len(draws) == 1
-    model.loss(model.example_batch(2, generator=generator), generator, sync_tau=False)
-    assert len(draws) == 3
+    taus = {}
+    real = flow.interpolate
+
+    def recording(y0, noise, tau):
+        taus["action" if y0.dim() == 3 else "world"] = tau
+        return real(y0, noise, tau)
+
+    monkeypatch.setattr(flow, "interpolate", recording)
+    model.loss(model.example_batch(2, generator=generator), generator, sync_tau=sync)
+    assert torch.equal(taus["action"], taus["world"]) is sync
 
 
 def _trains(model, generator):
@@ -157,10 +161,10 @@ def test_codec_round_trip_and_training():
     decoded = codec.decode(latent)
     assert decoded.shape == fields.shape and 0 <= decoded.min() and decoded.max() <= 1
     opt = torch.optim.Adam(codec.parameters(), lr=3e-3)
-    first = codec.reconstruction_loss(fields)[1].item()
+    first = codec(fields)[1].item()
     for _ in range(40):
         opt.zero_grad()
-        loss = codec.reconstruction_loss(fields)[1]
+        loss = codec(fields)[1]
         loss.backward()
         opt.step()
     assert loss.item() < 0.5 * first
@@ -223,12 +227,16 @@ def test_rope_split_is_wans():
 
 
 def test_bf16_forward_tracks_fp32(generator):
-    """Under FSDP the parameters are bf16; norms, modulation and RoPE stay fp32 inside."""
+    """Under FSDP the parameters are bf16; the residual stream, norms and modulation stay fp32."""
     model = random_model()
     inputs = model.example_inputs(2, generator)
+    stream_dtypes = []
+    for block in (model.world.blocks[0], model.action.blocks[-1]):
+        block.register_forward_hook(lambda m, args, out: stream_dtypes.append((args[0].dtype, out[0].dtype)))
     with torch.no_grad():
         ref = model.velocities(**inputs)
         out = model.to(torch.bfloat16).velocities(**inputs)
+    assert stream_dtypes[-2:] == [(torch.float32, torch.float32)] * 2
     for key in ref:
         assert out[key].dtype == torch.bfloat16
         assert (out[key].float() - ref[key]).abs().mean() < 0.02 * ref[key].abs().mean()

@@ -23,7 +23,7 @@ def official_dir(tmp_path):
 
 def test_loads_official_layout_and_initialises_streams_from_rgb(official_dir):
     path, state = official_dir
-    model = AffordanceWAM(toy_config("model.codec.latent_channels=16", "seed=1").model)
+    model = AffordanceWAM(toy_config("model.codec.latent_channels=16").model)
     report = load_wan_weights(model, path)
     assert report.layout == "official" and not report.missing and not report.unmapped
     torch.testing.assert_close(model.world.blocks[1].self_attn.q.weight, state["blocks.1.self_attn.q.weight"])
@@ -51,6 +51,15 @@ def test_unmapped_keys_are_reported_by_name(official_dir):
     save_file(state, path / "diffusion_pytorch_model.safetensors")
     report = load_wan_weights(AffordanceWAM(toy_config().model), path)
     assert report.unmapped == ["img_emb.proj.0.weight"]
+
+
+def test_extra_blocks_are_an_error_naming_them(official_dir):
+    path, _ = official_dir
+    with pytest.raises(WeightLoadError, match=r"no place in the World Expert.*blocks\.1\."):
+        load_wan_weights(AffordanceWAM(toy_config("model.world.num_layers=1", "model.action.num_layers=1").model), path)
+    report = load_wan_weights(
+        AffordanceWAM(toy_config("model.world.num_layers=1", "model.action.num_layers=1").model), path, strict=False)
+    assert report.unmapped and all(k.startswith("blocks.1.") for k in report.unmapped)
 
 
 def test_missing_backbone_keys_are_an_error_naming_them(official_dir):

@@ -78,6 +78,7 @@ class ActionExpert(nn.Module):
         world_kv: per block, the World keys/values this block reads ([B, H, L_read, D] each)."""
         dtype = self.action_embedding.weight.dtype
         x = torch.cat([self.state_embedding(state.to(dtype))[:, None], self.action_embedding(action.to(dtype))], 1)
+        x = x.float()  # the fp32 residual stream
         e, e0 = embed_time_per_token(tau_a, 1, x.shape[1], self.time_embedding, self.time_projection)
         context = self.text_embedding(text.to(dtype))
         mask = None if text_mask is None else text_mask[:, None, None, :]

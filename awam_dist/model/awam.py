@@ -59,7 +59,10 @@ class AffordanceWAM(nn.Module):
         return reads
 
     def velocities(self, world, tau_w, history, text, text_mask=None, action=None, tau_a=None, state=None):
-        """Velocities of the noisy World streams (future slots) and, given ``action``, of the chunk."""
+        """Velocities of the noisy World streams (future slots) and, given ``action``, of the chunk.
+
+        ``text_mask`` [B, L] marks valid text tokens (each row needs at least one); None = all valid.
+        """
         out, kv = self.world(world, tau_w, history, text, text_mask, keep_kv=action is not None)
         if action is not None:
             if self.action is None:
@@ -90,6 +93,10 @@ class AffordanceWAM(nn.Module):
                                     action, tau_a, state, text, text_mask)
 
     # ----------------------------------------------------------------------------- objective
+    def forward(self, batch: dict, **kwargs) -> dict[str, torch.Tensor]:
+        """``model(batch, ...)`` is :meth:`loss`, so that wrappers' forward hooks (FSDP2) run around it."""
+        return self.loss(batch, **kwargs)
+
     def loss(self, batch: dict, generator: torch.Generator | None = None, action_path: str = "joint",
              sync_tau: bool = False, lambda_action: float | None = None, detach_fixed_world: bool = True,
              condition_world: dict | None = None) -> dict[str, torch.Tensor]:
@@ -101,6 +108,7 @@ class AffordanceWAM(nn.Module):
         ``action_path`` is 'joint' or 'fixed' (fixed-World: World at tau = 0 on
         ``condition_world``, default the clean targets, detached if ``detach_fixed_world``).
         With the independent-pipeline ablation the action always takes the fixed path.
+        ``generator`` (noise and tau draws) must live on the batch's device.
         """
         cfg, weights = self.cfg, self.cfg.loss
         rgb = batch["rgb"]
@@ -108,7 +116,7 @@ class AffordanceWAM(nn.Module):
         history, clean = rgb[:, :, : cfg.history_slots], {"rgb": rgb[:, :, cfg.history_slots:]}
         terms: dict[str, torch.Tensor] = {}
         if self.codec is not None:
-            latent, terms["loss_rec"] = self.codec.reconstruction_loss(batch["afd"])
+            latent, terms["loss_rec"] = self.codec(batch["afd"])
             clean["afd"] = latent.detach()
         if "heat" in self.world.streams:
             clean["heat"] = batch["heat"]

@@ -60,7 +60,7 @@ class AffordanceCodec(nn.Module):
         fields = torch.sigmoid(self.decoder(x))
         return fields.reshape(b, self.slots * self.frames, *fields.shape[-2:])
 
-    def reconstruction_loss(self, fields: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(latent, reconstruction MSE) of a batch of fields."""
+    def forward(self, fields: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(latent, reconstruction MSE) of a batch of fields; called as a module so FSDP hooks run."""
         latent = self.encode(fields)
         return latent, F.mse_loss(self.decode(latent).float(), fields.float())

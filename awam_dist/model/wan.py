@@ -1,7 +1,8 @@
 """Wan2.2 DiT building blocks shared by the World and Action Experts.
 
-Numerics follow Wan2.2 ``wan/modules/model.py``: layer norms, adaLN modulation and the
-residual updates are computed in fp32 and cast back to the stream's dtype; the time
+Numerics follow Wan2.2 ``wan/modules/model.py``: the residual stream is fp32, layer norms
+and adaLN modulation are computed in fp32, and only the inputs of the linear layers are
+cast to the weights' dtype (bf16 under FSDP mixed precision); the time
 embedding is the 1000-scaled sinusoidal embedding (cos first) followed by an MLP; RoPE
 rotates adjacent value pairs. Positions for RoPE are given explicitly per token (they may
 be fractional), so the World's three streams and the Action Expert's tokens can share one
@@ -85,8 +86,8 @@ def modulate(normed: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor, dty
 
 
 def gated_residual(x: torch.Tensor, y: torch.Tensor, gate: torch.Tensor) -> torch.Tensor:
-    """x + y * gate in fp32, back in x's dtype."""
-    return (x.float() + y.float() * gate).type_as(x)
+    """x + y * gate on the fp32 residual stream."""
+    return x.float() + y.float() * gate
 
 
 def time_embedding_layers(freq_dim: int, dim: int) -> tuple[nn.Sequential, nn.Sequential]:
@@ -203,19 +204,21 @@ class DiTBlock(nn.Module):
         self.modulation = nn.Parameter(torch.randn(1, 6, dim) / dim**0.5)
 
     def attention_inputs(self, x, e0, rope):
-        """Post-norm/RoPE q, k, v [B, H, L, D] and the six adaLN vectors. x [B, L, C]; e0 [B, L, 6, C] fp32."""
+        """Post-norm/RoPE q, k, v [B, H, L, D] and the six adaLN vectors. x [B, L, C] fp32; e0 [B, L, 6, C] fp32."""
         mod = (self.modulation.float().unsqueeze(0) + e0).unbind(2)
-        q, k, v = self.self_attn(modulate(self.norm1(x.float()), mod[0], mod[1], x.dtype), rope=rope)
+        dtype = self.self_attn.q.weight.dtype
+        q, k, v = self.self_attn(modulate(self.norm1(x.float()), mod[0], mod[1], dtype), rope=rope)
         return (q, k, v), mod
 
     def finish(self, x, attn, mod, context, text_mask):
         """Everything after the self-attention core: o, gated residual, cross-attention, adaLN FFN."""
+        dtype = self.self_attn.q.weight.dtype
         x = gated_residual(x, self.self_attn.o(merge_heads(attn)), mod[2])
-        x = x + self.cross_attn(self.norm3(x), context, text_mask)
-        return gated_residual(x, self.ffn(modulate(self.norm2(x.float()), mod[3], mod[4], x.dtype)), mod[5])
+        x = x + self.cross_attn(self.norm3(x).to(dtype), context, text_mask).float()
+        return gated_residual(x, self.ffn(modulate(self.norm2(x), mod[3], mod[4], dtype)), mod[5])
 
     def forward(self, x, e0, context, text_mask, rope, visible: int | None = None, world_kv=None):
-        # x [B, L, C]; context [B, L_text, C]; rope: cos/sin [L, D/2]
+        # x [B, L, C] fp32 residual stream; context [B, L_text, C]; rope: cos/sin [L, D/2]
         (q, k, v), mod = self.attention_inputs(x, e0, rope)
         if world_kv is None:
             attn = world_attention(q, k, v, visible)
@@ -235,7 +238,7 @@ class Head(nn.Module):
     def forward(self, x: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
         # x [B, L, C]; e [B, L, C] fp32
         shift, scale = (self.modulation.float().unsqueeze(0) + e.unsqueeze(2)).unbind(2)
-        return self.head(modulate(self.norm(x.float()), shift, scale, x.dtype))
+        return self.head(modulate(self.norm(x.float()), shift, scale, self.head.weight.dtype))
 
 
 def init_linear_(module: nn.Module) -> None:

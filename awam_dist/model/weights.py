@@ -11,8 +11,9 @@ Accepted layouts (safetensors only; pickled ``.pth``/``.bin`` checkpoints are re
 Either may be one file or shards with a ``*.safetensors.index.json``. Tensors are read one
 at a time (``safe_open``) and handed to ``copy`` so that a sharded model can take only its
 own slice. Checkpoint keys with no place in the model are reported by name; backbone
-parameters the checkpoint lacks are an error (unless ``strict=False``); a shape mismatch is
-an error naming the key.
+parameters the checkpoint lacks, and checkpoint keys that should have had a place (an extra
+block, say), are errors (unless ``strict=False``); image-conditioning keys of other Wan
+checkpoints are only reported. A shape mismatch is an error naming the key.
 
 New streams are initialised from the pretrained RGB path: the heat stream's patch
 embedding and head are copies of Wan's (its latents are Wan VAE latents of rendered
@@ -58,6 +59,11 @@ DIFFUSERS_TO_OFFICIAL: list[tuple[str, str]] = [
     (r"^(blocks\.\d+)\.attn2\.norm_([qk])\.", r"\1.cross_attn.norm_\2."),
     (r"^patch_embedding\.", "patch_embedding."),
 ]
+
+# Parts of other Wan checkpoints (image-to-video image embedder and its cross-attention
+# keys) that the TI2V World does not have: skipped and reported, never an error.
+SKIPPABLE = re.compile(r"^(img_emb\.|condition_embedder\.image_embedder\.)|\.(k_img|v_img|norm_k_img|add_k_proj|"
+                       r"add_v_proj|norm_added_k)\.")
 
 STREAM_COPIES = [("heat_patch_embedding", "patch_embedding"), ("heat_head", "head"),
                  ("afd_patch_embedding", "patch_embedding"), ("afd_head", "head")]
@@ -190,6 +196,10 @@ def load_wan_weights(model: nn.Module, path: str | Path, strict: bool = True,
     if report.missing and strict:
         raise WeightLoadError(f"the checkpoint at {path} lacks {len(report.missing)} backbone parameters: "
                               f"{report.missing[:10]}{' ...' if len(report.missing) > 10 else ''}")
+    unexpected = [k for k in report.unmapped if not SKIPPABLE.search(k)]
+    if unexpected and strict:
+        raise WeightLoadError(f"the checkpoint at {path} has {len(unexpected)} keys with no place in the World Expert "
+                              f"(a different model config?): {unexpected[:10]}{' ...' if len(unexpected) > 10 else ''}")
     if report.unmapped:
         log.warning("%d checkpoint keys have no place in the World Expert and were skipped: %s",
                     len(report.unmapped), report.unmapped)

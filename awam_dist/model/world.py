@@ -129,12 +129,12 @@ class WorldExpert(nn.Module):
         for stream in self.streams[1:]:
             embedded = self.patchify(self.stream_modules(stream)[0], world[stream])
             tokens.append(embedded + getattr(self, f"{stream}_embedding").to(embedded.dtype))
-        x = torch.cat(tokens, dim=1)  # [B, L, dim]
+        x = torch.cat(tokens, dim=1).float()  # [B, L, dim], the fp32 residual stream
 
         # History tokens are clean (tau = 0); every future token of every stream has tau_W.
         e, e0 = embed_time_per_token(tau_w, self.history_tokens, self.num_tokens, self.time_embedding,
                                      self.time_projection)  # [B, L, C], [B, L, 6, C]
-        context = self.text_embedding(text.to(x.dtype))
+        context = self.text_embedding(text.to(self.patch_embedding.weight.dtype))
         mask = None if text_mask is None else text_mask[:, None, None, :]
         rope = rope_angles(self.positions(x.device), self.head_dim, self.cfg.world.rope_theta)
         kv = []
