@@ -128,13 +128,12 @@ class TextEmbedding(nn.Sequential):
 class QKVProjection(nn.Module):
     """q/k/v projections with RMSNorm on q and k across heads, then RoPE; output [B, H, L, D]."""
 
-    def __init__(self, dim: int, inner_dim: int, num_heads: int, eps: float, kv_dim: int | None = None):
+    def __init__(self, dim: int, inner_dim: int, num_heads: int, eps: float):
         super().__init__()
-        kv_dim = dim if kv_dim is None else kv_dim
         self.num_heads = num_heads
         self.q = nn.Linear(dim, inner_dim)
-        self.k = nn.Linear(kv_dim, inner_dim)
-        self.v = nn.Linear(kv_dim, inner_dim)
+        self.k = nn.Linear(dim, inner_dim)
+        self.v = nn.Linear(dim, inner_dim)
         self.norm_q = RMSNormFP32(inner_dim, eps=eps)
         self.norm_k = RMSNormFP32(inner_dim, eps=eps)
 
