@@ -80,7 +80,7 @@ class ActionExpert(nn.Module):
         x = torch.cat([self.state_embedding(state.to(dtype))[:, None], self.action_embedding(action.to(dtype))], 1)
         x = x.float()  # the fp32 residual stream
         e, e0 = embed_time_per_token(tau_a, 1, x.shape[1], self.time_embedding, self.time_projection)
-        context = self.text_embedding(text.to(dtype))
+        context = self.text_embedding(text)
         mask = None if text_mask is None else text_mask[:, None, None, :]
         rope = rope_angles(self.positions(x.device), self.head_dim, self.cfg.world.rope_theta)
         for block, kv in zip(self.blocks, world_kv, strict=True):

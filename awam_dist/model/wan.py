@@ -124,6 +124,9 @@ class TextEmbedding(nn.Sequential):
     def __init__(self, text_dim: int, dim: int):
         super().__init__(nn.Linear(text_dim, dim), nn.GELU(approximate="tanh"), nn.Linear(dim, dim))
 
+    def forward(self, text: torch.Tensor) -> torch.Tensor:
+        return super().forward(text.to(self[0].weight.dtype))
+
 
 class QKVProjection(nn.Module):
     """q/k/v projections with RMSNorm on q and k across heads, then RoPE; output [B, H, L, D]."""
@@ -224,6 +227,7 @@ class DiTBlock(nn.Module):
         else:
             attn = action_attention(q, k, v, *world_kv)
         return self.finish(x, attn, mod, context, text_mask), (k, v)
+
 
 class Head(nn.Module):
     """Output head: fp32 norm, two-vector modulation from e, linear to patch values."""

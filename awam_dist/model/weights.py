@@ -147,7 +147,10 @@ def checkpoint_layout(files: list[Path]) -> str:
 def iter_wan_tensors(path: str | Path) -> Iterator[tuple[str, str | None, torch.Tensor]]:
     """Yield (checkpoint key, official name or None, tensor) one tensor at a time, in file order."""
     files = resolve_files(path)
-    layout = checkpoint_layout(files)
+    yield from _iter_tensors(files, checkpoint_layout(files))
+
+
+def _iter_tensors(files: list[Path], layout: str) -> Iterator[tuple[str, str | None, torch.Tensor]]:
     for file in files:
         with safe_open(str(file), framework="pt", device="cpu") as f:
             for key in f.keys():
@@ -185,7 +188,7 @@ def load_wan_weights(model: nn.Module, path: str | Path, strict: bool = True,
     files = resolve_files(path)
     report = LoadReport(layout=checkpoint_layout(files), files=[str(f) for f in files])
     _check_shapes(files, report.layout, params, backbone, prefix)
-    for key, name, tensor in iter_wan_tensors(path):
+    for key, name, tensor in _iter_tensors(files, report.layout):
         if name is None or name not in backbone:
             report.unmapped.append(key)
             continue

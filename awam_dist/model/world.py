@@ -134,7 +134,7 @@ class WorldExpert(nn.Module):
         # History tokens are clean (tau = 0); every future token of every stream has tau_W.
         e, e0 = embed_time_per_token(tau_w, self.history_tokens, self.num_tokens, self.time_embedding,
                                      self.time_projection)  # [B, L, C], [B, L, 6, C]
-        context = self.text_embedding(text.to(self.patch_embedding.weight.dtype))
+        context = self.text_embedding(text)
         mask = None if text_mask is None else text_mask[:, None, None, :]
         rope = rope_angles(self.positions(x.device), self.head_dim, self.cfg.world.rope_theta)
         kv = []
