@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
 from awam_dist.config import load_config
 from awam_dist.model import AffordanceWAM
 
-TOY = "configs/model/toy.yaml"
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+TOY = CONFIGS / "model" / "toy.yaml"
 
 
 def toy_config(*overrides: str):

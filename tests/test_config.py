@@ -5,39 +5,39 @@ from __future__ import annotations
 import pytest
 
 from awam_dist.config import ConfigError, load_config, to_yaml
+from tests.conftest import CONFIGS, TOY
 
 
 def test_model_configs_load():
-    toy = load_config("configs/model/toy.yaml")
-    full = load_config("configs/model/awam_5b.yaml")
+    toy = load_config(TOY)
+    full = load_config(CONFIGS / "model" / "awam_5b.yaml")
     assert toy.model.world.num_layers <= 4 and full.model.world.dim == 3072
     assert full.model.action.dim == 1024 and full.model.world.num_heads * 128 == 3072
     assert "dim: 3072" in to_yaml(full)
 
 
 def test_overrides_are_typed():
-    cfg = load_config("configs/model/toy.yaml", ["model.world.num_layers=3", "model.action.num_layers=3",
+    cfg = load_config(TOY, ["model.world.num_layers=3", "model.action.num_layers=3",
                                                  "model.loss.afd=0.5", "model.streams.heat=false"])
     assert cfg.model.world.num_layers == 3 and cfg.model.loss.afd == 0.5 and cfg.model.streams.heat is False
 
 
 def test_unknown_key_names_the_valid_ones():
     with pytest.raises(ConfigError) as err:
-        load_config("configs/model/toy.yaml", ["model.world.dimm=3"])
+        load_config(TOY, ["model.world.dimm=3"])
     msg = str(err.value)
     assert "model.world.dimm" in msg and "did you mean 'dim'" in msg and "ffn_dim" in msg and "num_heads" in msg
 
 
 def test_unknown_key_in_a_file(tmp_path):
-    (tmp_path / "bad.yaml").write_text("defaults: [" + str(
-        __import__("pathlib").Path("configs/model/toy.yaml").resolve()) + "]\nmodel:\n  streems: {}\n")
+    (tmp_path / "bad.yaml").write_text(f"defaults: [{TOY}]\nmodel:\n  streems: {{}}\n")
     with pytest.raises(ConfigError, match=r"unknown config key 'model\.streems'.*did you mean 'streams'"):
         load_config(tmp_path / "bad.yaml")
 
 
 def test_wrong_type_names_the_key():
     with pytest.raises(ConfigError, match=r"model\.world\.dim"):
-        load_config("configs/model/toy.yaml", ["model.world.dim=wide"])
+        load_config(TOY, ["model.world.dim=wide"])
 
 
 def test_missing_required_value_names_it(tmp_path):
@@ -48,7 +48,7 @@ def test_missing_required_value_names_it(tmp_path):
 
 def test_defaults_are_merged_in_order(tmp_path):
     (tmp_path / "child.yaml").write_text(
-        f"defaults: [{__import__('pathlib').Path('configs/model/toy.yaml').resolve()}]\nseed: 5\n"
+        f"defaults: [{TOY}]\nseed: 5\n"
         "model:\n  loss:\n    heat: 0.25\n")
     cfg = load_config(tmp_path / "child.yaml")
     assert cfg.seed == 5 and cfg.model.loss.heat == 0.25 and cfg.model.world.dim == 64
@@ -56,13 +56,13 @@ def test_defaults_are_merged_in_order(tmp_path):
 
 def test_cross_field_checks():
     with pytest.raises(ConfigError, match="num_layers must equal"):
-        load_config("configs/model/toy.yaml", ["model.action.num_layers=3"])
-    load_config("configs/model/toy.yaml", ["model.action.num_layers=3", "model.streams.late_fusion=true"])
+        load_config(TOY, ["model.action.num_layers=3"])
+    load_config(TOY, ["model.action.num_layers=3", "model.streams.late_fusion=true"])
     with pytest.raises(ConfigError, match="codec.channels"):
-        load_config("configs/model/toy.yaml", ["model.codec.channels=[8,16]"])
+        load_config(TOY, ["model.codec.channels=[8,16]"])
     with pytest.raises(ConfigError, match="heat_to_action needs"):
-        load_config("configs/model/toy.yaml", ["model.streams.heat=false", "model.streams.heat_to_action=true"])
+        load_config(TOY, ["model.streams.heat=false", "model.streams.heat_to_action=true"])
     with pytest.raises(ConfigError, match="not of the form"):
-        load_config("configs/model/toy.yaml", ["model.world.dim"])
+        load_config(TOY, ["model.world.dim"])
     with pytest.raises(ConfigError, match="not found"):
-        load_config("configs/model/nope.yaml")
+        load_config(CONFIGS / "model" / "nope.yaml")

@@ -9,7 +9,7 @@ from awam_dist.config import load_config
 from awam_dist.model import AffordanceWAM, flow
 from awam_dist.model.action import frame_time
 from awam_dist.model.wan import rope_head_split
-from tests.conftest import random_model, toy_config
+from tests.conftest import CONFIGS, random_model, toy_config
 
 WAN_TI2V_5B_PARAMETERS = 4_999_787_712
 
@@ -212,7 +212,7 @@ def test_action_rope_times_follow_the_future_frames():
 
 
 def test_full_size_builds_on_meta():
-    cfg = load_config("configs/model/awam_5b.yaml").model
+    cfg = load_config(CONFIGS / "model" / "awam_5b.yaml").model
     with torch.device("meta"):
         model = AffordanceWAM(cfg)
     backbone = sum(p.numel() for n, p in model.world.named_parameters() if not n.startswith(("afd_", "heat_")))
