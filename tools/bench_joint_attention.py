@@ -38,13 +38,10 @@ def layer_inputs(tokens, dim, positions, text_tokens=64):
             "rope": rope_angles(positions, HEAD_DIM, 10000.0)}
 
 
-def timed(fn, repeats):
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+def timed(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
 
 
 def main() -> None:
@@ -105,8 +102,8 @@ def main() -> None:
         variant(True)(), variant(False)()  # warm-up
         dense_t, fast_t = [], []
         for _ in range(repeats):  # alternate so that machine noise hits both alike
-            dense_t.append(timed(variant(True), 1))
-            fast_t.append(timed(variant(False), 1))
+            dense_t.append(timed(variant(True)))
+            fast_t.append(timed(variant(False)))
         d, f = statistics.median(dense_t), statistics.median(fast_t)
         print(f"{name:18s} fwd+bwd: dense mask {d:.3f} s, decomposition {f:.3f} s, speed-up x{d / f:.2f}")
 
