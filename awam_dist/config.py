@@ -109,11 +109,95 @@ class ModelConfig:
 
 
 @dataclass
+class RunConfig:
+    """Where a run lives and how it starts."""
+
+    dir: str = "runs/default"  # config.yaml, metrics.jsonl, checkpoints/
+    seed: int = 0  # everything random in a run (init, data, noise) derives from it
+    resume: str = "auto"  # auto: newest complete checkpoint in dir/checkpoints if any; never; or a checkpoint path
+    wan_weights: str | None = None  # local Wan2.2-TI2V-5B weights (file or directory) for a fresh run's World
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 1000  # optimiser steps
+    micro_batch_size: int = 1  # samples per rank per micro-batch
+    grad_accum: int = 2  # micro-batches per optimiser step (1 human + 1 robot by default)
+    grad_clip: float = 1.0  # global gradient-norm clip; 0 disables clipping (the norm is still logged)
+    max_skipped_in_row: int = 5  # consecutive non-finite steps before the run stops
+    freeze: list[str] = field(default_factory=list)  # module names without gradients (Stage II: [world, codec])
+
+
+@dataclass
+class OptimConfig:
+    """AdamW with linear warmup, then constant or cosine decay to min_lr_ratio * lr."""
+
+    lr: float = 1e-4
+    weight_decay: float = 0.01
+    betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
+    eps: float = 1e-8
+    warmup_steps: int = 0
+    schedule: str = "constant"  # constant | cosine
+    min_lr_ratio: float = 0.0
+    implementation: str = "auto"  # auto (fused on CUDA, foreach elsewhere) | fused | foreach | for_loop
+
+
+@dataclass
+class CheckpointConfig:
+    every: int = 500  # optimiser steps between saves (the last step is always saved)
+    keep: int = 3  # complete checkpoints kept; older ones are deleted
+    async_save: bool = False  # FSDP2 only: write in the background while training goes on
+
+
+@dataclass
+class DistConfig:
+    backend: str = "fsdp2"  # fsdp2 | deepspeed
+    mesh: str = "fsdp"  # fsdp: shard over all ranks; hsdp: replicate across groups, shard within one
+    shard_size: int = 0  # hsdp: ranks per shard group; 0 = ranks per node (LOCAL_WORLD_SIZE)
+    device: str = "auto"  # auto (cuda if available) | cpu | cuda
+    param_dtype: str = "bf16"  # FSDP2 compute dtype of the blocks: bf16 | fp32
+    reduce_dtype: str = "fp32"  # gradient reduction dtype: fp32 | bf16
+    activation_checkpointing: str = "off"  # off | full | selective
+    compile: bool = False  # per-block torch.compile (CUDA only)
+    reshard_after_forward: bool = True  # free gathered parameters after each block's forward
+    deepspeed_config: str = "configs/deepspeed/zero3.json"  # relative to the repository or absolute
+    timeout_s: int = 1800  # collective timeout
+
+
+@dataclass
+class DataConfig:
+    """The micro-batch source and the human/robot mix (DESIGN section 3)."""
+
+    source: str = "synthetic"  # synthetic: deterministic shaped batches (until shards exist)
+    robot_fraction: float = 0.5  # share of robot micro-batches (paper: 1:1)
+    text_tokens: int = 16  # synthetic text length
+
+
+@dataclass
 class Config:
-    """The whole run. Later subsystems (engine, data, training) add their sections here."""
+    """The whole run."""
 
     model: ModelConfig = field(default_factory=ModelConfig)
-    seed: int = 0
+    run: RunConfig = field(default_factory=RunConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    dist: DistConfig = field(default_factory=DistConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+
+
+# String-valued keys and the values they accept.
+CHOICES = {
+    "optim.schedule": ("constant", "cosine"),
+    "optim.implementation": ("auto", "fused", "foreach", "for_loop"),
+    "dist.backend": ("fsdp2", "deepspeed"),
+    "dist.mesh": ("fsdp", "hsdp"),
+    "dist.device": ("auto", "cpu", "cuda"),
+    "dist.param_dtype": ("bf16", "fp32"),
+    "dist.reduce_dtype": ("fp32", "bf16"),
+    "dist.activation_checkpointing": ("off", "full", "selective"),
+    "data.source": ("synthetic",),
+}
 
 
 def _check_keys(node: Any, schema: type, path: str) -> None:
@@ -187,6 +271,19 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
 
 def _validate(cfg: Config) -> None:
     """Cross-field checks that types alone cannot express."""
+    for key, allowed in CHOICES.items():
+        section, name = key.split(".")
+        value = getattr(getattr(cfg, section), name)
+        if value not in allowed:
+            raise ConfigError(f"config key '{key}' is {value!r}; valid values: {', '.join(allowed)}")
+    for key in ("train.steps", "train.micro_batch_size", "train.grad_accum", "checkpoint.every", "checkpoint.keep"):
+        section, name = key.split(".")
+        if getattr(getattr(cfg, section), name) < 1:
+            raise ConfigError(f"config key '{key}' must be at least 1")
+    if not 0.0 <= cfg.data.robot_fraction <= 1.0:
+        raise ConfigError("config key 'data.robot_fraction' must lie in [0, 1]")
+    if len(cfg.optim.betas) != 2:
+        raise ConfigError("config key 'optim.betas' must have two entries")
     m = cfg.model
     if m.world.dim % m.world.num_heads:
         raise ConfigError("model.world.dim must be divisible by model.world.num_heads")

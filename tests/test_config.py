@@ -48,10 +48,10 @@ def test_missing_required_value_names_it(tmp_path):
 
 def test_defaults_are_merged_in_order(tmp_path):
     (tmp_path / "child.yaml").write_text(
-        f"defaults: [{TOY}]\nseed: 5\n"
+        f"defaults: [{TOY}]\nrun:\n  seed: 5\n"
         "model:\n  loss:\n    heat: 0.25\n")
     cfg = load_config(tmp_path / "child.yaml")
-    assert cfg.seed == 5 and cfg.model.loss.heat == 0.25 and cfg.model.world.dim == 64
+    assert cfg.run.seed == 5 and cfg.model.loss.heat == 0.25 and cfg.model.world.dim == 64
 
 
 def test_cross_field_checks():

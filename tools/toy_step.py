@@ -27,13 +27,13 @@ def main() -> None:
     args = parser.parse_args()
 
     cfg = load_config(args.config, args.overrides)
-    torch.manual_seed(cfg.seed)
+    torch.manual_seed(cfg.run.seed)
     model = AffordanceWAM(cfg.model)
     counts = {name: sum(p.numel() for p in part.parameters())
               for name, part in (("world", model.world), ("action", model.action), ("codec", model.codec)) if part}
     print(f"AffordanceWAM from {args.config}: " + ", ".join(f"{k} {v:,}" for k, v in counts.items()))
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    data = torch.Generator().manual_seed(cfg.seed)
+    data = torch.Generator().manual_seed(cfg.run.seed)
     batches = {kind: model.example_batch(args.batch, robot=kind == "robot", generator=data)
                for kind in ("human", "robot")}
     start = time.perf_counter()

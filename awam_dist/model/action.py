@@ -22,13 +22,13 @@ from torch import nn
 
 from awam_dist.config import ModelConfig
 from awam_dist.model.wan import (
+    EMBEDDING_LINEARS,
     DiTBlock,
     Head,
+    InputLinear,
     TextEmbedding,
     embed_time_per_token,
-    init_embeddings_,
-    init_linear_,
-    init_modulations_,
+    init_wan_parameters,
     rope_angles,
     time_embedding_layers,
 )
@@ -47,8 +47,8 @@ class ActionExpert(nn.Module):
         a, w = cfg.action, cfg.world
         self.cfg = cfg
         self.head_dim = w.dim // w.num_heads  # joint attention space = the World's
-        self.action_embedding = nn.Linear(a.action_dim, a.dim)
-        self.state_embedding = nn.Linear(a.state_dim, a.dim)
+        self.action_embedding = InputLinear(a.action_dim, a.dim)
+        self.state_embedding = InputLinear(a.state_dim, a.dim)
         self.text_embedding = TextEmbedding(w.text_dim, a.dim)
         self.time_embedding, self.time_projection = time_embedding_layers(a.freq_dim, a.dim)
         self.blocks = nn.ModuleList(
@@ -58,11 +58,9 @@ class ActionExpert(nn.Module):
         )
         self.head = Head(a.dim, a.action_dim, w.eps)
 
-    def init_weights(self) -> None:
-        init_linear_(self)
-        init_embeddings_(self.text_embedding, self.time_embedding)
-        nn.init.zeros_(self.head.head.weight)
-        init_modulations_(self)
+    def init_parameters(self, name: str, module: nn.Module) -> None:
+        """Wan's scheme for one module's own parameters; the output head starts at zero."""
+        init_wan_parameters(name, module, EMBEDDING_LINEARS, {"head.head"})
 
     def positions(self, device) -> torch.Tensor:
         """(t, h, w) RoPE positions [1 + T_A, 3] of [state, action steps]."""
@@ -76,9 +74,7 @@ class ActionExpert(nn.Module):
                 text_mask: torch.Tensor | None) -> torch.Tensor:
         """Velocity of the noisy chunk. action [B, T_A, d_A]; tau_a [B]; state [B, d_s];
         world_kv: per block, the World keys/values this block reads ([B, H, L_read, D] each)."""
-        dtype = self.action_embedding.weight.dtype
-        x = torch.cat([self.state_embedding(state.to(dtype))[:, None], self.action_embedding(action.to(dtype))], 1)
-        x = x.float()  # the fp32 residual stream
+        x = torch.cat([self.state_embedding(state)[:, None], self.action_embedding(action)], 1).float()  # fp32 stream
         e, e0 = embed_time_per_token(tau_a, 1, x.shape[1], self.time_embedding, self.time_projection)
         context = self.text_embedding(text)
         mask = None if text_mask is None else text_mask[:, None, None, :]

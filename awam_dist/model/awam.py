@@ -18,6 +18,8 @@ World only (the World is never shaped by the action loss).
 
 from __future__ import annotations
 
+import hashlib
+
 import torch
 from torch import nn
 
@@ -30,6 +32,11 @@ from awam_dist.model.world import WorldExpert
 KV = list[tuple[torch.Tensor, torch.Tensor]]
 
 
+def module_seed(seed: int, name: str) -> int:
+    """A 63-bit seed for the parameters of the module at ``name``."""
+    return int.from_bytes(hashlib.sha256(f"{seed}/{name}".encode()).digest()[:8], "little") >> 1
+
+
 class AffordanceWAM(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -40,11 +47,24 @@ class AffordanceWAM(nn.Module):
         if not torch.empty(0).is_meta:  # under `with torch.device("meta")` the engine initialises later
             self.init_weights()
 
-    def init_weights(self) -> None:
-        """Fresh initialisation (Wan's scheme); pretrained weights are loaded by weights.py."""
-        for part in (self.world, self.action, self.codec):
-            if part is not None:
-                part.init_weights()
+    def init_weights(self, seed: int | None = None) -> None:
+        """Fresh initialisation of every parameter (Wan's scheme); pretrained weights are loaded by weights.py.
+
+        With ``seed``, each module's parameters come from a CPU generator seeded by (seed, module
+        name), so the values do not depend on the order of initialisation or on how the model is
+        split; the engine relies on this to initialise a sharded model one full-size module at a time.
+        """
+        for name, module in self.named_modules():
+            if next(module.parameters(recurse=False), None) is not None:
+                self.init_parameters(name, module, seed)
+
+    def init_parameters(self, name: str, module: nn.Module, seed: int | None = None) -> None:
+        """Initialise the own parameters of ``module``, found at ``name`` in this model (or a stand-in for it)."""
+        part, _, inner = name.partition(".")
+        with torch.random.fork_rng(devices=[]):
+            if seed is not None:
+                torch.manual_seed(module_seed(seed, name))
+            getattr(self, part).init_parameters(inner, module)
 
     # ----------------------------------------------------------------------------- forward
     def action_reads(self, world_kv: KV, detach: bool = False) -> KV:
@@ -97,9 +117,20 @@ class AffordanceWAM(nn.Module):
         """``model(batch, ...)`` is :meth:`loss`, so that wrappers' forward hooks (FSDP2) run around it."""
         return self.loss(batch, **kwargs)
 
+    def draw_noise(self, batch_size: int, generator: torch.Generator | None = None, device=None) -> dict:
+        """Every random draw of one :meth:`loss` call: 'tau_w', 'tau_a' [B] and Gaussian noise per World stream
+        (future slots) and for the action chunk. The trainer draws them per sample, so that a run's randomness
+        depends on the sample, not on how the global batch is split over ranks."""
+        shift, shapes = self.cfg.loss.tau_shift, self.shapes()
+        draws = {"tau_w": flow.sample_tau(batch_size, shift, generator, device),
+                 "tau_a": flow.sample_tau(batch_size, shift, generator, device)}
+        for name in self.world.streams + (["action"] if self.action is not None else []):
+            draws[name] = torch.randn(batch_size, *shapes[name], generator=generator, device=device)
+        return draws
+
     def loss(self, batch: dict, generator: torch.Generator | None = None, action_path: str = "joint",
              sync_tau: bool = False, lambda_action: float | None = None, detach_fixed_world: bool = True,
-             condition_world: dict | None = None) -> dict[str, torch.Tensor]:
+             condition_world: dict | None = None, noise: dict | None = None) -> dict[str, torch.Tensor]:
         """Flow-matching objective of one micro-batch; returns 'loss' and every term by name.
 
         batch: 'rgb' [B, C, history+future slots, h, w] clean latents; 'afd' fields
@@ -108,7 +139,8 @@ class AffordanceWAM(nn.Module):
         ``action_path`` is 'joint' or 'fixed' (fixed-World: World at tau = 0 on
         ``condition_world``, default the clean targets, detached if ``detach_fixed_world``).
         With the independent-pipeline ablation the action always takes the fixed path.
-        ``generator`` (noise and tau draws) must live on the batch's device.
+        ``noise`` holds the draws of :meth:`draw_noise`; without it they come from ``generator``,
+        which must then live on the batch's device.
         """
         cfg, weights = self.cfg, self.cfg.loss
         rgb = batch["rgb"]
@@ -121,11 +153,9 @@ class AffordanceWAM(nn.Module):
         if "heat" in self.world.streams:
             clean["heat"] = batch["heat"]
 
-        def noise_like(x):
-            return torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
-
-        tau_w = flow.sample_tau(b, weights.tau_shift, generator, device)
-        noise = {k: noise_like(v) for k, v in clean.items()}
+        draws = self.draw_noise(b, generator, device) if noise is None else noise
+        tau_w = draws["tau_w"]
+        noise = {k: draws[k].to(v.dtype) for k, v in clean.items()}
         noisy = {k: flow.interpolate(clean[k], noise[k], tau_w) for k in clean}
         text, text_mask = batch["text"], batch.get("text_mask")
 
@@ -134,8 +164,8 @@ class AffordanceWAM(nn.Module):
             raise ValueError(f"action_path must be 'joint' or 'fixed', got {action_path!r}")
         joint = robot and action_path == "joint" and not cfg.streams.independent_pipeline
         if robot:
-            tau_a = tau_w if sync_tau else flow.sample_tau(b, weights.tau_shift, generator, device)
-            action_noise = noise_like(batch["action"])
+            tau_a = tau_w if sync_tau else draws["tau_a"]
+            action_noise = draws["action"].to(batch["action"].dtype)
             noisy_action = flow.interpolate(batch["action"], action_noise, tau_a)
 
         if joint:

@@ -37,11 +37,10 @@ class AffordanceCodec(nn.Module):
         up.append(nn.Conv2d(widths[0], self.frames, 3, padding=1))
         self.decoder = nn.Sequential(*up)
 
-    def init_weights(self) -> None:
-        """PyTorch's default convolution initialisation (also after meta-device materialisation)."""
-        for m in self.modules():
-            if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
-                m.reset_parameters()
+    def init_parameters(self, name: str, module: nn.Module) -> None:
+        """PyTorch's default convolution initialisation of one module's own parameters."""
+        if isinstance(module, (nn.Conv2d, nn.ConvTranspose2d)):
+            module.reset_parameters()
 
     def encode(self, fields: torch.Tensor) -> torch.Tensor:
         """fields [B, T, H, W] in [0, 1] (T = slots * frames_per_slot) -> latent [B, C_afd, slots, h, w]."""

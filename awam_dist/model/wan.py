@@ -90,19 +90,36 @@ def gated_residual(x: torch.Tensor, y: torch.Tensor, gate: torch.Tensor) -> torc
     return x.float() + y.float() * gate
 
 
+class InputLinear(nn.Linear):
+    """A Linear that casts its input to its weights' dtype.
+
+    Input layers cast inside their own forward: a sharding wrapper may hold the weights in
+    another dtype outside it (FSDP2 gathers bf16 weights only while the module runs).
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return super().forward(x.to(self.weight.dtype))
+
+
+class PatchEmbedding(nn.Conv3d):
+    """Wan's patch embedding (a Conv3d with stride = kernel = patch); casts its input like InputLinear."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return super().forward(x.to(self.weight.dtype))
+
+
 def time_embedding_layers(freq_dim: int, dim: int) -> tuple[nn.Sequential, nn.Sequential]:
     """Wan's ``time_embedding`` (Linear, SiLU, Linear) and ``time_projection`` (SiLU, Linear to 6 C)."""
-    embedding = nn.Sequential(nn.Linear(freq_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
-    projection = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))
+    embedding = nn.Sequential(InputLinear(freq_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+    projection = nn.Sequential(nn.SiLU(), InputLinear(dim, 6 * dim))
     return embedding, projection
 
 
 def embed_time(tau: torch.Tensor, embedding: nn.Sequential, projection: nn.Sequential):
     """tau [..] in [0, 1] -> e [.., C] (head modulation) and e0 [.., 6, C] (block adaLN), both fp32."""
     freq = sinusoidal_embedding(tau * 1000.0, embedding[0].in_features)
-    dtype = embedding[0].weight.dtype
-    e = embedding(freq.to(dtype)).float()
-    e0 = projection(e.to(dtype)).float().unflatten(-1, (6, -1))
+    e = embedding(freq).float()
+    e0 = projection(e).float().unflatten(-1, (6, -1))
     return e, e0
 
 
@@ -122,10 +139,7 @@ class TextEmbedding(nn.Sequential):
     """umT5 features -> model width: Linear, GELU(tanh), Linear (official ``text_embedding.{0,2}``)."""
 
     def __init__(self, text_dim: int, dim: int):
-        super().__init__(nn.Linear(text_dim, dim), nn.GELU(approximate="tanh"), nn.Linear(dim, dim))
-
-    def forward(self, text: torch.Tensor) -> torch.Tensor:
-        return super().forward(text.to(self[0].weight.dtype))
+        super().__init__(InputLinear(text_dim, dim), nn.GELU(approximate="tanh"), nn.Linear(dim, dim))
 
 
 class QKVProjection(nn.Module):
@@ -244,45 +258,43 @@ class Head(nn.Module):
         return self.head(modulate(self.norm(x.float()), shift, scale, self.head.weight.dtype))
 
 
-def init_linear_(module: nn.Module) -> None:
-    """Wan's initialisation: xavier-uniform weights and zero biases for every Linear; norms to identity.
+def init_wan_parameters(name: str, module: nn.Module, normal_linears: set[str], zero_linears: set[str]) -> None:
+    """Wan's initialisation of ``module``'s own parameters (not its children's); ``name`` is its path.
 
-    The norms are reset too so that a model built on the meta device and materialised with
-    ``to_empty`` is fully initialised by ``init_weights``.
+    Linear: xavier-uniform weight, zero bias, except the time/text embedding layers in
+    ``normal_linears`` (N(0, 0.02)) and the output heads in ``zero_linears`` (zeros).
+    Patch embeddings (Conv3d): xavier-uniform over the flattened kernel, zero bias.
+    adaLN tables (DiTBlock, Head): N(0, 1 / dim). Norms: identity. Working one module at a
+    time lets the engine initialise full-size copies of single modules of a sharded model.
     """
-    for m in module.modules():
-        if isinstance(m, nn.Linear):
-            nn.init.xavier_uniform_(m.weight)
-            if m.bias is not None:
-                nn.init.zeros_(m.bias)
-        elif isinstance(m, (nn.LayerNorm, nn.RMSNorm)):
-            m.reset_parameters()
+    if isinstance(module, nn.Linear):
+        if name in zero_linears:
+            nn.init.zeros_(module.weight)
+        elif name in normal_linears:
+            nn.init.normal_(module.weight, std=0.02)
+        else:
+            nn.init.xavier_uniform_(module.weight)
+        if module.bias is not None:
+            nn.init.zeros_(module.bias)
+    elif isinstance(module, nn.Conv3d):
+        nn.init.xavier_uniform_(module.weight.flatten(1))
+        nn.init.zeros_(module.bias)
+    elif isinstance(module, (nn.LayerNorm, nn.RMSNorm)):
+        module.reset_parameters()
+    elif isinstance(module, (DiTBlock, Head)):
+        nn.init.normal_(module.modulation, std=module.modulation.shape[-1] ** -0.5)
 
 
-def init_embeddings_(*embeddings: nn.Module) -> None:
-    """Wan's initialisation of the time and text embeddings: N(0, 0.02) weights."""
-    for m in (m for e in embeddings for m in e.modules()):
-        if isinstance(m, nn.Linear):
-            nn.init.normal_(m.weight, std=0.02)
-
-
-def init_modulations_(module: nn.Module) -> None:
-    """Wan's initialisation of every adaLN table: N(0, 1 / dim)."""
-    for m in module.modules():
-        if isinstance(m, (DiTBlock, Head)):
-            nn.init.normal_(m.modulation, std=m.modulation.shape[-1] ** -0.5)
-
-
-def init_patch_embedding_(conv: nn.Conv3d) -> None:
-    nn.init.xavier_uniform_(conv.weight.flatten(1))
-    nn.init.zeros_(conv.bias)
+EMBEDDING_LINEARS = {"text_embedding.0", "text_embedding.2", "time_embedding.0", "time_embedding.2"}
 
 
 __all__ = [
     "CrossAttention",
     "FeedForward",
     "Head",
+    "InputLinear",
     "LayerNormFP32",
+    "PatchEmbedding",
     "QKVProjection",
     "RMSNormFP32",
     "DiTBlock",
@@ -297,6 +309,7 @@ __all__ = [
     "sinusoidal_embedding",
     "embed_time",
     "embed_time_per_token",
+    "init_wan_parameters",
     "time_embedding_layers",
 ]
 

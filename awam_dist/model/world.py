@@ -24,15 +24,14 @@ from torch import nn
 
 from awam_dist.config import ModelConfig
 from awam_dist.model.wan import (
+    EMBEDDING_LINEARS,
     DiTBlock,
     Head,
+    PatchEmbedding,
     TextEmbedding,
     embed_time_per_token,
     grid_positions,
-    init_embeddings_,
-    init_linear_,
-    init_modulations_,
-    init_patch_embedding_,
+    init_wan_parameters,
     rope_angles,
     time_embedding_layers,
 )
@@ -49,7 +48,7 @@ class WorldExpert(nn.Module):
         patch_values = math.prod(self.patch)
         c = cfg.latent_channels
 
-        self.patch_embedding = nn.Conv3d(c, w.dim, self.patch, self.patch)
+        self.patch_embedding = PatchEmbedding(c, w.dim, self.patch, self.patch)
         self.text_embedding = TextEmbedding(w.text_dim, w.dim)
         self.time_embedding, self.time_projection = time_embedding_layers(w.freq_dim, w.dim)
         self.blocks = nn.ModuleList(
@@ -60,12 +59,12 @@ class WorldExpert(nn.Module):
         self.streams = ["rgb"]
         if cfg.streams.afd:
             self.streams.append("afd")
-            self.afd_patch_embedding = nn.Conv3d(cfg.codec.latent_channels, w.dim, self.patch, self.patch)
+            self.afd_patch_embedding = PatchEmbedding(cfg.codec.latent_channels, w.dim, self.patch, self.patch)
             self.afd_embedding = nn.Parameter(torch.zeros(w.dim))
             self.afd_head = Head(w.dim, cfg.codec.latent_channels * patch_values, w.eps)
         if cfg.streams.heat:
             self.streams.append("heat")
-            self.heat_patch_embedding = nn.Conv3d(c, w.dim, self.patch, self.patch)
+            self.heat_patch_embedding = PatchEmbedding(c, w.dim, self.patch, self.patch)
             self.heat_embedding = nn.Parameter(torch.zeros(w.dim))
             self.heat_head = Head(w.dim, c * patch_values, w.eps)
 
@@ -76,22 +75,18 @@ class WorldExpert(nn.Module):
         self.visible_tokens = self.history_tokens + self.future_tokens * (1 + cfg.streams.afd)
         self.num_tokens = self.history_tokens + self.future_tokens * len(self.streams)
 
-    def stream_modules(self, stream: str) -> tuple[nn.Conv3d, Head]:
+    def stream_modules(self, stream: str) -> tuple[PatchEmbedding, Head]:
         """(patch embedding, head) of a stream."""
         if stream == "rgb":
             return self.patch_embedding, self.head
         return getattr(self, f"{stream}_patch_embedding"), getattr(self, f"{stream}_head")
 
-    def init_weights(self) -> None:
-        """Wan2.2's initialisation for every stream; stream embeddings start at zero."""
-        init_linear_(self)
-        init_embeddings_(self.text_embedding, self.time_embedding)
-        init_modulations_(self)
-        for stream in self.streams:
-            patch_embedding, head = self.stream_modules(stream)
-            init_patch_embedding_(patch_embedding)
-            nn.init.zeros_(head.head.weight)
-            if stream != "rgb":
+    def init_parameters(self, name: str, module: nn.Module) -> None:
+        """Wan2.2's initialisation of one module's own parameters; stream embeddings start at zero."""
+        heads = {f"{prefix}head.head" for prefix in ("", "afd_", "heat_")}
+        init_wan_parameters(name, module, EMBEDDING_LINEARS, heads)
+        if name == "":  # the World itself owns the stream embeddings
+            for stream in self.streams[1:]:
                 nn.init.zeros_(getattr(self, f"{stream}_embedding"))
 
     def positions(self, device) -> torch.Tensor:
@@ -101,9 +96,9 @@ class WorldExpert(nn.Module):
         future = rgb[self.history_tokens:]
         return torch.cat([rgb] + [future] * (len(self.streams) - 1)).to(device)
 
-    def patchify(self, embedding: nn.Conv3d, latents: torch.Tensor) -> torch.Tensor:
+    def patchify(self, embedding: PatchEmbedding, latents: torch.Tensor) -> torch.Tensor:
         """[B, C, S, h, w] -> tokens [B, S*h/2*w/2, dim] in (slot, row, column) order."""
-        return embedding(latents.to(embedding.weight.dtype)).flatten(2).transpose(1, 2)
+        return embedding(latents).flatten(2).transpose(1, 2)
 
     def unpatchify(self, tokens: torch.Tensor, channels: int) -> torch.Tensor:
         """Head output [B, S*gh*gw, pt*ph*pw*C] -> latents [B, C, S*pt, gh*ph, gw*pw]."""

@@ -1,0 +1,1 @@
+"""Data: micro-batch sources and the heterogeneous human/robot sampler."""

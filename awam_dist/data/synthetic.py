@@ -1,0 +1,94 @@
+"""A deterministic synthetic source of correctly shaped human and robot micro-batches.
+
+It stands in for the webdataset pipeline until shards exist, and keeps the property the
+engine's tests need: every sample is a pure function of (seed, step, micro-batch, global
+sample index), where rank r of a run with micro-batch size m holds global indices
+r m .. r m + m - 1. Two ranks with m = 1 therefore see exactly the samples one rank with
+m = 2 sees, and the same holds for the per-sample noise draws (:func:`sample_noise`).
+
+Samples are drawn around a few fixed prototype clips (a prototype plus 10% noise), so the
+model has something to learn and its losses fall. The source's state is its cursor (the
+number of micro-batches served); a resumed run restores it, and a run on a different world
+size restarts it from the step deterministically.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import torch
+
+from awam_dist.config import Config
+from awam_dist.data.sampler import ROBOT
+from awam_dist.model.awam import AffordanceWAM
+
+PROTOTYPES = 4
+
+
+def sample_seed(*parts) -> int:
+    return int.from_bytes(hashlib.sha256("/".join(map(str, parts)).encode()).digest()[:8], "little") >> 1
+
+
+class SyntheticSource:
+    def __init__(self, cfg: Config, model: AffordanceWAM, rank: int, world_size: int):
+        self.cfg, self.model = cfg, model
+        self.rank, self.world_size = rank, world_size
+        self.batch_size = cfg.train.micro_batch_size
+        self.cursor = 0  # micro-batches served
+        g = torch.Generator().manual_seed(sample_seed(cfg.run.seed, "prototypes"))
+        self.prototypes = [self._random_sample(g, robot=True) for _ in range(PROTOTYPES)]
+
+    def _random_sample(self, g: torch.Generator, robot: bool) -> dict:
+        shapes = self.model.shapes()
+        m = self.cfg.model
+        sample = {
+            "rgb": torch.randn(m.latent_channels, m.history_slots + m.future_slots, m.latent_height, m.latent_width,
+                               generator=g),
+            "text": torch.randn(self.cfg.data.text_tokens, m.world.text_dim, generator=g),
+        }
+        if m.streams.afd:
+            sample["afd"] = torch.rand(*shapes["fields"], generator=g)
+        if m.streams.heat:
+            sample["heat"] = torch.randn(*shapes["heat"], generator=g)
+        if robot and m.action.enabled:
+            sample["action"] = torch.randn(*shapes["action"], generator=g).clamp(-1, 1)
+            sample["state"] = torch.randn(*shapes["state"], generator=g)
+        return sample
+
+    def sample(self, step: int, micro: int, index: int, kind: str) -> dict:
+        """Global sample ``index`` of micro-batch ``micro`` of step ``step``."""
+        g = torch.Generator().manual_seed(sample_seed(self.cfg.run.seed, "sample", step, micro, index))
+        proto = self.prototypes[int(torch.randint(PROTOTYPES, (), generator=g))]
+        jitter = self._random_sample(g, robot=kind == ROBOT)
+        sample = {k: proto[k] + 0.1 * v for k, v in jitter.items()}
+        if "afd" in sample:
+            sample["afd"] = sample["afd"].clamp(0, 1)
+        return sample
+
+    def batch(self, step: int, micro: int, kind: str, device: torch.device) -> dict:
+        """This rank's micro-batch: collated samples plus 'text_mask' and the per-sample 'noise' draws."""
+        first = self.rank * self.batch_size
+        indices = range(first, first + self.batch_size)
+        samples = [self.sample(step, micro, i, kind) for i in indices]
+        batch = {k: torch.stack([s[k] for s in samples]).to(device) for k in samples[0]}
+        batch["text_mask"] = torch.ones(batch["text"].shape[:2], dtype=torch.bool, device=device)
+        batch["noise"] = sample_noise(self.model, self.cfg.run.seed, step, micro, indices, device)
+        self.cursor += 1
+        return batch
+
+    def state_dict(self) -> dict:
+        return {"cursor": self.cursor, "rank": self.rank, "world_size": self.world_size}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.cursor = int(state["cursor"])
+
+    def restart(self, step: int) -> None:
+        """Position after ``step`` optimiser steps (used when the world size changed)."""
+        self.cursor = step * self.cfg.train.grad_accum
+
+
+def sample_noise(model: AffordanceWAM, seed: int, step: int, micro: int, indices, device) -> dict:
+    """Per-sample loss draws (see ``AffordanceWAM.draw_noise``), seeded by the global sample index."""
+    draws = [model.draw_noise(1, torch.Generator().manual_seed(sample_seed(seed, "noise", step, micro, i)))
+             for i in indices]
+    return {k: torch.cat([d[k] for d in draws]).to(device) for k in draws[0]}

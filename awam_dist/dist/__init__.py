@@ -1,0 +1,1 @@
+"""Distributed engine: process group and mesh, FSDP2 parallelisation, checkpoints, DeepSpeed."""

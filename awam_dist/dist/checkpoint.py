@@ -1,0 +1,239 @@
+"""DCP checkpoints: Stateful pieces, atomic saves, keep-last-K, async saves, resume selection.
+
+A checkpoint is ``run.dir/checkpoints/step_<8-digit step>/``: a torch.distributed.checkpoint
+directory holding every Stateful object the trainer hands over (model, optimiser, LR
+schedule, trainer step and curriculum, and one ``rank_<r>`` entry per rank with its
+data-loader position and RNG states), plus ``complete.json`` (step, world size, and the
+size of every file), written last. A save goes to ``.tmp-step_<N>``, is renamed into place
+once every rank has written, and only then is ``checkpoints/latest`` rewritten (by
+os.replace), so an interrupted save never replaces a usable checkpoint. ``run.resume=auto``
+takes the newest checkpoint whose files all match ``complete.json``; a truncated or
+half-written one is skipped with a warning. DCP reshards model and optimiser state to any
+world size; per-rank entries are loaded only when the world size is unchanged.
+
+Checkpoints are trusted artefacts of this project (DCP's metadata is pickled); share
+models as exported safetensors (tools/export.py).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import random
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+import torch.distributed.checkpoint as dcp
+from torch.distributed.checkpoint.state_dict import (
+    StateDictOptions,
+    get_model_state_dict,
+    get_optimizer_state_dict,
+    set_model_state_dict,
+    set_optimizer_state_dict,
+)
+from torch.distributed.checkpoint.stateful import Stateful
+
+from awam_dist.config import CheckpointConfig
+
+log = logging.getLogger(__name__)
+
+COMPLETE = "complete.json"
+LATEST = "latest"
+_OPTIM_OPTIONS = StateDictOptions(flatten_optimizer_state_dict=True)
+
+
+def step_name(step: int) -> str:
+    return f"step_{step:08d}"
+
+
+def rank_key(rank: int) -> str:
+    return f"rank_{rank:05d}"
+
+
+class ModelState(Stateful):
+    """The model's parameters under their module names (sharded DTensors under FSDP2)."""
+
+    def __init__(self, model: torch.nn.Module):
+        self.model = model
+
+    def state_dict(self):
+        return get_model_state_dict(self.model)
+
+    def load_state_dict(self, state_dict) -> None:
+        set_model_state_dict(self.model, state_dict)
+
+
+class OptimizerState(Stateful):
+    """AdamW moments and step counts keyed by parameter name, so they reshard like the model."""
+
+    def __init__(self, model: torch.nn.Module, optimizer: torch.optim.Optimizer):
+        self.model, self.optimizer = model, optimizer
+
+    def state_dict(self):
+        return get_optimizer_state_dict(self.model, self.optimizer, options=_OPTIM_OPTIONS)
+
+    def load_state_dict(self, state_dict) -> None:
+        set_optimizer_state_dict(self.model, self.optimizer, state_dict, options=_OPTIM_OPTIONS)
+
+
+class ObjectState(Stateful):
+    """A small object's state through a getter and a setter (trainer counters, data position, RNG)."""
+
+    def __init__(self, get: Callable[[], dict], set_: Callable[[dict], None]):
+        self.get, self.set = get, set_
+
+    def state_dict(self):
+        return self.get()
+
+    def load_state_dict(self, state_dict) -> None:
+        self.set(state_dict)
+
+
+def rng_state() -> dict:
+    state = {"torch": torch.get_rng_state(), "python": list(random.getstate()[1])}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    random.setstate((3, tuple(int(x) for x in state["python"]), None))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state(state["cuda"])
+
+
+def completeness_problem(path: Path) -> str | None:
+    """Why ``path`` is not a complete checkpoint, or None if it is."""
+    marker = path / COMPLETE
+    if not marker.is_file():
+        return f"{COMPLETE} is missing (the save did not finish)"
+    try:
+        meta = json.loads(marker.read_text())
+        files = meta["files"]
+    except (ValueError, KeyError, TypeError) as exc:
+        return f"{COMPLETE} is unreadable ({exc})"
+    for name, size in files.items():
+        f = path / name
+        if not f.is_file():
+            return f"{name} is missing"
+        if f.stat().st_size != size:
+            return f"{name} has {f.stat().st_size} bytes, {size} were written"
+    return None
+
+
+def read_meta(path: Path) -> dict:
+    return json.loads((path / COMPLETE).read_text())
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class Checkpointer:
+    """Saves and finds checkpoints of one run directory; every method is called on every rank."""
+
+    def __init__(self, run_dir: str | Path, cfg: CheckpointConfig, rank: int, world_size: int):
+        self.root = Path(run_dir) / "checkpoints"
+        self.cfg, self.rank, self.world_size = cfg, rank, world_size
+        self.pending = None  # (future, step, tmp, final) of an async save in flight
+        # Async saves talk over their own gloo group so that they never interleave with training collectives.
+        self.async_group = dist.new_group(backend="gloo") if cfg.async_save else None
+
+    # ------------------------------------------------------------------------------------ saving
+    def save(self, step: int, states: dict[str, Stateful], native_save: Callable[[Path], None] | None = None) -> None:
+        """Write checkpoint ``step``. ``native_save(dir)`` lets a backend with its own format (DeepSpeed) write
+        beside the DCP entries."""
+        self.wait()
+        final, tmp = self.root / step_name(step), self.root / f".tmp-{step_name(step)}"
+        if self.rank == 0:
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir(parents=True)
+        dist.barrier()
+        if native_save is not None:
+            native_save(tmp)
+        if self.cfg.async_save and native_save is None:
+            future = dcp.async_save(states, checkpoint_id=str(tmp), process_group=self.async_group)
+            self.pending = (future, step, tmp, final)
+            return
+        dcp.save(states, checkpoint_id=str(tmp))
+        dist.barrier()
+        if self.rank == 0:
+            self._publish(step, tmp, final)
+        dist.barrier()
+
+    def poll(self) -> None:
+        """Publish a finished async save (cheap; call once per step)."""
+        if self.pending is not None and self.pending[0].done():
+            self.wait()
+
+    def wait(self) -> None:
+        """Block until an async save in flight is written and published."""
+        if self.pending is None:
+            return
+        future, step, tmp, final = self.pending
+        self.pending = None
+        future.result()  # the coordinator's future resolves after every rank has written
+        if self.rank == 0:
+            self._publish(step, tmp, final)
+
+    def _publish(self, step: int, tmp: Path, final: Path) -> None:
+        files = {str(p.relative_to(tmp)): p.stat().st_size for p in sorted(tmp.rglob("*")) if p.is_file()}
+        _write_atomically(tmp / COMPLETE, json.dumps({"step": step, "world_size": self.world_size, "files": files},
+                                                     indent=1))
+        if final.exists():  # the same step saved again after a resume
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+        _write_atomically(self.root / LATEST, final.name + "\n")
+        self._prune()
+        log.info("saved checkpoint %s", final)
+
+    def _prune(self) -> None:
+        complete = [p for p in self._steps() if completeness_problem(p) is None]
+        keep = set(complete[-self.cfg.keep:])
+        oldest_kept = min(keep) if keep else None
+        for p in self._steps():
+            if p not in keep and (oldest_kept is None or p < oldest_kept):
+                shutil.rmtree(p, ignore_errors=True)
+        for stale in self.root.glob(".tmp-step_*"):
+            if self.pending is None or stale != self.pending[2]:
+                shutil.rmtree(stale, ignore_errors=True)
+
+    def _steps(self) -> list[Path]:
+        return sorted(p for p in self.root.glob("step_*") if p.is_dir())
+
+    # ------------------------------------------------------------------------------------ finding and loading
+    def resolve(self, resume: str) -> Path | None:
+        """The checkpoint ``run.resume`` names: 'auto' (newest complete one, if any), 'never', or a path."""
+        if resume == "never":
+            return None
+        if resume != "auto":
+            path = Path(resume)
+            problem = completeness_problem(path)
+            if problem:
+                raise FileNotFoundError(f"run.resume={resume} is not a complete checkpoint: {problem}")
+            return path
+        for path in reversed(self._steps()):
+            problem = completeness_problem(path)
+            if problem is None:
+                return path
+            if self.rank == 0:
+                log.warning("ignoring incomplete checkpoint %s: %s", path, problem)
+        return None
+
+    def load(self, path: Path, states: dict[str, Stateful], native_load: Callable[[Path], None] | None = None) -> dict:
+        """Load ``states`` (and a backend's native files) from checkpoint ``path``; returns its complete.json."""
+        meta = read_meta(path)
+        if native_load is not None:
+            native_load(path)
+        dcp.load(states, checkpoint_id=str(path))
+        return meta

@@ -1,0 +1,112 @@
+"""The FSDP2 backend behind the trainer interface (DeepSpeed's twin lives in deepspeed.py).
+
+The trainer talks to an engine through five calls:
+
+- ``micro_step(batch, last, scale, **loss_kwargs)``: forward (the model's loss) and backward
+  of one micro-batch; gradients are reduced only when ``last`` is true;
+- ``optimizer_step(skip)``: global gradient norm across shards, clipping, AdamW and the LR
+  schedule, or, when the loss or the norm is not finite (or ``skip``), no update at all;
+- ``checkpoint_states()`` / ``native_save`` / ``native_load``: what the checkpoint holds;
+- ``load_pretrained(path)``: Wan2.2 weights streamed into the shards of a fresh run;
+- ``module``: the AffordanceWAM (for shapes and inference-style calls).
+
+The model is built on the meta device, parallelised (parallelize.py), then materialised
+shard by shard; no rank ever holds a full copy.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import torch
+
+from awam_dist.config import Config, ConfigError
+from awam_dist.dist.checkpoint import ModelState, OptimizerState
+from awam_dist.dist.env import DistEnv
+from awam_dist.dist.parallelize import load_pretrained, materialise, parallelize
+from awam_dist.model.awam import AffordanceWAM
+from awam_dist.train.optim import build_optimizer, build_schedule
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class StepReport:
+    grad_norm: float  # global L2 norm before clipping (nan/inf when the step was skipped for it)
+    skipped: bool
+    lr: float  # the learning rate this step used
+
+
+def freeze(model: torch.nn.Module, prefixes: list[str]) -> None:
+    """Turn off gradients for every parameter under the given module names (Stage II: 'world', 'codec')."""
+    names = dict(model.named_modules())
+    for prefix in prefixes:
+        if prefix not in names:
+            raise ConfigError(f"train.freeze names '{prefix}', which is not a module of the model; "
+                              f"top-level modules: {', '.join(n for n, _ in model.named_children())}")
+        for p in names[prefix].parameters():
+            p.requires_grad_(False)
+
+
+def global_grad_norm(params: list[torch.Tensor]) -> torch.Tensor:
+    """L2 norm of all gradients across every shard and rank (a plain scalar tensor)."""
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return torch.zeros(())
+    norm = torch.nn.utils.get_total_norm(grads, norm_type=2.0, foreach=True)
+    return norm.full_tensor() if hasattr(norm, "full_tensor") else norm
+
+
+class FSDP2Engine:
+    native_save = None  # everything lives in DCP
+    native_load = None
+
+    def __init__(self, cfg: Config, env: DistEnv):
+        self.cfg, self.env = cfg, env
+        with torch.device("meta"):
+            model = AffordanceWAM(cfg.model)
+        parallelize(model, env, cfg.dist)
+        materialise(model, env.device, cfg.run.seed)
+        freeze(model, cfg.train.freeze)
+        self.model = self.module = model
+        self.params = [p for p in model.parameters() if p.requires_grad]
+        self.optimizer = build_optimizer(model, cfg.optim, env.device)
+        self.schedule = build_schedule(self.optimizer, cfg.optim, cfg.train.steps)
+
+    def load_pretrained(self, path: str) -> None:
+        load_pretrained(self.module, path)
+
+    def micro_step(self, batch: dict, last: bool, scale: float, **loss_kwargs) -> dict[str, torch.Tensor]:
+        self.model.set_requires_gradient_sync(last)
+        terms = self.model(batch, **loss_kwargs)
+        (terms["loss"] * scale).backward()
+        return {k: v.detach() for k, v in terms.items()}
+
+    def optimizer_step(self, skip: bool = False) -> StepReport:
+        lr = self.optimizer.param_groups[0]["lr"]
+        norm = global_grad_norm(self.params)
+        grad_norm = float(norm)
+        if skip or not math.isfinite(grad_norm):
+            self.optimizer.zero_grad(set_to_none=True)
+            return StepReport(grad_norm, True, lr)
+        if self.cfg.train.grad_clip > 0:
+            torch.nn.utils.clip_grads_with_norm_(self.params, self.cfg.train.grad_clip, norm.to(self.env.device),
+                                                 foreach=True)
+        self.optimizer.step()
+        self.schedule.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        return StepReport(grad_norm, False, lr)
+
+    def checkpoint_states(self) -> dict:
+        return {"model": ModelState(self.model), "optim": OptimizerState(self.model, self.optimizer),
+                "lr_schedule": self.schedule}
+
+
+def build_engine(cfg: Config, env: DistEnv):
+    if cfg.dist.backend == "deepspeed":
+        from awam_dist.dist.deepspeed import DeepSpeedEngine  # imported only when used: deepspeed is heavy
+
+        return DeepSpeedEngine(cfg, env)
+    return FSDP2Engine(cfg, env)

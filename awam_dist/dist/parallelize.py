@@ -1,0 +1,173 @@
+"""Parallelisation applied from outside the model, in torchtitan's order: AC -> compile -> FSDP2.
+
+``parallelize(model, env, cfg)`` takes an AffordanceWAM built on the meta device and
+- applies activation checkpointing to every World and Action block (``off``, ``full``, or
+  ``selective``: matmul and attention outputs are kept, norms, activations and modulation
+  are recomputed), with the composable API so parameter names do not change;
+- compiles each block (``dist.compile``, CUDA only);
+- shards with FSDP2 ``fully_shard``: each World block, each Action block, the embedding
+  groups, the time embeddings and output heads (kept in fp32, as Wan computes them), the
+  codec (fp32), then the root, all with MixedPrecisionPolicy(param bf16, reduce fp32) by
+  default and ``dist.reshard_after_forward``.
+``materialise(model, env, seed)`` then allocates the local shards and initialises them one
+module at a time from full-size CPU copies, so the values equal a single-process model's
+for every world size and no rank ever holds the whole model. ``load_pretrained`` streams
+Wan2.2 weights tensor by tensor into the shards.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from functools import partial
+
+import torch
+from torch import nn
+from torch.distributed._composable import checkpoint as composable_checkpoint
+from torch.distributed.fsdp import FSDPModule, MixedPrecisionPolicy, fully_shard, register_fsdp_forward_method
+from torch.distributed.tensor import DTensor, distribute_tensor
+from torch.utils.checkpoint import CheckpointPolicy, create_selective_checkpoint_contexts
+
+from awam_dist.config import ConfigError, DistConfig
+from awam_dist.dist.env import DistEnv
+from awam_dist.model.awam import AffordanceWAM
+from awam_dist.model.weights import load_wan_weights
+
+log = logging.getLogger(__name__)
+
+DTYPES = {"bf16": torch.bfloat16, "fp32": torch.float32}
+
+# Ops whose outputs selective activation checkpointing keeps; everything else is recomputed.
+_SAVED_OPS = {
+    torch.ops.aten.mm.default,
+    torch.ops.aten.addmm.default,
+    torch.ops.aten.bmm.default,
+    torch.ops.aten.convolution.default,
+    torch.ops.aten._scaled_dot_product_flash_attention.default,
+    torch.ops.aten._scaled_dot_product_efficient_attention.default,
+    torch.ops.aten._scaled_dot_product_cudnn_attention.default,
+    torch.ops.aten._scaled_dot_product_flash_attention_for_cpu.default,
+}
+
+
+def _selective_policy(ctx, op, *args, **kwargs):
+    return CheckpointPolicy.MUST_SAVE if op in _SAVED_OPS else CheckpointPolicy.PREFER_RECOMPUTE
+
+
+def blocks(model: AffordanceWAM) -> list[nn.Module]:
+    """The transformer blocks: every World block, then every Action block."""
+    return list(model.world.blocks) + (list(model.action.blocks) if model.action is not None else [])
+
+
+def apply_activation_checkpointing(model: AffordanceWAM, mode: str) -> None:
+    if mode == "off":
+        return
+    context_fn = partial(create_selective_checkpoint_contexts, _selective_policy) if mode == "selective" else None
+    for block in blocks(model):
+        composable_checkpoint(block, context_fn=context_fn)
+
+
+def apply_compile(model: AffordanceWAM, device: torch.device) -> None:
+    if device.type != "cuda":
+        raise ConfigError("dist.compile=true compiles blocks for CUDA; this run is on CPU (set dist.compile=false)")
+    for block in blocks(model):
+        block.compile()  # in place: parameter names stay as they are
+
+
+def fsdp_groups(model: AffordanceWAM) -> list[tuple[list[nn.Module], bool]]:
+    """FSDP2 units below the root: (modules sharded together, computed in fp32)."""
+    world = model.world
+    groups: list[tuple[list[nn.Module], bool]] = [([block], False) for block in world.blocks]
+    embed = [world.patch_embedding, world.text_embedding]
+    heads = [world.head]
+    for stream in world.streams[1:]:
+        patch_embedding, head = world.stream_modules(stream)
+        embed.append(patch_embedding)
+        heads.append(head)
+    groups += [(embed, False), ([world.time_embedding, world.time_projection], True), (heads, True)]
+    if model.action is not None:
+        a = model.action
+        groups += [([block], False) for block in a.blocks]
+        groups += [([a.action_embedding, a.state_embedding, a.text_embedding], False),
+                   ([a.time_embedding, a.time_projection, a.head], True)]
+    if model.codec is not None:
+        groups.append(([model.codec], True))
+    return groups
+
+
+def apply_fsdp(model: AffordanceWAM, env: DistEnv, cfg: DistConfig) -> None:
+    # FSDP2 warns whenever a unit returns a view; the model never modifies a unit's output in place.
+    warnings.filterwarnings("ignore", message="FSDP2-wrapped module .* returned a view tensor")
+    reduce_dtype = DTYPES[cfg.reduce_dtype]
+    # Inputs are not cast: the model keeps its residual stream, timesteps and targets in fp32 and
+    # casts to each layer's weight dtype itself.
+    compute = MixedPrecisionPolicy(DTYPES[cfg.param_dtype], reduce_dtype, cast_forward_inputs=False)
+    fp32 = MixedPrecisionPolicy(torch.float32, reduce_dtype, cast_forward_inputs=False)
+    mesh = env.mesh if cfg.mesh == "hsdp" else env.shard_mesh
+    for modules, in_fp32 in fsdp_groups(model):
+        fully_shard(modules if len(modules) > 1 else modules[0], mesh=mesh, mp_policy=fp32 if in_fp32 else compute,
+                    reshard_after_forward=cfg.reshard_after_forward)
+    fully_shard(model, mesh=mesh, mp_policy=compute, reshard_after_forward=cfg.reshard_after_forward)
+    for method in ("velocities", "world_features"):  # entry points besides forward (= loss)
+        register_fsdp_forward_method(model, method)
+
+
+def parallelize(model: AffordanceWAM, env: DistEnv, cfg: DistConfig) -> AffordanceWAM:
+    """AC, then compile, then FSDP2, in place; returns the model."""
+    apply_activation_checkpointing(model, cfg.activation_checkpointing)
+    if cfg.compile:
+        apply_compile(model, env.device)
+    apply_fsdp(model, env, cfg)
+    return model
+
+
+def copy_into_shard(param: torch.Tensor, full: torch.Tensor) -> None:
+    """Copy a full-size tensor into a parameter, keeping only this rank's shard if it is a DTensor."""
+    with torch.no_grad():
+        if isinstance(param, DTensor):
+            if isinstance(full, DTensor):  # already laid out the same way (e.g. another parameter of the model)
+                param.to_local().copy_(full.to_local())
+                return
+            full = distribute_tensor(full.to(param.device, param.dtype), param.device_mesh, param.placements,
+                                     src_data_rank=None)  # every rank holds `full`: slicing needs no communication
+            param.to_local().copy_(full.to_local())
+        else:
+            param.copy_(full)
+
+
+def _stand_in(module: nn.Module) -> nn.Module:
+    """A shallow copy of ``module`` as its own class (not FSDP2's subclass); it shares the children."""
+    cls = next(c for c in type(module).__mro__ if not issubclass(c, FSDPModule))
+    stand_in = cls.__new__(cls)
+    stand_in.__dict__.update(module.__dict__)
+    return stand_in
+
+
+def materialise(model: AffordanceWAM, device: torch.device, seed: int) -> None:
+    """Allocate the (sharded) parameters on ``device`` and initialise them, one module at a time.
+
+    Each module's own parameters are initialised full-size on the CPU in a stand-in copy of the
+    module (seeded by the module's name, see ``AffordanceWAM.init_weights``), then each rank keeps
+    its shard. The largest temporary is one parameter (176 MB for a full-size FFN matrix).
+    """
+    model.to_empty(device=device)
+    for name, module in model.named_modules():
+        own = dict(module.named_parameters(recurse=False))
+        if not own:
+            continue
+        stand_in = _stand_in(module)
+        stand_in._parameters = {k: nn.Parameter(torch.empty(p.shape, dtype=torch.float32), requires_grad=False)
+                                for k, p in own.items()}
+        model.init_parameters(name, stand_in, seed)
+        for k, p in own.items():
+            copy_into_shard(p, stand_in._parameters[k].data)
+    buffers = [n for n, _ in model.named_buffers()]
+    if buffers:  # the model keeps no state in buffers; a new one would need initialising here
+        raise RuntimeError(f"materialise does not know how to initialise buffers {buffers}")
+
+
+def load_pretrained(model: AffordanceWAM, path: str) -> None:
+    """Stream Wan2.2 weights into the (sharded) World, one tensor at a time."""
+    report = load_wan_weights(model, path, copy=copy_into_shard)
+    log.info("loaded %d Wan2.2 tensors (%s layout) from %s; initialised: %s", len(report.loaded), report.layout,
+             path, report.initialised)

@@ -1,0 +1,44 @@
+"""The shared command line of launch/stage1.py and launch/stage2.py.
+
+    accelerate launch [--config_file configs/accelerate/X.yaml] launch/stage1.py --config FILE [key=value ...]
+
+Parses the config (errors are printed and exit with status 2 before any process group
+exists), sets up the process group and mesh, trains, and ends every rank through
+``env.finish`` (DESIGN section 9).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from awam_dist.config import ConfigError, load_config
+from awam_dist.dist import env as dist_env
+
+
+def main(argv: list[str] | None = None, description: str = "Train AffordanceWAM") -> None:
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--config", required=True, help="YAML config (may list others under defaults:)")
+    parser.add_argument("overrides", nargs="*", help="dotted.key=value overrides, e.g. train.steps=100")
+    args = parser.parse_args(argv)
+    try:
+        cfg = load_config(args.config, args.overrides)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
+
+    env = dist_env.setup(cfg.dist)
+    logging.basicConfig(level=logging.INFO if env.is_main else logging.WARNING,
+                        format=f"%(asctime)s [rank {env.rank}] %(levelname)s %(name)s: %(message)s")
+    from awam_dist.train.trainer import train  # after logging is configured
+
+    status = 0
+    try:
+        state = train(cfg, env)
+        if env.is_main:
+            print(f"done: {state.step} steps, {state.skipped_steps} skipped; run directory {cfg.run.dir}", flush=True)
+    except Exception:
+        logging.getLogger("awam_dist").exception("training failed on rank %d", env.rank)
+        status = 1
+    dist_env.finish(status)

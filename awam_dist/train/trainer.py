@@ -1,0 +1,146 @@
+"""The training loop, in one file: resume, then per step the SPMD micro-batch sequence, update, log, save.
+
+Per optimiser step the sampler names the kind of every micro-batch from (seed, step) alone
+(data/sampler.py), so all ranks run the same modules in the same order: a human
+micro-batch calls the World only, a robot micro-batch the World and the Action Expert.
+Gradients are reduced on the last micro-batch. Loss terms are averaged over all ranks
+for the log; a non-finite loss or gradient norm skips the update (counted), and
+``train.max_skipped_in_row`` such steps in a row stop the run.
+
+Fault injection for the fault-tolerance test: with ``AWAM_FAULT_AT_STEP=k`` the rank
+``AWAM_FAULT_RANK`` (default: the last) kills itself before step k + 1 on the first
+attempt of a launch (TORCHELASTIC_RESTART_COUNT 0), so a launcher with restarts resumes.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+
+from awam_dist.config import Config, to_yaml
+from awam_dist.data.sampler import ROBOT, batch_kinds
+from awam_dist.data.synthetic import SyntheticSource
+from awam_dist.dist.checkpoint import Checkpointer, ObjectState, rank_key, read_meta, rng_state, set_rng_state
+from awam_dist.dist.engine import build_engine
+from awam_dist.dist.env import DistEnv
+from awam_dist.train.metrics import MetricsWriter
+
+log = logging.getLogger(__name__)
+
+TERMS = ("loss", "loss_rgb", "loss_afd", "loss_heat", "loss_rec", "loss_action")
+
+
+class TooManySkippedSteps(RuntimeError):
+    """Non-finite losses or gradients in too many consecutive steps."""
+
+
+@dataclass
+class TrainerState:
+    step: int = 0  # optimiser steps done
+    skipped_steps: int = 0
+    skipped_in_row: int = 0
+
+    def load(self, state: dict) -> None:
+        for key, value in state.items():
+            setattr(self, key, int(value))
+
+
+def inject_fault(step: int, env: DistEnv) -> None:
+    at = os.environ.get("AWAM_FAULT_AT_STEP")
+    if at is None or int(at) != step or os.environ.get("TORCHELASTIC_RESTART_COUNT", "0") != "0":
+        return
+    if env.rank == int(os.environ.get("AWAM_FAULT_RANK", env.world_size - 1)):
+        log.warning("AWAM_FAULT_AT_STEP=%s: rank %d kills itself", at, env.rank)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def reduce_terms(terms: list[tuple[str, dict[str, torch.Tensor]]], env: DistEnv) -> dict[str, float]:
+    """Means over all ranks and micro-batches; loss_action over robot micro-batches only (absent if none)."""
+    sums = torch.zeros(len(TERMS), dtype=torch.float64)
+    counts = torch.zeros(len(TERMS), dtype=torch.float64)
+    for _, micro in terms:
+        for i, name in enumerate(TERMS):
+            if name in micro:
+                sums[i] += float(micro[name])
+                counts[i] += 1
+    dist.all_reduce(sums)
+    return {name: float(sums[i] / (counts[i] * env.world_size)) for i, name in enumerate(TERMS) if counts[i]}
+
+
+def train(cfg: Config, env: DistEnv) -> TrainerState:
+    run_dir = Path(cfg.run.dir)
+    if env.is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.yaml").write_text(to_yaml(cfg))
+    engine = build_engine(cfg, env)
+    source = SyntheticSource(cfg, engine.module, env.rank, env.world_size)
+    checkpointer = Checkpointer(run_dir, cfg.checkpoint, env.rank, env.world_size)
+    state = TrainerState()
+
+    def rank_state() -> dict:
+        return {"data": source.state_dict(), "rng": rng_state()}
+
+    def set_rank_state(loaded: dict) -> None:
+        source.load_state_dict(loaded["data"])
+        set_rng_state(loaded["rng"])
+
+    states = {**engine.checkpoint_states(), "trainer": ObjectState(lambda: asdict(state), state.load),
+              rank_key(env.rank): ObjectState(rank_state, set_rank_state)}
+
+    resume = checkpointer.resolve(cfg.run.resume)
+    if resume is not None:
+        saved_world = read_meta(resume)["world_size"]
+        to_load = dict(states)
+        if saved_world != env.world_size:
+            del to_load[rank_key(env.rank)]
+        checkpointer.load(resume, to_load, engine.native_load)
+        if saved_world != env.world_size:
+            source.restart(state.step)
+            if env.is_main:
+                log.warning("checkpoint %s was written by %d ranks, this run has %d: model and optimiser were "
+                            "resharded; data positions restart deterministically from step %d", resume, saved_world,
+                            env.world_size, state.step)
+        if env.is_main:
+            log.info("resumed from %s at step %d", resume, state.step)
+    elif cfg.run.wan_weights:
+        engine.load_pretrained(cfg.run.wan_weights)
+
+    metrics = MetricsWriter(run_dir, env.is_main, state.step, cfg.train.steps)
+    grad_accum = cfg.train.grad_accum
+    while state.step < cfg.train.steps:
+        inject_fault(state.step, env)
+        start = time.perf_counter()
+        kinds = batch_kinds(cfg.run.seed, state.step, grad_accum, cfg.data.robot_fraction)
+        terms = []
+        for micro, kind in enumerate(kinds):
+            batch = source.batch(state.step, micro, kind, env.device)
+            noise = batch.pop("noise")
+            terms.append((kind, engine.micro_step(batch, last=micro == grad_accum - 1, scale=1 / grad_accum,
+                                                  noise=noise)))
+        logged = reduce_terms(terms, env)
+        finite = all(map(torch.isfinite, torch.tensor(list(logged.values()))))
+        report = engine.optimizer_step(skip=not finite)
+        state.step += 1
+        state.skipped_steps += report.skipped
+        state.skipped_in_row = state.skipped_in_row + 1 if report.skipped else 0
+        elapsed = time.perf_counter() - start
+        samples = grad_accum * cfg.train.micro_batch_size * env.world_size
+        metrics.write({"step": state.step, **logged, "lr": report.lr, "grad_norm": report.grad_norm,
+                       "kinds": kinds, "robot_micro_batches": kinds.count(ROBOT), "skipped": report.skipped,
+                       "skipped_steps": state.skipped_steps, "samples_per_s": samples / elapsed})
+        if state.skipped_in_row >= cfg.train.max_skipped_in_row:
+            raise TooManySkippedSteps(f"{state.skipped_in_row} steps in a row had a non-finite loss or gradient "
+                                      f"(last at step {state.step}); see {metrics.path}")
+        if state.step % cfg.checkpoint.every == 0 or state.step == cfg.train.steps:
+            checkpointer.save(state.step, states, engine.native_save)
+        checkpointer.poll()
+    checkpointer.wait()
+    metrics.close()
+    return state

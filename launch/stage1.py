@@ -1,0 +1,9 @@
+"""Stage I pre-training (DESIGN section 5).
+
+    accelerate launch --config_file configs/accelerate/cpu_gloo.yaml launch/stage1.py --config configs/stage1_toy.yaml
+"""
+
+from awam_dist.train.entry import main
+
+if __name__ == "__main__":
+    main(description=__doc__)
