@@ -160,6 +160,7 @@ class DistConfig:
     activation_checkpointing: str = "off"  # off | full | selective
     compile: bool = False  # per-block torch.compile (CUDA only)
     reshard_after_forward: bool = True  # free gathered parameters after each block's forward
+    defer_reduce_scatter: bool = False  # reduce gradients only on a unit's last micro-batch (costs unsharded grads)
     deepspeed_config: str = "configs/deepspeed/zero3.json"  # relative to the repository or absolute
     timeout_s: int = 1800  # collective timeout
 

@@ -237,3 +237,18 @@ class Checkpointer:
             native_load(path)
         dcp.load(states, checkpoint_id=str(path))
         return meta
+
+
+def consolidated_model_state(path: str | Path) -> dict[str, torch.Tensor]:
+    """The full model parameters of a DCP checkpoint, by module name, read in one process (no process group).
+
+    Used by tools/export.py and the tests; it allocates the whole model once, on the CPU.
+    """
+    reader = dcp.FileSystemReader(str(path))
+    metadata = reader.read_metadata().state_dict_metadata
+    state = {key: torch.empty(md.size, dtype=md.properties.dtype) for key, md in metadata.items()
+             if key.startswith("model.") and hasattr(md, "size")}
+    if not state:
+        raise ValueError(f"{path} holds no model parameters (is it a DCP checkpoint of this project?)")
+    dcp.load(state, storage_reader=reader)
+    return {key.removeprefix("model."): tensor for key, tensor in state.items()}

@@ -2,8 +2,9 @@
 
 The trainer talks to an engine through five calls:
 
-- ``micro_step(batch, last, scale, **loss_kwargs)``: forward (the model's loss) and backward
-  of one micro-batch; gradients are reduced only when ``last`` is true;
+- ``micro_step(batch, scale, pending, **loss_kwargs)``: forward (the model's loss) and
+  backward of one micro-batch; ``pending`` names the parts of the model ('world', 'action',
+  'codec') that run again in a later micro-batch of the same step;
 - ``optimizer_step(skip)``: global gradient norm across shards, clipping, AdamW and the LR
   schedule, or, when the loss or the norm is not finite (or ``skip``), no update at all;
 - ``checkpoint_states()`` / ``native_save`` / ``native_load``: what the checkpoint holds;
@@ -12,6 +13,14 @@ The trainer talks to an engine through five calls:
 
 The model is built on the meta device, parallelised (parallelize.py), then materialised
 shard by shard; no rank ever holds a full copy.
+
+Gradient reduction over micro-batches: by default every micro-batch reduce-scatters its
+gradients, so accumulated gradients stay sharded (deferring the reduce-scatter makes FSDP2
+hold unsharded fp32 gradients, 21.5 GiB per GPU for awam_5b, see tools/memory_plan.py).
+Under HSDP the cross-replica all-reduce is deferred to the last micro-batch in which a unit
+runs. ``dist.defer_reduce_scatter`` also defers the reduce-scatter (no extra communication,
+for models whose unsharded gradients fit). A unit reduces in the last micro-batch that uses
+it, which matters for the Action Expert when the step's last micro-batch is a human one.
 """
 
 from __future__ import annotations
@@ -25,7 +34,7 @@ import torch
 from awam_dist.config import Config, ConfigError
 from awam_dist.dist.checkpoint import ModelState, OptimizerState
 from awam_dist.dist.env import DistEnv
-from awam_dist.dist.parallelize import load_pretrained, materialise, parallelize
+from awam_dist.dist.parallelize import fsdp_units, load_pretrained, materialise, parallelize
 from awam_dist.model.awam import AffordanceWAM
 from awam_dist.train.optim import build_optimizer, build_schedule
 
@@ -70,6 +79,12 @@ class FSDP2Engine:
         parallelize(model, env, cfg.dist)
         materialise(model, env.device, cfg.run.seed)
         freeze(model, cfg.train.freeze)
+        self.units = fsdp_units(model)
+        for unit, _ in self.units:
+            # Gather each unit once now: FSDP2 fails in a backward that first meets a unit which has never been
+            # gathered (the Action Expert when a resumed run starts with a human micro-batch).
+            unit.unshard()
+            unit.reshard()
         self.model = self.module = model
         self.params = [p for p in model.parameters() if p.requires_grad]
         self.optimizer = build_optimizer(model, cfg.optim, env.device)
@@ -78,10 +93,16 @@ class FSDP2Engine:
     def load_pretrained(self, path: str) -> None:
         load_pretrained(self.module, path)
 
-    def micro_step(self, batch: dict, last: bool, scale: float, **loss_kwargs) -> dict[str, torch.Tensor]:
-        self.model.set_requires_gradient_sync(last)
+    def micro_step(self, batch: dict, scale: float, pending: frozenset[str] = frozenset(),
+                   **loss_kwargs) -> dict[str, torch.Tensor]:
+        for unit, part in self.units:
+            if self.cfg.dist.defer_reduce_scatter:
+                unit.set_requires_gradient_sync(part not in pending, recurse=False)
+            elif self.cfg.dist.mesh == "hsdp":
+                unit.set_requires_all_reduce(part not in pending, recurse=False)
         terms = self.model(batch, **loss_kwargs)
-        (terms["loss"] * scale).backward()
+        if terms["loss"].requires_grad:  # not so for a World-only micro-batch while the World is frozen
+            (terms["loss"] * scale).backward()
         return {k: v.detach() for k, v in terms.items()}
 
     def optimizer_step(self, skip: bool = False) -> StepReport:

@@ -95,6 +95,19 @@ def fsdp_groups(model: AffordanceWAM) -> list[tuple[list[nn.Module], bool]]:
     return groups
 
 
+def fsdp_units(model: AffordanceWAM) -> list[tuple[FSDPModule, str]]:
+    """Every FSDP2 unit of a parallelised model (one module per unit, the root last) with the part it belongs to
+    ('world', 'action' or 'codec'; the root holds World parameters)."""
+    units = []
+    for part in ("world", "action", "codec"):
+        seen = set()
+        for module in (getattr(model, part) or nn.Module()).modules():
+            if isinstance(module, FSDPModule) and id(module._get_fsdp_state()) not in seen:
+                seen.add(id(module._get_fsdp_state()))
+                units.append((module, part))
+    return units + [(model, "world")]
+
+
 def apply_fsdp(model: AffordanceWAM, env: DistEnv, cfg: DistConfig) -> None:
     # FSDP2 warns whenever a unit returns a view; the model never modifies a unit's output in place.
     warnings.filterwarnings("ignore", message="FSDP2-wrapped module .* returned a view tensor")

@@ -87,7 +87,7 @@ class WorldExpert(nn.Module):
         init_wan_parameters(name, module, EMBEDDING_LINEARS, heads)
         if name == "":  # the World itself owns the stream embeddings
             for stream in self.streams[1:]:
-                nn.init.zeros_(getattr(self, f"{stream}_embedding"))
+                nn.init.zeros_(getattr(module, f"{stream}_embedding"))
 
     def positions(self, device) -> torch.Tensor:
         """(t, h, w) RoPE positions [num_tokens, 3]: afd and heat reuse the RGB future slots'."""

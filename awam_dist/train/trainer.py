@@ -61,6 +61,13 @@ def inject_fault(step: int, env: DistEnv) -> None:
         os.kill(os.getpid(), signal.SIGKILL)
 
 
+def parts_pending(later_kinds: list[str]) -> frozenset[str]:
+    """Model parts that a later micro-batch of the step runs: the World (and codec) always, the Action on robot ones."""
+    if not later_kinds:
+        return frozenset()
+    return frozenset({"world", "codec"} | ({"action"} if ROBOT in later_kinds else set()))
+
+
 def reduce_terms(terms: list[tuple[str, dict[str, torch.Tensor]]], env: DistEnv) -> dict[str, float]:
     """Means over all ranks and micro-batches; loss_action over robot micro-batches only (absent if none)."""
     sums = torch.zeros(len(TERMS), dtype=torch.float64)
@@ -122,7 +129,7 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
         for micro, kind in enumerate(kinds):
             batch = source.batch(state.step, micro, kind, env.device)
             noise = batch.pop("noise")
-            terms.append((kind, engine.micro_step(batch, last=micro == grad_accum - 1, scale=1 / grad_accum,
+            terms.append((kind, engine.micro_step(batch, 1 / grad_accum, parts_pending(kinds[micro + 1:]),
                                                   noise=noise)))
         logged = reduce_terms(terms, env)
         finite = all(map(torch.isfinite, torch.tensor(list(logged.values()))))

@@ -1,0 +1,50 @@
+"""Multi-process test runs: the real entry point under torchrun (or accelerate launch) with gloo ranks.
+
+Every distributed test goes through here, so the tests exercise the same code path as a
+GPU run: separate processes, a real process group, FSDP2 and DCP.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from awam_dist.dist.checkpoint import consolidated_model_state
+
+REPO = Path(__file__).resolve().parents[1]
+STAGE1 = REPO / "launch" / "stage1.py"
+TOY = REPO / "configs" / "stage1_toy.yaml"
+# Steps that all tests share: short, deterministic, fp32 compute so that parity is tight.
+FAST = ("train.micro_batch_size=1", "optim.warmup_steps=0", "dist.param_dtype=fp32")
+
+
+def launch(nproc: int, run_dir: Path, *overrides: str, config: Path = TOY, env: dict | None = None,
+           launcher: tuple[str, ...] | None = None, timeout: float = 300, check: bool = True
+           ) -> subprocess.CompletedProcess:
+    """Run launch/stage1.py on ``nproc`` CPU ranks (torchrun --standalone unless ``launcher`` is given)."""
+    launcher = launcher or (sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}")
+    cmd = [*launcher, str(STAGE1), "--config", str(config), f"run.dir={run_dir}", "dist.device=cpu", *overrides]
+    full_env = {**os.environ, "OMP_NUM_THREADS": "1", **(env or {})}
+    proc = subprocess.run(cmd, cwd=REPO, env=full_env, capture_output=True, text=True, timeout=timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{' '.join(cmd)} failed with {proc.returncode}:\n{proc.stdout[-4000:]}\n"
+                             f"{proc.stderr[-8000:]}")
+    return proc
+
+
+def metrics(run_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+
+
+def final_params(run_dir: Path) -> dict:
+    """The model parameters of the run's newest checkpoint."""
+    latest = (run_dir / "checkpoints" / "latest").read_text().strip()
+    return consolidated_model_state(run_dir / "checkpoints" / latest)
+
+
+def max_difference(a: dict, b: dict) -> float:
+    assert a.keys() == b.keys()
+    return max(float((a[k].double() - b[k].double()).abs().max()) for k in a)
