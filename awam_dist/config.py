@@ -120,7 +120,8 @@ class RunConfig:
 
 @dataclass
 class TrainConfig:
-    steps: int = 1000  # optimiser steps
+    steps: int = 1000  # optimiser steps of the whole run (schedules span them)
+    stop_at: int = 0  # end this launch after this many steps, with a checkpoint (0 = steps); for timed allocations
     micro_batch_size: int = 1  # samples per rank per micro-batch
     grad_accum: int = 2  # micro-batches per optimiser step (1 human + 1 robot by default)
     grad_clip: float = 1.0  # global gradient-norm clip; 0 disables clipping (the norm is still logged)
@@ -281,6 +282,8 @@ def _validate(cfg: Config) -> None:
         section, name = key.split(".")
         if getattr(getattr(cfg, section), name) < 1:
             raise ConfigError(f"config key '{key}' must be at least 1")
+    if not 0 <= cfg.train.stop_at <= cfg.train.steps:
+        raise ConfigError("config key 'train.stop_at' must lie in [0, train.steps]")
     if not 0.0 <= cfg.data.robot_fraction <= 1.0:
         raise ConfigError("config key 'data.robot_fraction' must lie in [0, 1]")
     if len(cfg.optim.betas) != 2:

@@ -41,8 +41,12 @@ def metrics(run_dir: Path) -> list[dict]:
 
 def final_params(run_dir: Path) -> dict:
     """The model parameters of the run's newest checkpoint."""
-    latest = (run_dir / "checkpoints" / "latest").read_text().strip()
-    return consolidated_model_state(run_dir / "checkpoints" / latest)
+    latest = run_dir / "checkpoints" / (run_dir / "checkpoints" / "latest").read_text().strip()
+    if (latest / "deepspeed").is_dir():
+        from awam_dist.dist.deepspeed import consolidated_model_state_deepspeed
+
+        return consolidated_model_state_deepspeed(latest)
+    return consolidated_model_state(latest)
 
 
 def max_difference(a: dict, b: dict) -> float:

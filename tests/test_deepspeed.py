@@ -9,16 +9,19 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from pathlib import Path
 
 import pytest
 from safetensors.torch import save_file
 
-from awam_dist.dist.checkpoint import completeness_problem, read_meta
-from awam_dist.dist.deepspeed import consolidated_model_state_deepspeed
-from awam_dist.model import AffordanceWAM
-from tests.conftest import random_model, toy_config
-from tests.launch import FAST, REPO, final_params, launch, max_difference, metrics
+pytest.importorskip("deepspeed")  # an optional dependency of the package
+
+from awam_dist.dist.checkpoint import completeness_problem, read_meta  # noqa: E402
+from awam_dist.dist.deepspeed import consolidated_model_state_deepspeed  # noqa: E402
+from awam_dist.model import AffordanceWAM  # noqa: E402
+from tests.conftest import random_model, toy_config  # noqa: E402
+from tests.launch import FAST, REPO, final_params, launch, max_difference, metrics  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
@@ -32,8 +35,8 @@ def deepspeed(tmp_path_factory) -> tuple[str, ...]:
     """Overrides for the DeepSpeed backend, with every parameter partitioned (the toy model's tensors are all
     below zero3.json's persistence threshold, which would keep them gathered) and small buckets."""
     ds = json.loads((REPO / "configs" / "deepspeed" / "zero3.json").read_text())
-    ds["zero_optimization"].update(stage3_param_persistence_threshold=0, reduce_bucket_size=2000,
-                                   stage3_prefetch_bucket_size=2000)
+    ds["zero_optimization"].update(stage3_param_persistence_threshold=0, reduce_bucket_size=10000,
+                                   stage3_prefetch_bucket_size=10000)
     path = tmp_path_factory.mktemp("deepspeed") / "zero3_toy.json"
     path.write_text(json.dumps(ds))
     return "dist.backend=deepspeed", f"dist.deepspeed_config={path}"
@@ -99,6 +102,15 @@ def test_resume_after_a_crash_is_exact(straight, tmp_path, deepspeed):
     launch(2, run_dir, *SHORT, *deepspeed)
     assert max_difference(params(straight), params(run_dir)) == 0.0
     assert without_timing(metrics(run_dir)) == without_timing(metrics(straight))
+
+
+def test_resume_on_another_world_size_is_a_clear_error(straight, tmp_path, deepspeed):
+    run_dir = tmp_path / "one_rank"
+    shutil.copytree(straight, run_dir)
+    proc = launch(1, run_dir, *SHORT, *deepspeed, check=False)
+    assert proc.returncode != 0
+    assert "written by 2 ranks and this run has 1" in proc.stdout + proc.stderr
+    assert "do not reshard" in proc.stdout + proc.stderr
 
 
 def test_matches_fsdp2_and_loads_wan_weights(tmp_path, deepspeed):

@@ -22,6 +22,7 @@ import logging
 import os
 import random
 import shutil
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -250,5 +251,7 @@ def consolidated_model_state(path: str | Path) -> dict[str, torch.Tensor]:
              if key.startswith("model.") and hasattr(md, "size")}
     if not state:
         raise ValueError(f"{path} holds no model parameters (is it a DCP checkpoint of this project?)")
-    dcp.load(state, storage_reader=reader)
+    with warnings.catch_warnings():  # DCP warns that it loads in one process: that is the intent here
+        warnings.filterwarnings("ignore", message="torch.distributed is disabled")
+        dcp.load(state, storage_reader=reader)
     return {key.removeprefix("model."): tensor for key, tensor in state.items()}

@@ -1,55 +1,41 @@
 """The DeepSpeed ZeRO-3 backend (``dist.backend=deepspeed``) behind the trainer interface of engine.py.
 
-Choices, and why:
-
-- **Partitioned construction.** AffordanceWAM initialises its weights in ``__init__``, and
-  ``deepspeed.zero.Init`` used as a context partitions every submodule as soon as its own
-  ``__init__`` returns, so that initialisation would see empty partitions. The model is
-  therefore built on the meta device, then materialised one transformer block at a time (the
-  rest of the model last): each module's parameters are initialised full-size in fp32 on the
-  CPU from (``run.seed``, module name), exactly as the FSDP2 backend does, cast to the compute
-  dtype, and the block is handed to ``deepspeed.zero.Init(module=block)``, which partitions
-  it. No rank ever holds more than one block in full.
-- **Config.** ``dist.deepspeed_config`` (JSON) holds only DeepSpeed's own settings. These
-  keys come from our config and must be absent or ``"auto"`` there:
-  ``train_micro_batch_size_per_gpu`` (train.micro_batch_size), ``gradient_accumulation_steps``
-  (train.grad_accum), ``train_batch_size`` (their product times the world size),
-  ``gradient_clipping`` (train.grad_clip), ``bf16.enabled`` (dist.param_dtype == bf16),
-  ``communication_data_type`` (dist.reduce_dtype), ``zero_optimization.stage`` (3) and the
-  whole ``optimizer`` section (torch's AdamW with optim.lr, betas, eps, weight_decay and
-  optim.implementation: fused on CUDA, foreach elsewhere); a ``scheduler`` section is refused
-  (DeepSpeed is handed our LambdaLR), and so is fp16. DeepSpeed builds the AdamW over our
-  parameter groups (train/optim.py: no decay for norms, biases, modulation and embeddings).
-- **Shapes.** A ZeRO-3 parameter is a 1-D placeholder outside the forward pass, so code that
-  reads shapes (the decay rule of the parameter groups, the shape checks of the Wan loader)
-  runs on a meta-device twin of the model with the same names; the loader's copy callback
-  writes into the partitions of the real parameter of the same name.
-- **LR schedule.** DeepSpeed owns the LambdaLR: it steps it only after an applied update and
-  stores it in its checkpoint, so ``checkpoint_states()`` is empty.
-- **Gradient accumulation.** The step's last micro-batch (nothing ``pending``) is DeepSpeed's
-  accumulation boundary; ZeRO-3 reduce-scatters every micro-batch's gradients anyway, so
-  ``dist.defer_reduce_scatter`` has no counterpart here. The loss is scaled by the trainer's ``scale`` and DeepSpeed's own division by
-  gradient_accumulation_steps is turned off (``scale_wrt_gas=False``), so it is applied once.
-  DeepSpeed 0.19.8 ZeRO-3 overwrites a gradient partition on the first backward of a step and
-  adds to it afterwards; a parameter without a gradient in the first micro-batch (the Action
-  Expert after a human micro-batch) would add onto the previous step's gradient. The
-  partitions are therefore zeroed after every optimiser step. A parameter with no gradient in
-  a whole step is updated with a zero gradient (ZeRO keeps one flat buffer); FSDP2 leaves it
-  untouched. With the default 1:1 mix every step has a robot micro-batch.
-- **Non-finite steps.** For bf16 and fp32, ZeRO-3 skips the update itself when the global
-  gradient norm is not finite (no LR step either); ``was_step_applied()`` reports it. When the
-  trainer asks for a skip (non-finite loss), the gradients are discarded without an update
-  and the reported norm is nan (it is not computed).
-- **Checkpoints.** ``native_save(dir)`` writes DeepSpeed's files under ``dir/deepspeed/``
-  (``latest`` and ``zero3/`` with one model-states and one optimiser-states file per rank:
-  fp32 master weights, AdamW moments, LR schedule, frozen parameters); DCP stores only the
-  trainer's own states beside them. DeepSpeed checkpoints do not reshard: resuming on another
-  world size is an error. :func:`consolidated_model_state_deepspeed` rebuilds the full fp32
-  parameters in one process.
-- **Not supported here** (FSDP2-only settings, refused by name): dist.mesh=hsdp (DeepSpeed's
-  equivalent is ``zero_hpz_partition_size`` in the JSON), dist.activation_checkpointing,
-  dist.compile, dist.defer_reduce_scatter. Under bf16 every module computes in bf16, including the time embeddings,
-  heads and codec that FSDP2 keeps in fp32; the master weights are fp32.
+- Construction: AffordanceWAM initialises itself in ``__init__``, which ``zero.Init`` as a
+  context breaks (it partitions each submodule as its ``__init__`` returns). The model is
+  built on the meta device and materialised one transformer block at a time (the rest last):
+  each module is initialised in fp32 on the CPU from (run.seed, module name), like FSDP2's,
+  cast to the compute dtype and partitioned by ``zero.Init(module=block)``. No rank ever
+  holds more than one full block.
+- Config: the JSON (``dist.deepspeed_config``) holds DeepSpeed's own settings. Filled in from
+  ours, and so absent or "auto" there: train_micro_batch_size_per_gpu, gradient_accumulation_steps,
+  train_batch_size, gradient_clipping (train.*), bf16.enabled (dist.param_dtype),
+  communication_data_type (dist.reduce_dtype), zero_optimization.stage (3) and the optimizer
+  section (torch AdamW from optim.*, fused on CUDA); a scheduler section and fp16 are refused.
+  configs/deepspeed/zero3.json is sized for awam_5b on 64 GPUs: overlapped 5e7-element
+  reduce and prefetch buckets, tensors under 1e5 elements (norms, biases, modulation) kept
+  gathered, fp32 gradient accumulation.
+- ZeRO-3 parameters are 1-D placeholders outside the forward, so shape-reading code (the
+  no-decay rule of train/optim.py's parameter groups, the Wan loader's checks) runs on a
+  meta-device twin with the same names, and the loader writes into the real partitions.
+- DeepSpeed owns the LambdaLR (warmup, then constant or cosine): it steps it after applied
+  updates only and checkpoints it, so ``checkpoint_states()`` is empty.
+- The loss is scaled by the trainer's ``scale`` with DeepSpeed's own division turned off.
+  DeepSpeed 0.19.8 ZeRO-3 copies a gradient partition on a step's first backward and adds
+  afterwards, so a parameter idle in the first micro-batch (the Action Expert after a human
+  one) would add onto the previous step's gradient: the partitions are zeroed after every
+  step. A parameter idle for a whole step gets a zero-gradient AdamW update (FSDP2: none).
+- Non-finite gradients: ZeRO-3 skips the update (and the LR step) itself, in bf16 and fp32;
+  ``was_step_applied()`` reports it. A skip the trainer asks for (non-finite loss) discards
+  the gradients and reports a nan norm (not computed).
+- Checkpoints: ``native_save`` writes ``<checkpoint>/deepspeed/{latest, zero3/}`` (per rank:
+  fp32 master weights, AdamW moments, LR schedule, frozen parameters); DCP keeps only the
+  trainer's states beside them. No resharding: another world size is an error.
+  :func:`consolidated_model_state_deepspeed` rebuilds the full fp32 parameters in one process.
+- Refused (FSDP2 settings): dist.mesh=hsdp (DeepSpeed's hpZ, ``zero_hpz_partition_size``, is
+  the analogue; load_pretrained refuses it), dist.activation_checkpointing, dist.compile,
+  dist.defer_reduce_scatter. Under bf16 all modules compute in bf16, also the time
+  embeddings, heads and codec that FSDP2 keeps in fp32, and frozen parameters (train.freeze)
+  have no fp32 master: they are stored and exported bf16-rounded.
 """
 
 from __future__ import annotations
@@ -58,6 +44,7 @@ import json
 import logging
 import math
 import os
+import warnings
 from pathlib import Path
 
 import deepspeed
@@ -76,6 +63,9 @@ from awam_dist.model.weights import load_wan_weights
 from awam_dist.train.optim import build_schedule, parameter_groups
 
 log = logging.getLogger(__name__)
+# DeepSpeed 0.19.8 calls these deprecated collectives on every step.
+warnings.filterwarnings("ignore", message=r"`torch\.distributed\.(all_gather_into_tensor|reduce_scatter_tensor)` is "
+                        r"deprecated", category=FutureWarning)
 
 REPO = Path(__file__).resolve().parents[2]
 SUBDIR = "deepspeed"  # DeepSpeed's files inside a checkpoint directory
@@ -201,6 +191,8 @@ class DeepSpeedEngine:
         self.real = {id(twin): params[name] for name, twin in self.twin.named_parameters()}
         groups = [{**group, "params": [self.real[id(p)] for p in group["params"]]}
                   for group in parameter_groups(self.twin, cfg.optim.weight_decay)]
+        if not groups:
+            raise ValueError("the model has no trainable parameters")
         self.model, *_ = deepspeed.initialize(
             model=model, model_parameters=groups, config=ds_config, dist_init_required=False,
             lr_scheduler=lambda opt: build_schedule(opt, cfg.optim, cfg.train.steps))
@@ -209,6 +201,10 @@ class DeepSpeedEngine:
             log.info("DeepSpeed ZeRO-3 on %d rank(s), %s compute", env.world_size, cfg.dist.param_dtype)
 
     def load_pretrained(self, path: str) -> None:
+        if any(getattr(p, "ds_secondary_tensor", None) is not None for p in self.module.parameters()):
+            raise NotImplementedError("loading Wan weights writes each rank's ZeRO-3 partition directly and does not "
+                                      "update hpZ's secondary partitions; unset zero_hpz_partition_size")
+
         def copy(twin: torch.Tensor, full: torch.Tensor) -> None:
             copy_into_partition(self.real[id(twin)], self.real.get(id(full), full))
 
@@ -234,7 +230,7 @@ class DeepSpeedEngine:
         else:
             self.model.step()
             report = StepReport(float(self.model.get_global_grad_norm()), not self.model.was_step_applied(), lr)
-        pass
+        self.model.optimizer.grad_partitions_flat_buffer.zero_()  # see the module docstring
         return report
 
     def checkpoint_states(self) -> dict:
@@ -247,8 +243,8 @@ class DeepSpeedEngine:
         saved = read_meta(Path(directory))["world_size"]
         if saved != self.env.world_size:
             raise RuntimeError(f"checkpoint {directory} was written by {saved} ranks and this run has "
-                               f"{self.env.world_size}: DeepSpeed ZeRO-3 checkpoints do not reshard; resume on "
-                               f"{saved} ranks (or export it with tools/export.py and start a new run from the weights)")
+                               f"{self.env.world_size}: DeepSpeed ZeRO-3 checkpoints do not reshard to another world "
+                               f"size; resume on {saved} ranks")
         path, _ = self.model.load_checkpoint(str(Path(directory) / SUBDIR), tag=TAG, load_optimizer_states=True,
                                              load_lr_scheduler_states=True)
         if path is None:

@@ -69,6 +69,24 @@ def mesh_shape(kind: str, world_size: int, shard_size: int) -> tuple[tuple[int, 
     return (world_size // shard_size, shard_size), ("replicate", "shard")
 
 
+def restart_safe_store(world_size: int, rank: int, timeout: datetime.timedelta) -> dist.Store | None:
+    """The launcher's store with a prefix per restart attempt, for single-node torchelastic launches.
+
+    After ``--max_restarts`` restarts the workers, torchelastic's store still holds the previous
+    attempt's keys, and gloo (or nccl) can read a dead rank's address from them and fail or hang
+    (pytorch#135712). One agent numbers its attempts consistently, so on one node the attempt
+    number isolates the keys. With several nodes each agent counts its own restarts; there the
+    default initialisation is used and TORCH_DISABLE_SHARE_RDZV_TCP_STORE=1 is the documented remedy.
+    """
+    attempt = os.environ.get("TORCHELASTIC_RESTART_COUNT")
+    if attempt is None or _int_env("GROUP_WORLD_SIZE", 1) != 1:
+        return None
+    agent_store = os.environ.get("TORCHELASTIC_USE_AGENT_STORE") == "True"
+    store = dist.TCPStore(os.environ["MASTER_ADDR"], int(os.environ["MASTER_PORT"]), world_size,
+                          is_master=not agent_store and rank == 0, timeout=timeout, multi_tenant=not agent_store)
+    return dist.PrefixStore(f"awam/attempt_{attempt}", store)
+
+
 def setup(cfg: DistConfig) -> DistEnv:
     """Initialise (or join) the default process group and build the mesh."""
     launched = "RANK" in os.environ and "WORLD_SIZE" in os.environ
@@ -82,8 +100,13 @@ def setup(cfg: DistConfig) -> DistEnv:
         torch.cuda.set_device(device)
     if not dist.is_initialized():
         timeout = datetime.timedelta(seconds=cfg.timeout_s)
-        if launched:
-            dist.init_process_group(backend, timeout=timeout, device_id=device if device.type == "cuda" else None)
+        device_id = device if device.type == "cuda" else None
+        store = restart_safe_store(world_size, rank, timeout) if launched else None
+        if store is not None:
+            dist.init_process_group(backend, store=store, rank=rank, world_size=world_size, timeout=timeout,
+                                    device_id=device_id)
+        elif launched:
+            dist.init_process_group(backend, timeout=timeout, device_id=device_id)
         else:  # a plain `python launch/stage1.py`: one rank, nothing to rendezvous with
             dist.init_process_group(backend, store=dist.HashStore(), rank=0, world_size=1, timeout=timeout)
     shard_size = cfg.shard_size or local_world_size

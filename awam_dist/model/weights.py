@@ -223,5 +223,6 @@ def _init_streams_from_rgb(world: nn.Module, prefix: str, report: LoadReport, co
             report.initialised[prefix + target] = "fresh initialisation (its width differs from the RGB path)"
     for name in ("afd_embedding", "heat_embedding"):
         if hasattr(world, name):
-            getattr(world, name).zero_()
+            param = getattr(world, name)
+            copy(param, torch.zeros(param.shape))
             report.initialised[prefix + name] = "zeros"

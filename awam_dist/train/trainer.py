@@ -121,7 +121,8 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
 
     metrics = MetricsWriter(run_dir, env.is_main, state.step, cfg.train.steps)
     grad_accum = cfg.train.grad_accum
-    while state.step < cfg.train.steps:
+    end = cfg.train.stop_at or cfg.train.steps
+    while state.step < end:
         inject_fault(state.step, env)
         start = time.perf_counter()
         kinds = batch_kinds(cfg.run.seed, state.step, grad_accum, cfg.data.robot_fraction)
@@ -145,7 +146,7 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
         if state.skipped_in_row >= cfg.train.max_skipped_in_row:
             raise TooManySkippedSteps(f"{state.skipped_in_row} steps in a row had a non-finite loss or gradient "
                                       f"(last at step {state.step}); see {metrics.path}")
-        if state.step % cfg.checkpoint.every == 0 or state.step == cfg.train.steps:
+        if state.step % cfg.checkpoint.every == 0 or state.step == end:
             checkpointer.save(state.step, states, engine.native_save)
         checkpointer.poll()
     checkpointer.wait()
