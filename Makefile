@@ -15,8 +15,10 @@ $(VENV)/.installed: pyproject.toml
 
 setup: $(VENV)/.installed
 
+# Stage I of the toy model on 2 gloo ranks, through the same launcher as a GPU run.
 demo: setup
-	$(PY) tools/toy_step.py --config configs/model/toy.yaml
+	$(VENV)/bin/accelerate launch --config_file configs/accelerate/cpu_gloo.yaml \
+		launch/stage1.py --config configs/stage1_toy.yaml run.dir=runs/demo run.resume=never
 
 test: setup
 	$(PY) -m pytest -q

@@ -66,3 +66,14 @@ def test_cross_field_checks():
         load_config(TOY, ["model.world.dim"])
     with pytest.raises(ConfigError, match="not found"):
         load_config(CONFIGS / "model" / "nope.yaml")
+
+
+def test_engine_keys_name_their_valid_values():
+    with pytest.raises(ConfigError, match=r"'dist.backend' is 'fsdp'; valid values: fsdp2, deepspeed"):
+        load_config(TOY, ["dist.backend=fsdp"])
+    with pytest.raises(ConfigError, match=r"unknown config key 'train.step' \(did you mean 'steps'\?\)"):
+        load_config(TOY, ["train.step=3"])
+    with pytest.raises(ConfigError, match="train.stop_at"):
+        load_config(TOY, ["train.steps=4", "train.stop_at=5"])
+    cfg = load_config(TOY, ["dist.mesh=hsdp", "train.freeze=[world,codec]"])
+    assert cfg.dist.mesh == "hsdp" and cfg.train.freeze == ["world", "codec"]

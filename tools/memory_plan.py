@@ -4,30 +4,44 @@ Two tables:
 
 1. **Measured, toy model.** For each world size (default 1, 2, 4) the tool re-launches
    itself under ``python -m torch.distributed.run --standalone --nproc_per_node=N`` on gloo
-   CPU ranks (``--worker`` mode). Every rank builds the real ``FSDP2Engine`` from the toy
-   config and runs one optimiser step of the trainer's micro-batch sequence (one human and
-   one robot micro-batch by default) on ``SyntheticSource`` batches. Rank 0 then reports
+   CPU ranks (``--worker`` mode). Every rank runs two passes, each building a fresh
+   ``FSDP2Engine`` from the toy config and running one optimiser step of the trainer's
+   micro-batch sequence (``batch_kinds`` of step 0: one human and one robot micro-batch by
+   default) on ``SyntheticSource`` batches, calling ``micro_step(batch, scale, pending)``
+   with ``pending = parts_pending(kinds[micro + 1:])`` as the trainer does:
+
+   - pass *default*: ``dist.defer_reduce_scatter=false`` (the engine's default: every
+     micro-batch reduce-scatters, accumulated gradients stay sharded);
+   - pass *defer*: ``dist.defer_reduce_scatter=true`` (a unit whose part is in ``pending``
+     skips its reduce-scatter and FSDP2 keeps its unsharded gradient).
+
+   Both passes set that key themselves, after any ``key=value`` override. Rank 0 reports
    the bytes of its local tensors (``to_local()``):
 
    - params: the sharded parameters, after materialisation;
-   - grads: the sharded gradients right after ``micro_step(..., last=True)`` (after the
-     reduce-scatter, before ``optimizer_step`` zeroes them);
+   - grads: the sharded gradients after the last ``micro_step`` (before ``optimizer_step``
+     zeroes them);
    - adamw: ``exp_avg`` + ``exp_avg_sq`` after the first ``optimizer_step`` (the scalar
      ``step`` counters are left out);
-   - no-sync: the unsharded gradients FSDP2 holds between micro-batches while gradient sync
-     is off (``set_requires_gradient_sync(False)`` on every micro-batch but the last), read
-     from FSDP2's parameter groups after the first micro-batch;
+   - defer sum: params + grads + adamw of the defer pass (it should equal the default's:
+     after the last micro-batch every gradient is reduce-scattered in both);
+   - no-sync (defer pass only): the unsharded gradients FSDP2 holds between micro-batches,
+     read from FSDP2's parameter groups after every micro-batch but the last (the maximum);
+     the default pass is read the same way and must hold none (printed as a check);
 
-   the sum params + grads + adamw, its ratio to the 1-rank sum (ideal 1/N), and the sum the
-   planner below predicts for the same config and shard count (a check of the planner).
-   Each worker ends through ``awam_dist.dist.env.finish`` (DESIGN section 9).
+   the sum params + grads + adamw of the default pass, its ratio to the first world size's
+   sum (ideal 1/N), and what the planner below predicts for the same config, shard count and
+   micro-batch kinds (a check of the planner). Each worker ends through
+   ``awam_dist.dist.env.finish`` (DESIGN section 9).
 
 2. **Planned, awam_5b on 64 GPUs** (computed on the meta device, nothing is run).
    ``AffordanceWAM(load_config("configs/model/awam_5b.yaml").model)`` is built under
    ``torch.device("meta")``; ``parallelize.fsdp_groups`` gives the FSDP2 units (every
-   parameter not in a unit belongs to the root unit). Rows: FSDP over 64 ranks and HSDP
-   8 x 8 (replicate over 8 nodes, shard over the 8 GPUs of a node), for Stage I (all
-   trainable) and Stage II (``train.freeze: [world, codec]``).
+   parameter not in a unit belongs to the root unit, a World unit as in
+   ``parallelize.fsdp_units``). Rows: FSDP over 64 ranks and HSDP 8 x 8 (replicate over 8
+   nodes, shard over the 8 GPUs of a node), for Stage I (all trainable) and Stage II
+   (``train.freeze: [world, codec]``), each step one human + one robot micro-batch
+   (``train.grad_accum`` 2, ``data.robot_fraction`` 0.5) in either order (the worse is shown).
 
 Accounting model (per GPU; rank 0 is reported because it holds the fullest shard):
 
@@ -36,7 +50,10 @@ Accounting model (per GPU; rank 0 is reported because it holds the fullest shard
   holds the full padded chunk). With HSDP the shard group is 8, so the replicas hold copies.
 - params: every parameter's fp32 shard, frozen or not (the engine keeps frozen World and
   codec shards in fp32; that is what Stage II's frozen parameters cost).
-- grads: fp32 shards (reduce dtype fp32) of the trainable parameters only.
+- grads: fp32 shards (reduce dtype fp32) of the trainable parameters only. On the engine's
+  default path every micro-batch reduce-scatters into them, so they are also what
+  accumulates between micro-batches (under HSDP only the cross-replica all-reduce is deferred,
+  with ``set_requires_all_reduce``, which costs no memory).
 - adamw: two fp32 moments per trainable parameter shard.
 - sum = params + grads + adamw: the state that lives through a step.
 - gather fwd: the transient all-gather working set of the forward: the full (padded)
@@ -48,20 +65,24 @@ Accounting model (per GPU; rank 0 is reported because it holds the fullest shard
   fp32 reduce-scatter input FSDP2 copies them into (reduce dtype fp32); the largest
   trainable unit is the bound. In Stage II the frozen World gets no backward (no parameter
   of it and no input of it requires grad), so only Action units count.
-- no-sync accumulation: with ``train.grad_accum`` > 1 the engine turns gradient sync off on
-  every micro-batch but the last. FSDP2 then keeps each unit's *unsharded* gradient, upcast
-  to the fp32 reduce dtype, until the last micro-batch: 4 bytes per trainable parameter of
-  the whole model, independent of the shard count (the sharded grads are None at that time).
-- peak est. = params + adamw + (no-sync accumulation if grad_accum > 1 else grads)
-  + max(gather fwd, gather bwd); peak synced = sum + max(gather fwd, gather bwd), what it would
-  be if every micro-batch reduce-scattered into the sharded fp32 grads (for HSDP: keep the
-  reduce-scatter, defer only the all-reduce with ``set_requires_all_reduce``). Activations,
-  the autograd graph, the bf16 all-gather input copies, communication buffers kept for reuse
-  and allocator fragmentation are not counted. The no-sync figure assumes every trainable
-  parameter got a gradient before the last micro-batch (a robot micro-batch came first);
-  after a human one the Action Expert holds none yet.
+- peak est. (the default path) = sum + max(gather fwd, gather bwd).
+- no-sync (``dist.defer_reduce_scatter=true`` only): a unit whose part ('world', 'action',
+  'codec') is in ``pending`` skips its reduce-scatter, and FSDP2 keeps its *unsharded*
+  gradient, upcast to the fp32 reduce dtype, until the unit's last micro-batch: 4 bytes per
+  trainable parameter of the unit, independent of the shard count. After micro-batch m the
+  held parts are those that ran in micro-batches 0..m (human: World and codec; robot: also
+  the Action Expert) and are in ``parts_pending(kinds[m + 1:])`` (run again later). With one
+  human + one robot micro-batch that is the World and the codec in either order (robot
+  first: the Action Expert is not pending and reduce-scatters at once; human first: it has
+  no gradient yet), so Stage II, where only the Action Expert trains, holds none.
+- peak defer = the largest, over micro-batches m but the last, of params + adamw + no-sync(m)
+  + the sharded grads of the trainable units not held at m, plus max(gather fwd, gather bwd);
+  never below peak est.
+- Activations, the autograd graph, the bf16 all-gather input copies, communication buffers
+  kept for reuse and allocator fragmentation are not counted.
 
-Run (about 40 s on 2 CPU cores; the planned table alone takes a few seconds):
+Run (about 65 s on 2 CPU cores, mostly the three launches of two passes each; the planned
+table alone takes a few seconds):
 
     .venv/bin/python tools/memory_plan.py [--config configs/stage1_toy.yaml] [--world-sizes 1,2,4]
                                           [--skip-measure] [key=value ...]
@@ -72,6 +93,8 @@ Run (about 40 s on 2 CPU cores; the planned table alone takes a few seconds):
 from __future__ import annotations
 
 import argparse
+import gc
+import itertools
 import json
 import math
 import os
@@ -86,13 +109,18 @@ from pathlib import Path
 import torch
 
 from awam_dist.config import load_config
+from awam_dist.data.sampler import HUMAN, ROBOT
 from awam_dist.dist.parallelize import fsdp_groups
 from awam_dist.model.awam import AffordanceWAM
+from awam_dist.train.trainer import parts_pending
 
 REPO = Path(__file__).resolve().parents[1]
 TOY = REPO / "configs" / "stage1_toy.yaml"
 FULL = REPO / "configs" / "model" / "awam_5b.yaml"
 STAGE2_FROZEN = ["world", "codec"]  # train.freeze of Stage II (DESIGN section 5)
+STEP_KINDS = [ROBOT, HUMAN]  # the paper's 1 human + 1 robot micro-batch per step (train.grad_accum default 2)
+PARTS_RUN = {HUMAN: {"world", "codec"}, ROBOT: {"world", "action", "codec"}}  # the parts a micro-batch kind runs
+PASSES = {"default": ["dist.defer_reduce_scatter=false"], "defer": ["dist.defer_reduce_scatter=true"]}
 GiB = 2**30
 FP32, BF16 = 4, 2
 
@@ -108,6 +136,7 @@ def shard_numel(shape: torch.Size, shard: int) -> int:
 @dataclass
 class Unit:
     name: str
+    part: str  # 'world', 'action' or 'codec', as parallelize.fsdp_units assigns it (the root is 'world')
     params: list[tuple[str, torch.Tensor]]
     in_fp32: bool
 
@@ -120,10 +149,11 @@ def fsdp_units(model: AffordanceWAM) -> list[Unit]:
     for modules, in_fp32 in fsdp_groups(model):
         params = [(names[id(p)], p) for m in modules for p in m.parameters()]
         seen.update(id(p) for _, p in params)
-        label = module_names[id(modules[0])] + (f" +{len(modules) - 1}" if len(modules) > 1 else "")
-        units.append(Unit(label, params, in_fp32))
+        first = module_names[id(modules[0])]
+        label = first + (f" +{len(modules) - 1}" if len(modules) > 1 else "")
+        units.append(Unit(label, first.split(".")[0], params, in_fp32))
     root = [(n, p) for n, p in model.named_parameters() if id(p) not in seen]
-    units.append(Unit("<root>", root, False))
+    units.append(Unit("<root>", "world", root, False))
     return units
 
 
@@ -131,9 +161,19 @@ def is_frozen(name: str, frozen: list[str]) -> bool:
     return any(name == f or name.startswith(f + ".") for f in frozen)
 
 
-def plan(units: list[Unit], shard: int, frozen: list[str], grad_accum: int) -> dict[str, int]:
-    """Per-GPU bytes under the accounting model of the module docstring."""
-    params = grads = adamw = accum = 0
+def held_parts(kinds: list[str]) -> list[set[str]]:
+    """With defer_reduce_scatter, the parts holding unsharded gradients after each micro-batch but the last."""
+    ran, held = set(), []
+    for micro, kind in enumerate(kinds[:-1]):
+        ran |= PARTS_RUN[kind]
+        held.append(ran & parts_pending(kinds[micro + 1:]))
+    return held
+
+
+def plan(units: list[Unit], shard: int, frozen: list[str], kinds: list[str]) -> dict[str, int]:
+    """Per-GPU bytes under the accounting model of the module docstring, for one step of micro-batch ``kinds``."""
+    params = grads = adamw = 0
+    grads_of, unsharded_of = {}, {}  # per part: sharded fp32 grads / unsharded fp32 grads of its trainable params
     fwd, bwd = [], []  # per unit: bytes gathered in forward / needed during its backward
     for unit in units:
         width = FP32 if unit.in_fp32 else BF16
@@ -144,7 +184,8 @@ def plan(units: list[Unit], shard: int, frozen: list[str], grad_accum: int) -> d
         for _, p in trainable:
             grads += FP32 * shard_numel(p.shape, shard)
             adamw += 2 * FP32 * shard_numel(p.shape, shard)
-            accum += FP32 * p.numel()
+            grads_of[unit.part] = grads_of.get(unit.part, 0) + FP32 * shard_numel(p.shape, shard)
+            unsharded_of[unit.part] = unsharded_of.get(unit.part, 0) + FP32 * p.numel()
         fwd.append(width * gathered)
         if trainable:
             trainable_gathered = sum(shard * shard_numel(p.shape, shard) for _, p in trainable)
@@ -159,10 +200,21 @@ def plan(units: list[Unit], shard: int, frozen: list[str], grad_accum: int) -> d
         gather_bwd = bwd[0][1] + prefetch
     total = params + grads + adamw
     transient = max(gather_fwd, gather_bwd)
-    peak = params + adamw + (accum if grad_accum > 1 else grads) + transient
+    peak = total + transient
+    accum, peak_defer = 0, peak
+    for held in held_parts(kinds):
+        unsharded = sum(unsharded_of.get(part, 0) for part in held)
+        sharded = sum(b for part, b in grads_of.items() if part not in held)
+        accum = max(accum, unsharded)
+        peak_defer = max(peak_defer, params + adamw + unsharded + sharded + transient)
     return {"params": params, "grads": grads, "adamw": adamw, "sum": total, "gather_fwd": gather_fwd,
-            "gather_bwd": gather_bwd, "accum": accum if grad_accum > 1 else 0, "peak": peak,
-            "peak_synced": total + transient}
+            "gather_bwd": gather_bwd, "peak": peak, "accum": accum, "peak_defer": peak_defer}
+
+
+def worst_order(units: list[Unit], shard: int, frozen: list[str], kinds: list[str]) -> dict[str, int]:
+    """``plan`` for the ordering of ``kinds`` with the highest defer peak (the sampler shuffles them per step)."""
+    plans = [plan(units, shard, frozen, list(order)) for order in sorted(set(itertools.permutations(kinds)))]
+    return max(plans, key=lambda p: (p["peak_defer"], p["accum"]))
 
 
 def meta_model(config: Path | str, overrides: list[str] = ()) -> tuple[AffordanceWAM, object]:
@@ -182,7 +234,7 @@ def local_bytes(t: torch.Tensor | None) -> int:
 
 
 def unsharded_grad_bytes(model: torch.nn.Module) -> int:
-    """Bytes of the unsharded gradients FSDP2 holds while gradient sync is off (FSDP2 internals)."""
+    """Bytes of the unsharded gradients FSDP2 holds for units that skipped their reduce-scatter (FSDP2 internals)."""
     from torch.distributed.fsdp import FSDPModule
 
     total, groups = 0, {}
@@ -199,39 +251,48 @@ def unsharded_grad_bytes(model: torch.nn.Module) -> int:
     return total
 
 
-def worker(args: argparse.Namespace) -> None:
-    """One rank under torchrun: one optimiser step of the engine; rank 0 writes its byte counts to --out."""
+def one_step(cfg, env) -> dict:
+    """Build an engine, run step 0's micro-batches as the trainer does and one optimiser step; rank-local bytes."""
     from awam_dist.data.sampler import batch_kinds
     from awam_dist.data.synthetic import SyntheticSource
-    from awam_dist.dist import env as dist_env
     from awam_dist.dist.engine import FSDP2Engine
 
-    cfg = load_config(args.config, [*args.overrides, "dist.device=cpu"])
-    env = dist_env.setup(cfg.dist)
+    torch.manual_seed(cfg.run.seed)
+    start = time.perf_counter()
+    engine = FSDP2Engine(cfg, env)
+    model = engine.model
+    source = SyntheticSource(cfg, model, env.rank, env.world_size)
+    out = {"params": sum(local_bytes(p) for p in model.parameters()), "accum": 0}
+    kinds = batch_kinds(cfg.run.seed, 0, cfg.train.grad_accum, cfg.data.robot_fraction)
+    for micro, kind in enumerate(kinds):
+        batch = source.batch(0, micro, kind, env.device)
+        noise = batch.pop("noise")
+        engine.micro_step(batch, 1 / len(kinds), parts_pending(kinds[micro + 1:]), noise=noise)
+        if micro < len(kinds) - 1:
+            out["accum"] = max(out["accum"], unsharded_grad_bytes(model))
+    out["grads"] = sum(local_bytes(p.grad) for p in model.parameters())
+    report = engine.optimizer_step()
+    out["adamw"] = sum(local_bytes(state.get(key)) for state in engine.optimizer.state.values()
+                       for key in ("exp_avg", "exp_avg_sq"))
+    out.update(kinds=kinds, skipped=report.skipped, seconds=time.perf_counter() - start,
+               trainable=sum(p.numel() for p in model.parameters() if p.requires_grad),
+               total=sum(p.numel() for p in model.parameters()))
+    return out
+
+
+def worker(args: argparse.Namespace) -> None:
+    """One rank under torchrun: the default and the defer pass; rank 0 writes its byte counts to --out."""
+    from awam_dist.dist import env as dist_env
+
+    configs = {name: load_config(args.config, [*args.overrides, "dist.device=cpu", *extra])
+               for name, extra in PASSES.items()}
+    env = dist_env.setup(configs["default"].dist)  # the passes differ only in defer_reduce_scatter, which setup ignores
     status = 0
     try:
-        torch.manual_seed(cfg.run.seed)
-        start = time.perf_counter()
-        engine = FSDP2Engine(cfg, env)
-        model = engine.model
-        source = SyntheticSource(cfg, model, env.rank, env.world_size)
-        out = {"world_size": env.world_size, "params": sum(local_bytes(p) for p in model.parameters()),
-               "accum": 0}
-        kinds = batch_kinds(cfg.run.seed, 0, cfg.train.grad_accum, cfg.data.robot_fraction)
-        for micro, kind in enumerate(kinds):
-            batch = source.batch(0, micro, kind, env.device)
-            noise = batch.pop("noise")
-            last = micro == len(kinds) - 1
-            engine.micro_step(batch, last=last, scale=1 / len(kinds), noise=noise)
-            if not last:
-                out["accum"] = max(out["accum"], unsharded_grad_bytes(model))
-        out["grads"] = sum(local_bytes(p.grad) for p in model.parameters())
-        report = engine.optimizer_step()
-        out["adamw"] = sum(local_bytes(state.get(key)) for state in engine.optimizer.state.values()
-                           for key in ("exp_avg", "exp_avg_sq"))
-        out.update(kinds=kinds, skipped=report.skipped, seconds=time.perf_counter() - start,
-                   trainable=sum(p.numel() for p in model.parameters() if p.requires_grad),
-                   total=sum(p.numel() for p in model.parameters()))
+        out = {"world_size": env.world_size}
+        for name, cfg in configs.items():
+            out[name] = one_step(cfg, env)
+            gc.collect()  # the previous pass's engine
         if env.is_main:
             Path(args.out).write_text(json.dumps(out))
     except Exception:
@@ -269,6 +330,14 @@ def gib(n: int) -> str:
     return f"{n / GiB:.2f}"
 
 
+def state_sum(r: dict) -> int:
+    return r["params"] + r["grads"] + r["adamw"]
+
+
+def same(planned: int, measured: int) -> str:
+    return f"{planned:,}" + (" =" if planned == measured else " !=")
+
+
 def measured_table(config: str, world_sizes: list[int], overrides: list[str]) -> None:
     path = Path(config) if Path(config).exists() else REPO / config  # relative to here or to the repository
     model, cfg = meta_model(path, overrides)
@@ -279,27 +348,30 @@ def measured_table(config: str, world_sizes: list[int], overrides: list[str]) ->
         result = measure(str(path.resolve()), n, overrides)
         result["wall"] = time.perf_counter() - t0
         shard = (cfg.dist.shard_size or n) if cfg.dist.mesh == "hsdp" else n  # as env.setup under --standalone
-        result["plan"] = plan(units, shard, cfg.train.freeze, cfg.train.grad_accum)
+        result["plan"] = plan(units, shard, cfg.train.freeze, result["default"]["kinds"])
         results.append(result)
-    base = results[0]["params"] + results[0]["grads"] + results[0]["adamw"]
-    base_n = results[0]["world_size"]
+    first = results[0]["default"]
+    base, base_n = state_sum(first), results[0]["world_size"]
     rows = []
     for r in results:
-        total = r["params"] + r["grads"] + r["adamw"]
-        planned = r["plan"]["sum"]
-        rows.append([str(r["world_size"]), f"{r['params']:,}", f"{r['grads']:,}", f"{r['adamw']:,}", f"{total:,}",
-                     f"{total / base:.3f}", f"{base_n / r['world_size']:.3f}",
-                     f"{planned:,}" + (" =" if planned == total else " !="), f"{r['accum']:,}",
-                     f"{r['plan']['accum']:,}", f"{r['wall']:.1f}"])
-    first = results[0]
+        default, defer, planned = r["default"], r["defer"], r["plan"]
+        total = state_sum(default)
+        rows.append([str(r["world_size"]), f"{default['params']:,}", f"{default['grads']:,}",
+                     f"{default['adamw']:,}", f"{total:,}", f"{total / base:.3f}", f"{base_n / r['world_size']:.3f}",
+                     same(planned["sum"], total), f"{state_sum(defer):,}" + (" =" if state_sum(defer) == total else " !="),
+                     f"{defer['accum']:,}", same(planned["accum"], defer["accum"]), f"{r['wall']:.1f}"])
     print_table(f"Measured, toy model ({config}{' ' + ' '.join(overrides) if overrides else ''}; "
                 f"{first['total']:,} parameters, {first['trainable']:,} trainable; "
                 f"rank-0 local bytes after one optimiser step of {'+'.join(first['kinds'])}; "
                 f"mesh {cfg.dist.mesh}, param {cfg.dist.param_dtype}, reduce {cfg.dist.reduce_dtype})",
-                ["ranks", "params", "grads", "adamw", "sum", "ratio", "ideal", "planner sum", "no-sync grads",
-                 "planner no-sync", "wall s"], rows)
-    print("ratio = sum / sum at the first world size; ideal = 1/N. no-sync grads = unsharded fp32 gradients "
-          "held after the first (no-sync) micro-batch: they do not shrink with N.")
+                ["ranks", "params", "grads", "adamw", "sum", "ratio", "ideal", "planner sum", "defer: sum",
+                 "defer: no-sync grads", "planner no-sync", "wall s"], rows)
+    print("params/grads/adamw/sum: the default pass (dist.defer_reduce_scatter=false, every micro-batch "
+          "reduce-scatters); ratio = sum / sum at the first world size; ideal = 1/N.")
+    print("defer: the pass with dist.defer_reduce_scatter=true; no-sync grads = unsharded fp32 gradients held "
+          "between micro-batches by the units whose part runs again (they do not shrink with N).")
+    held = ", ".join(f"{r['world_size']}: {r['default']['accum']:,}" for r in results)
+    print(f"check: unsharded gradient bytes held between micro-batches on the default pass (ranks: bytes): {held}")
 
 
 def planned_table() -> None:
@@ -315,20 +387,24 @@ def planned_table() -> None:
           f"{count['world'] - backbone:,}) + action {count['action']:,} + codec {count['codec']:,}")
     print(f"{len(units)} FSDP2 units (incl. root); largest: {sizes[0][1]} {sizes[0][0]:,}; "
           f"Action block {action_block:,}; Stage II trainable (action only): {count['action']:,}")
-    grad_accum = 2  # the paper's 1 human + 1 robot micro-batch per step (train.grad_accum default)
     rows = []
     for stage, frozen in (("I", []), ("II", STAGE2_FROZEN)):
         for mesh, shard in (("FSDP-64", 64), ("HSDP-8x8", 8)):
-            p = plan(units, shard, frozen, grad_accum)
+            p = worst_order(units, shard, frozen, STEP_KINDS)
             rows.append([f"Stage {stage} {mesh}", gib(p["params"]), gib(p["grads"]), gib(p["adamw"]), gib(p["sum"]),
-                         gib(p["gather_fwd"]), gib(p["gather_bwd"]), gib(p["accum"]), gib(p["peak"]),
-                         gib(p["peak_synced"])])
-    print_table("Planned, awam_5b on 64 GPUs: GiB per GPU (rank 0, dim-0 padded shards; activations not counted)",
+                         gib(p["gather_fwd"]), gib(p["gather_bwd"]), gib(p["peak"]), gib(p["accum"]),
+                         gib(p["peak_defer"])])
+    print_table(f"Planned, awam_5b on 64 GPUs: GiB per GPU (rank 0, dim-0 padded shards; one human + one robot "
+                f"micro-batch per step; activations not counted)",
                 ["row", "params fp32", "grads fp32", "adamw 2xfp32", "sum", "gather fwd", "gather bwd",
-                 "no-sync grads", "peak est.", "peak synced"], rows)
-    print(f"peak est. = params + adamw + no-sync grads (grad_accum {grad_accum}; grads instead when 1) "
-          "+ max(gather fwd, gather bwd); peak synced = the same with gradients reduce-scattered on every "
-          "micro-batch (sum + max gather). Stage II: World and codec frozen, their fp32 shards still resident.")
+                 "peak est.", "defer: no-sync grads", "defer: peak"], rows)
+    print("peak est. = the engine's default (every micro-batch reduce-scatters into the sharded fp32 grads; HSDP "
+          "defers only the all-reduce): sum + max(gather fwd, gather bwd).")
+    held = sorted(set().union(*(h for order in itertools.permutations(STEP_KINDS) for h in held_parts(list(order)))))
+    print(f"defer: dist.defer_reduce_scatter=true; no-sync grads = unsharded fp32 gradients of the trainable units of "
+          f"{' + '.join(held)} held between the micro-batches (in either order); peak = params + adamw "
+          "+ no-sync grads + the other sharded grads + max gather. Stage II: World and codec frozen, their fp32 "
+          "shards still resident.")
 
 
 def main() -> None:

@@ -214,7 +214,23 @@ class Checkpointer:
 
     # ------------------------------------------------------------------------------------ finding and loading
     def resolve(self, resume: str) -> Path | None:
-        """The checkpoint ``run.resume`` names: 'auto' (newest complete one, if any), 'never', or a path."""
+        """The checkpoint ``run.resume`` names, as rank 0 sees it (every rank gets the same answer)."""
+        choice: list = [None]
+        if self.rank == 0:
+            try:
+                found = self.find(resume)
+                choice = [("found", None if found is None else str(found))]
+            except FileNotFoundError as exc:
+                choice = [("error", str(exc))]
+        if dist.is_initialized() and dist.get_world_size() > 1:
+            dist.broadcast_object_list(choice, src=0)
+        outcome, value = choice[0]
+        if outcome == "error":
+            raise FileNotFoundError(value)
+        return None if value is None else Path(value)
+
+    def find(self, resume: str) -> Path | None:
+        """'auto' (the newest complete checkpoint, if any), 'never', or a checkpoint path."""
         if resume == "never":
             return None
         if resume != "auto":
@@ -227,8 +243,7 @@ class Checkpointer:
             problem = completeness_problem(path)
             if problem is None:
                 return path
-            if self.rank == 0:
-                log.warning("ignoring incomplete checkpoint %s: %s", path, problem)
+            log.warning("ignoring incomplete checkpoint %s: %s", path, problem)
         return None
 
     def load(self, path: Path, states: dict[str, Stateful], native_load: Callable[[Path], None] | None = None) -> dict:

@@ -16,7 +16,8 @@ shard by shard; no rank ever holds a full copy.
 
 Gradient reduction over micro-batches: by default every micro-batch reduce-scatters its
 gradients, so accumulated gradients stay sharded (deferring the reduce-scatter makes FSDP2
-hold unsharded fp32 gradients, 21.5 GiB per GPU for awam_5b, see tools/memory_plan.py).
+hold unsharded fp32 World gradients between micro-batches, 18.6 GiB per GPU for awam_5b,
+see tools/memory_plan.py).
 Under HSDP the cross-replica all-reduce is deferred to the last micro-batch in which a unit
 runs. ``dist.defer_reduce_scatter`` also defers the reduce-scatter (no extra communication,
 for models whose unsharded gradients fit). A unit reduces in the last micro-batch that uses

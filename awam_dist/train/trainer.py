@@ -15,6 +15,7 @@ attempt of a launch (TORCHELASTIC_RESTART_COUNT 0), so a launcher with restarts 
 from __future__ import annotations
 
 import logging
+import math
 import os
 import signal
 import time
@@ -133,8 +134,7 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
             terms.append((kind, engine.micro_step(batch, 1 / grad_accum, parts_pending(kinds[micro + 1:]),
                                                   noise=noise)))
         logged = reduce_terms(terms, env)
-        finite = all(map(torch.isfinite, torch.tensor(list(logged.values()))))
-        report = engine.optimizer_step(skip=not finite)
+        report = engine.optimizer_step(skip=not all(map(math.isfinite, logged.values())))
         state.step += 1
         state.skipped_steps += report.skipped
         state.skipped_in_row = state.skipped_in_row + 1 if report.skipped else 0

@@ -16,6 +16,9 @@ CONFIG=${CONFIG:-configs/stage1_paper.yaml}
 MASTER_ADDR=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)
 MASTER_PORT=${MASTER_PORT:-29500}
 export OMP_NUM_THREADS=8
+# Restarted workers must not read the failed attempt's addresses from torchelastic's shared store
+# (pytorch#135712); on one node awam_dist isolates attempts itself, across nodes this does it.
+export TORCH_DISABLE_SHARE_RDZV_TCP_STORE=1
 
 srun --kill-on-bad-exit=1 bash -c "accelerate launch \
   --config_file configs/accelerate/8node_64gpu.yaml \

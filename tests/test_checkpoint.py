@@ -1,0 +1,73 @@
+"""Checkpoint selection and the pieces of the engine that need no process group."""
+
+import json
+
+import pytest
+
+from awam_dist.config import CheckpointConfig, OptimConfig
+from awam_dist.dist.checkpoint import COMPLETE, Checkpointer, completeness_problem
+from awam_dist.train.optim import decays, lr_factor, parameter_groups
+from tests.conftest import random_model
+
+
+def fake_checkpoint(root, step, payload=b"x" * 100, complete=True):
+    path = root / "checkpoints" / f"step_{step:08d}"
+    path.mkdir(parents=True)
+    (path / "__0_0.distcp").write_bytes(payload)
+    (path / ".metadata").write_bytes(b"m")
+    if complete:
+        files = {p.name: p.stat().st_size for p in path.iterdir()}
+        (path / COMPLETE).write_text(json.dumps({"step": step, "world_size": 2, "files": files}))
+    return path
+
+
+def test_resume_auto_takes_the_newest_complete_checkpoint(tmp_path, caplog):
+    fake_checkpoint(tmp_path, 4)
+    good = fake_checkpoint(tmp_path, 8)
+    fake_checkpoint(tmp_path, 12, complete=False)  # the save never finished
+    truncated = fake_checkpoint(tmp_path, 16)
+    (truncated / "__0_0.distcp").write_bytes(b"x" * 50)
+    (tmp_path / "checkpoints" / ".tmp-step_00000020").mkdir()
+    checkpointer = Checkpointer(tmp_path, CheckpointConfig(), rank=0, world_size=1)
+    assert checkpointer.resolve("auto") == good
+    assert "has 50 bytes, 100 were written" in caplog.text and "complete.json is missing" in caplog.text
+    assert checkpointer.resolve("never") is None
+    assert checkpointer.resolve(str(good)) == good
+    with pytest.raises(FileNotFoundError, match="not a complete checkpoint"):
+        checkpointer.resolve(str(truncated))
+
+
+def test_resume_auto_without_checkpoints_starts_fresh(tmp_path):
+    assert Checkpointer(tmp_path, CheckpointConfig(), rank=0, world_size=1).resolve("auto") is None
+
+
+def test_completeness_names_the_problem(tmp_path):
+    path = fake_checkpoint(tmp_path, 1)
+    assert completeness_problem(path) is None
+    (path / ".metadata").unlink()
+    assert completeness_problem(path) == ".metadata is missing"
+    (path / COMPLETE).write_text("{not json")
+    assert "unreadable" in completeness_problem(path)
+
+
+def test_lr_schedule_boundaries():
+    cfg = OptimConfig(lr=1.0, warmup_steps=4, schedule="cosine", min_lr_ratio=0.1)
+    assert [lr_factor(s, cfg, 14) for s in range(4)] == [0.25, 0.5, 0.75, 1.0]
+    assert lr_factor(4, cfg, 14) == pytest.approx(1.0)
+    assert lr_factor(9, cfg, 14) == pytest.approx(0.55)  # half way: (1 + 0.1) / 2
+    assert lr_factor(14, cfg, 14) == pytest.approx(0.1) and lr_factor(20, cfg, 14) == pytest.approx(0.1)
+    constant = OptimConfig(warmup_steps=0)
+    assert {lr_factor(s, constant, 10) for s in range(12)} == {1.0}
+
+
+def test_weight_decay_skips_norms_biases_modulation_and_embeddings():
+    model = random_model()
+    names = {n for n, p in model.named_parameters() if not decays(n, p)}
+    assert "world.afd_embedding" in names and "world.blocks.0.modulation" in names
+    assert "world.blocks.0.norm3.weight" in names and "world.blocks.0.self_attn.q.bias" in names
+    assert "world.blocks.0.self_attn.q.weight" not in names and "world.patch_embedding.weight" not in names
+    model.world.requires_grad_(False)
+    groups = parameter_groups(model, 0.1)
+    grouped = {id(p) for g in groups for p in g["params"]}
+    assert grouped == {id(p) for p in model.parameters() if p.requires_grad}
+    assert [g["weight_decay"] for g in groups] == [0.1, 0.0]
