@@ -60,7 +60,7 @@ from awam_dist.dist.env import DistEnv
 from awam_dist.dist.parallelize import DTYPES, blocks
 from awam_dist.model.awam import AffordanceWAM
 from awam_dist.model.weights import load_wan_weights
-from awam_dist.train.optim import build_schedule, parameter_groups
+from awam_dist.train.optim import build_schedule, implementation_flags, parameter_groups
 
 log = logging.getLogger(__name__)
 # DeepSpeed 0.19.8 calls these deprecated collectives on every step.
@@ -83,12 +83,9 @@ def _fill(section: dict, key: str, value, source: str, where: str = "") -> None:
 
 def _adamw(cfg: OptimConfig, device: torch.device) -> dict:
     """The optimizer section: torch's AdamW (as train/optim.py builds it for FSDP2)."""
-    impl = cfg.implementation
-    if impl == "auto":
-        impl = "fused" if device.type == "cuda" else "foreach"
-    flags = {"fused": {"fused": True}, "foreach": {"foreach": True}, "for_loop": {"foreach": False}}[impl]
     return {"type": "AdamW", "params": {"lr": cfg.lr, "betas": list(cfg.betas), "eps": cfg.eps,
-                                        "weight_decay": cfg.weight_decay, "torch_adam": True, **flags}}
+                                        "weight_decay": cfg.weight_decay, "torch_adam": True,
+                                        **implementation_flags(cfg, device)}}
 
 
 def deepspeed_config(cfg: Config, world_size: int, device: torch.device) -> dict:

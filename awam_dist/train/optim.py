@@ -34,15 +34,20 @@ def parameter_groups(model: nn.Module, weight_decay: float) -> list[dict]:
             if g["params"]]
 
 
+def implementation_flags(cfg: OptimConfig, device: torch.device) -> dict[str, bool]:
+    """AdamW's ``fused``/``foreach`` arguments for ``optim.implementation`` on ``device``."""
+    impl = cfg.implementation
+    if impl == "auto":
+        impl = "fused" if device.type == "cuda" else "foreach"
+    return {"fused": {"fused": True}, "foreach": {"foreach": True}, "for_loop": {"foreach": False}}[impl]
+
+
 def build_optimizer(model: nn.Module, cfg: OptimConfig, device: torch.device) -> torch.optim.AdamW:
     groups = parameter_groups(model, cfg.weight_decay)
     if not groups:
         raise ValueError("the model has no trainable parameters")
-    impl = cfg.implementation
-    if impl == "auto":
-        impl = "fused" if device.type == "cuda" else "foreach"
-    flags = {"fused": {"fused": True}, "foreach": {"foreach": True}, "for_loop": {"foreach": False}}[impl]
-    return torch.optim.AdamW(groups, lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps, **flags)
+    return torch.optim.AdamW(groups, lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps,
+                             **implementation_flags(cfg, device))
 
 
 def lr_factor(step: int, cfg: OptimConfig, total_steps: int) -> float:
