@@ -163,3 +163,14 @@ def test_export_writes_consolidated_safetensors_and_config(reference, tmp_path):
             tolerance = 0 if dtype == "fp32" else 1e-2 * float(state[k].abs().max() + 1e-3)
             assert float((v.float() - state[k]).abs().max()) <= tolerance, k
         assert "model:" in out.with_suffix(".yaml").read_text()
+
+
+def test_frozen_world_stays_fixed_while_the_action_expert_trains(tmp_path):
+    # Stage II's freezing, with human micro-batches too: their loss has no gradient and their backward is skipped.
+    launch(2, tmp_path, *BASE, "train.micro_batch_size=1", "train.stop_at=3", "checkpoint.every=1",
+           "checkpoint.keep=3", "train.freeze=[world,codec]")
+    first, last = (consolidated_model_state(tmp_path / "checkpoints" / f"step_0000000{s}") for s in (1, 3))
+    for name in first:
+        changed = not (first[name] == last[name]).all()
+        assert changed == name.startswith("action."), name
+    assert {r["robot_micro_batches"] for r in metrics(tmp_path)} == {1}
