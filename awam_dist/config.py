@@ -286,6 +286,8 @@ def _validate(cfg: Config) -> None:
         raise ConfigError("config key 'train.stop_at' must lie in [0, train.steps]")
     if not 0.0 <= cfg.data.robot_fraction <= 1.0:
         raise ConfigError("config key 'data.robot_fraction' must lie in [0, 1]")
+    if cfg.dist.backend == "deepspeed" and cfg.checkpoint.async_save:
+        raise ConfigError("checkpoint.async_save works with dist.backend=fsdp2 only (DeepSpeed saves synchronously)")
     if len(cfg.optim.betas) != 2:
         raise ConfigError("config key 'optim.betas' must have two entries")
     m = cfg.model

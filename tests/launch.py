@@ -22,12 +22,13 @@ FAST = ("train.micro_batch_size=1", "optim.warmup_steps=0", "dist.param_dtype=fp
 
 
 def launch(nproc: int, run_dir: Path, *overrides: str, config: Path = TOY, env: dict | None = None,
-           launcher: tuple[str, ...] | None = None, timeout: float = 300, check: bool = True
+           launcher: tuple[str, ...] | None = None, timeout: float | None = None, check: bool = True
            ) -> subprocess.CompletedProcess:
     """Run launch/stage1.py on ``nproc`` CPU ranks (torchrun --standalone unless ``launcher`` is given)."""
     launcher = launcher or (sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}")
     cmd = [*launcher, str(STAGE1), "--config", str(config), f"run.dir={run_dir}", "dist.device=cpu", *overrides]
     full_env = {**os.environ, "OMP_NUM_THREADS": "1", **(env or {})}
+    timeout = timeout or 200 + 100 * nproc  # ranks share 2 cores in CI
     proc = subprocess.run(cmd, cwd=REPO, env=full_env, capture_output=True, text=True, timeout=timeout)
     if check and proc.returncode != 0:
         raise AssertionError(f"{' '.join(cmd)} failed with {proc.returncode}:\n{proc.stdout[-4000:]}\n"

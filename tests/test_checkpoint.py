@@ -32,9 +32,43 @@ def test_resume_auto_takes_the_newest_complete_checkpoint(tmp_path, caplog):
     assert checkpointer.resolve("auto") == good
     assert "has 50 bytes, 100 were written" in caplog.text and "complete.json is missing" in caplog.text
     assert checkpointer.resolve("never") is None
-    assert checkpointer.resolve(str(good)) == good
-    with pytest.raises(FileNotFoundError, match="not a complete checkpoint"):
+    with pytest.raises(RuntimeError, match="cannot resume: .*not a complete checkpoint"):
         checkpointer.resolve(str(truncated))
+
+
+def test_latest_is_preferred_when_complete(tmp_path):
+    older, newer = fake_checkpoint(tmp_path, 4), fake_checkpoint(tmp_path, 8)
+    checkpointer = Checkpointer(tmp_path, CheckpointConfig(), rank=0, world_size=1)
+    (tmp_path / "checkpoints" / "latest").write_text("step_00000004\n")
+    assert checkpointer.resolve("auto") == older
+    (older / "__0_0.distcp").write_bytes(b"")
+    assert checkpointer.resolve("auto") == newer
+
+
+def test_resuming_from_an_older_checkpoint_branches_the_run(tmp_path, monkeypatch):
+    older, newer = fake_checkpoint(tmp_path, 4), fake_checkpoint(tmp_path, 8)
+    checkpointer = Checkpointer(tmp_path, CheckpointConfig(), rank=0, world_size=1)
+    assert checkpointer.resolve(str(older)) == older
+    assert not newer.exists() and (tmp_path / "checkpoints" / "abandoned" / newer.name).is_dir()
+    assert (tmp_path / "checkpoints" / "latest").read_text().strip() == older.name
+    fake_checkpoint(tmp_path, 6)
+    (tmp_path / "checkpoints" / "latest").write_text("step_00000006\n")  # as its publication writes it
+    monkeypatch.setenv("TORCHELASTIC_RESTART_COUNT", "1")  # a launcher restart continues, not branches again
+    assert checkpointer.resolve(str(older)).name == "step_00000006"
+
+
+def test_rank_state_round_trips():
+    import random
+
+    import torch
+
+    from awam_dist.dist.checkpoint import rng_state, set_rng_state
+
+    state = rng_state()
+    expected = (torch.rand(3), random.random())
+    torch.rand(5), random.random()
+    set_rng_state(state)
+    assert torch.equal(torch.rand(3), expected[0]) and random.random() == expected[1]
 
 
 def test_resume_auto_without_checkpoints_starts_fresh(tmp_path):

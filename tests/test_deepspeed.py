@@ -145,5 +145,5 @@ def test_non_finite_steps_are_skipped(tmp_path, deepspeed):
     assert [r["skipped"] for r in rows] == [False, True, True]
     assert rows[-1]["skipped_steps"] == 2
     assert rows[1]["loss"] is None  # non-finite values are logged as null
-    assert rows[2]["lr"] == rows[1]["lr"]  # the schedule does not advance on a skipped step
+    assert rows[2]["lr"] > rows[1]["lr"]  # the schedule is a function of the step: it advances on skipped steps
     assert max_difference(params(run_dir, 1), params(run_dir, 3)) == 0.0

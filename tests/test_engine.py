@@ -127,7 +127,8 @@ def test_activation_checkpointing_changes_nothing(reference, tmp_path, mode):
 
 
 def test_async_save_gives_the_same_checkpoints(reference, tmp_path):
-    launch(2, tmp_path, *BASE, "train.micro_batch_size=2", "checkpoint.async_save=true")
+    proc = launch(2, tmp_path, *BASE, "train.micro_batch_size=2", "checkpoint.async_save=true")
+    assert "async save of step 4 published" in proc.stderr
     steps = sorted(p.name for p in (tmp_path / "checkpoints").glob("step_*"))
     assert steps == ["step_00000004", "step_00000008"]
     for name in steps:

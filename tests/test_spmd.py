@@ -54,3 +54,4 @@ def test_ranks_agree_and_human_micro_batches_skip_the_action_expert(tmp_path):
         for r in rank:
             assert r["world"] == 1
             assert r["action"] == (1 if r["kind"] == ROBOT else 0), r
+    assert all("ranks ran different micro-batch kinds" in g for g in result["guards"]), result["guards"]

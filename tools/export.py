@@ -3,8 +3,9 @@
     python tools/export.py --checkpoint runs/X/checkpoints/step_00001000 --out model.safetensors [--dtype bf16|fp32]
 
 Writes ``model.safetensors`` (every model parameter under its module name: ``world.``,
-``action.``, ``codec.``) and ``model.yaml`` beside it (the run's resolved config, read from
-the run directory's ``config.yaml``). Works on FSDP2 (DCP) and DeepSpeed checkpoints, in one
+``action.``, ``codec.``) and ``model.yaml`` beside it (the resolved config saved in the
+checkpoint). Checkpoints are trusted files of your own runs (DCP metadata and DeepSpeed's
+files are pickles): do not export checkpoints from untrusted sources. Works on FSDP2 (DCP) and DeepSpeed checkpoints, in one
 process, without a process group; the whole model is held once in CPU memory.
 """
 
@@ -19,8 +20,8 @@ import torch
 from safetensors.torch import save_file
 
 from awam_dist.dist.checkpoint import completeness_problem, consolidated_model_state
+from awam_dist.dist.parallelize import DTYPES
 
-DTYPES = {"bf16": torch.bfloat16, "fp32": torch.float32}
 
 
 def model_state(checkpoint: Path) -> dict[str, torch.Tensor]:
@@ -35,9 +36,11 @@ def export(checkpoint: Path, out: Path, dtype: str = "bf16") -> Path:
     problem = completeness_problem(checkpoint)
     if problem:
         raise SystemExit(f"error: {checkpoint} is not a complete checkpoint: {problem}")
-    config = checkpoint.parent.parent / "config.yaml"  # run.dir/checkpoints/step_N -> run.dir/config.yaml
+    config = checkpoint / "config.yaml"
+    if not config.is_file():  # checkpoints written before configs were saved in them: the run's own
+        config = checkpoint.parent.parent / "config.yaml"
     if not config.is_file():
-        raise SystemExit(f"error: the run's resolved config {config} is missing")
+        raise SystemExit(f"error: no resolved config in {checkpoint} or its run directory")
     state = {k: v.to(DTYPES[dtype]).contiguous() for k, v in model_state(checkpoint).items()}
     out.parent.mkdir(parents=True, exist_ok=True)
     save_file(state, str(out), metadata={"format": "pt", "source": str(checkpoint), "dtype": dtype})

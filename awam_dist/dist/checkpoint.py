@@ -2,13 +2,13 @@
 
 A checkpoint is ``run.dir/checkpoints/step_<8-digit step>/``: a torch.distributed.checkpoint
 directory holding every Stateful object the trainer hands over (model, optimiser, LR
-schedule, trainer step and curriculum, and one ``rank_<r>`` entry per rank with its
-data-loader position and RNG states), plus ``complete.json`` (step, world size, and the
-size of every file), written last. A save goes to ``.tmp-step_<N>``, is renamed into place
+schedule, the trainer's counters, and one ``rank_<r>`` entry per rank with its data-loader
+position and RNG states), the run's resolved ``config.yaml``, and ``complete.json`` (step,
+world size, and the size of every file), written last. A save goes to ``.tmp-step_<N>``, is renamed into place
 once every rank has written, and only then is ``checkpoints/latest`` rewritten (by
 os.replace), so an interrupted save never replaces a usable checkpoint. ``run.resume=auto``
-takes the newest checkpoint whose files all match ``complete.json``; a truncated or
-half-written one is skipped with a warning. DCP reshards model and optimiser state to any
+takes the checkpoint ``latest`` names if it is complete, else the newest whose files all
+match ``complete.json``; a truncated or half-written one is skipped with a warning. DCP reshards model and optimiser state to any
 world size; per-rank entries are loaded only when the world size is unchanged.
 
 Checkpoints are trusted artefacts of this project (DCP's metadata is pickled); share
@@ -44,6 +44,7 @@ log = logging.getLogger(__name__)
 
 COMPLETE = "complete.json"
 LATEST = "latest"
+CONFIG = "config.yaml"
 _OPTIM_OPTIONS = StateDictOptions(flatten_optimizer_state_dict=True)
 
 
@@ -127,6 +128,12 @@ def completeness_problem(path: Path) -> str | None:
     return None
 
 
+def dcp_files(path: Path) -> set[str]:
+    """The files a DCP checkpoint's metadata refers to (its .metadata and every rank's data files)."""
+    storage = dcp.FileSystemReader(str(path)).read_metadata().storage_data
+    return {".metadata"} | {info.relative_path for info in storage.values()}
+
+
 def read_meta(path: Path) -> dict:
     return json.loads((path / COMPLETE).read_text())
 
@@ -143,9 +150,11 @@ def _write_atomically(path: Path, text: str) -> None:
 class Checkpointer:
     """Saves and finds checkpoints of one run directory; every method is called on every rank."""
 
-    def __init__(self, run_dir: str | Path, cfg: CheckpointConfig, rank: int, world_size: int):
+    def __init__(self, run_dir: str | Path, cfg: CheckpointConfig, rank: int, world_size: int,
+                 config_yaml: str | None = None):
         self.root = Path(run_dir) / "checkpoints"
         self.cfg, self.rank, self.world_size = cfg, rank, world_size
+        self.config_yaml = config_yaml  # the run's resolved config, saved into every checkpoint
         self.pending = None  # (future, step, tmp, final) of an async save in flight
         # Async saves talk over their own gloo group so that they never interleave with training collectives.
         self.async_group = dist.new_group(backend="gloo") if cfg.async_save else None
@@ -186,9 +195,16 @@ class Checkpointer:
         future.result()  # the coordinator's future resolves after every rank has written
         if self.rank == 0:
             self._publish(step, tmp, final)
+            log.info("async save of step %d published", step)
 
     def _publish(self, step: int, tmp: Path, final: Path) -> None:
+        if self.config_yaml is not None:
+            (tmp / CONFIG).write_text(self.config_yaml)
         files = {str(p.relative_to(tmp)): p.stat().st_size for p in sorted(tmp.rglob("*")) if p.is_file()}
+        expected = dcp_files(tmp)
+        if not expected <= files.keys():  # another rank's files not visible here: not a shared file system?
+            raise RuntimeError(f"checkpoint {tmp} lacks {sorted(expected - files.keys())} that its metadata names; "
+                               f"run.dir must be on a file system that every rank shares")
         _write_atomically(tmp / COMPLETE, json.dumps({"step": step, "world_size": self.world_size, "files": files},
                                                      indent=1))
         if final.exists():  # the same step saved again after a resume
@@ -214,20 +230,43 @@ class Checkpointer:
 
     # ------------------------------------------------------------------------------------ finding and loading
     def resolve(self, resume: str) -> Path | None:
-        """The checkpoint ``run.resume`` names, as rank 0 sees it (every rank gets the same answer)."""
+        """The checkpoint ``run.resume`` names, as rank 0 sees it (every rank gets the same answer).
+
+        An explicit path applies to the first attempt of a launch only: a launcher restart
+        (TORCHELASTIC_RESTART_COUNT > 0) continues from the newest checkpoint instead of
+        redoing the work since that path.
+        """
+        if resume not in ("auto", "never") and os.environ.get("TORCHELASTIC_RESTART_COUNT", "0") != "0":
+            resume = "auto"
         choice: list = [None]
         if self.rank == 0:
             try:
                 found = self.find(resume)
+                if found is not None and resume != "auto":
+                    self._adopt(found)
                 choice = [("found", None if found is None else str(found))]
-            except FileNotFoundError as exc:
-                choice = [("error", str(exc))]
+            except Exception as exc:  # told to every rank, so that none waits for rank 0
+                choice = [("error", f"{type(exc).__name__}: {exc}")]
         if dist.is_initialized() and dist.get_world_size() > 1:
             dist.broadcast_object_list(choice, src=0)
         outcome, value = choice[0]
         if outcome == "error":
-            raise FileNotFoundError(value)
+            raise RuntimeError(f"cannot resume: {value}")
         return None if value is None else Path(value)
+
+    def _adopt(self, path: Path) -> None:
+        """Resuming this run from an older checkpoint branches it: newer ones move to checkpoints/abandoned/."""
+        if path.parent.resolve() != self.root.resolve():
+            return
+        newer = [p for p in self._steps() if p.name > path.name]
+        if newer:
+            abandoned = self.root / "abandoned"
+            abandoned.mkdir(exist_ok=True)
+            for p in newer:
+                os.replace(p, abandoned / p.name)
+            log.warning("resuming from %s: the newer checkpoints %s moved to %s", path.name,
+                        [p.name for p in newer], abandoned)
+        _write_atomically(self.root / LATEST, path.name + "\n")
 
     def find(self, resume: str) -> Path | None:
         """'auto' (the newest complete checkpoint, if any), 'never', or a checkpoint path."""
@@ -239,6 +278,11 @@ class Checkpointer:
             if problem:
                 raise FileNotFoundError(f"run.resume={resume} is not a complete checkpoint: {problem}")
             return path
+        latest = self.root / LATEST
+        if latest.is_file():  # the newest published checkpoint, normally also the highest step
+            named = self.root / latest.read_text().strip()
+            if named.is_dir() and completeness_problem(named) is None:
+                return named
         for path in reversed(self._steps()):
             problem = completeness_problem(path)
             if problem is None:

@@ -17,8 +17,9 @@
 - ZeRO-3 parameters are 1-D placeholders outside the forward, so shape-reading code (the
   no-decay rule of train/optim.py's parameter groups, the Wan loader's checks) runs on a
   meta-device twin with the same names, and the loader writes into the real partitions.
-- DeepSpeed owns the LambdaLR (warmup, then constant or cosine): it steps it after applied
-  updates only and checkpoints it, so ``checkpoint_states()`` is empty.
+- DeepSpeed owns the LambdaLR (warmup, then constant or cosine) and checkpoints it, so
+  ``checkpoint_states()`` is empty; it steps it after applied updates only, and the engine
+  steps it on skipped ones, so the LR stays a function of the step.
 - The loss is scaled by the trainer's ``scale`` with DeepSpeed's own division turned off.
   DeepSpeed 0.19.8 ZeRO-3 copies a gradient partition on a step's first backward and adds
   afterwards, so a parameter idle in the first micro-batch (the Action Expert after a human
@@ -227,6 +228,8 @@ class DeepSpeedEngine:
         else:
             self.model.step()
             report = StepReport(float(self.model.get_global_grad_norm()), not self.model.was_step_applied(), lr)
+        if report.skipped:  # the LR is a function of the step, skipped or not (DeepSpeed only counts updates)
+            self.model.lr_scheduler.step()
         self.model.optimizer.grad_partitions_flat_buffer.zero_()  # see the module docstring
         return report
 

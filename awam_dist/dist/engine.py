@@ -112,6 +112,7 @@ class FSDP2Engine:
         grad_norm = float(norm)
         if skip or not math.isfinite(grad_norm):
             self.optimizer.zero_grad(set_to_none=True)
+            self.schedule.step()  # the LR is a function of the step, skipped or not
             return StepReport(grad_norm, True, lr)
         if self.cfg.train.grad_clip > 0:
             torch.nn.utils.clip_grads_with_norm_(self.params, self.cfg.train.grad_clip, norm.to(self.env.device),

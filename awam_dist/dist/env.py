@@ -56,6 +56,9 @@ def pick_device(choice: str, local_rank: int) -> torch.device:
     if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()):
         if not torch.cuda.is_available():
             raise ConfigError("dist.device=cuda but no CUDA device is visible")
+        if local_rank >= torch.cuda.device_count():
+            raise ConfigError(f"LOCAL_RANK {local_rank} but this process sees {torch.cuda.device_count()} GPU(s): "
+                              "start one rank per visible GPU (or let every rank see all GPUs of its node)")
         return torch.device("cuda", local_rank)
     return torch.device("cpu")
 
@@ -79,9 +82,15 @@ def restart_safe_store(world_size: int, rank: int, timeout: datetime.timedelta) 
     default initialisation is used and TORCH_DISABLE_SHARE_RDZV_TCP_STORE=1 is the documented remedy.
     """
     attempt = os.environ.get("TORCHELASTIC_RESTART_COUNT")
-    if attempt is None or _int_env("GROUP_WORLD_SIZE", 1) != 1:
+    if attempt is None:
         return None
     agent_store = os.environ.get("TORCHELASTIC_USE_AGENT_STORE") == "True"
+    if _int_env("GROUP_WORLD_SIZE", 1) != 1:
+        if agent_store and _int_env("TORCHELASTIC_MAX_RESTARTS", 0) > 0 and rank == 0:
+            log.warning("restarts on several nodes with torchelastic's shared store can read a failed attempt's "
+                        "addresses and hang (pytorch#135712): set TORCH_DISABLE_SHARE_RDZV_TCP_STORE=1 for the "
+                        "launcher, as launch/slurm/stage1.sbatch does")
+        return None
     store = dist.TCPStore(os.environ["MASTER_ADDR"], int(os.environ["MASTER_PORT"]), world_size,
                           is_master=not agent_store and rank == 0, timeout=timeout, multi_tenant=not agent_store)
     return dist.PrefixStore(f"awam/attempt_{attempt}", store)
@@ -96,6 +105,7 @@ def setup(cfg: DistConfig) -> DistEnv:
     local_world_size = _int_env("LOCAL_WORLD_SIZE", world_size)
     device = pick_device(cfg.device, local_rank)
     backend = "nccl" if device.type == "cuda" else "gloo"
+    shape, names = mesh_shape(cfg.mesh, world_size, cfg.shard_size or local_world_size)  # checked before joining
     if device.type == "cuda":
         torch.cuda.set_device(device)
     if not dist.is_initialized():
@@ -109,8 +119,6 @@ def setup(cfg: DistConfig) -> DistEnv:
             dist.init_process_group(backend, timeout=timeout, device_id=device_id)
         else:  # a plain `python launch/stage1.py`: one rank, nothing to rendezvous with
             dist.init_process_group(backend, store=dist.HashStore(), rank=0, world_size=1, timeout=timeout)
-    shard_size = cfg.shard_size or local_world_size
-    shape, names = mesh_shape(cfg.mesh, world_size, shard_size)
     mesh = init_device_mesh(device.type, shape, mesh_dim_names=names)
     env = DistEnv(rank, world_size, local_rank, local_world_size, device, backend, mesh)
     if env.is_main:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 
 from awam_dist.config import ConfigError, load_config
@@ -28,10 +29,15 @@ def main(argv: list[str] | None = None, description: str = "Train AffordanceWAM"
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
 
-    env = dist_env.setup(cfg.dist)
-    logging.basicConfig(level=logging.INFO if env.is_main else logging.WARNING,
-                        format=f"%(asctime)s [rank {env.rank}] %(levelname)s %(name)s: %(message)s")
-    from awam_dist.train.trainer import train  # after logging is configured
+    rank = os.environ.get("RANK", "0")
+    logging.basicConfig(level=logging.INFO if rank == "0" else logging.WARNING,
+                        format=f"%(asctime)s [rank {rank}] %(levelname)s %(name)s: %(message)s")
+    try:
+        env = dist_env.setup(cfg.dist)
+    except ConfigError as exc:  # checked before the process group exists
+        print(f"error: {exc}", file=sys.stderr)
+        dist_env.finish(2)
+    from awam_dist.train.trainer import train
 
     status = 0
     try:

@@ -1,13 +1,15 @@
 """Run observability: ``metrics.jsonl`` (one JSON object per optimiser step) and the rank-0 progress bar.
 
-Only rank 0 writes. On resume, rows after the resumed step are dropped first (they belong
-to steps that the restarted run repeats), so the file always reads as one clean run.
+Only rank 0 writes. On resume, rows after the resumed step (and a torn last line) are
+dropped first, atomically: they belong to steps that the restarted run repeats, so the file
+always reads as one clean run.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 from tqdm import tqdm
@@ -19,6 +21,14 @@ def _clean(value):
     return value
 
 
+def _step_of(line: str) -> float:
+    """The step of a metrics line; a torn line (a rank killed mid-write) counts as after every step."""
+    try:
+        return json.loads(line)["step"]
+    except (ValueError, KeyError, TypeError):
+        return math.inf
+
+
 class MetricsWriter:
     def __init__(self, run_dir: Path, enabled: bool, start_step: int, total_steps: int):
         self.enabled = enabled
@@ -26,9 +36,10 @@ class MetricsWriter:
         self.bar = tqdm(total=total_steps, initial=start_step, disable=not enabled, desc="train", unit="step",
                         dynamic_ncols=True)
         if enabled and self.path.exists():
-            kept = [line for line in self.path.read_text().splitlines()
-                    if line.strip() and json.loads(line)["step"] <= start_step]
-            self.path.write_text("".join(line + "\n" for line in kept))
+            kept = [line for line in self.path.read_text().splitlines() if _step_of(line) <= start_step]
+            tmp = self.path.with_name(self.path.name + ".tmp")
+            tmp.write_text("".join(line + "\n" for line in kept))
+            os.replace(tmp, self.path)
 
     def write(self, row: dict) -> None:
         if not self.enabled:

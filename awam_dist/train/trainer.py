@@ -2,8 +2,9 @@
 
 Per optimiser step the sampler names the kind of every micro-batch from (seed, step) alone
 (data/sampler.py), so all ranks run the same modules in the same order: a human
-micro-batch calls the World only, a robot micro-batch the World and the Action Expert.
-Gradients are reduced on the last micro-batch. Loss terms are averaged over all ranks
+micro-batch calls the World only, a robot micro-batch the World and the Action Expert
+(and every step checks that the ranks agreed). How gradients are reduced across
+micro-batches is the engine's business (engine.py). Loss terms are averaged over all ranks
 for the log; a non-finite loss or gradient norm skips the update (counted), and
 ``train.max_skipped_in_row`` such steps in a row stop the run.
 
@@ -25,10 +26,18 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-from awam_dist.config import Config, to_yaml
+from awam_dist.config import Config, ConfigError, load_config, to_yaml
 from awam_dist.data.sampler import ROBOT, batch_kinds
 from awam_dist.data.synthetic import SyntheticSource
-from awam_dist.dist.checkpoint import Checkpointer, ObjectState, rank_key, read_meta, rng_state, set_rng_state
+from awam_dist.dist.checkpoint import (
+    CONFIG,
+    Checkpointer,
+    ObjectState,
+    rank_key,
+    read_meta,
+    rng_state,
+    set_rng_state,
+)
 from awam_dist.dist.engine import build_engine
 from awam_dist.dist.env import DistEnv
 from awam_dist.train.metrics import MetricsWriter
@@ -70,16 +79,46 @@ def parts_pending(later_kinds: list[str]) -> frozenset[str]:
 
 
 def reduce_terms(terms: list[tuple[str, dict[str, torch.Tensor]]], env: DistEnv) -> dict[str, float]:
-    """Means over all ranks and micro-batches; loss_action over robot micro-batches only (absent if none)."""
-    sums = torch.zeros(len(TERMS), dtype=torch.float64)
-    counts = torch.zeros(len(TERMS), dtype=torch.float64)
-    for _, micro in terms:
-        for i, name in enumerate(TERMS):
-            if name in micro:
-                sums[i] += float(micro[name])
-                counts[i] += 1
+    """Means over all ranks and micro-batches; loss_action over robot micro-batches only (absent if none).
+
+    Also checks the SPMD rule at run time: every rank must have run the same kinds, or the step stops
+    with an error instead of hanging in a later collective.
+    """
+    zero = torch.zeros((), dtype=torch.float64, device=env.device)
+    sums = torch.stack([sum((micro[name].double() for _, micro in terms if name in micro), zero) for name in TERMS])
+    counts = [sum(name in micro for _, micro in terms) for name in TERMS]
+    code = float(sum(2 ** i for i, (kind, _) in enumerate(terms) if kind == ROBOT))
+    guard = torch.tensor([code, -code], dtype=torch.float64, device=env.device)
     dist.all_reduce(sums)
-    return {name: float(sums[i] / (counts[i] * env.world_size)) for i, name in enumerate(TERMS) if counts[i]}
+    dist.all_reduce(guard, op=dist.ReduceOp.MAX)
+    if guard[0] != -guard[1]:
+        raise RuntimeError("ranks ran different micro-batch kinds in one step (the SPMD rule of DESIGN section 3 "
+                           "is broken): the kind sequence must come from data/sampler.py alone")
+    means = (sums / env.world_size).tolist()
+    return {name: means[i] / counts[i] for i, name in enumerate(TERMS) if counts[i]}
+
+
+def check_resumed_config(cfg: Config, checkpoint: Path, env: DistEnv) -> None:
+    """A resumed run must build the same model; a changed seed or batch is allowed but said aloud."""
+    saved_file = checkpoint / CONFIG
+    if not saved_file.is_file():
+        return
+    saved = load_config(saved_file)
+    if saved.model != cfg.model:
+        raise ConfigError(f"the model config differs from the one checkpoint {checkpoint} was trained with "
+                          f"({saved_file}); resume with that model, or start a new run.dir")
+    changes = {
+        "run.seed": (saved.run.seed, cfg.run.seed),
+        "train.grad_accum": (saved.train.grad_accum, cfg.train.grad_accum),
+        "global micro-batch (train.micro_batch_size x ranks)": (
+            saved.train.micro_batch_size * read_meta(checkpoint)["world_size"],
+            cfg.train.micro_batch_size * env.world_size),
+        "data": (saved.data, cfg.data),
+    }
+    for key, (before, now) in changes.items():
+        if before != now and env.is_main:
+            log.warning("resuming with a different %s than %s was trained with: %s -> %s (the run no longer "
+                        "continues exactly)", key, checkpoint.name, before, now)
 
 
 def train(cfg: Config, env: DistEnv) -> TrainerState:
@@ -89,7 +128,7 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
         (run_dir / "config.yaml").write_text(to_yaml(cfg))
     engine = build_engine(cfg, env)
     source = SyntheticSource(cfg, engine.module, env.rank, env.world_size)
-    checkpointer = Checkpointer(run_dir, cfg.checkpoint, env.rank, env.world_size)
+    checkpointer = Checkpointer(run_dir, cfg.checkpoint, env.rank, env.world_size, config_yaml=to_yaml(cfg))
     state = TrainerState()
 
     def rank_state() -> dict:
@@ -104,6 +143,7 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
 
     resume = checkpointer.resolve(cfg.run.resume)
     if resume is not None:
+        check_resumed_config(cfg, resume, env)
         saved_world = read_meta(resume)["world_size"]
         to_load = dict(states)
         if saved_world != env.world_size:

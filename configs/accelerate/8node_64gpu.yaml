@@ -12,4 +12,4 @@ gpu_ids: all
 main_training_function: main
 mixed_precision: "no"
 rdzv_backend: c10d
-same_network: true
+same_network: false  # so that accelerate hands torchrun the c10d rendezvous endpoint main_process_ip:port

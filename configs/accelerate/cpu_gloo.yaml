@@ -11,5 +11,6 @@ num_processes: 2
 gpu_ids: all
 main_training_function: main
 mixed_precision: "no"
-rdzv_backend: c10d
+rdzv_backend: static
+main_process_port: 0  # a free port per launch, so that two runs on one machine never meet
 same_network: true

@@ -1,6 +1,6 @@
 #!/bin/bash
 # Stage I on 8 nodes x 8 GPUs with HSDP (replicate across nodes, shard within a node).
-#   sbatch launch/slurm/stage1.sbatch [key=value ...]      (extra arguments are config overrides)
+#   mkdir -p logs && sbatch launch/slurm/stage1.sbatch [key=value ...]   (extra arguments are config overrides)
 # Restarts: torchrun (under accelerate) restarts all ranks up to 3 times after a failure; every
 # restart resumes from the newest complete checkpoint (run.resume=auto).
 #SBATCH --job-name=awam-stage1
@@ -12,7 +12,7 @@
 #SBATCH --output=logs/%x-%j.out
 set -euo pipefail
 
-CONFIG=${CONFIG:-configs/stage1_paper.yaml}
+CONFIG=${CONFIG:-configs/model/awam_5b.yaml}
 MASTER_ADDR=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)
 MASTER_PORT=${MASTER_PORT:-29500}
 export OMP_NUM_THREADS=8

@@ -2,21 +2,23 @@
 
 Runs the trainer's micro-batch sequence through the FSDP2 engine for a few steps with
 forward hooks counting World and Action Expert calls, gathers every rank's kind sequence,
-and writes rank 0's findings to ``$OUT/spmd.json``.
+then makes rank 1 disagree once to check the trainer's run-time guard, and writes rank 0's
+findings to ``$OUT/spmd.json``.
 """
 
 import json
 import os
 import sys
 
+import torch
 import torch.distributed as dist
 
 from awam_dist.config import load_config
-from awam_dist.data.sampler import batch_kinds
+from awam_dist.data.sampler import HUMAN, ROBOT, batch_kinds
 from awam_dist.data.synthetic import SyntheticSource
 from awam_dist.dist.engine import FSDP2Engine
 from awam_dist.dist.env import finish, setup
-from awam_dist.train.trainer import parts_pending
+from awam_dist.train.trainer import parts_pending, reduce_terms
 
 
 def main() -> None:
@@ -39,9 +41,19 @@ def main() -> None:
         engine.optimizer_step()
     gathered = [None] * env.world_size
     dist.all_gather_object(gathered, record)
+    # The run-time guard: a rank that ran other kinds than the rest makes every rank stop with an error.
+    terms = {"loss": torch.ones(()), "loss_rgb": torch.ones(())}
+    kinds = [ROBOT, HUMAN] if env.rank == 1 else [HUMAN, ROBOT]
+    try:
+        reduce_terms([(kind, terms) for kind in kinds], env)
+        guard = "no error"
+    except RuntimeError as exc:
+        guard = str(exc)
+    guards = [None] * env.world_size
+    dist.all_gather_object(guards, guard)
     if env.is_main:
         with open(os.path.join(os.environ["OUT"], "spmd.json"), "w") as f:
-            json.dump({"world_size": env.world_size, "records": gathered}, f)
+            json.dump({"world_size": env.world_size, "records": gathered, "guards": guards}, f)
     finish(0)
 
 

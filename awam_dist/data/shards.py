@@ -1,0 +1,850 @@
+"""webdataset tar shards: writing them, normalisation statistics, and the per-rank sample streams.
+
+**Format.** Samples follow :mod:`awam_dist.data.schema`; a shard is a plain (uncompressed)
+tar in webdataset's layout, ``<key>.<member>`` with a sample's members next to each other.
+:class:`ShardWriter` writes through webdataset's ``TarWriter`` with encoding off: this module
+encodes arrays itself with ``np.save(..., allow_pickle=False)`` and dicts as JSON. Reading
+uses :mod:`tarfile` directly (with webdataset's key/suffix split) rather than webdataset's
+pipeline: that pipeline's handlers lose the key of a failing sample, it accepts a tar cut
+at a member boundary as complete, and its default decoders unpickle ``.pyd``/``.pickle``
+members. Here the only decoders are numpy without pickle and json (:func:`schema.validate`),
+a shard without its end-of-archive marker counts as truncated, and a member's data is read
+only by the reader that owns its sample.
+
+**Statistics** (:func:`write_stats` / :func:`load_stats`): one JSON file beside a data set's
+shards, ``{"normalization": "mean_std", "datasets": {name: {"action": {"mean": [d_A],
+"std": [d_A]}, "state": {"mean": [d_s], "std": [d_s]}, "count": n}}}``, per dimension
+(the action's statistics pool all chunk steps). A robot sample is normalised on load as
+``(x - mean) / std`` with the entry named by its ``meta.json`` ``dataset``; a std below
+1e-6 (a constant dimension) is replaced by 1, so that dimension is only centred. Without
+statistics, action and state are used as stored (builders may store normalised values).
+Mean/std rather than min/max because the flow-matching noise is a unit Gaussian and one
+outlier would squash a min/max range.
+
+**Who reads what.** The readers of a kind are the slots ``rank * W + worker`` of
+``world_size * W`` (W = ``num_workers``, at least 1 slot per rank). In each epoch a source's
+shard list (sorted glob result) is permuted from (seed, source, epoch) and slot ``s`` reads
+shards ``s, s + n, s + 2n, ...`` of the permutation. A source with fewer shards than slots
+is split by sample instead: every slot reads every shard and keeps the samples with
+``(ordinal + shard index) % n == s``. Either way the slots of an epoch see disjoint samples
+that cover it. Slots run their epochs independently (shard counts need not divide evenly).
+
+**Shuffling and mixing.** Each (source, slot) keeps a shuffle buffer of ``buffer_size`` raw
+samples (undecoded member bytes, so memory is the stored size): it is filled in read order and
+the draw number ``k`` takes entry ``hash(seed, source, k) % len``. A stream mixes the sources
+of its kind by weight: delivery ``k`` picks the source from ``hash(seed, kind, slot, k)``
+and cumulative weights, then validates drawn samples until one is good. All randomness is
+counter-based (sha256 of the parts), so a position is a few integers.
+
+**Bad data.** A sample that fails :func:`schema.validate` or lies in a truncated part of a
+shard is skipped, counted (``bad_samples``) and logged with shard and key; ``max_bad_in_a_row``
+consecutive bad samples on one slot raise :class:`TooManyBadSamples`. A shard that does not
+open is logged and counted (``bad_shards``); a pattern that matches no file, or a slot's
+whole epoch without one readable sample, raises :class:`DataSourceError` naming the paths.
+
+**State.** ``SampleStream.state_dict()`` holds, per slot, each source's epoch, shard position,
+next ordinal in the shard, draw counter and the buffer as references ``[epoch, shard position,
+ordinal]`` (re-read from the shards on load), plus the mixing counter and bad counts. With
+workers (``torch.utils.data.DataLoader`` over an IterableDataset, in order, so delivery ``k``
+comes from worker ``k % W``) each worker sends its slot's state with every sample, so the
+saved state is exactly that of the samples delivered, not of those prefetched; a loader
+rebuilt at delivery ``k`` rotates its workers so that the first it serves is slot ``k % W``.
+A stream loaded from a state continues the exact sequence. ``restart(position)`` serves a
+different world size (or worker count): a fresh stream whose every hash also takes
+``position`` (the trainer passes the step), a deterministic function of (seed, position,
+world size, workers, rank); samples of the interrupted epoch may be seen again.
+"""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import io
+import json
+import logging
+import os
+import random
+import tarfile
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import braceexpand
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+from webdataset import TarWriter
+from webdataset.tariterators import base_plus_ext
+
+from awam_dist.config import Config, ModelConfig
+from awam_dist.data.sampler import ROBOT
+from awam_dist.data.schema import KINDS, BadSample, validate
+from awam_dist.data.synthetic import sample_noise, sample_seed
+
+log = logging.getLogger(__name__)
+
+STATE_VERSION = 1
+STATS_FORMAT = "mean_std"
+MIN_STD = 1e-6
+HASH_RANGE = 2.0 ** 63  # sample_seed returns 63-bit integers
+
+
+class DataSourceError(RuntimeError):
+    """A configured source cannot deliver: its pattern matches nothing, or none of its shards is readable."""
+
+
+class TooManyBadSamples(RuntimeError):
+    """``max_bad_in_a_row`` consecutive samples of one reader were bad."""
+
+
+class StatsError(ValueError):
+    """Normalisation statistics are malformed or lack a data set that the shards name."""
+
+
+class ShardUnreadable(RuntimeError):
+    """A shard that cannot be opened as a tar archive at all."""
+
+    def __init__(self, path: str, reason: str):
+        self.path, self.reason = path, reason
+        super().__init__(f"shard {path} cannot be read: {reason}")
+
+    def __reduce__(self):
+        return type(self), (self.path, self.reason)
+
+
+# ----------------------------------------------------------------------------------------------------------- writing
+
+def encode_sample(sample: Mapping) -> dict[str, bytes]:
+    """Tar members of one sample: arrays -> ``.npy`` (no pickle), dicts -> ``.json``, bytes kept as given.
+
+    A name without extension gets one from its value (``rgb`` -> ``rgb.npy``, ``meta`` -> ``meta.json``);
+    bytes need a named extension (that is how tests write deliberately broken members)."""
+    members = {}
+    for name, value in sample.items():
+        if isinstance(value, (bytes, bytearray, memoryview)):
+            if "." not in name:
+                raise ValueError(f"raw member '{name}' needs an extension in its name")
+            members[name] = bytes(value)
+        elif isinstance(value, (np.ndarray, torch.Tensor)):
+            if isinstance(value, torch.Tensor):
+                value = value.detach().cpu().numpy()
+            buffer = io.BytesIO()
+            np.save(buffer, value, allow_pickle=False)
+            members[name if name.endswith(".npy") else f"{name}.npy"] = buffer.getvalue()
+        elif isinstance(value, Mapping):
+            members[name if name.endswith(".json") else f"{name}.json"] = json.dumps(dict(value)).encode("utf-8")
+        else:
+            raise TypeError(f"member '{name}': cannot encode {type(value).__name__} (arrays, dicts or bytes)")
+    return members
+
+
+class ShardWriter:
+    """Writes samples into tar shards of at most ``max_samples`` each, named ``pattern % index``.
+
+    ``pattern`` is e.g. ``"out/robot-%06d.tar"``. Each shard is written under ``<name>.tmp`` and
+    renamed when it is full or the writer closes, so a glob for ``*.tar`` never matches a
+    half-written shard. Keys must be unique within the writer and contain no '.' (webdataset
+    splits a member name at the first dot of its file name).
+    """
+
+    def __init__(self, pattern: str | Path, max_samples: int = 1000, start_index: int = 0):
+        pattern = str(pattern)
+        if max_samples < 1:
+            raise ValueError("max_samples must be at least 1")
+        try:
+            pattern % start_index
+        except TypeError:
+            raise ValueError(f"shard pattern {pattern!r} needs one integer placeholder such as %06d") from None
+        self.pattern, self.max_samples, self.index = pattern, max_samples, start_index
+        self.paths: list[str] = []
+        self._keys: set[str] = set()
+        self._file, self._tar, self._count = None, None, 0
+
+    def write(self, key: str, sample: Mapping) -> str:
+        """Add one sample (see :func:`encode_sample`); returns the shard it went into."""
+        if not key or "." in key or key.startswith("_"):
+            raise ValueError(f"sample key {key!r} must be non-empty, without '.', and not start with '_'")
+        if key in self._keys:
+            raise ValueError(f"sample key {key!r} was written before")
+        members = encode_sample(sample)
+        if self._tar is None:
+            self._open()
+        self._tar.write({"__key__": key, **members})
+        self._keys.add(key)
+        self._count += 1
+        path = self.pattern % self.index
+        if self._count >= self.max_samples:
+            self._finish()
+        return path
+
+    def _open(self) -> None:
+        path = self.pattern % self.index
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(f"{path}.tmp", "wb")
+        self._tar = TarWriter(self._file, encoder=False, mtime=0)  # mtime 0: identical input gives identical shards
+        self._count = 0
+
+    def _finish(self) -> None:
+        path = self.pattern % self.index
+        self._tar.close()
+        self._file.close()
+        os.replace(f"{path}.tmp", path)
+        self.paths.append(path)
+        self._file, self._tar = None, None
+        self.index += 1
+
+    def close(self) -> list[str]:
+        """Finish the open shard; returns every shard written."""
+        if self._tar is not None:
+            self._finish()
+        return list(self.paths)
+
+    def __enter__(self) -> ShardWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# -------------------------------------------------------------------------------------------------------- statistics
+
+def compute_stats(action: np.ndarray, state: np.ndarray) -> dict:
+    """One data set's entry from its raw actions ``[N, chunk, d_A]`` (or ``[N, d_A]``) and states ``[N, d_s]``."""
+    def moments(x: np.ndarray) -> dict:
+        x = np.asarray(x, dtype=np.float64)
+        x = x.reshape(-1, x.shape[-1])
+        return {"mean": x.mean(0).tolist(), "std": x.std(0).tolist()}
+
+    return {"action": moments(action), "state": moments(state), "count": int(np.asarray(state).shape[0])}
+
+
+def write_stats(path: str | Path, stats: Mapping[str, Mapping]) -> None:
+    """Write ``{data set name: entry}`` (entries as from :func:`compute_stats`) to ``path``, atomically."""
+    datasets = {}
+    for name, entry in stats.items():
+        datasets[str(name)] = {part: {"mean": [float(v) for v in entry[part]["mean"]],
+                                      "std": [float(v) for v in entry[part]["std"]]} for part in ("action", "state")}
+        if "count" in entry:
+            datasets[str(name)]["count"] = int(entry["count"])
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps({"normalization": STATS_FORMAT, "datasets": datasets}, indent=1))
+    os.replace(tmp, path)
+
+
+def load_stats(paths: str | Path | Sequence[str | Path]) -> dict[str, dict]:
+    """``{data set name: entry}`` from one statistics file or several (a name may appear in only one)."""
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    merged: dict[str, dict] = {}
+    for path in paths:
+        try:
+            raw = json.loads(Path(path).read_text())
+        except (OSError, ValueError) as exc:
+            raise StatsError(f"cannot read normalisation statistics {path}: {exc}") from None
+        if not isinstance(raw, dict) or raw.get("normalization") != STATS_FORMAT or not isinstance(
+                raw.get("datasets"), dict):
+            raise StatsError(f"{path} is not a statistics file (expected normalization '{STATS_FORMAT}' and "
+                             "a 'datasets' mapping)")
+        for name, entry in raw["datasets"].items():
+            if name in merged:
+                raise StatsError(f"data set '{name}' has statistics in more than one file ({path})")
+            merged[name] = entry
+    return merged
+
+
+class Normalizer:
+    """Applies per-data-set mean/std to a robot sample's action and state (see the module docstring)."""
+
+    def __init__(self, stats: Mapping[str, Mapping], cfg: ModelConfig):
+        self.tables = {}
+        dims = {"action": cfg.action.action_dim, "state": cfg.action.state_dim}
+        for name, entry in stats.items():
+            table = {}
+            for part, dim in dims.items():
+                try:
+                    mean = torch.tensor(entry[part]["mean"], dtype=torch.float32)
+                    std = torch.tensor(entry[part]["std"], dtype=torch.float32)
+                except (KeyError, TypeError, ValueError) as exc:
+                    raise StatsError(f"statistics of data set '{name}' lack {part} mean/std ({exc})") from None
+                if mean.shape != (dim,) or std.shape != (dim,):
+                    raise StatsError(f"statistics of data set '{name}': {part} mean/std must have {dim} entries, "
+                                     f"got {list(mean.shape)} and {list(std.shape)}")
+                if not (torch.isfinite(mean).all() and torch.isfinite(std).all()) or (std < 0).any():
+                    raise StatsError(f"statistics of data set '{name}': {part} mean/std must be finite, std >= 0")
+                table[part] = (mean, torch.where(std < MIN_STD, torch.ones_like(std), std))
+            self.tables[name] = table
+
+    def __call__(self, sample: dict) -> dict:
+        dataset = sample["meta"]["dataset"]
+        if dataset not in self.tables:
+            raise StatsError(f"no normalisation statistics for data set '{dataset}' (statistics cover: "
+                             f"{', '.join(sorted(self.tables)) or 'nothing'})")
+        for part, (mean, std) in self.tables[dataset].items():
+            if part in sample:
+                sample[part] = (sample[part] - mean) / std
+        return sample
+
+
+def resolve_stats(stats) -> dict | None:
+    """None, a statistics file, a list of them, or an already loaded mapping."""
+    if stats is None or isinstance(stats, Mapping):
+        return None if stats is None else dict(stats)
+    if isinstance(stats, (str, Path)) and not str(stats):
+        return None
+    return load_stats(stats)
+
+
+# ----------------------------------------------------------------------------------------------------------- reading
+
+def _has_end_marker(f, offset: int) -> bool:
+    f.seek(offset)
+    tail = f.read(2 * tarfile.BLOCKSIZE)
+    return len(tail) == 2 * tarfile.BLOCKSIZE and not tail.strip(b"\0")
+
+
+def iter_shard(path: str, start: int = 0,
+               keep: Callable[[int], bool] | None = None) -> Iterator[tuple[int, str | None, dict | None, str | None]]:
+    """The sample groups of one shard in order, as ``(ordinal, key, members, error)``, from ordinal ``start`` on.
+
+    ``members`` maps a member suffix (``rgb.npy``) to its bytes; it is None, and no data is read, for a
+    group that ``keep(ordinal)`` rejects. ``error`` is set for a group the shard's truncation or
+    corruption cut off or made doubtful (the last group before the damage). Raises
+    :class:`ShardUnreadable` (on the first ``next``) when the file does not open as a tar archive.
+    """
+    try:
+        f = open(path, "rb")
+    except OSError as exc:
+        raise ShardUnreadable(path, str(exc)) from None
+    with f:
+        try:
+            tar = tarfile.open(fileobj=f, mode="r:")
+        except (tarfile.TarError, OSError, EOFError) as exc:
+            raise ShardUnreadable(path, f"not a tar archive ({exc})") from None
+        ordinal, key, members, error, take = -1, None, None, None, False
+        damage = None
+        try:
+            for info in tar:
+                if not info.isreg():
+                    continue
+                prefix, suffix = base_plus_ext(info.name)
+                if prefix is None:
+                    continue
+                if prefix != key:
+                    if key is not None and ordinal >= start:
+                        yield ordinal, key, members if take else None, error if take else None
+                    ordinal += 1
+                    key, members, error = prefix, {}, None
+                    take = ordinal >= start and (keep is None or keep(ordinal))
+                if take:
+                    suffix = suffix.lower()
+                    if suffix in members:
+                        error = f"member '{suffix}' appears twice"
+                    else:
+                        members[suffix] = tar.extractfile(info).read()
+            if not _has_end_marker(f, tar.offset):
+                damage = "the shard ends without a tar end-of-archive marker (truncated)"
+        except (tarfile.TarError, OSError, EOFError) as exc:
+            damage = f"the shard is truncated or corrupt here ({type(exc).__name__}: {exc})"
+        if key is None:  # not one sample: the damage is reported against ordinal 0
+            if damage is not None and start == 0 and (keep is None or keep(0)):
+                yield 0, "(start of shard)", None, damage
+            return
+        if ordinal >= start:
+            if damage is not None:
+                error = damage
+            yield ordinal, key, members if take else None, error if take else None
+
+
+def read_groups(path: str, ordinals: set[int]) -> dict[int, tuple[str | None, dict | None, str | None]]:
+    """Re-read the groups at ``ordinals`` of one shard (to restore a shuffle buffer)."""
+    found = {}
+    if not ordinals:
+        return found
+    last = max(ordinals)
+    try:
+        for ordinal, key, members, error in iter_shard(path, min(ordinals), lambda o: o in ordinals):
+            if ordinal in ordinals:
+                found[ordinal] = (key, members, error)
+            if ordinal >= last:
+                break
+    except ShardUnreadable as exc:
+        reason = str(exc)
+        return {o: (None, None, reason) for o in ordinals}
+    return found
+
+
+@dataclass(frozen=True)
+class SourceSpec:
+    """One data set: a name, the kind of its samples, shard patterns (globs and/or {a..b} ranges), a weight."""
+
+    name: str
+    kind: str
+    shards: tuple[str, ...]
+    weight: float = 1.0
+
+    @classmethod
+    def parse(cls, entry) -> SourceSpec:
+        """From a mapping or an object with attributes ``name``, ``kind``, ``shards`` and optional ``weight``."""
+        if isinstance(entry, SourceSpec):
+            return entry
+        get = (lambda k, d=None: entry.get(k, d)) if isinstance(entry, Mapping) else (
+            lambda k, d=None: getattr(entry, k, d))
+        name, kind, shards, weight = get("name"), get("kind"), get("shards"), get("weight", 1.0)
+        if not name or not isinstance(name, str):
+            raise ValueError(f"data source {entry!r} needs a 'name'")
+        if kind not in KINDS:
+            raise ValueError(f"data source '{name}': kind must be one of {KINDS}, got {kind!r}")
+        if isinstance(shards, (str, Path)):
+            shards = [shards]
+        if not shards:
+            raise ValueError(f"data source '{name}' needs 'shards' (a glob pattern or a list of them)")
+        weight = float(weight)
+        if not weight > 0:
+            raise ValueError(f"data source '{name}': weight must be positive, got {weight}")
+        return cls(name, kind, tuple(str(s) for s in shards), weight)
+
+    def expand(self) -> list[str]:
+        """The sorted shard files; :class:`DataSourceError` for a pattern that matches no file."""
+        paths = set()
+        for pattern in self.shards:
+            matched = [p for part in braceexpand.braceexpand(pattern) for p in glob.glob(part, recursive=True)]
+            matched = [p for p in matched if os.path.isfile(p)]
+            if not matched:
+                raise DataSourceError(f"data source '{self.name}': shard pattern {pattern} matches no file")
+            paths.update(matched)
+        return sorted(paths)
+
+
+def fingerprint(paths: Sequence[str]) -> str:
+    return hashlib.sha256("\n".join(os.path.basename(p) for p in paths).encode()).hexdigest()[:16]
+
+
+@dataclass
+class _Raw:
+    """A sample as read: where it is, its member bytes, or why it is already known to be bad."""
+
+    ref: tuple[int, int, int]  # epoch, shard position in that epoch's order, ordinal in the shard
+    shard: str
+    key: str
+    members: dict | None
+    error: str | None
+
+
+class _SourceReader:
+    """One source's samples for one reader slot: epochs of permuted shards through a shuffle buffer."""
+
+    def __init__(self, spec: SourceSpec, paths: list[str], slot: int, slots: int, salt: tuple, buffer_size: int,
+                 where: str, on_unreadable: Callable[[ShardUnreadable], None]):
+        # ``salt`` is shared by all slots (the epoch's shard permutation must be the same for all of them);
+        # buffer draws add the slot.
+        self.spec, self.paths, self.slot, self.slots = spec, paths, slot, slots
+        self.salt, self.buffer_size, self.where, self.on_unreadable = salt, max(1, buffer_size), where, on_unreadable
+        self.split_by_sample = len(paths) < slots
+        self.epoch = self.shard_pos = self.ordinal = self.draws = self.epoch_readable = 0
+        self.buffer: list[_Raw] = []
+        self._groups = None
+        self._order: tuple[int, list[int]] = (-1, [])
+        self._failures: list[str] = []
+
+    def epoch_shards(self, epoch: int) -> list[int]:
+        """Indices into ``paths`` that this slot reads in ``epoch``, in order."""
+        if self._order[0] != epoch:
+            order = list(range(len(self.paths)))
+            random.Random(sample_seed(*self.salt, "shards", self.spec.name, epoch)).shuffle(order)
+            self._order = (epoch, order if self.split_by_sample else order[self.slot::self.slots])
+        return self._order[1]
+
+    def _keep(self, shard_index: int) -> Callable[[int], bool] | None:
+        if not self.split_by_sample:
+            return None
+        return lambda ordinal: (ordinal + shard_index) % self.slots == self.slot
+
+    def _end_epoch(self) -> None:
+        if self.epoch_readable == 0:
+            shards = [self.paths[i] for i in self.epoch_shards(self.epoch)]
+            if self._failures:
+                reason = "none of its shards is readable: " + "; ".join(self._failures[:5])
+            else:
+                reason = (f"its shards hold no sample for this reader ({len(self.paths)} shards split by "
+                          f"{'sample' if self.split_by_sample else 'shard'} over {self.slots} readers)")
+            raise DataSourceError(f"data source '{self.spec.name}' ({', '.join(self.spec.shards)}), {self.where}, "
+                                  f"epoch {self.epoch}: {reason}; shards: {', '.join(shards[:10])}")
+        self.epoch += 1
+        self.shard_pos = self.ordinal = self.epoch_readable = 0
+        self._failures = []
+
+    def _read(self) -> _Raw:
+        """The next sample this slot owns, in read order (bad ones included, flagged)."""
+        while True:
+            order = self.epoch_shards(self.epoch)
+            if self.shard_pos >= len(order):
+                self._end_epoch()
+                continue
+            path = self.paths[order[self.shard_pos]]
+            if self._groups is None:
+                self._groups = iter_shard(path, self.ordinal, self._keep(order[self.shard_pos]))
+            try:
+                ordinal, key, members, error = next(self._groups)
+            except StopIteration:
+                self._groups = None
+                self.shard_pos, self.ordinal = self.shard_pos + 1, 0
+                continue
+            except ShardUnreadable as exc:
+                self._groups = None
+                self.shard_pos, self.ordinal = self.shard_pos + 1, 0
+                self._failures.append(str(exc))
+                self.on_unreadable(exc)
+                continue
+            self.ordinal = ordinal + 1
+            if members is None and error is None:
+                continue  # another slot's sample
+            self.epoch_readable += 1
+            return _Raw((self.epoch, self.shard_pos, ordinal), path, key, members, error)
+
+    def draw(self) -> _Raw:
+        while len(self.buffer) < self.buffer_size:
+            self.buffer.append(self._read())
+        i = sample_seed(*self.salt, "buffer", self.spec.name, self.slot, self.draws) % len(self.buffer)
+        self.draws += 1
+        self.buffer[i], self.buffer[-1] = self.buffer[-1], self.buffer[i]
+        return self.buffer.pop()
+
+    def state_dict(self) -> dict:
+        return {"epoch": self.epoch, "shard_pos": self.shard_pos, "ordinal": self.ordinal, "draws": self.draws,
+                "epoch_readable": self.epoch_readable, "buffer": [list(raw.ref) for raw in self.buffer],
+                "shards": len(self.paths), "fingerprint": fingerprint(self.paths)}
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["shards"] != len(self.paths) or state["fingerprint"] != fingerprint(self.paths):
+            raise ValueError(f"data source '{self.spec.name}' now has {len(self.paths)} shards (fingerprint "
+                             f"{fingerprint(self.paths)}); the saved position is for {state['shards']} shards "
+                             f"({state['fingerprint']}). An exact resume is impossible; restart(position) begins a "
+                             "deterministic new sequence instead")
+        for name in ("epoch", "shard_pos", "ordinal", "draws", "epoch_readable"):
+            setattr(self, name, int(state[name]))
+        self._groups = None
+        refs = [tuple(int(v) for v in ref) for ref in state["buffer"]]
+        orders = {epoch: list(self.epoch_shards(epoch)) for epoch in sorted({ref[0] for ref in refs})}
+        wanted: dict[str, set[int]] = {}
+        for epoch, pos, ordinal in refs:
+            wanted.setdefault(self.paths[orders[epoch][pos]], set()).add(ordinal)
+        found = {path: read_groups(path, ordinals) for path, ordinals in wanted.items()}
+        self.buffer = []
+        for epoch, pos, ordinal in refs:
+            path = self.paths[orders[epoch][pos]]
+            key, members, error = found[path].get(ordinal, (None, None, "the sample is gone from its shard"))
+            if members is None and error is None:
+                error = "the sample could not be re-read on resume"
+            self.buffer.append(_Raw((epoch, pos, ordinal), path, key or f"#{ordinal}", members, error))
+
+
+@dataclass
+class _SlotPlan:
+    """Everything one reader slot needs; picklable, so a DataLoader worker can build its slot from it."""
+
+    kind: str
+    cfg: ModelConfig
+    sources: list[SourceSpec]
+    paths: dict[str, list[str]]
+    slot: int
+    slots: int
+    seed: int
+    origin: int
+    normalizer: Normalizer | None
+    max_bad_in_a_row: int
+    buffer_size: int
+    affordance_optional: bool
+    where: str
+    state: dict = field(default_factory=dict)
+
+
+class _SlotStream:
+    """The validated, normalised samples of one reader slot, its sources mixed by weight."""
+
+    def __init__(self, plan: _SlotPlan):
+        self.plan = plan
+        shared = (plan.seed, plan.origin, plan.kind)
+        self.readers = [_SourceReader(spec, plan.paths[spec.name], plan.slot, plan.slots, shared, plan.buffer_size,
+                                      plan.where, self._unreadable) for spec in plan.sources]
+        total = sum(spec.weight for spec in plan.sources)
+        self.cumulative = np.cumsum([spec.weight / total for spec in plan.sources]).tolist()
+        self.salt = (*shared, plan.slot)
+        self.draws = self.bad_samples = self.bad_in_a_row = self.bad_shards = 0
+        if plan.state:
+            self.load_state_dict(plan.state)
+
+    def _unreadable(self, exc: ShardUnreadable) -> None:
+        self.bad_shards += 1
+        log.warning("skipping unreadable shard (%d so far, %s): %s", self.bad_shards, self.plan.where, exc)
+
+    def _pick(self) -> _SourceReader:
+        u = sample_seed(*self.salt, "mix", self.draws) / HASH_RANGE
+        self.draws += 1
+        for reader, edge in zip(self.readers, self.cumulative):
+            if u < edge:
+                return reader
+        return self.readers[-1]
+
+    def next(self) -> dict:
+        plan = self.plan
+        reader = self._pick()
+        while True:
+            raw = reader.draw()
+            try:
+                if raw.error is not None:
+                    raise BadSample(raw.error, raw.shard, raw.key)
+                sample = validate(raw.members, plan.cfg, plan.kind, raw.shard, raw.key, plan.affordance_optional)
+            except BadSample as exc:
+                self.bad_samples += 1
+                self.bad_in_a_row += 1
+                log.warning("skipping bad %s sample (%d so far, %s): %s", plan.kind, self.bad_samples, plan.where,
+                            exc)
+                if self.bad_in_a_row >= plan.max_bad_in_a_row:
+                    raise TooManyBadSamples(f"{self.bad_in_a_row} bad {plan.kind} samples in a row ({plan.where}); "
+                                            f"the last: {exc}") from None
+                continue
+            self.bad_in_a_row = 0
+            if plan.normalizer is not None:
+                sample = plan.normalizer(sample)
+            sample.update(__key__=raw.key, __shard__=raw.shard, __source__=reader.spec.name, __epoch__=raw.ref[0])
+            return sample
+
+    def state_dict(self) -> dict:
+        return {"draws": self.draws, "bad_samples": self.bad_samples, "bad_in_a_row": self.bad_in_a_row,
+                "bad_shards": self.bad_shards, "sources": {r.spec.name: r.state_dict() for r in self.readers}}
+
+    def load_state_dict(self, state: dict) -> None:
+        for name in ("draws", "bad_samples", "bad_in_a_row", "bad_shards"):
+            setattr(self, name, int(state[name]))
+        for reader in self.readers:
+            reader.load_state_dict(state["sources"][reader.spec.name])
+
+
+class _WorkerStreams(IterableDataset):
+    """DataLoader worker ``j`` of ``W`` runs slot ``(j + rotation) % W`` forever, sending its state with each sample."""
+
+    def __init__(self, plans: list[_SlotPlan], rotation: int):
+        self.plans, self.rotation = plans, rotation
+
+    def __iter__(self):
+        info = get_worker_info()
+        if info is None:
+            raise RuntimeError("_WorkerStreams runs inside DataLoader workers only")
+        worker = (info.id + self.rotation) % info.num_workers
+        slot = _SlotStream(self.plans[worker])
+        while True:
+            sample = slot.next()
+            yield worker, sample, slot.state_dict()
+
+
+class SampleStream:
+    """The samples of one kind for one rank: an endless iterator of validated, typed sample dicts.
+
+    ``sources``: entries ``{name, kind, shards, weight}`` (see :class:`SourceSpec`), all of one kind.
+    A sample is ``{"meta": dict, "rgb": tensor, ...}`` (float32, see :mod:`schema`) plus
+    provenance ``__key__``, ``__shard__``, ``__source__`` and ``__epoch__``. ``stats``: None, a
+    statistics file (or a list of them) or a loaded mapping; used for robot samples only.
+    ``num_workers`` 0 reads in this process; more uses that many DataLoader worker processes.
+    """
+
+    def __init__(self, sources: Sequence, rank: int, world_size: int, seed: int, cfg: ModelConfig, stats=None,
+                 max_bad_in_a_row: int = 20, *, num_workers: int = 0, buffer_size: int = 64,
+                 affordance_optional: bool = False):
+        specs = [SourceSpec.parse(s) for s in sources]
+        if not specs:
+            raise ValueError("SampleStream needs at least one data source")
+        kinds = {s.kind for s in specs}
+        if len(kinds) != 1:
+            raise ValueError(f"one SampleStream reads one kind; sources {[s.name for s in specs]} have kinds {kinds}")
+        names = [s.name for s in specs]
+        if len(set(names)) != len(names):
+            raise ValueError(f"data source names must be unique, got {names}")
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} outside world size {world_size}")
+        if max_bad_in_a_row < 1 or num_workers < 0:
+            raise ValueError("max_bad_in_a_row must be at least 1 and num_workers at least 0")
+        self.kind = kinds.pop()
+        self.specs, self.rank, self.world_size, self.seed, self.cfg = specs, rank, world_size, int(seed), cfg
+        self.num_workers, self.buffer_size, self.max_bad_in_a_row = num_workers, buffer_size, max_bad_in_a_row
+        self.affordance_optional = affordance_optional
+        self.paths = {s.name: s.expand() for s in specs}
+        loaded = resolve_stats(stats)
+        self.normalizer = Normalizer(loaded, cfg) if loaded is not None and self.kind == ROBOT else None
+        self.origin = 0
+        self.delivered = 0
+        self._slot_states: list[dict] = [{} for _ in range(max(1, num_workers))]
+        self._local: _SlotStream | None = None
+        self._loader_iter = None
+
+    @property
+    def slots_per_rank(self) -> int:
+        return max(1, self.num_workers)
+
+    def _plan(self, worker: int) -> _SlotPlan:
+        w = self.slots_per_rank
+        where = f"rank {self.rank}/{self.world_size}" + (f" worker {worker}/{w}" if self.num_workers else "")
+        return _SlotPlan(self.kind, self.cfg, self.specs, self.paths, self.rank * w + worker, self.world_size * w,
+                         self.seed, self.origin, self.normalizer, self.max_bad_in_a_row, self.buffer_size,
+                         self.affordance_optional, where, self._slot_states[worker])
+
+    def __iter__(self) -> SampleStream:
+        return self
+
+    def __next__(self) -> dict:
+        if self.num_workers == 0:
+            if self._local is None:
+                self._local = _SlotStream(self._plan(0))
+            sample = self._local.next()
+        else:
+            if self._loader_iter is None:
+                plans = [self._plan(w) for w in range(self.num_workers)]
+                loader = DataLoader(_WorkerStreams(plans, self.delivered % self.num_workers), batch_size=None,
+                                    num_workers=self.num_workers, in_order=True)
+                self._loader_iter = iter(loader)
+            worker, sample, state = next(self._loader_iter)
+            if worker != self.delivered % self.num_workers:
+                raise RuntimeError(f"DataLoader delivered worker {worker}'s sample out of turn "
+                                   f"(expected worker {self.delivered % self.num_workers})")
+            self._slot_states[worker] = state
+        self.delivered += 1
+        return sample
+
+    def _states(self) -> list[dict]:
+        if self._local is not None:
+            return [self._local.state_dict()]
+        return [dict(s) for s in self._slot_states]
+
+    @property
+    def bad_samples(self) -> int:
+        """Bad samples skipped in all of this rank's delivered samples (cumulative over resumes)."""
+        return sum(int(s.get("bad_samples", 0)) for s in self._states())
+
+    @property
+    def bad_shards(self) -> int:
+        return sum(int(s.get("bad_shards", 0)) for s in self._states())
+
+    def state_dict(self) -> dict:
+        return {"version": STATE_VERSION, "kind": self.kind, "rank": self.rank, "world_size": self.world_size,
+                "num_workers": self.num_workers, "seed": self.seed, "origin": self.origin,
+                "delivered": self.delivered, "sources": [s.name for s in self.specs], "slots": self._states()}
+
+    def load_state_dict(self, state: dict) -> None:
+        ours = self.state_dict()
+        for name in ("version", "kind", "rank", "world_size", "num_workers", "seed", "sources"):
+            if state.get(name) != ours[name]:
+                raise ValueError(f"{self.kind} data state was saved with {name}={state.get(name)!r}, this stream has "
+                                 f"{ours[name]!r}: an exact resume is impossible; use restart(position)")
+        self.close()
+        self.origin, self.delivered = int(state["origin"]), int(state["delivered"])
+        self._slot_states = [dict(s) for s in state["slots"]]
+        if self.num_workers == 0 and self._slot_states[0]:
+            self._local = _SlotStream(self._plan(0))  # re-reads the buffers now, so a bad state fails here
+
+    def restart(self, position: int) -> None:
+        """A fresh, deterministic sequence salted with ``position`` (for a changed world size or worker count)."""
+        self.close()
+        self.origin, self.delivered = int(position), 0
+        self._slot_states = [{} for _ in range(self.slots_per_rank)]
+
+    def close(self) -> None:
+        """Stop worker processes (a later ``next`` starts them again from the current state)."""
+        if self._local is not None:
+            self._slot_states = [self._local.state_dict()]
+            self._local = None
+        self._loader_iter = None  # the DataLoader iterator shuts its workers down when collected
+
+
+# ------------------------------------------------------------------------------------------------- trainer source
+
+def collate(samples: list[dict], device) -> dict:
+    """Stack the tensors of the samples; pad 'text' to the longest and add 'text_mask' (False on padding).
+
+    A tensor that only some samples have (afd/heat with ``affordance_optional``) is left out of the batch."""
+    names = [k for k, v in samples[0].items() if isinstance(v, torch.Tensor) and all(k in s for s in samples)]
+    batch = {}
+    for name in names:
+        if name == "text":
+            longest = max(s["text"].shape[0] for s in samples)
+            text = torch.zeros(len(samples), longest, samples[0]["text"].shape[1])
+            mask = torch.zeros(len(samples), longest, dtype=torch.bool)
+            for i, s in enumerate(samples):
+                text[i, : s["text"].shape[0]] = s["text"]
+                mask[i, : s["text"].shape[0]] = True
+            batch["text"], batch["text_mask"] = text.to(device), mask.to(device)
+        else:
+            batch[name] = torch.stack([s[name] for s in samples]).to(device)
+    return batch
+
+
+class ShardSource:
+    """Micro-batches from webdataset shards, with :class:`~awam_dist.data.synthetic.SyntheticSource`'s interface.
+
+    One :class:`SampleStream` per kind that ``sources`` names. ``batch`` draws
+    ``train.micro_batch_size`` samples of the kind from this rank's stream and adds the
+    per-sample 'noise' of :func:`sample_noise`, seeded by the global sample index exactly as
+    the synthetic source does. Robot batches carry 'action' and 'state', human batches neither.
+    """
+
+    def __init__(self, cfg: Config, model, rank: int, world_size: int, sources: Sequence, *, stats=None,
+                 num_workers: int = 0, max_bad_in_a_row: int = 20, buffer_size: int = 64,
+                 affordance_optional: bool = False):
+        self.cfg, self.model, self.rank, self.world_size = cfg, model, rank, world_size
+        self.batch_size = cfg.train.micro_batch_size
+        self.cursor = 0  # micro-batches served
+        specs = [SourceSpec.parse(s) for s in sources]
+        stats = resolve_stats(stats)
+        self.streams = {kind: SampleStream([s for s in specs if s.kind == kind], rank, world_size, cfg.run.seed,
+                                           cfg.model, stats, max_bad_in_a_row, num_workers=num_workers,
+                                           buffer_size=buffer_size, affordance_optional=affordance_optional)
+                        for kind in KINDS if any(s.kind == kind for s in specs)}
+        if not self.streams:
+            raise ValueError("ShardSource needs at least one data source")
+
+    @classmethod
+    def from_config(cls, cfg: Config, model, rank: int, world_size: int) -> ShardSource:
+        """From ``data.sources``, ``data.stats``, ``data.num_workers``, ``data.max_bad_in_a_row``,
+        ``data.shuffle_buffer`` and ``data.affordance_optional`` (all but the first optional)."""
+        data = cfg.data
+        return cls(cfg, model, rank, world_size, list(data.sources), stats=getattr(data, "stats", None) or None,
+                   num_workers=getattr(data, "num_workers", 0), max_bad_in_a_row=getattr(data, "max_bad_in_a_row", 20),
+                   buffer_size=getattr(data, "shuffle_buffer", 64),
+                   affordance_optional=getattr(data, "affordance_optional", False))
+
+    def batch(self, step: int, micro: int, kind: str, device: torch.device) -> dict:
+        """This rank's micro-batch: collated samples plus 'text_mask' and the per-sample 'noise' draws."""
+        if kind not in self.streams:
+            raise DataSourceError(f"a {kind} micro-batch was asked for but no data source has kind '{kind}' "
+                                  f"(sources cover: {', '.join(self.streams)})")
+        stream = self.streams[kind]
+        batch = collate([next(stream) for _ in range(self.batch_size)], device)
+        first = self.rank * self.batch_size
+        batch["noise"] = sample_noise(self.model, self.cfg.run.seed, step, micro,
+                                      range(first, first + self.batch_size), device)
+        self.cursor += 1
+        return batch
+
+    @property
+    def bad_samples(self) -> int:
+        return sum(stream.bad_samples for stream in self.streams.values())
+
+    def state_dict(self) -> dict:
+        return {"cursor": self.cursor, "rank": self.rank, "world_size": self.world_size,
+                "streams": {kind: stream.state_dict() for kind, stream in self.streams.items()}}
+
+    def load_state_dict(self, state: dict) -> None:
+        if sorted(state["streams"]) != sorted(self.streams):
+            raise ValueError(f"data state has streams {sorted(state['streams'])}, this source {sorted(self.streams)}")
+        self.cursor = int(state["cursor"])
+        for kind, stream in self.streams.items():
+            stream.load_state_dict(state["streams"][kind])
+
+    def restart(self, step: int) -> None:
+        """Position after ``step`` optimiser steps on a changed world size: every stream restarts salted by ``step``."""
+        self.cursor = step * self.cfg.train.grad_accum
+        for stream in self.streams.values():
+            stream.restart(step)
+
+    def close(self) -> None:
+        for stream in self.streams.values():
+            stream.close()
