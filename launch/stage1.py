@@ -1,4 +1,5 @@
-"""Stage I pre-training (DESIGN section 5).
+"""Stage I pre-training (DESIGN section 5); every robot micro-batch takes the joint path until the
+curriculum (awam_dist/train/schedule.py, the training issue) lands.
 
     accelerate launch --config_file configs/accelerate/cpu_gloo.yaml launch/stage1.py --config configs/stage1_toy.yaml
 """

@@ -363,6 +363,7 @@ def test_shard_source_batches_feed_the_model(tmp_path):
     assert resumed.cursor == source.cursor == 3 and resumed.bad_samples == 0
     data = SimpleNamespace(sources=[human], stats=None, num_workers=0, max_bad_in_a_row=5)  # proposed config keys
     only_human = ShardSource.from_config(replace(CFG, data=data), model, 0, 1)
-    assert list(only_human.streams) == [HUMAN] and only_human.batch(0, 0, HUMAN, torch.device("cpu"))["rgb"].shape[0] == 2
+    assert list(only_human.streams) == [HUMAN]
+    assert only_human.batch(0, 0, HUMAN, torch.device("cpu"))["rgb"].shape[0] == 2
     with pytest.raises(DataSourceError, match="no data source has kind 'robot'"):
         only_human.batch(0, 0, ROBOT, torch.device("cpu"))

@@ -141,7 +141,7 @@ class Unit:
     in_fp32: bool
 
 
-def fsdp_units(model: AffordanceWAM) -> list[Unit]:
+def planned_units(model: AffordanceWAM) -> list[Unit]:
     """The FSDP2 units of ``parallelize``: those of ``fsdp_groups``, then the root (the leftovers)."""
     names = {id(p): n for n, p in model.named_parameters()}
     module_names = {id(m): n for n, m in model.named_modules()}
@@ -341,7 +341,7 @@ def same(planned: int, measured: int) -> str:
 def measured_table(config: str, world_sizes: list[int], overrides: list[str]) -> None:
     path = Path(config) if Path(config).exists() else REPO / config  # relative to here or to the repository
     model, cfg = meta_model(path, overrides)
-    units = fsdp_units(model)
+    units = planned_units(model)
     results = []
     for n in world_sizes:
         t0 = time.perf_counter()
@@ -376,7 +376,7 @@ def measured_table(config: str, world_sizes: list[int], overrides: list[str]) ->
 
 def planned_table() -> None:
     model, cfg = meta_model(FULL)
-    units = fsdp_units(model)
+    units = planned_units(model)
     count = {name: sum(p.numel() for p in part.parameters()) for name, part in model.named_children()}
     backbone = sum(p.numel() for n, p in model.world.named_parameters() if not n.startswith(("afd_", "heat_")))
     total = sum(count.values())

@@ -7,9 +7,10 @@ r m .. r m + m - 1. Two ranks with m = 1 therefore see exactly the samples one r
 m = 2 sees, and the same holds for the per-sample noise draws (:func:`sample_noise`).
 
 Samples are drawn around a few fixed prototype clips (a prototype plus 10% noise), so the
-model has something to learn and its losses fall. The source's state is its cursor (the
-number of micro-batches served); a resumed run restores it, and a run on a different world
-size restarts it from the step deterministically.
+model has something to learn and its losses fall. The samples are a function of the step,
+so the source needs no state to resume; it still keeps the interface a shard reader needs
+(``state_dict``: the number of micro-batches served, restored on resume; ``restart(step)``
+for a different world size).
 """
 
 from __future__ import annotations

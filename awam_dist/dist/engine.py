@@ -1,6 +1,6 @@
 """The FSDP2 backend behind the trainer interface (DeepSpeed's twin lives in deepspeed.py).
 
-The trainer talks to an engine through five calls:
+The trainer talks to an engine (the ``Engine`` protocol) through these calls:
 
 - ``micro_step(batch, scale, pending, **loss_kwargs)``: forward (the model's loss) and
   backward of one micro-batch; ``pending`` names the parts of the model ('world', 'action',
@@ -28,7 +28,10 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
 
 import torch
 
@@ -47,6 +50,24 @@ class StepReport:
     grad_norm: float  # global L2 norm before clipping (nan/inf when the step was skipped for it)
     skipped: bool
     lr: float  # the learning rate this step used
+
+
+class Engine(Protocol):
+    """What the trainer needs from a backend: FSDP2Engine below, DeepSpeedEngine in deepspeed.py."""
+
+    model: torch.nn.Module  # called as model(batch, **loss_kwargs) -> dict of loss terms
+    module: AffordanceWAM  # the model itself, for shapes and calls other than the loss
+    native_save: Callable[[Path], None] | None  # a backend's own checkpoint files, beside the DCP entries
+    native_load: Callable[[Path], None] | None
+
+    def load_pretrained(self, path: str) -> None: ...
+
+    def micro_step(self, batch: dict, scale: float, pending: frozenset[str] = frozenset(),
+                   **loss_kwargs) -> dict[str, torch.Tensor]: ...
+
+    def optimizer_step(self, skip: bool = False) -> StepReport: ...
+
+    def checkpoint_states(self) -> dict: ...
 
 
 def freeze(model: torch.nn.Module, prefixes: list[str]) -> None:
@@ -127,7 +148,7 @@ class FSDP2Engine:
                 "lr_schedule": self.schedule}
 
 
-def build_engine(cfg: Config, env: DistEnv):
+def build_engine(cfg: Config, env: DistEnv) -> Engine:
     if cfg.dist.backend == "deepspeed":
         from awam_dist.dist.deepspeed import DeepSpeedEngine  # imported only when used: deepspeed is heavy
 

@@ -34,6 +34,8 @@ from awam_dist.model.awam import AffordanceWAM
 from awam_dist.model.weights import load_wan_weights
 
 log = logging.getLogger(__name__)
+# FSDP2 warns whenever a unit returns a view; the model never modifies a unit's output in place.
+warnings.filterwarnings("ignore", message="FSDP2-wrapped module .* returned a view tensor")
 
 DTYPES = {"bf16": torch.bfloat16, "fp32": torch.float32}
 
@@ -68,6 +70,8 @@ def apply_activation_checkpointing(model: AffordanceWAM, mode: str) -> None:
 
 
 def apply_compile(model: AffordanceWAM, device: torch.device) -> None:
+    """Compile each block in place. Not yet run on a GPU here, nor combined with the hook-based
+    activation checkpointing above; check both on the first GPU run."""
     if device.type != "cuda":
         raise ConfigError("dist.compile=true compiles blocks for CUDA; this run is on CPU (set dist.compile=false)")
     for block in blocks(model):
@@ -109,8 +113,6 @@ def fsdp_units(model: AffordanceWAM) -> list[tuple[FSDPModule, str]]:
 
 
 def apply_fsdp(model: AffordanceWAM, env: DistEnv, cfg: DistConfig) -> None:
-    # FSDP2 warns whenever a unit returns a view; the model never modifies a unit's output in place.
-    warnings.filterwarnings("ignore", message="FSDP2-wrapped module .* returned a view tensor")
     reduce_dtype = DTYPES[cfg.reduce_dtype]
     # Inputs are not cast: the model keeps its residual stream, timesteps and targets in fp32 and
     # casts to each layer's weight dtype itself.
