@@ -161,8 +161,8 @@ def test_stats_applied_on_load(tmp_path):
     assert sorted(keys(epoch)) == sorted(written)
     for sample in epoch:
         raw = written[sample["__key__"]]
-        std_state = np.array(entry["state"]["std"]), np.array(entry["state"]["mean"])
-        want_state = (raw["state"] - std_state[1]) / np.where(std_state[0] < 1e-6, 1.0, std_state[0])
+        mean, std = np.array(entry["state"]["mean"]), np.array(entry["state"]["std"])
+        want_state = (raw["state"] - mean) / np.where(std < 1e-6, 1.0, std)
         want_action = (raw["action"] - np.array(entry["action"]["mean"])) / np.array(entry["action"]["std"])
         torch.testing.assert_close(sample["state"], torch.tensor(want_state, dtype=torch.float32))
         torch.testing.assert_close(sample["action"], torch.tensor(want_action, dtype=torch.float32))
@@ -220,7 +220,8 @@ def test_resume_from_state_continues_exactly(tmp_path, workers):
     again = SampleStream([a, b], 1, 3, 3, M, num_workers=workers, buffer_size=4)
     again.restart(10)
     assert keys(take(other_world, 8)) == keys(take(again, 8))
-    other_world.close(), again.close()
+    other_world.close()
+    again.close()
 
 
 def test_mixing_by_weight(tmp_path):

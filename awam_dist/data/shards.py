@@ -5,11 +5,11 @@ tar in webdataset's layout, ``<key>.<member>`` with a sample's members next to e
 :class:`ShardWriter` writes through webdataset's ``TarWriter`` with encoding off: this module
 encodes arrays itself with ``np.save(..., allow_pickle=False)`` and dicts as JSON. Reading
 uses :mod:`tarfile` directly (with webdataset's key/suffix split) rather than webdataset's
-pipeline: that pipeline's handlers lose the key of a failing sample, it accepts a tar cut
-at a member boundary as complete, and its default decoders unpickle ``.pyd``/``.pickle``
-members. Here the only decoders are numpy without pickle and json (:func:`schema.validate`),
-a shard without its end-of-archive marker counts as truncated, and a member's data is read
-only by the reader that owns its sample.
+pipeline: its error handlers get an exception, not the key and shard of the sample to skip,
+it takes a tar cut at a member boundary for a complete one, and its default decoders
+unpickle ``.pyd``/``.pickle`` members. Here the only decoders are numpy without pickle and
+json (:func:`schema.validate`), a shard without its end-of-archive marker counts as
+truncated, and a member's data is read only by the reader that owns its sample.
 
 **Statistics** (:func:`write_stats` / :func:`load_stats`): one JSON file beside a data set's
 shards, ``{"normalization": "mean_std", "datasets": {name: {"action": {"mean": [d_A],
@@ -30,11 +30,13 @@ is split by sample instead: every slot reads every shard and keeps the samples w
 that cover it. Slots run their epochs independently (shard counts need not divide evenly).
 
 **Shuffling and mixing.** Each (source, slot) keeps a shuffle buffer of ``buffer_size`` raw
-samples (undecoded member bytes, so memory is the stored size): it is filled in read order and
-the draw number ``k`` takes entry ``hash(seed, source, k) % len``. A stream mixes the sources
-of its kind by weight: delivery ``k`` picks the source from ``hash(seed, kind, slot, k)``
-and cumulative weights, then validates drawn samples until one is good. All randomness is
-counter-based (sha256 of the parts), so a position is a few integers.
+samples (undecoded member bytes, so memory is about buffer_size x stored sample size per
+source and slot): it is filled in read order and draw ``k`` takes entry
+``hash(seed, source, slot, k) % len``. A stream mixes the sources of its kind by weight:
+delivery ``k`` picks the source from ``hash(seed, kind, slot, k)`` and cumulative weights,
+then validates that source's draws until one is good (so bad data does not shift the mix).
+All randomness is counter-based (sha256 of the parts), so a position is a few integers.
+Samples are decoded to float32 on the reading side (the worker, with workers).
 
 **Bad data.** A sample that fails :func:`schema.validate` or lies in a truncated part of a
 shard is skipped, counted (``bad_samples``) and logged with shard and key; ``max_bad_in_a_row``
