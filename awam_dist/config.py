@@ -22,6 +22,8 @@ from typing import Any
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from awam_dist.data.targets import TargetConfig
+
 
 class ConfigError(ValueError):
     """A configuration file or override does not fit the schema."""
@@ -167,12 +169,29 @@ class DistConfig:
 
 
 @dataclass
-class DataConfig:
-    """The micro-batch source and the human/robot mix (DESIGN section 3)."""
+class DataSourceConfig:
+    """One data set: webdataset shards of one kind, mixed with the others of its kind by weight."""
 
-    source: str = "synthetic"  # synthetic: deterministic shaped batches (until shards exist)
+    name: str = MISSING
+    kind: str = MISSING  # human | robot
+    shards: list[str] = MISSING  # glob or {a..b} patterns of tar files
+    weight: float = 1.0
+
+
+@dataclass
+class DataConfig:
+    """The micro-batch source and the human/robot mix (DESIGN sections 3 and 4)."""
+
+    source: str = "synthetic"  # synthetic: deterministic shaped batches; shards: data.sources
     robot_fraction: float = 0.5  # share of robot micro-batches (paper: 1:1)
     text_tokens: int = 16  # synthetic text length
+    sources: list[DataSourceConfig] = field(default_factory=list)
+    stats: list[str] = field(default_factory=list)  # normalisation statistics files (stats.json); empty = none
+    num_workers: int = 0  # DataLoader workers per rank and kind
+    max_bad_in_a_row: int = 20  # consecutive bad samples on one reader before the run stops
+    shuffle_buffer: int = 64  # samples per source and reader
+    affordance_optional: bool = False  # robot samples may lack afd/heat (Stage II)
+    targets: TargetConfig = field(default_factory=TargetConfig)  # affordance target construction (builders)
 
 
 @dataclass
@@ -198,7 +217,7 @@ CHOICES = {
     "dist.param_dtype": ("bf16", "fp32"),
     "dist.reduce_dtype": ("fp32", "bf16"),
     "dist.activation_checkpointing": ("off", "full", "selective"),
-    "data.source": ("synthetic",),
+    "data.source": ("synthetic", "shards"),
 }
 
 
@@ -286,6 +305,7 @@ def _validate(cfg: Config) -> None:
         raise ConfigError("config key 'train.stop_at' must lie in [0, train.steps]")
     if not 0.0 <= cfg.data.robot_fraction <= 1.0:
         raise ConfigError("config key 'data.robot_fraction' must lie in [0, 1]")
+    _validate_sources(cfg.data)
     if cfg.dist.backend == "deepspeed" and cfg.checkpoint.async_save:
         raise ConfigError("checkpoint.async_save works with dist.backend=fsdp2 only (DeepSpeed saves synchronously)")
     if len(cfg.optim.betas) != 2:
@@ -317,6 +337,23 @@ def _validate(cfg: Config) -> None:
             raise ConfigError("model.action.dim must be divisible by model.action.cross_head_dim")
     if m.history_frames + m.action.chunk > (m.history_slots + m.future_slots - 1) * m.frames_per_slot + 1:
         raise ConfigError("model.history_frames + model.action.chunk exceeds the frames covered by the latent slots")
+
+
+def _validate_sources(data: DataConfig) -> None:
+    for i, source in enumerate(data.sources):
+        if source.kind not in ("human", "robot"):
+            raise ConfigError(f"data.sources[{i}] ({source.name}): kind is {source.kind!r}; valid values: human, robot")
+        if source.weight <= 0:
+            raise ConfigError(f"data.sources[{i}] ({source.name}): weight must be positive")
+    if data.num_workers < 0 or data.max_bad_in_a_row < 1 or data.shuffle_buffer < 1:
+        raise ConfigError("data.num_workers must be >= 0, data.max_bad_in_a_row and data.shuffle_buffer >= 1")
+    if data.source == "shards":
+        kinds = {s.kind for s in data.sources}
+        if data.robot_fraction > 0 and "robot" not in kinds:
+            raise ConfigError("data.robot_fraction > 0 but data.sources has no robot source")
+        if data.robot_fraction < 1 and "human" not in kinds:
+            raise ConfigError("data.robot_fraction < 1 but data.sources has no human source "
+                              "(set data.robot_fraction=1.0 to train on robot data only)")
 
 
 def to_yaml(cfg: Config) -> str:

@@ -175,3 +175,33 @@ def test_frozen_world_stays_fixed_while_the_action_expert_trains(tmp_path):
         changed = not (first[name] == last[name]).all()
         assert changed == name.startswith("action."), name
     assert {r["robot_micro_batches"] for r in metrics(tmp_path)} == {1}
+
+
+def test_training_on_shards_resumes_exactly_and_counts_bad_samples(tmp_path):
+    import numpy as np
+
+    from awam_dist.data.shards import ShardWriter
+    from tests.test_shards import make_sample, write_source
+
+    data = tmp_path / "data"
+    human, _ = write_source(data, "human", "human", shards=4, per_shard=6, seed=2)
+    rng = np.random.default_rng(1)
+    with ShardWriter(data / "robot" / "robot-%06d.tar", max_samples=6) as writer:
+        for i in range(24):
+            sample = make_sample(rng, "robot")
+            if i % 6 == 0:  # the first sample of every shard is bad
+                sample["rgb"][0, 0, 0, 0] = np.nan
+            writer.write(f"robot-{i:04d}", sample)
+    robot = {"shards": str(data / "robot" / "*.tar")}
+    sources = ("data.source=shards",
+               f"data.sources=[{{name: robot, kind: robot, shards: ['{robot['shards']}']}}, "
+               f"{{name: human, kind: human, shards: ['{human['shards']}']}}]")
+    args = (*BASE, "train.steps=6", "checkpoint.every=3", "train.micro_batch_size=1", "data.shuffle_buffer=4",
+            *sources)
+    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+    launch(2, straight, *args)
+    launch(2, resumed, *args, "train.stop_at=3")
+    launch(2, resumed, *args)
+    assert max_difference(final_params(resumed), final_params(straight)) == 0.0
+    assert rows(resumed) == rows(straight)
+    assert rows(straight)[-1]["bad_samples"] >= 1 and all(r["loss"] is not None for r in rows(straight))

@@ -806,12 +806,11 @@ class ShardSource:
     @classmethod
     def from_config(cls, cfg: Config, model, rank: int, world_size: int) -> ShardSource:
         """From ``data.sources``, ``data.stats``, ``data.num_workers``, ``data.max_bad_in_a_row``,
-        ``data.shuffle_buffer`` and ``data.affordance_optional`` (all but the first optional)."""
+        ``data.shuffle_buffer`` and ``data.affordance_optional``."""
         data = cfg.data
-        return cls(cfg, model, rank, world_size, list(data.sources), stats=getattr(data, "stats", None) or None,
-                   num_workers=getattr(data, "num_workers", 0), max_bad_in_a_row=getattr(data, "max_bad_in_a_row", 20),
-                   buffer_size=getattr(data, "shuffle_buffer", 64),
-                   affordance_optional=getattr(data, "affordance_optional", False))
+        return cls(cfg, model, rank, world_size, list(data.sources), stats=list(data.stats) or None,
+                   num_workers=data.num_workers, max_bad_in_a_row=data.max_bad_in_a_row,
+                   buffer_size=data.shuffle_buffer, affordance_optional=data.affordance_optional)
 
     def batch(self, step: int, micro: int, kind: str, device: torch.device) -> dict:
         """This rank's micro-batch: collated samples plus 'text_mask' and the per-sample 'noise' draws."""

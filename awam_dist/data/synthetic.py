@@ -77,6 +77,11 @@ class SyntheticSource:
         self.cursor += 1
         return batch
 
+    bad_samples = 0  # generated samples are never bad
+
+    def close(self) -> None:
+        """Nothing to release (a shard source stops its workers here)."""
+
     def state_dict(self) -> dict:
         return {"cursor": self.cursor, "rank": self.rank, "world_size": self.world_size}
 

@@ -15,6 +15,7 @@ attempt of a launch (TORCHELASTIC_RESTART_COUNT 0), so a launcher with restarts 
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -28,6 +29,7 @@ import torch.distributed as dist
 
 from awam_dist.config import Config, ConfigError, load_config, to_yaml
 from awam_dist.data.sampler import ROBOT, batch_kinds
+from awam_dist.data.shards import ShardSource
 from awam_dist.data.synthetic import SyntheticSource
 from awam_dist.dist.checkpoint import (
     CONFIG,
@@ -127,16 +129,26 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.yaml").write_text(to_yaml(cfg))
     engine = build_engine(cfg, env)
-    source = SyntheticSource(cfg, engine.module, env.rank, env.world_size)
+    if cfg.data.source == "shards":
+        source = ShardSource.from_config(cfg, engine.module, env.rank, env.world_size)
+    else:
+        source = SyntheticSource(cfg, engine.module, env.rank, env.world_size)
     checkpointer = Checkpointer(run_dir, cfg.checkpoint, env.rank, env.world_size, config_yaml=to_yaml(cfg))
     state = TrainerState()
 
+    # The data position goes in as one JSON string: DCP loads into the structure of the current state, and a
+    # reader's state (buffers, positions) changes its shape as it runs.
     def rank_state() -> dict:
-        return {"data": source.state_dict(), "rng": rng_state()}
+        return {"data": json.dumps(source.state_dict()), "rng": rng_state()}
 
     def set_rank_state(loaded: dict) -> None:
-        source.load_state_dict(loaded["data"])
         set_rng_state(loaded["rng"])
+        try:
+            source.load_state_dict(json.loads(loaded["data"]))
+        except ValueError as exc:  # the shard list or the worker count changed since the save
+            log.warning("rank %d cannot continue its data position (%s); it restarts deterministically from "
+                        "step %d", env.rank, exc, state.step)
+            source.restart(state.step)
 
     states = {**engine.checkpoint_states(), "trainer": ObjectState(lambda: asdict(state), state.load),
               rank_key(env.rank): ObjectState(rank_state, set_rank_state)}
@@ -180,9 +192,12 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
         state.skipped_in_row = state.skipped_in_row + 1 if report.skipped else 0
         elapsed = time.perf_counter() - start
         samples = grad_accum * cfg.train.micro_batch_size * env.world_size
+        bad = torch.tensor([float(source.bad_samples)], device=env.device)
+        dist.all_reduce(bad)
         metrics.write({"step": state.step, **logged, "lr": report.lr, "grad_norm": report.grad_norm,
                        "kinds": kinds, "robot_micro_batches": kinds.count(ROBOT), "skipped": report.skipped,
-                       "skipped_steps": state.skipped_steps, "samples_per_s": samples / elapsed})
+                       "skipped_steps": state.skipped_steps, "bad_samples": int(bad.item()),
+                       "samples_per_s": samples / elapsed})
         if state.skipped_in_row >= cfg.train.max_skipped_in_row:
             raise TooManySkippedSteps(f"{state.skipped_in_row} steps in a row had a non-finite loss or gradient "
                                       f"(last at step {state.step}); see {metrics.path}")
@@ -190,5 +205,6 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
             checkpointer.save(state.step, states, engine.native_save)
         checkpointer.poll()
     checkpointer.wait()
+    source.close()  # DataLoader workers end before the process group does
     metrics.close()
     return state
