@@ -10,9 +10,7 @@ import json
 import logging
 import pickle
 import tarfile
-from dataclasses import replace
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -362,8 +360,9 @@ def test_shard_source_batches_feed_the_model(tmp_path):
     again = resumed.batch(4, 0, ROBOT, torch.device("cpu"))
     assert all(torch.equal(after[k], again[k]) for k in ("rgb", "afd", "action", "state", "text"))
     assert resumed.cursor == source.cursor == 3 and resumed.bad_samples == 0
-    data = SimpleNamespace(sources=[human], stats=None, num_workers=0, max_bad_in_a_row=5)  # proposed config keys
-    only_human = ShardSource.from_config(replace(CFG, data=data), model, 0, 1)
+    only_human = ShardSource.from_config(
+        toy_config("train.micro_batch_size=2", "data.source=shards", "data.robot_fraction=0.0",
+                   f"data.sources=[{{name: h, kind: human, shards: ['{human['shards']}']}}]"), model, 0, 1)
     assert list(only_human.streams) == [HUMAN]
     assert only_human.batch(0, 0, HUMAN, torch.device("cpu"))["rgb"].shape[0] == 2
     with pytest.raises(DataSourceError, match="no data source has kind 'robot'"):
