@@ -17,6 +17,8 @@ from __future__ import annotations
 import math
 import random
 
+from awam_dist.seeding import stable_seed
+
 HUMAN, ROBOT = "human", "robot"
 
 
@@ -25,5 +27,5 @@ def batch_kinds(seed: int, step: int, grad_accum: int, robot_fraction: float) ->
     robots = math.floor((step + 1) * grad_accum * robot_fraction + 1e-9) - math.floor(
         step * grad_accum * robot_fraction + 1e-9)
     kinds = [ROBOT] * robots + [HUMAN] * (grad_accum - robots)
-    random.Random(f"kinds/{seed}/{step}").shuffle(kinds)
+    random.Random(stable_seed("kinds", seed, step)).shuffle(kinds)
     return kinds

@@ -81,14 +81,15 @@ from webdataset.tariterators import base_plus_ext
 from awam_dist.config import Config, ModelConfig
 from awam_dist.data.sampler import ROBOT
 from awam_dist.data.schema import KINDS, BadSample, validate
-from awam_dist.data.synthetic import sample_noise, sample_seed
+from awam_dist.data.synthetic import sample_noise
+from awam_dist.seeding import stable_seed
 
 log = logging.getLogger(__name__)
 
 STATE_VERSION = 1
 STATS_FORMAT = "mean_std"
 MIN_STD = 1e-6
-HASH_RANGE = 2.0 ** 63  # sample_seed returns 63-bit integers
+HASH_RANGE = 2.0 ** 63  # stable_seed returns 63-bit integers
 
 
 class DataSourceError(RuntimeError):
@@ -453,7 +454,7 @@ class _SourceReader:
         """Indices into ``paths`` that this slot reads in ``epoch``, in order."""
         if self._order[0] != epoch:
             order = list(range(len(self.paths)))
-            random.Random(sample_seed(*self.salt, "shards", self.spec.name, epoch)).shuffle(order)
+            random.Random(stable_seed(*self.salt, "shards", self.spec.name, epoch)).shuffle(order)
             self._order = (epoch, order if self.split_by_sample else order[self.slot::self.slots])
         return self._order[1]
 
@@ -507,7 +508,7 @@ class _SourceReader:
     def draw(self) -> _Raw:
         while len(self.buffer) < self.buffer_size:
             self.buffer.append(self._read())
-        i = sample_seed(*self.salt, "buffer", self.spec.name, self.slot, self.draws) % len(self.buffer)
+        i = stable_seed(*self.salt, "buffer", self.spec.name, self.slot, self.draws) % len(self.buffer)
         self.draws += 1
         self.buffer[i], self.buffer[-1] = self.buffer[-1], self.buffer[i]
         return self.buffer.pop()
@@ -581,7 +582,7 @@ class _SlotStream:
         log.warning("skipping unreadable shard (%d so far, %s): %s", self.bad_shards, self.plan.where, exc)
 
     def _pick(self) -> _SourceReader:
-        u = sample_seed(*self.salt, "mix", self.draws) / HASH_RANGE
+        u = stable_seed(*self.salt, "mix", self.draws) / HASH_RANGE
         self.draws += 1
         for reader, edge in zip(self.readers, self.cumulative):
             if u < edge:

@@ -15,19 +15,14 @@ for a different world size).
 
 from __future__ import annotations
 
-import hashlib
-
 import torch
 
 from awam_dist.config import Config
 from awam_dist.data.sampler import ROBOT
 from awam_dist.model.awam import AffordanceWAM
+from awam_dist.seeding import stable_seed
 
 PROTOTYPES = 4
-
-
-def sample_seed(*parts) -> int:
-    return int.from_bytes(hashlib.sha256("/".join(map(str, parts)).encode()).digest()[:8], "little") >> 1
 
 
 class SyntheticSource:
@@ -36,7 +31,7 @@ class SyntheticSource:
         self.rank, self.world_size = rank, world_size
         self.batch_size = cfg.train.micro_batch_size
         self.cursor = 0  # micro-batches served
-        g = torch.Generator().manual_seed(sample_seed(cfg.run.seed, "prototypes"))
+        g = torch.Generator().manual_seed(stable_seed(cfg.run.seed, "prototypes"))
         self.prototypes = [self._random_sample(g, robot=True) for _ in range(PROTOTYPES)]
 
     def _random_sample(self, g: torch.Generator, robot: bool) -> dict:
@@ -58,7 +53,7 @@ class SyntheticSource:
 
     def sample(self, step: int, micro: int, index: int, kind: str) -> dict:
         """Global sample ``index`` of micro-batch ``micro`` of step ``step``."""
-        g = torch.Generator().manual_seed(sample_seed(self.cfg.run.seed, "sample", step, micro, index))
+        g = torch.Generator().manual_seed(stable_seed(self.cfg.run.seed, "sample", step, micro, index))
         proto = self.prototypes[int(torch.randint(PROTOTYPES, (), generator=g))]
         jitter = self._random_sample(g, robot=kind == ROBOT)
         sample = {k: proto[k] + 0.1 * v for k, v in jitter.items()}
@@ -95,6 +90,6 @@ class SyntheticSource:
 
 def sample_noise(model: AffordanceWAM, seed: int, step: int, micro: int, indices, device) -> dict:
     """Per-sample loss draws (see ``AffordanceWAM.draw_noise``), seeded by the global sample index."""
-    draws = [model.draw_noise(1, torch.Generator().manual_seed(sample_seed(seed, "noise", step, micro, i)))
+    draws = [model.draw_noise(1, torch.Generator().manual_seed(stable_seed(seed, "noise", step, micro, i)))
              for i in indices]
     return {k: torch.cat([d[k] for d in draws]).to(device) for k in draws[0]}

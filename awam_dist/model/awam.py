@@ -18,23 +18,17 @@ World only (the World is never shaped by the action loss).
 
 from __future__ import annotations
 
-import hashlib
-
 import torch
 from torch import nn
 
 from awam_dist.config import ModelConfig
+from awam_dist.seeding import stable_seed
 from awam_dist.model import flow
 from awam_dist.model.action import ActionExpert
 from awam_dist.model.codec import AffordanceCodec
 from awam_dist.model.world import WorldExpert
 
 KV = list[tuple[torch.Tensor, torch.Tensor]]
-
-
-def module_seed(seed: int, name: str) -> int:
-    """A 63-bit seed for the parameters of the module at ``name``."""
-    return int.from_bytes(hashlib.sha256(f"{seed}/{name}".encode()).digest()[:8], "little") >> 1
 
 
 class AffordanceWAM(nn.Module):
@@ -63,7 +57,7 @@ class AffordanceWAM(nn.Module):
         part, _, inner = name.partition(".")
         with torch.random.fork_rng(devices=[]):
             if seed is not None:
-                torch.manual_seed(module_seed(seed, name))
+                torch.manual_seed(stable_seed(seed, name))
             getattr(self, part).init_parameters(inner, module)
 
     # ----------------------------------------------------------------------------- forward

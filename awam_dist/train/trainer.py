@@ -80,14 +80,16 @@ def parts_pending(later_kinds: list[str]) -> frozenset[str]:
     return frozenset({"world", "codec"} | ({"action"} if ROBOT in later_kinds else set()))
 
 
-def reduce_terms(terms: list[tuple[str, dict[str, torch.Tensor]]], env: DistEnv) -> dict[str, float]:
-    """Means over all ranks and micro-batches; loss_action over robot micro-batches only (absent if none).
+def reduce_terms(terms: list[tuple[str, dict[str, torch.Tensor]]], env: DistEnv, bad_samples: int) -> dict:
+    """Means over all ranks and micro-batches; loss_action over robot micro-batches only (absent if none);
+    'bad_samples' summed over ranks.
 
     Also checks the SPMD rule at run time: every rank must have run the same kinds, or the step stops
     with an error instead of hanging in a later collective.
     """
     zero = torch.zeros((), dtype=torch.float64, device=env.device)
-    sums = torch.stack([sum((micro[name].double() for _, micro in terms if name in micro), zero) for name in TERMS])
+    sums = torch.stack([sum((micro[name].double() for _, micro in terms if name in micro), zero) for name in TERMS]
+                       + [zero + bad_samples])
     counts = [sum(name in micro for _, micro in terms) for name in TERMS]
     code = float(sum(2 ** i for i, (kind, _) in enumerate(terms) if kind == ROBOT))
     guard = torch.tensor([code, -code], dtype=torch.float64, device=env.device)
@@ -96,8 +98,9 @@ def reduce_terms(terms: list[tuple[str, dict[str, torch.Tensor]]], env: DistEnv)
     if guard[0] != -guard[1]:
         raise RuntimeError("ranks ran different micro-batch kinds in one step (the SPMD rule of DESIGN section 3 "
                            "is broken): the kind sequence must come from data/sampler.py alone")
-    means = (sums / env.world_size).tolist()
-    return {name: means[i] / counts[i] for i, name in enumerate(TERMS) if counts[i]}
+    totals = sums.tolist()
+    means = {name: totals[i] / (counts[i] * env.world_size) for i, name in enumerate(TERMS) if counts[i]}
+    return {**means, "bad_samples": int(totals[-1])}
 
 
 def check_resumed_config(cfg: Config, checkpoint: Path, env: DistEnv) -> None:
@@ -124,16 +127,16 @@ def check_resumed_config(cfg: Config, checkpoint: Path, env: DistEnv) -> None:
 
 
 def train(cfg: Config, env: DistEnv) -> TrainerState:
-    run_dir = Path(cfg.run.dir)
+    run_dir, resolved = Path(cfg.run.dir), to_yaml(cfg)
     if env.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.yaml").write_text(to_yaml(cfg))
+        (run_dir / CONFIG).write_text(resolved)
     engine = build_engine(cfg, env)
     if cfg.data.source == "shards":
         source = ShardSource.from_config(cfg, engine.module, env.rank, env.world_size)
     else:
         source = SyntheticSource(cfg, engine.module, env.rank, env.world_size)
-    checkpointer = Checkpointer(run_dir, cfg.checkpoint, env.rank, env.world_size, config_yaml=to_yaml(cfg))
+    checkpointer = Checkpointer(run_dir, cfg.checkpoint, env.rank, env.world_size, config_yaml=resolved)
     state = TrainerState()
 
     # The data position goes in as one JSON string: DCP loads into the structure of the current state, and a
@@ -185,19 +188,16 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
             noise = batch.pop("noise")
             terms.append((kind, engine.micro_step(batch, 1 / grad_accum, parts_pending(kinds[micro + 1:]),
                                                   noise=noise)))
-        logged = reduce_terms(terms, env)
-        report = engine.optimizer_step(skip=not all(map(math.isfinite, logged.values())))
+        logged = reduce_terms(terms, env, source.bad_samples)
+        report = engine.optimizer_step(skip=not all(math.isfinite(logged[name]) for name in TERMS if name in logged))
         state.step += 1
         state.skipped_steps += report.skipped
         state.skipped_in_row = state.skipped_in_row + 1 if report.skipped else 0
         elapsed = time.perf_counter() - start
         samples = grad_accum * cfg.train.micro_batch_size * env.world_size
-        bad = torch.tensor([float(source.bad_samples)], device=env.device)
-        dist.all_reduce(bad)
         metrics.write({"step": state.step, **logged, "lr": report.lr, "grad_norm": report.grad_norm,
                        "kinds": kinds, "robot_micro_batches": kinds.count(ROBOT), "skipped": report.skipped,
-                       "skipped_steps": state.skipped_steps, "bad_samples": int(bad.item()),
-                       "samples_per_s": samples / elapsed})
+                       "skipped_steps": state.skipped_steps, "samples_per_s": samples / elapsed})
         if state.skipped_in_row >= cfg.train.max_skipped_in_row:
             raise TooManySkippedSteps(f"{state.skipped_in_row} steps in a row had a non-finite loss or gradient "
                                       f"(last at step {state.step}); see {metrics.path}")

@@ -45,7 +45,7 @@ def main() -> None:
     terms = {"loss": torch.ones(()), "loss_rgb": torch.ones(())}
     kinds = [ROBOT, HUMAN] if env.rank == 1 else [HUMAN, ROBOT]
     try:
-        reduce_terms([(kind, terms) for kind in kinds], env)
+        reduce_terms([(kind, terms) for kind in kinds], env, bad_samples=0)
         guard = "no error"
     except RuntimeError as exc:
         guard = str(exc)
