@@ -36,13 +36,11 @@ def test_resume_auto_takes_the_newest_complete_checkpoint(tmp_path, caplog):
         checkpointer.resolve(str(truncated))
 
 
-def test_latest_is_preferred_when_complete(tmp_path):
-    older, newer = fake_checkpoint(tmp_path, 4), fake_checkpoint(tmp_path, 8)
-    checkpointer = Checkpointer(tmp_path, CheckpointConfig(), rank=0, world_size=1)
-    (tmp_path / "checkpoints" / "latest").write_text("step_00000004\n")
-    assert checkpointer.resolve("auto") == older
-    (older / "__0_0.distcp").write_bytes(b"")
-    assert checkpointer.resolve("auto") == newer
+def test_a_crash_before_latest_is_rewritten_loses_nothing(tmp_path):
+    fake_checkpoint(tmp_path, 4)
+    newer = fake_checkpoint(tmp_path, 8)
+    (tmp_path / "checkpoints" / "latest").write_text("step_00000004\n")  # step 8 renamed into place, then a crash
+    assert Checkpointer(tmp_path, CheckpointConfig(), rank=0, world_size=1).resolve("auto") == newer
 
 
 def test_resuming_from_an_older_checkpoint_branches_the_run(tmp_path, monkeypatch):
@@ -52,7 +50,6 @@ def test_resuming_from_an_older_checkpoint_branches_the_run(tmp_path, monkeypatc
     assert not newer.exists() and (tmp_path / "checkpoints" / "abandoned" / newer.name).is_dir()
     assert (tmp_path / "checkpoints" / "latest").read_text().strip() == older.name
     fake_checkpoint(tmp_path, 6)
-    (tmp_path / "checkpoints" / "latest").write_text("step_00000006\n")  # as its publication writes it
     monkeypatch.setenv("TORCHELASTIC_RESTART_COUNT", "1")  # a launcher restart continues, not branches again
     assert checkpointer.resolve(str(older)).name == "step_00000006"
 

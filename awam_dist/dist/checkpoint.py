@@ -7,8 +7,8 @@ position and RNG states), the run's resolved ``config.yaml``, and ``complete.jso
 world size, and the size of every file), written last. A save goes to ``.tmp-step_<N>``, is renamed into place
 once every rank has written, and only then is ``checkpoints/latest`` rewritten (by
 os.replace), so an interrupted save never replaces a usable checkpoint. ``run.resume=auto``
-takes the checkpoint ``latest`` names if it is complete, else the newest whose files all
-match ``complete.json``; a truncated or half-written one is skipped with a warning. DCP reshards model and optimiser state to any
+takes the highest step whose files all match ``complete.json`` (``latest`` is for people
+and tools); a truncated or half-written one is skipped with a warning. DCP reshards model and optimiser state to any
 world size; per-rank entries are loaded only when the world size is unchanged.
 
 Checkpoints are trusted artefacts of this project (DCP's metadata is pickled); share
@@ -278,11 +278,8 @@ class Checkpointer:
             if problem:
                 raise FileNotFoundError(f"run.resume={resume} is not a complete checkpoint: {problem}")
             return path
-        latest = self.root / LATEST
-        if latest.is_file():  # the newest published checkpoint, normally also the highest step
-            named = self.root / latest.read_text().strip()
-            if named.is_dir() and completeness_problem(named) is None:
-                return named
+        # The highest complete step, not `latest`: a crash between publishing a checkpoint and rewriting `latest`
+        # must not cost the newest one (branches move newer checkpoints aside, see _adopt).
         for path in reversed(self._steps()):
             problem = completeness_problem(path)
             if problem is None:
