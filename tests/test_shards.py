@@ -20,7 +20,7 @@ from awam_dist.data.sampler import HUMAN, ROBOT
 from awam_dist.data.schema import BadSample, clip_frames, validate
 from awam_dist.data.shards import (DataSourceError, SampleStream, ShardSource, ShardWriter, StatsError,
                                    TooManyBadSamples, compute_stats, encode_sample, load_stats, write_stats)
-from awam_dist.data.synthetic import sample_noise
+from awam_dist.data.synthetic import random_shard_sample, sample_noise
 from tests.conftest import random_model, toy_config
 
 CFG = toy_config("train.micro_batch_size=2")
@@ -29,21 +29,7 @@ M = CFG.model
 
 def make_sample(rng: np.random.Generator, kind: str, dataset: str = "toy", afd_dtype=np.uint8,
                 text_len: int | None = None) -> dict:
-    c, h, w = M.latent_channels, M.latent_height, M.latent_width
-    fields = (M.future_slots * M.frames_per_slot, M.image_height, M.image_width)
-    sample = {
-        "meta": {"source": kind, "dataset": dataset, "embodiment": "human" if kind == HUMAN else "sawyer",
-                 "instruction": "push the puck to the goal", "fps": 10, "frames": list(range(clip_frames(M)))},
-        "rgb": rng.standard_normal((c, M.history_slots + M.future_slots, h, w)).astype(np.float16),
-        "heat": rng.standard_normal((c, M.future_slots, h, w)).astype(np.float32),
-        "afd": (rng.integers(0, 256, fields, dtype=np.uint8) if afd_dtype == np.uint8
-                else rng.random(fields).astype(np.float16)),
-        "text": rng.standard_normal((text_len or int(rng.integers(1, 9)), M.world.text_dim)).astype(np.float16),
-    }
-    if kind == ROBOT:
-        sample["state"] = rng.standard_normal(M.action.state_dim)  # float64, as raw robot logs often are
-        sample["action"] = rng.standard_normal((M.action.chunk, M.action.action_dim)).astype(np.float32)
-    return sample
+    return random_shard_sample(rng, M, kind, dataset, afd_dtype, text_len)
 
 
 def write_source(root: Path, name: str, kind: str, shards: int, per_shard: int, seed: int = 0,

@@ -10,15 +10,18 @@ Samples are drawn around a few fixed prototype clips (a prototype plus 10% noise
 model has something to learn and its losses fall. The samples are a function of the step,
 so the source needs no state to resume; it still keeps the interface a shard reader needs
 (``state_dict``: the number of micro-batches served, restored on resume; ``restart(step)``
-for a different world size).
+for a different world size). :func:`random_shard_sample` makes random samples in the shard
+format, for the shard tests and the loader benchmark.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
-from awam_dist.config import Config
-from awam_dist.data.sampler import ROBOT
+from awam_dist.config import Config, ModelConfig
+from awam_dist.data.sampler import HUMAN, ROBOT
+from awam_dist.data.schema import clip_frames
 from awam_dist.model.awam import AffordanceWAM
 from awam_dist.seeding import stable_seed
 
@@ -93,3 +96,23 @@ def sample_noise(model: AffordanceWAM, seed: int, step: int, micro: int, indices
     draws = [model.draw_noise(1, torch.Generator().manual_seed(stable_seed(seed, "noise", step, micro, i)))
              for i in indices]
     return {k: torch.cat([d[k] for d in draws]).to(device) for k in draws[0]}
+
+
+def random_shard_sample(rng: np.random.Generator, cfg: ModelConfig, kind: str, dataset: str = "toy",
+                        afd_dtype=np.uint8, text_len: int | None = None) -> dict:
+    """A random sample in the shard format (data/schema.py) of ``cfg``'s shapes, for tests and benchmarks."""
+    c, h, w = cfg.latent_channels, cfg.latent_height, cfg.latent_width
+    fields = (cfg.future_slots * cfg.frames_per_slot, cfg.image_height, cfg.image_width)
+    sample = {
+        "meta": {"source": kind, "dataset": dataset, "embodiment": "human" if kind == HUMAN else "sawyer",
+                 "instruction": "push the puck to the goal", "fps": 10, "frames": list(range(clip_frames(cfg)))},
+        "rgb": rng.standard_normal((c, cfg.history_slots + cfg.future_slots, h, w)).astype(np.float16),
+        "heat": rng.standard_normal((c, cfg.future_slots, h, w)).astype(np.float32),
+        "afd": (rng.integers(0, 256, fields, dtype=np.uint8) if afd_dtype == np.uint8
+                else rng.random(fields).astype(np.float16)),
+        "text": rng.standard_normal((text_len or int(rng.integers(1, 9)), cfg.world.text_dim)).astype(np.float16),
+    }
+    if kind == ROBOT:
+        sample["state"] = rng.standard_normal(cfg.action.state_dim)  # float64, as raw robot logs often are
+        sample["action"] = rng.standard_normal((cfg.action.chunk, cfg.action.action_dim)).astype(np.float32)
+    return sample
