@@ -94,12 +94,16 @@ class FSDP2Engine:
     native_save = None  # everything lives in DCP
     native_load = None
 
-    def __init__(self, cfg: Config, env: DistEnv):
+    def __init__(self, cfg: Config, env: DistEnv, initialise: bool = True):
+        """``initialise=False`` (a resumed run) allocates the shards without computing initial values."""
         self.cfg, self.env = cfg, env
         with torch.device("meta"):
             model = AffordanceWAM(cfg.model)
         parallelize(model, env, cfg.dist)
-        materialise(model, env.device, cfg.run.seed)
+        if initialise:
+            materialise(model, env.device, cfg.run.seed)
+        else:
+            model.to_empty(device=env.device)
         freeze(model, cfg.train.freeze)
         self.units = fsdp_units(model)
         for unit, _ in self.units:
@@ -148,9 +152,10 @@ class FSDP2Engine:
                 "lr_schedule": self.schedule}
 
 
-def build_engine(cfg: Config, env: DistEnv) -> Engine:
+def build_engine(cfg: Config, env: DistEnv, initialise: bool = True) -> Engine:
+    """The backend ``dist.backend`` names; ``initialise=False`` when a checkpoint will fill every value."""
     if cfg.dist.backend == "deepspeed":
         from awam_dist.dist.deepspeed import DeepSpeedEngine  # imported only when used: deepspeed is heavy
 
-        return DeepSpeedEngine(cfg, env)
-    return FSDP2Engine(cfg, env)
+        return DeepSpeedEngine(cfg, env)  # initialises block by block in any case
+    return FSDP2Engine(cfg, env, initialise)

@@ -131,12 +131,15 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
     if env.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / CONFIG).write_text(resolved)
-    engine = build_engine(cfg, env)
+    checkpointer = Checkpointer(run_dir, cfg.checkpoint, env.rank, env.world_size, config_yaml=resolved)
+    resume = checkpointer.resolve(cfg.run.resume)
+    if resume is not None:
+        check_resumed_config(cfg, resume, env)
+    engine = build_engine(cfg, env, initialise=resume is None)  # a resumed model gets every value from DCP
     if cfg.data.source == "shards":
         source = ShardSource.from_config(cfg, engine.module, env.rank, env.world_size)
     else:
         source = SyntheticSource(cfg, engine.module, env.rank, env.world_size)
-    checkpointer = Checkpointer(run_dir, cfg.checkpoint, env.rank, env.world_size, config_yaml=resolved)
     state = TrainerState()
 
     # The data position goes in as one JSON string: DCP loads into the structure of the current state, and a
@@ -156,9 +159,7 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
     states = {**engine.checkpoint_states(), "trainer": ObjectState(lambda: asdict(state), state.load),
               rank_key(env.rank): ObjectState(rank_state, set_rank_state)}
 
-    resume = checkpointer.resolve(cfg.run.resume)
     if resume is not None:
-        check_resumed_config(cfg, resume, env)
         saved_world = read_meta(resume)["world_size"]
         to_load = dict(states)
         if saved_world != env.world_size:
