@@ -82,6 +82,7 @@ from awam_dist.config import Config, ModelConfig
 from awam_dist.data.sampler import ROBOT
 from awam_dist.data.schema import KINDS, BadSample, validate
 from awam_dist.data.synthetic import sample_noise
+from awam_dist.files import write_text_atomically
 from awam_dist.seeding import stable_seed
 
 log = logging.getLogger(__name__)
@@ -229,11 +230,8 @@ def write_stats(path: str | Path, stats: Mapping[str, Mapping]) -> None:
                                       "std": [float(v) for v in entry[part]["std"]]} for part in ("action", "state")}
         if "count" in entry:
             datasets[str(name)]["count"] = int(entry["count"])
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps({"normalization": STATS_FORMAT, "datasets": datasets}, indent=1))
-    os.replace(tmp, path)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomically(path, json.dumps({"normalization": STATS_FORMAT, "datasets": datasets}, indent=1))
 
 
 def load_stats(paths: str | Path | Sequence[str | Path]) -> dict[str, dict]:

@@ -39,6 +39,7 @@ from torch.distributed.checkpoint.state_dict import (
 from torch.distributed.checkpoint.stateful import Stateful
 
 from awam_dist.config import CheckpointConfig
+from awam_dist.files import write_text_atomically
 
 log = logging.getLogger(__name__)
 
@@ -138,15 +139,6 @@ def read_meta(path: Path) -> dict:
     return json.loads((path / COMPLETE).read_text())
 
 
-def _write_atomically(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 class Checkpointer:
     """Saves and finds checkpoints of one run directory; every method is called on every rank."""
 
@@ -205,12 +197,12 @@ class Checkpointer:
         if not expected <= files.keys():  # another rank's files not visible here: not a shared file system?
             raise RuntimeError(f"checkpoint {tmp} lacks {sorted(expected - files.keys())} that its metadata names; "
                                f"run.dir must be on a file system that every rank shares")
-        _write_atomically(tmp / COMPLETE, json.dumps({"step": step, "world_size": self.world_size, "files": files},
+        write_text_atomically(tmp / COMPLETE, json.dumps({"step": step, "world_size": self.world_size, "files": files},
                                                      indent=1))
         if final.exists():  # the same step saved again after a resume
             shutil.rmtree(final)
         os.replace(tmp, final)
-        _write_atomically(self.root / LATEST, final.name + "\n")
+        write_text_atomically(self.root / LATEST, final.name + "\n")
         self._prune()
         log.info("saved checkpoint %s", final)
 
@@ -266,7 +258,7 @@ class Checkpointer:
                 os.replace(p, abandoned / p.name)
             log.warning("resuming from %s: the newer checkpoints %s moved to %s", path.name,
                         [p.name for p in newer], abandoned)
-        _write_atomically(self.root / LATEST, path.name + "\n")
+        write_text_atomically(self.root / LATEST, path.name + "\n")
 
     def find(self, resume: str) -> Path | None:
         """'auto' (the newest complete checkpoint, if any), 'never', or a checkpoint path."""

@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 
 from tqdm import tqdm
+
+from awam_dist.files import write_text_atomically
 
 
 def _clean(value):
@@ -37,9 +38,7 @@ class MetricsWriter:
                         dynamic_ncols=True)
         if enabled and self.path.exists():
             kept = [line for line in self.path.read_text().splitlines() if _step_of(line) <= start_step]
-            tmp = self.path.with_name(self.path.name + ".tmp")
-            tmp.write_text("".join(line + "\n" for line in kept))
-            os.replace(tmp, self.path)
+            write_text_atomically(self.path, "".join(line + "\n" for line in kept))
 
     def write(self, row: dict) -> None:
         if not self.enabled:
