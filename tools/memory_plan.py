@@ -112,14 +112,13 @@ from awam_dist.config import load_config
 from awam_dist.data.sampler import HUMAN, ROBOT
 from awam_dist.dist.parallelize import fsdp_groups
 from awam_dist.model.awam import AffordanceWAM
-from awam_dist.train.trainer import parts_pending
+from awam_dist.train.trainer import PARTS_RUN, parts_pending
 
 REPO = Path(__file__).resolve().parents[1]
 TOY = REPO / "configs" / "stage1_toy.yaml"
 FULL = REPO / "configs" / "model" / "awam_5b.yaml"
 STAGE2_FROZEN = ["world", "codec"]  # train.freeze of Stage II (DESIGN section 5)
 STEP_KINDS = [ROBOT, HUMAN]  # the paper's 1 human + 1 robot micro-batch per step (train.grad_accum default 2)
-PARTS_RUN = {HUMAN: {"world", "codec"}, ROBOT: {"world", "action", "codec"}}  # the parts a micro-batch kind runs
 PASSES = {"default": ["dist.defer_reduce_scatter=false"], "defer": ["dist.defer_reduce_scatter=true"]}
 GiB = 2**30
 FP32, BF16 = 4, 2

@@ -28,7 +28,7 @@ import torch
 import torch.distributed as dist
 
 from awam_dist.config import Config, ConfigError, load_config, to_yaml
-from awam_dist.data.sampler import ROBOT, batch_kinds
+from awam_dist.data.sampler import HUMAN, ROBOT, batch_kinds
 from awam_dist.data.shards import ShardSource
 from awam_dist.data.synthetic import SyntheticSource
 from awam_dist.dist.checkpoint import (
@@ -73,11 +73,13 @@ def inject_fault(step: int, env: DistEnv) -> None:
         os.kill(os.getpid(), signal.SIGKILL)
 
 
+# The model parts each kind of micro-batch runs (the SPMD rule: human micro-batches never call the Action Expert).
+PARTS_RUN = {HUMAN: frozenset({"world", "codec"}), ROBOT: frozenset({"world", "action", "codec"})}
+
+
 def parts_pending(later_kinds: list[str]) -> frozenset[str]:
-    """Model parts that a later micro-batch of the step runs: the World (and codec) always, the Action on robot ones."""
-    if not later_kinds:
-        return frozenset()
-    return frozenset({"world", "codec"} | ({"action"} if ROBOT in later_kinds else set()))
+    """Model parts that a later micro-batch of the step runs."""
+    return frozenset().union(*(PARTS_RUN[kind] for kind in later_kinds))
 
 
 def reduce_terms(terms: list[tuple[str, dict[str, torch.Tensor]]], env: DistEnv, bad_samples: int) -> dict:
