@@ -21,7 +21,7 @@ import torch
 
 from awam_dist.config import Config, ModelConfig
 from awam_dist.data.sampler import HUMAN, ROBOT
-from awam_dist.data.schema import clip_frames
+from awam_dist.data.schema import clip_frames, sample_spec
 from awam_dist.model.awam import AffordanceWAM
 from awam_dist.seeding import stable_seed
 
@@ -101,18 +101,20 @@ def sample_noise(model: AffordanceWAM, seed: int, step: int, micro: int, indices
 def random_shard_sample(rng: np.random.Generator, cfg: ModelConfig, kind: str, dataset: str = "toy",
                         afd_dtype=np.uint8, text_len: int | None = None) -> dict:
     """A random sample in the shard format (data/schema.py) of ``cfg``'s shapes, for tests and benchmarks."""
-    c, h, w = cfg.latent_channels, cfg.latent_height, cfg.latent_width
-    fields = (cfg.future_slots * cfg.frames_per_slot, cfg.image_height, cfg.image_width)
+    shapes = {spec.name: spec.shape for spec in sample_spec(cfg, kind)}
     sample = {
         "meta": {"source": kind, "dataset": dataset, "embodiment": "human" if kind == HUMAN else "sawyer",
                  "instruction": "push the puck to the goal", "fps": 10, "frames": list(range(clip_frames(cfg)))},
-        "rgb": rng.standard_normal((c, cfg.history_slots + cfg.future_slots, h, w)).astype(np.float16),
-        "heat": rng.standard_normal((c, cfg.future_slots, h, w)).astype(np.float32),
-        "afd": (rng.integers(0, 256, fields, dtype=np.uint8) if afd_dtype == np.uint8
-                else rng.random(fields).astype(np.float16)),
-        "text": rng.standard_normal((text_len or int(rng.integers(1, 9)), cfg.world.text_dim)).astype(np.float16),
+        "rgb": rng.standard_normal(shapes["rgb"]).astype(np.float16),
     }
-    if kind == ROBOT:
-        sample["state"] = rng.standard_normal(cfg.action.state_dim)  # float64, as raw robot logs often are
-        sample["action"] = rng.standard_normal((cfg.action.chunk, cfg.action.action_dim)).astype(np.float32)
+    if "heat" in shapes:
+        sample["heat"] = rng.standard_normal(shapes["heat"]).astype(np.float32)
+    if "afd" in shapes:
+        sample["afd"] = (rng.integers(0, 256, shapes["afd"], dtype=np.uint8) if afd_dtype == np.uint8
+                         else rng.random(shapes["afd"]).astype(np.float16))
+    text_shape = (text_len or int(rng.integers(1, 9)), shapes["text"][1])
+    sample["text"] = rng.standard_normal(text_shape).astype(np.float16)
+    if "action" in shapes:
+        sample["state"] = rng.standard_normal(shapes["state"])  # float64, as raw robot logs often are
+        sample["action"] = rng.standard_normal(shapes["action"]).astype(np.float32)
     return sample
