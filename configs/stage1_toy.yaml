@@ -1,4 +1,5 @@
-# Stage I at toy size on CPU: 10 steps of the toy model, one human + one robot micro-batch each.
+# Stage I at toy size on CPU: 10 steps of the toy model, one human + one robot micro-batch each,
+# on the embedded MetaWorld data set at data/toy (built by `make data` / `make demo` / the tests).
 #   accelerate launch --config_file configs/accelerate/cpu_gloo.yaml launch/stage1.py --config configs/stage1_toy.yaml
 defaults: [model/toy.yaml]
 run:
@@ -15,3 +16,9 @@ checkpoint:
   keep: 2
 dist:
   device: cpu
+data:
+  source: shards  # paths are relative to the working directory (the repository root)
+  sources:
+    - {name: metaworld_robot, kind: robot, shards: ["data/toy/robot/*.tar"]}
+    - {name: metaworld_human, kind: human, shards: ["data/toy/human/*.tar"]}
+  stats: [data/toy/stats.json]

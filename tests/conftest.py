@@ -28,6 +28,16 @@ def random_model(*overrides: str, seed: int = 0) -> AffordanceWAM:
     return model
 
 
+@pytest.fixture(scope="session")
+def toy_data() -> Path:
+    """The embedded MetaWorld toy data set at data/toy (what configs/stage1_toy.yaml reads), built if missing."""
+    from tools.build_metaworld import TOY_DATA, main
+
+    if not (TOY_DATA / "report.json").exists():
+        main(["--toy"])
+    return TOY_DATA
+
+
 @pytest.fixture
 def generator():
     return torch.Generator().manual_seed(1234)

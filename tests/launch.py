@@ -26,7 +26,10 @@ def launch(nproc: int, run_dir: Path, *overrides: str, config: Path = TOY, env: 
            ) -> subprocess.CompletedProcess:
     """Run launch/stage1.py on ``nproc`` CPU ranks (torchrun --standalone unless ``launcher`` is given)."""
     launcher = launcher or (sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}")
-    cmd = [*launcher, str(STAGE1), "--config", str(config), f"run.dir={run_dir}", "dist.device=cpu", *overrides]
+    # Synthetic data unless a test asks for shards: its samples are a function of the global sample
+    # index, so runs at different world sizes see the same data and can be compared parameter by parameter.
+    cmd = [*launcher, str(STAGE1), "--config", str(config), f"run.dir={run_dir}", "dist.device=cpu",
+           "data.source=synthetic", *overrides]
     full_env = {**os.environ, "OMP_NUM_THREADS": "1", **(env or {})}
     timeout = timeout or 200 + 100 * nproc  # ranks share 2 cores in CI
     proc = subprocess.run(cmd, cwd=REPO, env=full_env, capture_output=True, text=True, timeout=timeout)

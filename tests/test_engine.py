@@ -193,7 +193,7 @@ def test_training_on_shards_resumes_exactly_and_counts_bad_samples(tmp_path):
                 sample["rgb"][0, 0, 0, 0] = np.nan
             writer.write(f"robot-{i:04d}", sample)
     robot = {"shards": str(data / "robot" / "*.tar")}
-    sources = ("data.source=shards",
+    sources = ("data.source=shards", "data.stats=[]",
                f"data.sources=[{{name: robot, kind: robot, shards: ['{robot['shards']}']}}, "
                f"{{name: human, kind: human, shards: ['{human['shards']}']}}]")
     args = (*BASE, "train.steps=6", "checkpoint.every=3", "train.micro_batch_size=1", "data.shuffle_buffer=4",

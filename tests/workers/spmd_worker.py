@@ -22,7 +22,8 @@ from awam_dist.train.trainer import parts_pending, reduce_terms
 
 
 def main() -> None:
-    cfg = load_config(sys.argv[1], ["dist.device=cpu", "train.micro_batch_size=1", "train.grad_accum=3"])
+    cfg = load_config(sys.argv[1], ["dist.device=cpu", "data.source=synthetic", "train.micro_batch_size=1",
+                                    "train.grad_accum=3"])
     env = setup(cfg.dist)
     engine = FSDP2Engine(cfg, env)
     source = SyntheticSource(cfg, engine.module, env.rank, env.world_size)

@@ -1,0 +1,148 @@
+"""The frozen encoders that data builders run: the video VAE and the text encoder.
+
+Real runs load Wan2.2's VAE as diffusers ``AutoencoderKLWan`` and the umT5-XXL encoder as
+transformers ``UMT5EncoderModel`` (with its tokenizer) from local directories, e.g. the
+``vae/``, ``text_encoder/`` and ``tokenizer/`` folders of a diffusers Wan2.2-TI2V-5B
+checkout. Tests and the toy data use :meth:`FrozenEncoders.tiny`: randomly initialised
+instances of the same two classes, sized from the model config (z_dim = latent channels,
+spatial stride 16, temporal stride 4, text width = ``world.text_dim``) with transformers'
+byte-level ``ByT5Tokenizer``, which needs no vocabulary file. :meth:`FrozenEncoders.save`
+writes them in the same layout beside the data so that later tools (previews, sampling)
+decode with exactly the weights the data was encoded with.
+
+Conventions (those of diffusers' Wan pipelines):
+
+- video in: uint8 frames ``[B, T, H, W, 3]`` -> ``[-1, 1]``; latents are the posterior mode,
+  normalised per channel as ``(z - latents_mean) / latents_std`` from the VAE config;
+- text: tokenised to at most ``max_text_tokens`` (truncated), encoder's last hidden state,
+  trimmed to the real token count; stored as float16.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from awam_dist.config import ModelConfig
+
+SPATIAL_STRIDE = 16  # Wan2.2 VAE: patch 2 then three 2x downsamples
+TEMPORAL_STRIDE = 4
+RANDOM_MARK = "RANDOM"  # file beside saved tiny encoders
+
+
+class EncoderMismatch(ValueError):
+    """Encoders whose output shapes do not fit the model config."""
+
+
+class FrozenEncoders:
+    """Video VAE + text encoder in eval mode without gradients, checked against a model config."""
+
+    def __init__(self, vae, text_encoder, tokenizer, cfg: ModelConfig, device: str | torch.device = "cpu",
+                 dtype: torch.dtype = torch.float32, random: bool = False):
+        self.cfg, self.device, self.dtype = cfg, torch.device(device), dtype
+        self.random = random  # randomly initialised (tiny) encoders: latents carry the frames, decodes are noise
+        self.vae = vae.to(self.device) if dtype == torch.float32 else vae.to(self.device, dtype)
+        self.vae.eval().requires_grad_(False)
+        self.text_encoder = text_encoder.to(self.device, dtype).eval().requires_grad_(False)
+        self.tokenizer = tokenizer
+        z_dim, text_dim = self.vae.config.z_dim, self.text_encoder.config.d_model
+        if z_dim != cfg.latent_channels or text_dim != cfg.world.text_dim:
+            raise EncoderMismatch(f"encoders give {z_dim} latent channels and {text_dim}-wide text, the model "
+                                  f"expects {cfg.latent_channels} and {cfg.world.text_dim}")
+        if (cfg.image_height, cfg.image_width) != (cfg.latent_height * SPATIAL_STRIDE,
+                                                    cfg.latent_width * SPATIAL_STRIDE):
+            raise EncoderMismatch(f"frames of {cfg.image_height} x {cfg.image_width} do not encode to the "
+                                  f"{cfg.latent_height} x {cfg.latent_width} latent grid (stride {SPATIAL_STRIDE})")
+        mean, std = self.vae.config.latents_mean, self.vae.config.latents_std
+        if len(mean) != z_dim or len(std) != z_dim:
+            raise EncoderMismatch(f"VAE config has {len(mean)}/{len(std)} latents_mean/std entries for z_dim {z_dim}")
+        self.latents_mean = torch.tensor(mean, device=self.device).view(1, -1, 1, 1, 1)
+        self.latents_std = torch.tensor(std, device=self.device).view(1, -1, 1, 1, 1)
+        self._text_cache: dict[str, np.ndarray] = {}
+
+    @classmethod
+    def tiny(cls, cfg: ModelConfig, seed: int = 0) -> FrozenEncoders:
+        """Randomly initialised small encoders of the real classes, the same for a given seed."""
+        from diffusers import AutoencoderKLWan
+        from transformers import ByT5Tokenizer, UMT5Config, UMT5EncoderModel
+
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            vae = AutoencoderKLWan(base_dim=16, decoder_base_dim=16, z_dim=cfg.latent_channels, dim_mult=[1, 2, 4, 4],
+                                   num_res_blocks=1, temperal_downsample=[False, True, True], in_channels=12,
+                                   out_channels=12, patch_size=2, is_residual=True,
+                                   scale_factor_spatial=SPATIAL_STRIDE, scale_factor_temporal=TEMPORAL_STRIDE,
+                                   latents_mean=[0.0] * cfg.latent_channels, latents_std=[1.0] * cfg.latent_channels)
+            tokenizer = ByT5Tokenizer()
+            width = cfg.world.text_dim
+            text = UMT5EncoderModel(UMT5Config(vocab_size=len(tokenizer), d_model=width, d_kv=max(width // 4, 8),
+                                               d_ff=2 * width, num_layers=2, num_heads=4,
+                                               relative_attention_num_buckets=8, pad_token_id=tokenizer.pad_token_id))
+        return cls(vae, text, tokenizer, cfg, random=True)
+
+    @classmethod
+    def from_pretrained(cls, cfg: ModelConfig, vae_path: str | Path, text_path: str | Path,
+                        tokenizer_path: str | Path | None = None, device: str = "cpu",
+                        dtype: torch.dtype = torch.float32, random: bool = False) -> FrozenEncoders:
+        """Load from local directories only (``local_files_only``: never a download)."""
+        from diffusers import AutoencoderKLWan
+        from transformers import AutoTokenizer, UMT5EncoderModel
+
+        for path in (vae_path, text_path, tokenizer_path or text_path):
+            if not Path(path).is_dir():
+                raise FileNotFoundError(f"encoder directory {path} does not exist")
+        vae = AutoencoderKLWan.from_pretrained(str(vae_path), local_files_only=True)
+        text = UMT5EncoderModel.from_pretrained(str(text_path), local_files_only=True)
+        tokenizer = AutoTokenizer.from_pretrained(str(tokenizer_path or text_path), local_files_only=True)
+        return cls(vae, text, tokenizer, cfg, device, dtype, random)
+
+    @classmethod
+    def load(cls, directory: str | Path, cfg: ModelConfig, device: str = "cpu") -> FrozenEncoders:
+        """Encoders written by :meth:`save` (``directory/{vae,text_encoder,tokenizer}``)."""
+        directory = Path(directory)
+        return cls.from_pretrained(cfg, directory / "vae", directory / "text_encoder", directory / "tokenizer", device,
+                                   random=(directory / RANDOM_MARK).exists())
+
+    def save(self, directory: str | Path) -> None:
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        if self.random:
+            (directory / RANDOM_MARK).write_text("randomly initialised by FrozenEncoders.tiny: decoded latents are noise\n")
+        self.vae.save_pretrained(directory / "vae")
+        self.text_encoder.save_pretrained(directory / "text_encoder")
+        self.tokenizer.save_pretrained(directory / "tokenizer")
+
+    @torch.no_grad()
+    def encode_video(self, frames: np.ndarray, batch_size: int = 8) -> np.ndarray:
+        """uint8 ``[B, T, H, W, 3]`` -> normalised latents ``[B, C, 1 + (T - 1) / 4, h, w]`` float16."""
+        frames = np.asarray(frames)
+        if frames.dtype != np.uint8 or frames.ndim != 5 or frames.shape[-1] != 3:
+            raise ValueError(f"frames must be uint8 [B, T, H, W, 3], got {frames.dtype} {list(frames.shape)}")
+        out = []
+        for start in range(0, len(frames), batch_size):
+            x = torch.from_numpy(frames[start:start + batch_size]).to(self.device)
+            x = x.permute(0, 4, 1, 2, 3).to(self.dtype) / 127.5 - 1.0  # [B, 3, T, H, W]
+            z = self.vae.encode(x).latent_dist.mode().float()
+            out.append(((z - self.latents_mean) / self.latents_std).cpu().numpy().astype(np.float16))
+        return np.concatenate(out)
+
+    @torch.no_grad()
+    def decode_video(self, latents: np.ndarray | torch.Tensor) -> np.ndarray:
+        """Normalised latents ``[B, C, S, h, w]`` -> uint8 frames ``[B, T, H, W, 3]`` (for previews)."""
+        z = torch.as_tensor(np.asarray(latents, dtype=np.float32)).to(self.device)
+        z = z * self.latents_std + self.latents_mean
+        x = self.vae.decode(z.to(self.dtype)).sample.float().clamp(-1, 1)
+        return ((x + 1.0) * 127.5).round().to(torch.uint8).permute(0, 2, 3, 4, 1).cpu().numpy()
+
+    @torch.no_grad()
+    def encode_text(self, text: str) -> np.ndarray:
+        """One instruction -> ``[L, text_dim]`` float16, L = its token count (at most ``max_text_tokens``)."""
+        if text not in self._text_cache:
+            tokens = self.tokenizer([text], max_length=self.cfg.max_text_tokens, truncation=True,
+                                    return_tensors="pt")
+            ids, mask = tokens.input_ids.to(self.device), tokens.attention_mask.to(self.device)
+            hidden = self.text_encoder(input_ids=ids, attention_mask=mask).last_hidden_state[0]
+            self._text_cache[text] = hidden[: int(mask.sum())].float().cpu().numpy().astype(np.float16)
+        return self._text_cache[text]

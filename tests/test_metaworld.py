@@ -1,0 +1,182 @@
+"""The MetaWorld builder: real simulator episodes into shards, checked against the simulator itself.
+
+A module-scoped build of push-v3 (the gripper meets and occludes the puck, so contact points
+and occlusion both occur) is read back, then the episode is replayed from what meta.json
+records: actions must be the scripted expert's, the state the observation's, and the
+affordance peak must sit on the puck as MuJoCo's own segmentation render shows it.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+
+from awam_dist.config import load_config  # noqa: E402
+from awam_dist.data.build import SettingsChanged  # noqa: E402
+from awam_dist.data.shards import SampleStream, iter_shard  # noqa: E402
+from awam_dist.data.sources import metaworld as mw  # noqa: E402
+from tools import build_metaworld  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+CFG = load_config(REPO / "configs" / "stage1_toy.yaml")
+M = CFG.model
+ARGS = ["--episodes", "1", "--tasks", "push-v3", "--clips-per-episode", "2", "--seed", "3"]
+
+warnings.filterwarnings("ignore", message="Constant.*too high")
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("mw")
+    build_metaworld.main(["--out", str(out), *ARGS])
+    return out
+
+
+def raw_samples(shard: Path) -> list[tuple[str, dict, dict]]:
+    """(key, meta, raw arrays) of every sample, decoded without the loader (and without pickle)."""
+    out = []
+    for _, key, members, error in iter_shard(str(shard)):
+        assert error is None
+        arrays = {name.split(".")[0]: np.load(io.BytesIO(raw), allow_pickle=False)
+                  for name, raw in members.items() if name.endswith(".npy")}
+        out.append((key, json.loads(members["meta.json"]), arrays))
+    return out
+
+
+def segmentation_centroid(env, camera: mw.Camera, body: str, renderer) -> tuple[np.ndarray, int]:
+    """Centre of the pixels where MuJoCo's segmentation render shows ``body`` (in the builder's orientation)."""
+    import mujoco
+
+    body_id = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_BODY, body)
+    geoms = [g for g in range(env.model.ngeom) if env.model.geom_bodyid[g] == body_id]
+    renderer.enable_segmentation_rendering()
+    renderer.update_scene(env.data, camera=camera.name)
+    seg = camera.orient(renderer.render().copy())
+    renderer.disable_segmentation_rendering()
+    mask = np.isin(seg[..., 0], geoms) & (seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM)
+    rows, cols = np.nonzero(mask)
+    return np.array([cols.mean(), rows.mean()]) if len(rows) else np.full(2, np.nan), len(rows)
+
+
+def test_layout_shapes_and_ranges(built):
+    assert sorted(p.name for p in (built / "robot").iterdir()) == ["push-v3-000000.tar"]
+    assert sorted(p.name for p in (built / "human").iterdir()) == ["push-v3-000000.tar"]
+    report = json.loads((built / "report.json").read_text())
+    assert report["samples"] == {"robot": 2, "human": 2} and report["episodes"] == 2
+    stats = json.loads((built / "stats.json").read_text())["datasets"]["metaworld"]
+    assert stats["count"] == 2 and len(stats["action"]["mean"]) == 7
+
+    for kind in ("robot", "human"):
+        for key, meta, a in raw_samples(built / kind / "push-v3-000000.tar"):
+            assert meta["source"] == kind and meta["task"] == "push-v3" and meta["fps"] == 20.0
+            assert meta["instruction"] in mw.TASKS["push-v3"].instructions
+            assert meta["camera"] == ("corner" if kind == "robot" else "corner3")
+            assert a["rgb"].shape == (16, 5, 4, 4) and a["heat"].shape == (16, 3, 4, 4)
+            assert a["rgb"].dtype == np.float16 and np.isfinite(a["rgb"]).all() and a["rgb"].std() > 0.01
+            assert a["afd"].shape == (12, 64, 64) and a["afd"].dtype == np.uint8
+            valid = np.array(meta["afd_valid"])
+            assert valid.sum() >= 8, meta  # the puck (or the gripper on it) is seen in most frames
+            assert (a["afd"][valid].reshape(valid.sum(), -1).max(1) == 255).all()  # per-frame peak 1
+            assert (a["afd"][~valid] == 0).all()
+            assert a["text"].shape[1] == 32 and 1 <= a["text"].shape[0] <= M.max_text_tokens
+            if kind == "robot":
+                assert a["state"].shape == (7,) and a["action"].shape == (12, 7)
+                assert np.abs(a["action"]).max() <= 1.0
+                assert (a["action"][:, 3:6] == 0).all() and (a["state"][3:6] == 0).all()
+            else:
+                assert "action" not in a and "state" not in a
+
+    # the loader accepts every sample and normalises the robot ones with the statistics beside the shards
+    sources = [{"name": "r", "kind": "robot", "shards": str(built / "robot" / "*.tar")}]
+    stream = SampleStream(sources, 0, 1, 0, M, stats=built / "stats.json")
+    samples = [next(stream) for _ in range(2)]
+    assert stream.bad_samples == 0
+    assert all(float(s["afd"].max()) == 1.0 for s in samples)
+
+
+def test_replay_actions_state_and_affordance_peak(built):
+    """Re-simulate the recorded episode: the expert's actions, the observed state, the puck under the peak."""
+    import mujoco
+
+    clips = raw_samples(built / "robot" / "push-v3-000000.tar")
+    meta = clips[0][1]
+    env = mw.make_env("push-v3", meta["benchmark_seed"], meta["variant"])
+    policy = mw.scripted_policy("push-v3")
+    obs, _ = env.reset(seed=meta["reset_seed"])
+    camera = mw.Camera(env.model, env.data, "corner", M.image_height, M.image_width)
+    renderer = mujoco.Renderer(env.model, M.image_height, M.image_width)
+    by_frame = {}  # frame -> (expert action, state, puck centroid, pixels)
+    last = max(c[1]["current_frame"] for c in clips) + M.action.chunk
+    for n in range(last + 1):
+        action = np.clip(policy.get_action(obs), -1, 1)
+        by_frame[n] = (mw.seven_d(action), mw.proprio(obs), *segmentation_centroid(env, camera, "obj", renderer))
+        for _ in range(meta["steps_per_frame"]):
+            obs, *_ = env.step(action)
+    renderer.close()
+
+    checked = 0
+    for _, meta, a in clips:
+        c = meta["current_frame"]
+        np.testing.assert_allclose(a["state"], by_frame[c][1], atol=1e-6)
+        expert = np.stack([by_frame[c + k][0] for k in range(M.action.chunk)])
+        np.testing.assert_allclose(a["action"], expert, atol=1e-6)
+        for t, frame in enumerate(meta["frames"][M.history_frames:]):
+            centroid, pixels = by_frame[frame][2:]
+            if not meta["afd_valid"][t] or pixels < 3:
+                continue
+            field = a["afd"][t].astype(np.float32) / 255
+            col, row = np.rint(centroid).astype(int)
+            near = field[max(0, row - 2):row + 3, max(0, col - 2):col + 3]
+            assert near.max() >= 0.9, (frame, centroid, np.unravel_index(field.argmax(), field.shape))
+            checked += 1
+    assert checked >= 6
+
+
+@pytest.mark.parametrize("name", ["corner", "corner3", "behindGripper"])  # rotated, rotated, upright
+def test_projection_matches_segmentation(name):
+    import mujoco
+
+    env = mw.make_env("push-v3", 0, 0)
+    env.reset(seed=0)
+    camera = mw.Camera(env.model, env.data, name, 128, 128)
+    renderer = mujoco.Renderer(env.model, 128, 128)
+    centroid, pixels = segmentation_centroid(env, camera, "obj", renderer)
+    renderer.close()
+    body = env.data.xpos[mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_BODY, "obj")]
+    projected, depth = camera.project(body[None])
+    assert pixels > 10 and depth[0] > 0
+    assert camera.rotated == (name != "behindGripper")
+    assert np.linalg.norm(projected[0] - centroid) < 1.0, (projected, centroid)
+
+
+def test_rerun_skips_finished_units_and_refuses_other_settings(built, tmp_path):
+    shard = built / "robot" / "push-v3-000000.tar"
+    before = shard.stat().st_mtime_ns, shard.read_bytes()
+    build_metaworld.main(["--out", str(built), *ARGS])
+    assert shard.stat().st_mtime_ns == before[0]
+    with pytest.raises(SettingsChanged, match="episodes"):
+        build_metaworld.main(["--out", str(built), *ARGS[:1], "2", *ARGS[2:]])
+    # an interrupted unit (shard written, report not) is redone, byte for byte the same
+    (built / "reports" / "push-v3-000000.json").unlink()
+    build_metaworld.main(["--out", str(built), *ARGS])
+    assert shard.stat().st_mtime_ns != before[0] and shard.read_bytes() == before[1]
+
+
+@pytest.mark.slow
+def test_toy_config_trains_on_the_embedded_metaworld_data(toy_data, tmp_path):
+    """configs/stage1_toy.yaml as a user runs it: data/toy shards on 2 gloo ranks."""
+    from tests.launch import launch, metrics
+
+    launch(2, tmp_path, "data.source=shards", "train.steps=3", "checkpoint.every=3")
+    rows = metrics(tmp_path)
+    assert [r["step"] for r in rows] == [1, 2, 3]
+    assert all(np.isfinite(r["loss"]) and r["bad_samples"] == 0 for r in rows)
+    assert (toy_data / "robot").is_dir() and json.loads((toy_data / "report.json").read_text())["samples"]["robot"] > 0

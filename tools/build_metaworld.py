@@ -1,0 +1,117 @@
+"""Build the embedded MetaWorld data set: scripted-expert episodes rendered offline, encoded into shards.
+
+    .venv/bin/python tools/build_metaworld.py --toy         # data/toy, what configs/stage1_toy.yaml reads
+    .venv/bin/python tools/build_metaworld.py --out data/mw --episodes 20 --tasks reach-v3,push-v3,pick-place-v3
+    .venv/bin/python tools/build_metaworld.py --out data/mw --episodes 200 --tasks reach-v3,push-v3 \\
+        --config configs/stage1_paper.yaml --vae /models/Wan2.2-TI2V-5B-Diffusers/vae \\
+        --text-encoder /models/Wan2.2-TI2V-5B-Diffusers/text_encoder \\
+        --tokenizer /models/Wan2.2-TI2V-5B-Diffusers/tokenizer --device cuda
+
+Writes ``OUT/robot/<task>-<block>.tar`` (robot clips from ``--robot-camera``: RGB, afd, heat,
+text, state, action), ``OUT/human/<task>-<block>.tar`` (action-free clips of the same
+episodes from ``--human-camera``), ``OUT/stats.json`` and ``OUT/report.json`` (clip counts,
+filter rejections, fields left empty); see awam_dist/data/build.py for the layout and
+awam_dist/data/sources/metaworld.py for what an episode records. Shapes come from the
+config's model (``--config``, default the toy run), the affordance-target settings from its
+``data.targets``. Without ``--vae``/``--text-encoder`` tiny random encoders are made and
+saved in ``OUT/encoders``. Rerunning the same command skips finished shards; the output
+depends only on the arguments (``--device`` aside).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import warnings
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from awam_dist.config import load_config  # noqa: E402
+from awam_dist.data.build import Unit, build, check_settings, frozen_encoders  # noqa: E402
+from awam_dist.data.clips import ClipMaker, spread_currents  # noqa: E402
+from awam_dist.data.sources.metaworld import DEFAULT_TASKS, RecordSettings, record_episode, task_spec  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+TOY_DATA = REPO / "data" / "toy"
+TOY_ARGS = ["--out", str(TOY_DATA), "--episodes", "3"]  # 4 tasks x 3 episodes: 36 robot + 36 human clips
+
+
+def parse(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--toy", action="store_true", help=f"the embedded toy data set: {' '.join(TOY_ARGS)}")
+    p.add_argument("--out", type=Path, help="data set directory")
+    p.add_argument("--episodes", type=int, help="episodes per task")
+    p.add_argument("--tasks", default=",".join(DEFAULT_TASKS), help="comma-separated MetaWorld v3 tasks")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--config", type=Path, default=REPO / "configs" / "stage1_toy.yaml",
+                   help="run config whose model fixes the shapes and whose data.targets the fields")
+    p.add_argument("--frames", type=int, default=25, help="frames recorded per episode")
+    p.add_argument("--steps-per-frame", type=int, default=4, help="simulator steps (80 Hz) per frame")
+    p.add_argument("--clips-per-episode", type=int, default=3)
+    p.add_argument("--episodes-per-shard", type=int, default=4)
+    p.add_argument("--robot-camera", default="corner")
+    p.add_argument("--human-camera", default="corner3")
+    p.add_argument("--vae", help="local diffusers AutoencoderKLWan directory (default: tiny random)")
+    p.add_argument("--text-encoder", help="local transformers UMT5EncoderModel directory")
+    p.add_argument("--tokenizer", help="local tokenizer directory (default: --text-encoder)")
+    p.add_argument("--device", default="cpu", help="where the encoders run")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = p.parse_args(TOY_ARGS + argv if "--toy" in argv else argv)
+    if args.out is None or args.episodes is None:
+        p.error("give --out and --episodes (or --toy)")
+    args.tasks = [t for t in args.tasks.split(",") if t]
+    for task in args.tasks:
+        task_spec(task)  # unknown task: an error that lists the known ones
+    if args.episodes < 1 or args.episodes_per_shard < 1:
+        p.error("--episodes and --episodes-per-shard must be at least 1")
+    return args
+
+
+def settings_of(args: argparse.Namespace, cfg) -> dict:
+    """What the data depends on (recorded in OUT/build.json; a rerun must match)."""
+    return {"builder": "metaworld", "config": str(args.config.resolve().relative_to(REPO)) if args.config.resolve(
+            ).is_relative_to(REPO) else str(args.config), "episodes": args.episodes, "tasks": args.tasks,
+            "seed": args.seed, "frames": args.frames, "steps_per_frame": args.steps_per_frame,
+            "clips_per_episode": args.clips_per_episode, "episodes_per_shard": args.episodes_per_shard,
+            "robot_camera": args.robot_camera, "human_camera": args.human_camera,
+            "vae": args.vae, "text_encoder": args.text_encoder, "tokenizer": args.tokenizer,
+            "shapes": {"image": [cfg.model.image_height, cfg.model.image_width],
+                       "latent": [cfg.model.latent_channels, cfg.model.latent_height, cfg.model.latent_width],
+                       "text_dim": cfg.model.world.text_dim}}
+
+
+def main(argv=None) -> dict:
+    args = parse(argv)
+    cfg = load_config(args.config)
+    check_settings(args.out, settings_of(args, cfg))
+    record = RecordSettings(height=cfg.model.image_height, width=cfg.model.image_width, frames=args.frames,
+                            steps_per_frame=args.steps_per_frame, robot_camera=args.robot_camera,
+                            human_camera=args.human_camera)
+    encoders = frozen_encoders(args.out, cfg.model, args.seed, args.vae, args.text_encoder, args.tokenizer,
+                               args.device)
+    maker = ClipMaker(cfg.model, encoders, cfg.data.targets)
+    currents = spread_currents(args.frames, cfg.model, args.clips_per_episode)
+    if not currents:
+        raise SystemExit(f"--frames {args.frames} is too short for one clip")
+    per = args.episodes_per_shard
+    units = [Unit(task, block, range(block * per, min(args.episodes, (block + 1) * per)))
+             for task in args.tasks for block in range((args.episodes + per - 1) // per)]
+
+    def episodes(unit: Unit):
+        for index in unit.work:
+            for episode in record_episode(unit.prefix, index, args.seed, record):
+                yield episode, currents
+
+    with warnings.catch_warnings():  # MetaWorld's policies warn on every episode that they clip to [-1, 1]
+        warnings.filterwarnings("ignore", message="Constant.*too high")
+        report = build(args.out, units, episodes, maker, desc="metaworld")
+    print(f"{args.out}: {report['samples']['robot']} robot and {report['samples']['human']} human clips from "
+          f"{report['episodes']} episodes; filters {report['filters']}")
+    return report
+
+
+if __name__ == "__main__":
+    main()
