@@ -1,0 +1,348 @@
+"""LeRobot-format reader (awam_dist.data.sources.lerobot) and its shard builder (tools/build_lerobot.py).
+
+The tests write tiny LeRobot data sets themselves: v2.1 (one parquet and one mp4 per episode and
+camera, 96 x 80 frames at 20 fps, so resizing and fps resampling are exercised) and v3.0 (two
+episodes per data/video file, located through meta/episodes parquet). Frames show a bright
+square moving over a static textured background; states (6 dims) and actions (7 dims) are ramps.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import av
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from awam_dist.data.build import SettingsChanged
+from awam_dist.data.schema import clip_frames
+from awam_dist.data.shards import MIN_STD, SampleStream, load_stats
+from awam_dist.data.sources.lerobot import LeRobotDataset, LeRobotFormatError, episodes, resize_frames
+from tests.conftest import TOY, toy_config
+from tools.build_lerobot import main as build_main
+
+CFG = toy_config()
+M = CFG.model
+H, W = 80, 96  # native frame size of the written videos
+TASKS = ["pick the red cube", "open the drawer"]
+TOP, WRIST = "observation.images.top", "observation.images.wrist"
+TOLERANCE = 6.0  # mean |decoded - written| per channel value; yuv420p halves the chroma of the 8 px checkers
+
+
+def pick_codec() -> str:
+    for codec in ("libx264", "mpeg4"):
+        try:
+            av.codec.Codec(codec, "w")
+            return codec
+        except Exception:  # not built into this FFmpeg
+            continue
+    pytest.skip("no usable video encoder (libx264 or mpeg4) in PyAV")
+
+
+CODEC = pick_codec()
+
+
+def make_frames(n: int, seed: int, camera: str = TOP) -> np.ndarray:
+    """A static textured background with a 12 x 12 bright square moving 2 px right and 1 px down per frame."""
+    y, x = np.mgrid[0:H, 0:W]
+    background = np.stack([(x * 2 + seed * 30) % 200 + 20, (y * 3) % 180 + 30, ((x // 8 + y // 8) % 2) * 60 + 60],
+                          axis=-1).astype(np.uint8)
+    if camera == WRIST:
+        background = 255 - background
+    frames = np.repeat(background[None], n, axis=0)
+    for i in range(n):
+        x0, y0 = 2 + 2 * i, 2 + i
+        frames[i, y0:y0 + 12, x0:x0 + 12] = 250
+    return frames
+
+
+def write_video(path: Path, frames: np.ndarray, fps: int) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream(CODEC, rate=fps, options={"crf": "8"} if CODEC == "libx264" else {})
+        stream.width, stream.height, stream.pix_fmt = W, H, "yuv420p"
+        if CODEC != "libx264":
+            stream.bit_rate = 8_000_000
+        for frame in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+
+
+def ramps(episode: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    t = np.arange(n, dtype=np.float32)[:, None]
+    state = (t * 0.1 + np.arange(6, dtype=np.float32) + episode).astype(np.float32)
+    action = (episode * 10 + t * 0.01 * np.arange(1, 8, dtype=np.float32) - np.arange(7, dtype=np.float32))
+    return state, action.astype(np.float32)
+
+
+def video_feature(fps: int) -> dict:
+    return {"dtype": "video", "shape": [H, W, 3], "names": ["height", "width", "channels"],
+            "info": {"video.fps": fps, "video.codec": CODEC, "video.pix_fmt": "yuv420p"}}
+
+
+def base_features(fps: int) -> dict:
+    return {TOP: video_feature(fps), WRIST: video_feature(fps),
+            "observation.state": {"dtype": "float32", "shape": [6], "names": [f"s{i}" for i in range(6)]},
+            "action": {"dtype": "float32", "shape": [7], "names": [f"a{i}" for i in range(7)]},
+            **{k: {"dtype": d, "shape": [1], "names": None} for k, d in (
+                ("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"),
+                ("index", "int64"), ("task_index", "int64"))}}
+
+
+def frame_table(episode: int, n: int, fps: int, offset: int, task: int, list_type) -> pa.Table:
+    state, action = ramps(episode, n)
+    return pa.table({
+        "observation.state": pa.array(list(state), type=list_type(6)),
+        "action": pa.array(list(action), type=list_type(7)),
+        "timestamp": pa.array(np.arange(n, dtype=np.float32) / fps, type=pa.float32()),
+        "frame_index": pa.array(np.arange(n), type=pa.int64()),
+        "episode_index": pa.array(np.full(n, episode), type=pa.int64()),
+        "index": pa.array(offset + np.arange(n), type=pa.int64()),
+        "task_index": pa.array(np.full(n, task), type=pa.int64()),
+    })
+
+
+V21_LENGTHS, V21_FPS, V21_TASKS = (40, 34, 22), 20, (0, 1, 0)
+
+
+def write_v21(root: Path) -> None:
+    info = {"codebase_version": "v2.1", "robot_type": "toy_arm", "total_episodes": len(V21_LENGTHS),
+            "total_frames": sum(V21_LENGTHS), "total_tasks": 2, "total_videos": 2 * len(V21_LENGTHS),
+            "total_chunks": 1, "chunks_size": 1000, "fps": V21_FPS, "splits": {"train": f"0:{len(V21_LENGTHS)}"},
+            "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+            "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+            "features": base_features(V21_FPS)}
+    (root / "meta").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+    (root / "meta" / "tasks.jsonl").write_text("".join(json.dumps({"task_index": i, "task": t}) + "\n"
+                                                       for i, t in enumerate(TASKS)))
+    (root / "meta" / "episodes.jsonl").write_text("".join(
+        json.dumps({"episode_index": e, "tasks": [TASKS[V21_TASKS[e]]], "length": n}) + "\n"
+        for e, n in enumerate(V21_LENGTHS)))
+    offset = 0
+    for e, n in enumerate(V21_LENGTHS):
+        path = root / f"data/chunk-000/episode_{e:06d}.parquet"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        # fixed-size lists here (HF datasets' Sequence(length=d)); v3.0 below uses variable lists
+        pq.write_table(frame_table(e, n, V21_FPS, offset, V21_TASKS[e], lambda d: pa.list_(pa.float32(), d)), path)
+        for camera in (TOP, WRIST):
+            write_video(root / f"videos/chunk-000/{camera}/episode_{e:06d}.mp4", make_frames(n, e, camera), V21_FPS)
+        offset += n
+
+
+V3_LENGTHS, V3_FPS, V3_FILES, V3_TASKS = (30, 26, 24), 10, (0, 0, 1), (1, 0, 1)
+
+
+def write_v30(root: Path) -> None:
+    info = {"codebase_version": "v3.0", "robot_type": "toy_arm", "total_episodes": len(V3_LENGTHS),
+            "total_frames": sum(V3_LENGTHS), "total_tasks": 2, "chunks_size": 1000, "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 500, "fps": V3_FPS, "splits": {"train": f"0:{len(V3_LENGTHS)}"},
+            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+            "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+            "features": base_features(V3_FPS)}
+    (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+    # as pandas writes DataFrame({"task_index": ...}, index=tasks): the unnamed index becomes a column
+    tasks = pa.table({"task_index": pa.array([0, 1], pa.int64()), "__index_level_0__": TASKS})
+    pandas_meta = {"index_columns": ["__index_level_0__"], "columns": []}
+    tasks = tasks.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
+    pq.write_table(tasks, root / "meta" / "tasks.parquet")
+    rows, offset = [], 0
+    for file in sorted(set(V3_FILES)):
+        members = [e for e, f in enumerate(V3_FILES) if f == file]
+        tables, videos, start = [], {TOP: [], WRIST: []}, 0.0
+        for e in members:
+            n = V3_LENGTHS[e]
+            tables.append(frame_table(e, n, V3_FPS, offset, V3_TASKS[e], lambda d: pa.list_(pa.float32())))
+            row = {"episode_index": e, "tasks": [TASKS[V3_TASKS[e]]], "length": n, "data/chunk_index": 0,
+                   "data/file_index": file, "dataset_from_index": offset, "dataset_to_index": offset + n}
+            for camera in (TOP, WRIST):
+                videos[camera].append(make_frames(n, e, camera))
+                row |= {f"videos/{camera}/chunk_index": 0, f"videos/{camera}/file_index": file,
+                        f"videos/{camera}/from_timestamp": start, f"videos/{camera}/to_timestamp": start + n / V3_FPS}
+            row |= {"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0, "stats/action/mean": [0.0] * 7}
+            rows.append(row)
+            start += n / V3_FPS
+            offset += n
+        path = root / f"data/chunk-000/file-{file:03d}.parquet"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.concat_tables(tables), path)
+        for camera in (TOP, WRIST):
+            write_video(root / f"videos/{camera}/chunk-000/file-{file:03d}.mp4", np.concatenate(videos[camera]),
+                        V3_FPS)
+    pq.write_table(pa.Table.from_pylist(rows), root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+
+
+@pytest.fixture(scope="module")
+def v21(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("lerobot") / "toyset"
+    write_v21(root)
+    return root
+
+
+@pytest.fixture(scope="module")
+def v30(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("lerobot") / "toyset_v3"
+    write_v30(root)
+    return root
+
+
+def assert_frames_match(got: np.ndarray, written: np.ndarray, tolerance: float) -> None:
+    """Close to the written frames (lossy codec), and each one nearest its own frame, not a neighbour."""
+    assert got.shape == written.shape and got.dtype == np.uint8
+    error = np.abs(got.astype(np.float32) - written.astype(np.float32))
+    assert error.mean() < tolerance, error.mean()
+    mse = ((got[:, None].astype(np.float32) - written[None].astype(np.float32)) ** 2).mean(axis=(2, 3, 4))
+    assert (mse.argmin(axis=1) == np.arange(len(got))).all()
+
+
+def pad(x: np.ndarray, dim: int) -> np.ndarray:
+    return np.concatenate([x, np.zeros((len(x), dim - x.shape[1]), x.dtype)], axis=1)
+
+
+def test_v21_reader_native_frames_states_actions_tasks(v21):
+    data = LeRobotDataset(v21)
+    assert data.version == "v2.1" and data.fps == V21_FPS and data.episode_indices() == [0, 1, 2]
+    assert data.video_keys == [TOP, WRIST] and data.camera_key() == TOP and data.camera_key("wrist") == WRIST
+    with pytest.raises(LeRobotFormatError, match="observation.images.top"):
+        data.camera_key("side")
+    for e, n in enumerate(V21_LENGTHS):
+        raw = data.episode(e)
+        state, action = ramps(e, n)
+        assert_frames_match(raw.frames, make_frames(n, e), tolerance=TOLERANCE)
+        np.testing.assert_array_equal(raw.states, state)
+        np.testing.assert_array_equal(raw.actions, action)
+        assert raw.task == TASKS[V21_TASKS[e]] and raw.tasks == [TASKS[V21_TASKS[e]]]
+    assert_frames_match(data.frames(1, "wrist"), make_frames(V21_LENGTHS[1], 1, WRIST), tolerance=TOLERANCE)
+
+
+def test_v21_episodes_resampled_resized_padded(v21):
+    got = list(episodes(v21, M, fps=10))
+    assert [ep.name for ep in got] == ["toyset-ep000000", "toyset-ep000001", "toyset-ep000002"]
+    for e, ep in enumerate(got):
+        n = V21_LENGTHS[e]
+        state, action = ramps(e, n)
+        assert ep.kind == "robot" and ep.annotations is None and ep.fps == 10.0
+        assert ep.dataset == "toyset" and ep.embodiment == "toy_arm" and ep.instruction == TASKS[V21_TASKS[e]]
+        assert ep.meta == {"lerobot_episode": e, "source_fps": 20.0, "frame_step": 2, "camera": TOP}
+        assert ep.frames.shape == ((n + 1) // 2, M.image_height, M.image_width, 3)
+        expected = resize_frames(make_frames(n, e)[::2], M.image_height, M.image_width)
+        assert_frames_match(ep.frames, expected, TOLERANCE)
+        np.testing.assert_array_equal(ep.states, pad(state[::2], M.action.state_dim))  # 6 -> 7, zero at the end
+        np.testing.assert_array_equal(ep.actions, action[::2])
+    crop = next(episodes(v21, M, fps=20, fit="crop", indices=[1]))
+    assert crop.fps == 20.0 and crop.meta["frame_step"] == 1 and len(crop.frames) == V21_LENGTHS[1]
+    centred = make_frames(V21_LENGTHS[1], 1)[:, :, (W - H) // 2:(W - H) // 2 + H]  # 80 x 80 centre
+    assert_frames_match(crop.frames, resize_frames(centred, M.image_height, M.image_width), TOLERANCE)
+
+
+def test_v30_reader(v30):
+    data = LeRobotDataset(v30)
+    assert data.version == "v3.0" and data.episode_indices() == [0, 1, 2]
+    assert data.tasks() == dict(enumerate(TASKS))
+    for e, n in enumerate(V3_LENGTHS):
+        raw = data.episode(e)
+        state, action = ramps(e, n)
+        assert_frames_match(raw.frames, make_frames(n, e), tolerance=TOLERANCE)  # ep 1 starts mid-file
+        np.testing.assert_array_equal(raw.states, state)
+        np.testing.assert_array_equal(raw.actions, action)
+        assert raw.task == TASKS[V3_TASKS[e]]
+    assert_frames_match(data.frames(1, WRIST), make_frames(V3_LENGTHS[1], 1, WRIST), tolerance=TOLERANCE)
+    ep = next(episodes(v30, M, camera="wrist", fps=10, dataset_name="v3.set", embodiment="arm", indices=[1]))
+    assert ep.name == "v3_set-ep000001" and ep.dataset == "v3.set" and ep.embodiment == "arm"
+    assert ep.frames.shape == (V3_LENGTHS[1], M.image_height, M.image_width, 3)
+    np.testing.assert_array_equal(ep.actions, ramps(1, V3_LENGTHS[1])[1])
+
+
+def test_build_shards_read_back_and_rerun_skips(v21, tmp_path):
+    out = tmp_path / "out"
+    argv = ["--root", str(v21), "--out", str(out), "--config", str(TOY), "--fps", "10", "--clips-per-episode", "2",
+            "--episodes-per-shard", "2"]
+    report = build_main(argv)
+    # 10 fps: 20, 17 and 11 frames; a clip needs 13 (frames before the episode repeat frame 0)
+    assert report["episodes"] == 3 and report["samples"] == {"robot": 4, "human": 0}
+    shards = sorted((out / "robot").glob("*.tar"))
+    assert [p.name for p in shards] == ["toyset-000000.tar"]
+    stats = load_stats(out / "stats.json")
+    assert list(stats) == ["toyset"]
+    mean = {k: np.array(stats["toyset"][k]["mean"]) for k in ("action", "state")}
+    std = {k: np.array(stats["toyset"][k]["std"]) for k in ("action", "state")}
+    std = {k: np.where(v < MIN_STD, 1.0, v) for k, v in std.items()}
+
+    source = {"name": "toyset", "kind": "robot", "shards": str(out / "robot" / "*.tar")}
+    stream = SampleStream([source], 0, 1, 0, M, stats=str(out / "stats.json"), buffer_size=1,
+                          affordance_optional=True)
+    seen = {}
+    for _ in range(4):
+        sample = next(stream)
+        seen[sample["__key__"]] = sample
+    assert sorted(seen) == ["toyset-ep000000-c0000", "toyset-ep000000-c0007", "toyset-ep000001-c0000",
+                            "toyset-ep000001-c0004"]
+    P = M.history_frames
+    for key, sample in seen.items():
+        meta = sample["meta"]
+        assert "afd" not in sample and "heat" not in sample
+        assert sample["rgb"].shape == (M.latent_channels, M.history_slots + M.future_slots, M.latent_height,
+                                       M.latent_width)
+        assert sample["text"].ndim == 2 and sample["text"].shape[1] == M.world.text_dim
+        assert sample["state"].shape == (M.action.state_dim,)
+        assert sample["action"].shape == (M.action.chunk, M.action.action_dim)
+        e = meta["lerobot_episode"]
+        assert meta["instruction"] == TASKS[V21_TASKS[e]] and meta["fps"] == 10.0 and meta["source"] == "robot"
+        assert len(meta["frames"]) == clip_frames(M) and meta["frames"][P - 1] == meta["current_frame"]
+        state, action = ramps(e, V21_LENGTHS[e])
+        rows = np.array(meta["frames"][P - 1:P - 1 + M.action.chunk]) * meta["frame_step"]  # source parquet rows
+        got_action = sample["action"].numpy() * std["action"] + mean["action"]
+        np.testing.assert_allclose(got_action, action[rows], rtol=1e-5, atol=1e-5)
+        got_state = sample["state"].numpy() * std["state"] + mean["state"]
+        np.testing.assert_allclose(got_state, pad(state[rows[:1]], M.action.state_dim)[0], rtol=1e-5, atol=1e-5)
+    stream.close()
+
+    finished = sorted(out.glob("robot/*.tar")) + sorted(out.glob("reports/*.json"))
+    mtimes = {p: p.stat().st_mtime_ns for p in finished}
+    assert build_main(argv) == report
+    assert {p: p.stat().st_mtime_ns for p in finished} == mtimes
+    with pytest.raises(SettingsChanged, match="fps"):
+        build_main([*argv[:-6], "--fps", "20", *argv[-4:]])
+
+
+def test_malformed_datasets_give_clear_errors(v21, tmp_path):
+    def broken(edit) -> Path:
+        root = tmp_path / f"broken{len(list(tmp_path.iterdir()))}"
+        (root / "meta").mkdir(parents=True)
+        info = json.loads((v21 / "meta" / "info.json").read_text())
+        if edit is None:
+            (root / "meta" / "info.json").write_text("{not json")
+        else:
+            edit(info)
+            (root / "meta" / "info.json").write_text(json.dumps(info))
+        return root
+
+    cases = [(lambda i: i.pop("fps"), "'fps'"),
+             (lambda i: i.update(fps="fast"), "'fps'"),
+             (lambda i: i.pop("data_path"), "'data_path'"),
+             (lambda i: i.update(codebase_version="v1.6"), "v1.6"),
+             (lambda i: i["features"]["action"].pop("shape"), r"features\['action'\]\['shape'\]"),
+             (lambda i: i.update(data_path="data/{episode_index.real}.parquet"), "episode_index.real"),
+             (None, "not valid JSON")]
+    for edit, message in cases:
+        with pytest.raises(LeRobotFormatError, match=message) as caught:
+            data = LeRobotDataset(broken(edit))
+            data.data_path(0)
+        assert "info.json" in str(caught.value)
+    with pytest.raises(LeRobotFormatError, match="is not a LeRobot data set"):
+        LeRobotDataset(tmp_path / "nothing")
+    small = toy_config("model.action.state_dim=5").model
+    with pytest.raises(LeRobotFormatError, match="6 dimensions, more than the model's 5"):
+        next(episodes(v21, small))
+    short = tmp_path / "short"
+    shutil.copytree(v21, short)
+    write_video(short / f"videos/chunk-000/{TOP}/episode_000000.mp4", make_frames(30, 0), V21_FPS)
+    with pytest.raises(LeRobotFormatError, match="episode_000000.mp4 has no frame"):
+        LeRobotDataset(short).episode(0)

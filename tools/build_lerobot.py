@@ -1,0 +1,108 @@
+"""Build robot shards from a LeRobot-format data set on a local path (v2.0, v2.1 or v3.0).
+
+    python tools/build_lerobot.py --root DIR --out DIR [--config configs/stage1_toy.yaml] [--camera KEY]
+        [--fps 10] [--clips-per-episode 3] [--episodes-per-shard 4] [--dataset NAME] [--embodiment NAME]
+        [--seed 0] [--fit stretch|crop] [--state-key observation.state] [--action-key action]
+        [--vae DIR --text-encoder DIR [--tokenizer DIR]] [--device cpu]
+
+Reads the episodes with :mod:`awam_dist.data.sources.lerobot` (camera, resizing, fps resampling,
+padding and instruction choices are described there), picks ``--clips-per-episode`` current
+frames spread over each episode (:func:`awam_dist.data.clips.spread_currents`) and writes, via
+the shared loop of :mod:`awam_dist.data.build`::
+
+    OUT/robot/<dataset>-<unit>.tar   one shard per ``--episodes-per-shard`` episodes (index order)
+    OUT/stats.json                   action/state mean and std of data set ``--dataset``
+    OUT/build.json, reports/, report.json, encoders/ (tiny random encoders without --vae)
+
+The clips carry no afd/heat (LeRobot has no affordance annotations): train on them with
+``data.affordance_optional: true`` (Stage II). A rerun with the same command skips finished
+units; one with other settings is refused. Episodes shorter than one clip (13 frames after
+resampling: the history before an episode's start repeats frame 0) give no samples and are counted in the report's episodes only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+from awam_dist.config import load_config
+from awam_dist.data.build import Unit, build, check_settings, frozen_encoders
+from awam_dist.data.clips import ClipMaker, spread_currents
+from awam_dist.data.sources.lerobot import FITS, LeRobotDataset, episodes, frame_step, safe_name
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--root", type=Path, required=True, help="LeRobot data set directory (holds meta/info.json)")
+    parser.add_argument("--out", type=Path, required=True, help="output data set directory")
+    parser.add_argument("--config", type=Path, default=REPO / "configs" / "stage1_toy.yaml",
+                        help="run config whose model (frame size, dims) and data.targets the shards are built for")
+    parser.add_argument("--camera", help="video feature key or camera name (default: the first video feature)")
+    parser.add_argument("--fps", type=float, default=10.0, help="target frame rate (every round(src/fps)-th frame)")
+    parser.add_argument("--clips-per-episode", type=int, default=3)
+    parser.add_argument("--episodes-per-shard", type=int, default=4)
+    parser.add_argument("--dataset", help="data set name in meta.json and stats.json (default: the root's name)")
+    parser.add_argument("--embodiment", help="default: info.json's robot_type, else 'unknown'")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the tiny random encoders")
+    parser.add_argument("--fit", choices=FITS, default="stretch", help="resize the whole frame or a centred crop")
+    parser.add_argument("--state-key", default="observation.state")
+    parser.add_argument("--action-key", default="action")
+    parser.add_argument("--vae", help="local diffusers AutoencoderKLWan directory (with --text-encoder)")
+    parser.add_argument("--text-encoder", help="local transformers UMT5EncoderModel directory")
+    parser.add_argument("--tokenizer", help="tokenizer directory (default: beside the text encoder)")
+    parser.add_argument("--device", default="cpu", help="device of the frozen encoders")
+    args = parser.parse_args(argv)
+    if args.clips_per_episode < 1 or args.episodes_per_shard < 1:
+        parser.error("--clips-per-episode and --episodes-per-shard must be at least 1")
+    if not args.fps > 0:
+        parser.error("--fps must be positive")
+    return args
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(argv)
+    cfg = load_config(args.config)
+    model = cfg.model
+    data = LeRobotDataset(args.root)
+    camera = data.camera_key(args.camera)
+    dataset = args.dataset or data.root.resolve().name
+    embodiment = args.embodiment or data.robot_type or "unknown"
+    indices = data.episode_indices()
+    settings = {
+        "builder": "lerobot", "root": str(data.root.resolve()), "codebase_version": data.version,
+        "episodes": len(indices), "camera": camera, "fps": args.fps, "frame_step": frame_step(data.fps, args.fps),
+        "clips_per_episode": args.clips_per_episode, "episodes_per_shard": args.episodes_per_shard,
+        "dataset": dataset, "embodiment": embodiment, "seed": args.seed, "fit": args.fit,
+        "state_key": args.state_key, "action_key": args.action_key,
+        "vae": args.vae, "text_encoder": args.text_encoder, "tokenizer": args.tokenizer,
+        "model": {k: getattr(model, k) for k in ("image_height", "image_width", "latent_channels", "latent_height",
+                                                 "latent_width", "history_frames", "max_text_tokens")}
+        | {"text_dim": model.world.text_dim, "state_dim": model.action.state_dim,
+           "action_dim": model.action.action_dim, "chunk": model.action.chunk},
+        "targets": dataclasses.asdict(cfg.data.targets),
+    }
+    out = args.out
+    check_settings(out, settings)
+    encoders = frozen_encoders(out, model, args.seed, args.vae, args.text_encoder, args.tokenizer, args.device)
+    maker = ClipMaker(model, encoders, cfg.data.targets)
+    per = args.episodes_per_shard
+    units = [Unit(safe_name(dataset), i, tuple(indices[i * per:(i + 1) * per]))
+             for i in range((len(indices) + per - 1) // per)]
+
+    def unit_episodes(unit: Unit):
+        for episode in episodes(data, model, camera, args.fps, dataset, embodiment, indices=unit.work,
+                                fit=args.fit, state_key=args.state_key, action_key=args.action_key):
+            yield episode, spread_currents(len(episode.frames), model, args.clips_per_episode)
+
+    report = build(out, units, unit_episodes, maker, desc=f"lerobot {dataset}")
+    print(json.dumps(report), file=sys.stderr)
+    return report
+
+
+if __name__ == "__main__":
+    main()
