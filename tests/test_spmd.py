@@ -55,3 +55,18 @@ def test_ranks_agree_and_human_micro_batches_skip_the_action_expert(tmp_path):
             assert r["world"] == 1
             assert r["action"] == (1 if r["kind"] == ROBOT else 0), r
     assert all("ranks ran different micro-batch kinds" in g for g in result["guards"]), result["guards"]
+
+
+def test_four_ranks_agree_on_1000_micro_batches_at_one_to_one(tmp_path):
+    env = {**os.environ, "OUT": str(tmp_path), "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=4",
+           str(REPO / "tests" / "workers" / "kinds_worker.py"), "500", "2", "11"]
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-6000:]
+    gathered = json.loads((tmp_path / "kinds.json").read_text())
+    assert sorted(g["rank"] for g in gathered) == [0, 1, 2, 3]
+    sequences = [g["kinds"] for g in gathered]
+    assert len(sequences[0]) == 1000 and all(s == sequences[0] for s in sequences)
+    robots = sequences[0].count(ROBOT)
+    # 1:1 within sampling error (3 sigma of a fair coin over 1,000 draws is 47); the schedule is in fact exact
+    assert abs(robots - 500) <= 47 and robots + sequences[0].count(HUMAN) == 1000
