@@ -23,13 +23,12 @@ resampling: the history before an episode's start repeats frame 0) give no sampl
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
 
 from awam_dist.config import load_config
-from awam_dist.data.build import Unit, build, check_settings, frozen_encoders
+from awam_dist.data.build import Unit, add_encoder_arguments, build, check_settings, frozen_encoders, shape_settings
 from awam_dist.data.clips import ClipMaker, spread_currents
 from awam_dist.data.sources.lerobot import FITS, LeRobotDataset, episodes, frame_step, safe_name
 
@@ -52,10 +51,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--fit", choices=FITS, default="stretch", help="resize the whole frame or a centred crop")
     parser.add_argument("--state-key", default="observation.state")
     parser.add_argument("--action-key", default="action")
-    parser.add_argument("--vae", help="local diffusers AutoencoderKLWan directory (with --text-encoder)")
-    parser.add_argument("--text-encoder", help="local transformers UMT5EncoderModel directory")
-    parser.add_argument("--tokenizer", help="tokenizer directory (default: beside the text encoder)")
-    parser.add_argument("--device", default="cpu", help="device of the frozen encoders")
+    add_encoder_arguments(parser)
     args = parser.parse_args(argv)
     if args.clips_per_episode < 1 or args.episodes_per_shard < 1:
         parser.error("--clips-per-episode and --episodes-per-shard must be at least 1")
@@ -79,12 +75,7 @@ def main(argv: list[str] | None = None) -> dict:
         "clips_per_episode": args.clips_per_episode, "episodes_per_shard": args.episodes_per_shard,
         "dataset": dataset, "embodiment": embodiment, "seed": args.seed, "fit": args.fit,
         "state_key": args.state_key, "action_key": args.action_key,
-        "vae": args.vae, "text_encoder": args.text_encoder, "tokenizer": args.tokenizer,
-        "model": {k: getattr(model, k) for k in ("image_height", "image_width", "latent_channels", "latent_height",
-                                                 "latent_width", "history_frames", "max_text_tokens")}
-        | {"text_dim": model.world.text_dim, "state_dim": model.action.state_dim,
-           "action_dim": model.action.action_dim, "chunk": model.action.chunk},
-        "targets": dataclasses.asdict(cfg.data.targets),
+        "vae": args.vae, "text_encoder": args.text_encoder, "tokenizer": args.tokenizer, **shape_settings(cfg),
     }
     out = args.out
     check_settings(out, settings)

@@ -30,7 +30,8 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from awam_dist.config import load_config  # noqa: E402
-from awam_dist.data.build import Unit, build, check_settings, frozen_encoders  # noqa: E402
+from awam_dist.data.build import (Unit, add_encoder_arguments, build, check_settings, frozen_encoders,  # noqa: E402
+                                  shape_settings)
 from awam_dist.data.clips import ClipMaker, spread_currents  # noqa: E402
 from awam_dist.data.sources.metaworld import DEFAULT_TASKS, RecordSettings, record_episode, task_spec  # noqa: E402
 
@@ -54,10 +55,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--episodes-per-shard", type=int, default=4)
     p.add_argument("--robot-camera", default="corner")
     p.add_argument("--human-camera", default="corner3")
-    p.add_argument("--vae", help="local diffusers AutoencoderKLWan directory (default: tiny random)")
-    p.add_argument("--text-encoder", help="local transformers UMT5EncoderModel directory")
-    p.add_argument("--tokenizer", help="local tokenizer directory (default: --text-encoder)")
-    p.add_argument("--device", default="cpu", help="where the encoders run")
+    add_encoder_arguments(p)
     argv = list(sys.argv[1:] if argv is None else argv)
     args = p.parse_args(TOY_ARGS + argv if "--toy" in argv else argv)
     if args.out is None or args.episodes is None:
@@ -77,10 +75,7 @@ def settings_of(args: argparse.Namespace, cfg) -> dict:
             "seed": args.seed, "frames": args.frames, "steps_per_frame": args.steps_per_frame,
             "clips_per_episode": args.clips_per_episode, "episodes_per_shard": args.episodes_per_shard,
             "robot_camera": args.robot_camera, "human_camera": args.human_camera,
-            "vae": args.vae, "text_encoder": args.text_encoder, "tokenizer": args.tokenizer,
-            "shapes": {"image": [cfg.model.image_height, cfg.model.image_width],
-                       "latent": [cfg.model.latent_channels, cfg.model.latent_height, cfg.model.latent_width],
-                       "text_dim": cfg.model.world.text_dim}}
+            "vae": args.vae, "text_encoder": args.text_encoder, "tokenizer": args.tokenizer, **shape_settings(cfg)}
 
 
 def main(argv=None) -> dict:

@@ -19,6 +19,7 @@ the unit report after both, so an interrupted unit is simply redone.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 from collections.abc import Callable, Iterable
@@ -65,6 +66,25 @@ def check_settings(out: Path, settings: dict) -> None:
         return
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomically(path, json.dumps(settings, indent=1))
+
+
+def add_encoder_arguments(parser) -> None:
+    """The command-line options every builder takes for the frozen encoders (see :func:`frozen_encoders`)."""
+    parser.add_argument("--vae", help="local diffusers AutoencoderKLWan directory (default: tiny random encoders)")
+    parser.add_argument("--text-encoder", help="local transformers UMT5EncoderModel directory (with --vae)")
+    parser.add_argument("--tokenizer", help="local tokenizer directory (default: --text-encoder)")
+    parser.add_argument("--device", default="cpu", help="where the encoders run")
+
+
+def shape_settings(cfg) -> dict:
+    """What of a run config (``Config``) the built samples depend on: the model's shapes and the target settings."""
+    m = cfg.model
+    return {"model": {"image": [m.image_height, m.image_width],
+                      "latent": [m.latent_channels, m.latent_height, m.latent_width],
+                      "history_frames": m.history_frames, "max_text_tokens": m.max_text_tokens,
+                      "text_dim": m.world.text_dim, "state_dim": m.action.state_dim,
+                      "action_dim": m.action.action_dim, "chunk": m.action.chunk},
+            "targets": dataclasses.asdict(cfg.data.targets)}
 
 
 def frozen_encoders(out: Path, cfg: ModelConfig, seed: int, vae: str | None = None, text_encoder: str | None = None,
