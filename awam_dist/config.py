@@ -1,7 +1,8 @@
 """Typed configuration: dataclass schema, YAML + ``dotted.key=value`` overrides via omegaconf.
 
-``load_config(path, overrides)`` reads a YAML file (which may list other YAML files under
-``defaults:``, merged first, paths relative to the file), applies overrides, validates
+``load_config(path, overrides)`` reads a YAML file, or several merged in order (each may list
+other YAML files under ``defaults:``, merged first, paths relative to the file; an ablation
+file is such a later layer), applies overrides, validates
 everything against the schema and returns plain dataclass objects. Every error names the
 offending key: an unknown key also lists the valid keys at its level, a wrong type names the
 expected type, and a required value left out (``???`` in the schema) is reported by path.
@@ -23,6 +24,8 @@ from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from awam_dist.data.targets import TargetConfig
+from awam_dist.train.schedule import ScheduleConfig
+from awam_dist.train.schedule import check as check_schedule
 
 
 class ConfigError(ValueError):
@@ -118,6 +121,7 @@ class RunConfig:
     seed: int = 0  # everything random in a run (init, data, noise) derives from it
     resume: str = "auto"  # auto: newest complete checkpoint in dir/checkpoints if any; never; or a checkpoint path
     wan_weights: str | None = None  # local Wan2.2-TI2V-5B weights (file or directory) for a fresh run's World
+    init_from: str | None = None  # a fresh run's model weights: a checkpoint directory or exported .safetensors
 
 
 @dataclass
@@ -191,7 +195,21 @@ class DataConfig:
     max_bad_in_a_row: int = 20  # consecutive bad samples on one reader before the run stops
     shuffle_buffer: int = 64  # samples per source and reader
     affordance_optional: bool = False  # robot samples may lack afd/heat (Stage II)
+    validation: list[DataSourceConfig] = field(default_factory=list)  # held-out sources (log.val_every)
     targets: TargetConfig = field(default_factory=TargetConfig)  # affordance target construction (builders)
+
+
+@dataclass
+class LogConfig:
+    """Observability beyond metrics.jsonl: Weights & Biases, validation losses, previews."""
+
+    wandb: str = "offline"  # offline (no network; `wandb sync` later) | online | disabled
+    wandb_project: str = "affordance-wam"
+    val_every: int = 0  # optimiser steps between validation losses on data.validation (0: never)
+    val_samples: int = 4  # validation clips per kind, the same on every rank and step
+    preview_every: int = 0  # optimiser steps between preview PNGs of a validation clip (0: never)
+    preview_world_steps: int = 8  # Euler steps of the preview's predicted World
+    encoders: str = ""  # saved encoders (with vae/) to decode previews; "" = found beside the validation shards
 
 
 @dataclass
@@ -205,6 +223,8 @@ class Config:
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     dist: DistConfig = field(default_factory=DistConfig)
     data: DataConfig = field(default_factory=DataConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    log: LogConfig = field(default_factory=LogConfig)
 
 
 # String-valued keys and the values they accept.
@@ -218,6 +238,7 @@ CHOICES = {
     "dist.reduce_dtype": ("fp32", "bf16"),
     "dist.activation_checkpointing": ("off", "full", "selective"),
     "data.source": ("synthetic", "shards"),
+    "log.wandb": ("offline", "online", "disabled"),
 }
 
 
@@ -270,9 +291,13 @@ def _overrides(items: list[str]) -> DictConfig:
         raise ConfigError(f"cannot parse overrides {items}: {exc}") from exc
 
 
-def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
-    """Load ``path`` (optional) plus ``overrides`` into a validated :class:`Config`."""
-    user = _read_yaml(Path(path)) if path is not None else OmegaConf.create()
+def load_config(path: str | Path | list[str | Path] | None = None,
+                overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Load ``path`` (optional; a list is merged in order) plus ``overrides`` into a validated :class:`Config`."""
+    paths = [] if path is None else list(path) if isinstance(path, (list, tuple)) else [path]
+    user = OmegaConf.create()
+    for item in paths:
+        user = OmegaConf.merge(user, _read_yaml(Path(item)))
     user = OmegaConf.merge(user, _overrides(list(overrides)))
     _check_keys(user, Config, "")
     schema = OmegaConf.structured(Config)
@@ -306,6 +331,20 @@ def _validate(cfg: Config) -> None:
     if not 0.0 <= cfg.data.robot_fraction <= 1.0:
         raise ConfigError("config key 'data.robot_fraction' must lie in [0, 1]")
     _validate_sources(cfg.data)
+    if (cfg.log.val_every or cfg.log.preview_every) and not cfg.data.validation:
+        raise ConfigError("log.val_every / log.preview_every need held-out data in data.validation")
+    try:
+        check_schedule(cfg.schedule)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    if cfg.schedule.calibration_steps and not cfg.model.streams.afd:
+        raise ConfigError("schedule.calibration_steps calibrates the afd codec, which this model does not have "
+                          "(model.streams.afd is false); set it to 0")
+    if cfg.run.init_from and cfg.dist.backend != "fsdp2":
+        raise ConfigError("run.init_from is implemented for dist.backend=fsdp2 (export a DeepSpeed run with "
+                          "tools/export.py and start the next stage with FSDP2)")
+    if cfg.run.init_from and cfg.run.wan_weights:
+        raise ConfigError("run.init_from and run.wan_weights both initialise the model; give one")
     if cfg.dist.backend == "deepspeed" and cfg.checkpoint.async_save:
         raise ConfigError("checkpoint.async_save works with dist.backend=fsdp2 only (DeepSpeed saves synchronously)")
     if len(cfg.optim.betas) != 2:

@@ -1,5 +1,5 @@
-"""Stage I pre-training (DESIGN section 5); every robot micro-batch takes the joint path until the
-curriculum (awam_dist/train/schedule.py, the training issue) lands.
+"""Stage I pre-training (DESIGN section 5): codec calibration, World-only warmup, then Action pre-training
+with the curriculum of awam_dist/train/schedule.py, on human and robot micro-batches.
 
     accelerate launch --config_file configs/accelerate/cpu_gloo.yaml launch/stage1.py --config configs/stage1_toy.yaml
 """
@@ -7,4 +7,4 @@ curriculum (awam_dist/train/schedule.py, the training issue) lands.
 from awam_dist.train.entry import main
 
 if __name__ == "__main__":
-    main(description=__doc__)
+    main(description=__doc__, stage="stage1")

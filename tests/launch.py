@@ -16,20 +16,23 @@ from awam_dist.dist.checkpoint import consolidated_model_state
 
 REPO = Path(__file__).resolve().parents[1]
 STAGE1 = REPO / "launch" / "stage1.py"
-TOY = REPO / "configs" / "stage1_toy.yaml"
+TOY = REPO / "tests" / "configs" / "plain_toy.yaml"  # the toy model without a curriculum
+STAGE1_TOY = REPO / "configs" / "stage1_toy.yaml"  # the user-facing toy run (data/toy, every phase)
 # Steps that all tests share: short, deterministic, fp32 compute so that parity is tight.
 FAST = ("train.micro_batch_size=1", "optim.warmup_steps=0", "dist.param_dtype=fp32")
 
 
-def launch(nproc: int, run_dir: Path, *overrides: str, config: Path = TOY, env: dict | None = None,
+def launch(nproc: int, run_dir: Path, *overrides: str, config: Path | tuple[Path, ...] = TOY, env: dict | None = None,
            launcher: tuple[str, ...] | None = None, timeout: float | None = None, check: bool = True
            ) -> subprocess.CompletedProcess:
     """Run launch/stage1.py on ``nproc`` CPU ranks (torchrun --standalone unless ``launcher`` is given)."""
     launcher = launcher or (sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}")
     # Synthetic data unless a test asks for shards: its samples are a function of the global sample
     # index, so runs at different world sizes see the same data and can be compared parameter by parameter.
-    cmd = [*launcher, str(STAGE1), "--config", str(config), f"run.dir={run_dir}", "dist.device=cpu",
-           "data.source=synthetic", *overrides]
+    # No W&B unless a test asks for it (it starts a service process per run).
+    configs = [a for c in (config if isinstance(config, tuple) else (config,)) for a in ("--config", str(c))]
+    cmd = [*launcher, str(STAGE1), *configs, f"run.dir={run_dir}", "dist.device=cpu", "data.source=synthetic",
+           "log.wandb=disabled", *overrides]
     full_env = {**os.environ, "OMP_NUM_THREADS": "1", **(env or {})}
     timeout = timeout or 200 + 100 * nproc  # ranks share 2 cores in CI
     proc = subprocess.run(cmd, cwd=REPO, env=full_env, capture_output=True, text=True, timeout=timeout)
@@ -41,6 +44,15 @@ def launch(nproc: int, run_dir: Path, *overrides: str, config: Path = TOY, env: 
 
 def metrics(run_dir: Path) -> list[dict]:
     return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+
+
+# metrics.jsonl fields that measure the machine (time, memory), not the computation: they differ between runs.
+MEASURED = ("samples_per_s", "tokens_per_s", "mfu", "mem_peak_bytes", "data_wait_frac", "predicted_world_s")
+
+
+def computed(rows: list[dict]) -> list[dict]:
+    """The rows without their MEASURED fields, for comparing two runs."""
+    return [{k: v for k, v in row.items() if k not in MEASURED} for row in rows]
 
 
 def final_params(run_dir: Path) -> dict:

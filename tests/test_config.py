@@ -77,3 +77,22 @@ def test_engine_keys_name_their_valid_values():
         load_config(TOY, ["train.steps=4", "train.stop_at=5"])
     cfg = load_config(TOY, ["dist.mesh=hsdp", "train.freeze=[world,codec]"])
     assert cfg.dist.mesh == "hsdp" and cfg.train.freeze == ["world", "codec"]
+
+
+STAGE_CONFIGS = sorted(p.name for p in CONFIGS.glob("stage*.yaml") if p.name != "stage2_base.yaml")
+
+
+@pytest.mark.parametrize("name", STAGE_CONFIGS)
+def test_stage_configs_load_and_layer_every_ablation(name):
+    cfg = load_config(CONFIGS / name)
+    assert cfg.schedule.stage == name[:6]
+    if "paper" in name or name.startswith("stage2_") and "toy" not in name:
+        assert cfg.model.world.dim == 3072 and cfg.dist.mesh == "hsdp" and cfg.dist.param_dtype == "bf16"
+    if cfg.schedule.stage == "stage2":
+        assert cfg.train.freeze == ["world", "codec"] and cfg.run.init_from and cfg.data.robot_fraction == 1.0
+        if "toy" not in name:
+            assert cfg.optim.lr == 1e-5 and cfg.train.steps == 10000
+    for ablation in sorted((CONFIGS / "ablations").glob("*.yaml")):
+        if ("stage2" in ablation.name) == (cfg.schedule.stage == "stage2"):
+            load_config([CONFIGS / name, ablation])
+

@@ -21,7 +21,7 @@ from awam_dist.dist.checkpoint import completeness_problem, read_meta  # noqa: E
 from awam_dist.dist.deepspeed import consolidated_model_state_deepspeed  # noqa: E402
 from awam_dist.model import AffordanceWAM  # noqa: E402
 from tests.conftest import random_model, toy_config  # noqa: E402
-from tests.launch import FAST, REPO, final_params, launch, max_difference, metrics  # noqa: E402
+from tests.launch import FAST, REPO, computed, final_params, launch, max_difference, metrics  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
@@ -51,10 +51,6 @@ def params(run_dir: Path, step: int | None = None) -> dict:
     return consolidated_model_state_deepspeed(checkpoint(run_dir, step))
 
 
-def without_timing(rows: list[dict]) -> list[dict]:
-    return [{k: v for k, v in row.items() if k != "samples_per_s"} for row in rows]
-
-
 @pytest.fixture(scope="module")
 def straight(tmp_path_factory, deepspeed) -> Path:
     """6 steps in bf16 (the backend's default), checkpoints at steps 3 and 6."""
@@ -66,8 +62,8 @@ def straight(tmp_path_factory, deepspeed) -> Path:
 def test_trains_human_and_robot_micro_batches(straight):
     rows = metrics(straight)
     assert [r["step"] for r in rows] == [1, 2, 3, 4, 5, 6]
-    assert all(sorted(r["kinds"]) == ["human", "robot"] for r in rows)
-    assert {tuple(r["kinds"]) for r in rows} == {("human", "robot"), ("robot", "human")}  # both orders ran
+    assert all(sorted(r["kind"]) == ["human", "robot"] for r in rows)
+    assert {tuple(r["kind"]) for r in rows} == {("human", "robot"), ("robot", "human")}  # both orders ran
     for r in rows:
         assert not r["skipped"]
         assert all(math.isfinite(r[k]) for k in ("loss", "loss_rgb", "loss_afd", "loss_heat", "loss_action", "lr"))
@@ -98,10 +94,10 @@ def test_resume_after_a_crash_is_exact(straight, tmp_path, deepspeed):
     crashed = launch(2, run_dir, *SHORT, *deepspeed, env={"AWAM_FAULT_AT_STEP": "3"}, check=False)
     assert crashed.returncode != 0
     assert checkpoint(run_dir) == checkpoint(run_dir, 3)
-    assert metrics(run_dir)[-1]["step"] == 3 and metrics(straight)[3]["kinds"][0] == "human"
+    assert metrics(run_dir)[-1]["step"] == 3 and metrics(straight)[3]["kind"][0] == "human"
     launch(2, run_dir, *SHORT, *deepspeed)
     assert max_difference(params(straight), params(run_dir)) == 0.0
-    assert without_timing(metrics(run_dir)) == without_timing(metrics(straight))
+    assert computed(metrics(run_dir)) == computed(metrics(straight))
 
 
 def test_resume_on_another_world_size_is_a_clear_error(straight, tmp_path, deepspeed):
@@ -128,7 +124,7 @@ def test_matches_fsdp2_and_loads_wan_weights(tmp_path, deepspeed):
     ours, reference = params(tmp_path / "deepspeed"), final_params(tmp_path / "fsdp2")
     assert max_difference(ours, reference) < 1e-6
     for row, ref in zip(metrics(tmp_path / "deepspeed"), metrics(tmp_path / "fsdp2"), strict=True):
-        assert row["kinds"] == ref["kinds"] and row["lr"] == ref["lr"]
+        assert row["kind"] == ref["kind"] and row["lr"] == ref["lr"]
         assert row["loss"] == pytest.approx(ref["loss"], rel=1e-6)
         assert row["grad_norm"] == pytest.approx(ref["grad_norm"], rel=1e-5)
     # Three steps of lr <= 1e-3 move a weight by a few 1e-3; the file differs from a fresh init by ~0.1.

@@ -15,27 +15,25 @@ import pytest
 
 from awam_dist.dist.checkpoint import Checkpointer, consolidated_model_state
 from awam_dist.config import CheckpointConfig
-from tests.launch import REPO, final_params, launch, max_difference, metrics
+from tests.launch import REPO, computed, final_params, launch, max_difference, metrics
 
 pytestmark = pytest.mark.slow
 
 PARITY = 1e-5  # max abs parameter difference, fp32 compute, different batch splits
 BF16_PARITY = 2e-3  # the same with bf16 compute (parameters are O(0.1-1); bf16 has 8 mantissa bits)
-TIMING = {"samples_per_s"}
 # 2 ranks x 2 samples = 4 samples per micro-batch, 2 micro-batches (1 human + 1 robot) per step.
 BASE = ("train.steps=8", "checkpoint.every=4", "checkpoint.keep=2", "dist.param_dtype=fp32",
         "optim.warmup_steps=2", "optim.schedule=cosine")
 
 
 def rows(run_dir, steps=None):
-    return [{k: v for k, v in row.items() if k not in TIMING} for row in metrics(run_dir)
-            if steps is None or row["step"] in steps]
+    return computed([row for row in metrics(run_dir) if steps is None or row["step"] in steps])
 
 
 def assert_close_rows(a, b, rel=1e-5):
     assert [r["step"] for r in a] == [r["step"] for r in b]
     for x, y in zip(a, b):
-        assert x["kinds"] == y["kinds"]
+        assert x["kind"] == y["kind"]
         for key in ("loss", "loss_rgb", "loss_afd", "loss_heat", "loss_rec", "loss_action", "grad_norm"):
             assert x[key] == pytest.approx(y[key], rel=rel), (x["step"], key)
 
@@ -174,7 +172,7 @@ def test_frozen_world_stays_fixed_while_the_action_expert_trains(tmp_path):
     for name in first:
         changed = not (first[name] == last[name]).all()
         assert changed == name.startswith("action."), name
-    assert {r["robot_micro_batches"] for r in metrics(tmp_path)} == {1}
+    assert {r["kind"].count("robot") for r in metrics(tmp_path)} == {1}
 
 
 def test_training_on_shards_resumes_exactly_and_counts_bad_samples(tmp_path):

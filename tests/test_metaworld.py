@@ -173,9 +173,9 @@ def test_rerun_skips_finished_units_and_refuses_other_settings(built, tmp_path):
 @pytest.mark.slow
 def test_toy_config_trains_on_the_embedded_metaworld_data(toy_data, tmp_path):
     """configs/stage1_toy.yaml as a user runs it: data/toy shards on 2 gloo ranks."""
-    from tests.launch import launch, metrics
+    from tests.launch import STAGE1_TOY, launch, metrics
 
-    launch(2, tmp_path, "data.source=shards", "train.steps=3", "checkpoint.every=3")
+    launch(2, tmp_path, "data.source=shards", "train.steps=3", "checkpoint.every=3", config=STAGE1_TOY)
     rows = metrics(tmp_path)
     assert [r["step"] for r in rows] == [1, 2, 3]
     assert all(np.isfinite(r["loss"]) and r["bad_samples"] == 0 for r in rows)

@@ -9,7 +9,8 @@
 
 Writes ``OUT/robot/<task>-<block>.tar`` (robot clips from ``--robot-camera``: RGB, afd, heat,
 text, state, action), ``OUT/human/<task>-<block>.tar`` (action-free clips of the same
-episodes from ``--human-camera``), ``OUT/stats.json`` and ``OUT/report.json`` (clip counts,
+episodes from ``--human-camera``), ``OUT/val/{robot,human}/`` (``--val-episodes`` held-out
+episodes per task), ``OUT/stats.json`` and ``OUT/report.json`` (clip counts,
 filter rejections, fields left empty); see awam_dist/data/build.py for the layout and
 awam_dist/data/sources/metaworld.py for what an episode records. Shapes come from the
 config's model (``--config``, default the toy run), the affordance-target settings from its
@@ -37,7 +38,8 @@ from awam_dist.data.sources.metaworld import DEFAULT_TASKS, RecordSettings, reco
 
 REPO = Path(__file__).resolve().parents[1]
 TOY_DATA = REPO / "data" / "toy"
-TOY_ARGS = ["--out", str(TOY_DATA), "--episodes", "3"]  # 4 tasks x 3 episodes: 36 robot + 36 human clips
+# 4 tasks x 3 episodes (36 robot + 36 human clips before filtering), 1 held-out episode per task
+TOY_ARGS = ["--out", str(TOY_DATA), "--episodes", "3", "--val-episodes", "1"]
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -45,6 +47,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--toy", action="store_true", help=f"the embedded toy data set: {' '.join(TOY_ARGS)}")
     p.add_argument("--out", type=Path, help="data set directory")
     p.add_argument("--episodes", type=int, help="episodes per task")
+    p.add_argument("--val-episodes", type=int, default=0, help="held-out episodes per task, written under OUT/val/")
     p.add_argument("--tasks", default=",".join(DEFAULT_TASKS), help="comma-separated MetaWorld v3 tasks")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--config", type=Path, default=REPO / "configs" / "stage1_toy.yaml",
@@ -70,7 +73,7 @@ def parse(argv=None) -> argparse.Namespace:
 
 def settings_of(args: argparse.Namespace, cfg) -> dict:
     """What the data depends on (recorded in OUT/build.json; a rerun must match)."""
-    return {"builder": "metaworld", "config": str(args.config.resolve().relative_to(REPO)) if args.config.resolve(
+    return {"builder": "metaworld", "val_episodes": args.val_episodes, "config": str(args.config.resolve().relative_to(REPO)) if args.config.resolve(
             ).is_relative_to(REPO) else str(args.config), "episodes": args.episodes, "tasks": args.tasks,
             "seed": args.seed, "frames": args.frames, "steps_per_frame": args.steps_per_frame,
             "clips_per_episode": args.clips_per_episode, "episodes_per_shard": args.episodes_per_shard,
@@ -94,6 +97,9 @@ def main(argv=None) -> dict:
     per = args.episodes_per_shard
     units = [Unit(task, block, range(block * per, min(args.episodes, (block + 1) * per)))
              for task in args.tasks for block in range((args.episodes + per - 1) // per)]
+    # held-out episodes continue each task's episode indices, so they are other placements and seeds
+    units += [Unit(task, 0, range(args.episodes, args.episodes + args.val_episodes), split="val")
+              for task in args.tasks if args.val_episodes]
 
     def episodes(unit: Unit):
         for index in unit.work:

@@ -56,7 +56,7 @@ import torch
 from PIL import Image, ImageDraw, ImageFont
 
 from awam_dist.config import Config, ModelConfig, load_config
-from awam_dist.data.encoders import FrozenEncoders
+from awam_dist.data.encoders import VideoDecoder
 from awam_dist.data.sampler import HUMAN, ROBOT
 from awam_dist.data.schema import KINDS, META, BadSample, clip_frames, extension, validate
 from awam_dist.data.shards import Normalizer, ShardUnreadable, StatsError, iter_shard, load_stats
@@ -111,28 +111,11 @@ def vae_directory(given: str | None, data_dir: Path) -> Path | None:
     return None
 
 
-class VaeDecoder:
-    """The frozen video VAE alone, decoding exactly as :meth:`FrozenEncoders.decode_video` does."""
-
-    decode_video = FrozenEncoders.decode_video  # uses vae, device, dtype, latents_mean and latents_std only
-
-    def __init__(self, directory: Path, cfg: ModelConfig):
-        from diffusers import AutoencoderKLWan
-
-        self.device, self.dtype = torch.device("cpu"), torch.float32
-        self.vae = AutoencoderKLWan.from_pretrained(str(directory), local_files_only=True).eval().requires_grad_(False)
-        z_dim = self.vae.config.z_dim
-        if z_dim != cfg.latent_channels:
-            raise ValueError(f"the VAE has {z_dim} latent channels, the config {cfg.latent_channels}")
-        self.latents_mean = torch.tensor(self.vae.config.latents_mean).view(1, -1, 1, 1, 1)
-        self.latents_std = torch.tensor(self.vae.config.latents_std).view(1, -1, 1, 1, 1)
-
-
-def load_decoder(directory: Path | None, cfg: ModelConfig) -> VaeDecoder | None:
+def load_decoder(directory: Path | None, cfg: ModelConfig) -> VideoDecoder | None:
     if directory is None:
         return None
     try:
-        return VaeDecoder(directory, cfg)
+        return VideoDecoder(directory, cfg)
     except Exception as exc:  # a broken or mismatched VAE folder only costs the decoded pictures
         print(f"warning: cannot load the VAE from {directory} ({type(exc).__name__}: {exc}); "
               "drawing false-colour latents")
@@ -252,19 +235,6 @@ def false_colour(latents: np.ndarray) -> np.ndarray:
     low = x.min(axis=(1, 2, 3), keepdims=True)
     span = np.maximum(x.max(axis=(1, 2, 3), keepdims=True) - low, 1e-8)
     return np.rint((x - low) / span * 255).astype(np.uint8).transpose(1, 2, 3, 0)
-
-
-def decode_clip(decoder: VaeDecoder, rgb: np.ndarray, heat: np.ndarray | None,
-                cfg: ModelConfig) -> tuple[np.ndarray, np.ndarray | None]:
-    """RGB frames [T, H, W, 3] of the clip, and the heatmap's future frames (history + heat slots, decoded)."""
-    batch = [rgb]
-    if heat is not None:
-        batch.append(np.concatenate([rgb[:, :cfg.history_slots], heat], axis=1))
-    frames = decoder.decode_video(np.stack(batch))
-    if heat is None:
-        return frames[0], None
-    future = heat.shape[1] * cfg.frames_per_slot
-    return frames[0], frames[1][-future:]
 
 
 def stored_frames(members: dict, cfg: ModelConfig) -> np.ndarray | None:
@@ -395,7 +365,7 @@ class Row:
     cells: list[tuple[str, Image.Image, tuple]] = field(default_factory=list)  # (caption, picture, caption ink)
 
 
-def picture_rows(sample: dict, cfg: ModelConfig, decoder: VaeDecoder | None,
+def picture_rows(sample: dict, cfg: ModelConfig, decoder: VideoDecoder | None,
                  normalizer: Normalizer | None) -> list[Row]:
     """The rows of one sample's PNG (see the module docstring)."""
     meta, rgb = sample["meta"], sample["rgb"].numpy()
@@ -403,7 +373,7 @@ def picture_rows(sample: dict, cfg: ModelConfig, decoder: VaeDecoder | None,
     decoded, note = None, ""
     if decoder is not None:
         try:
-            decoded = decode_clip(decoder, rgb, heat, cfg)
+            decoded = decoder.decode_clip(rgb, heat)
         except Exception as exc:  # a shape the VAE cannot take: show the latents instead
             note = f"\n(decode failed:\n{type(exc).__name__})"
     rows = []
@@ -476,7 +446,7 @@ def compose(title: str, subtitle: str, rows: list[Row]) -> Image.Image:
     return canvas
 
 
-def render_sample(sample: dict, key: str, kind: str, cfg: ModelConfig, decoder: VaeDecoder | None,
+def render_sample(sample: dict, key: str, kind: str, cfg: ModelConfig, decoder: VideoDecoder | None,
                   normalizer: Normalizer | None) -> Image.Image:
     meta = sample["meta"]
     subtitle = "   ".join(f"{k}: {meta.get(k)}" for k in ("dataset", "embodiment", "task", "camera") if k in meta)
@@ -490,7 +460,7 @@ def safe_name(key: str) -> str:
     return re.sub(r"[^A-Za-z0-9_-]+", "_", key) or "sample"
 
 
-def inspect_shard(shard: Path, out: Path, cfg: Config, decoder: VaeDecoder | None, normalizer: Normalizer | None,
+def inspect_shard(shard: Path, out: Path, cfg: Config, decoder: VideoDecoder | None, normalizer: Normalizer | None,
                   limit: int | None = None) -> dict:
     """Print every sample of ``shard`` (up to ``limit``), write the good ones' PNGs; returns the counts."""
     counts = {"samples": 0, HUMAN: 0, ROBOT: 0, "bad": [], "pngs": [], "stopped": False}

@@ -6,8 +6,9 @@ A data set directory ``OUT`` holds::
     encoders/             the tiny frozen encoders when no real ones were given (see encoders.py)
     robot/<unit>.tar      robot clips, one shard per unit
     human/<unit>.tar      human (action-free) clips, one shard per unit
+    val/{robot,human}/    held-out units (``Unit.split = "val"``), same layout
     reports/<unit>.json   written last for a unit: it is finished (counts of its clips and filters)
-    stats.json            per-data-set action/state statistics over every robot shard
+    stats.json            per-data-set action/state statistics over every training robot shard
     report.json           the sum of the unit reports
 
 A **unit** is a builder's piece of work (e.g. 4 episodes of one task) named ``<prefix>-<index>``;
@@ -43,10 +44,14 @@ class Unit:
     prefix: str  # no '.', e.g. a task name
     index: int
     work: Any = None  # what the builder needs to make the unit's episodes
+    split: str = ""  # "" (training) or e.g. "val": its shards go under OUT/<split>/
 
     @property
     def name(self) -> str:
-        return f"{self.prefix}-{self.index:06d}"
+        return f"{self.split + '-' if self.split else ''}{self.prefix}-{self.index:06d}"
+
+    def directory(self, out: Path, kind: str) -> Path:
+        return out / self.split / kind if self.split else out / kind
 
 
 class SettingsChanged(ValueError):
@@ -117,7 +122,7 @@ def build(out: str | Path, units: list[Unit], episodes: Callable[[Unit], Iterabl
     bar = tqdm(total=len(units), initial=len(units) - len(todo), desc=desc, unit="unit")
     for unit in todo:
         before_counts, before_invalid = maker.counts.as_dict(), maker.invalid_fields
-        writers = {kind: ShardWriter(out / kind / f"{unit.prefix}-%06d.tar", max_samples=10 ** 9,
+        writers = {kind: ShardWriter(unit.directory(out, kind) / f"{unit.prefix}-%06d.tar", max_samples=10 ** 9,
                                      start_index=unit.index) for kind in (ROBOT, HUMAN)}
         report = {"episodes": 0, "samples": {ROBOT: 0, HUMAN: 0}, "meta": []}
         for episode, currents in episodes(unit):

@@ -146,3 +146,42 @@ class FrozenEncoders:
             hidden = self.text_encoder(input_ids=ids, attention_mask=mask).last_hidden_state[0]
             self._text_cache[text] = hidden[: int(mask.sum())].float().cpu().numpy().astype(np.float16)
         return self._text_cache[text]
+
+
+class VideoDecoder:
+    """The frozen video VAE alone, for pictures (inspection, previews): decodes as :class:`FrozenEncoders` does."""
+
+    decode_video = FrozenEncoders.decode_video  # uses vae, device, dtype, latents_mean and latents_std only
+
+    def __init__(self, directory: str | Path, cfg: ModelConfig, device: str | torch.device = "cpu"):
+        from diffusers import AutoencoderKLWan
+
+        self.cfg, self.device, self.dtype = cfg, torch.device(device), torch.float32
+        self.vae = AutoencoderKLWan.from_pretrained(str(directory), local_files_only=True).to(self.device)
+        self.vae.eval().requires_grad_(False)
+        if self.vae.config.z_dim != cfg.latent_channels:
+            raise EncoderMismatch(f"the VAE in {directory} has {self.vae.config.z_dim} latent channels, the model "
+                                  f"{cfg.latent_channels}")
+        self.latents_mean = torch.tensor(self.vae.config.latents_mean, device=self.device).view(1, -1, 1, 1, 1)
+        self.latents_std = torch.tensor(self.vae.config.latents_std, device=self.device).view(1, -1, 1, 1, 1)
+
+    def decode_clip(self, rgb: np.ndarray, heat: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """A clip's RGB frames [T, H, W, 3] from its latents [C, S, h, w], and its heatmap's future frames.
+
+        The VAE is causal, so heat's future slots decode behind the clip's history slots."""
+        batch = [np.asarray(rgb, dtype=np.float32)]
+        if heat is not None:
+            batch.append(np.concatenate([batch[0][:, :self.cfg.history_slots], np.asarray(heat, np.float32)], axis=1))
+        frames = self.decode_video(np.stack(batch))
+        if heat is None:
+            return frames[0], None
+        return frames[0], frames[1][-heat.shape[1] * self.cfg.frames_per_slot:]
+
+
+def find_vae(start: str | Path) -> Path | None:
+    """The ``encoders/vae`` folder a builder saved beside a data set: searched from ``start`` upward."""
+    for directory in [Path(start), *Path(start).parents]:
+        for candidate in (directory / "encoders" / "vae", directory / "vae", directory):
+            if (candidate / "config.json").is_file() and (candidate / "diffusion_pytorch_model.safetensors").is_file():
+                return candidate
+    return None

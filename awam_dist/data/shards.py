@@ -756,6 +756,39 @@ class SampleStream:
         self._loader_iter = None  # the DataLoader iterator shuts its workers down when collected
 
 
+# ------------------------------------------------------------------------------------------------- fixed samples
+
+def read_samples(sources: Sequence, kind: str, cfg: ModelConfig, count: int, stats=None,
+                 affordance_optional: bool = False, extra: Sequence[str] = ()) -> list[dict]:
+    """The first ``count`` good samples of ``kind`` from ``sources``, in sorted shard order (e.g. a validation set).
+
+    The same samples on every rank and in every run; bad ones are skipped (logged) as in training.
+    ``extra`` names further ``.npy`` members to decode as they are (e.g. ``frames.npy``), if present.
+    """
+    specs = [s for s in (SourceSpec.parse(entry) for entry in sources) if s.kind == kind]
+    normalize = Normalizer(resolve_stats(stats), cfg) if stats else None
+    samples = []
+    for path in [p for spec in specs for p in spec.expand()]:
+        for _, key, members, error in iter_shard(path):
+            try:
+                if error is not None:
+                    raise BadSample(error, path, key)
+                sample = validate(members, cfg, kind, path, key, affordance_optional)
+            except BadSample as exc:
+                log.warning("skipped bad sample: %s", exc)
+                continue
+            if normalize is not None and kind == ROBOT:
+                sample = normalize(sample)
+            for name in extra:
+                if name in members:
+                    sample[name.split(".")[0]] = np.load(io.BytesIO(members[name]), allow_pickle=False)
+            sample["__key__"] = key
+            samples.append(sample)
+            if len(samples) == count:
+                return samples
+    return samples
+
+
 # ------------------------------------------------------------------------------------------------- trainer source
 
 def collate(samples: list[dict], device) -> dict:

@@ -34,11 +34,13 @@ from pathlib import Path
 from typing import Protocol
 
 import torch
+import torch.distributed.checkpoint as dcp
+from safetensors import safe_open
 
 from awam_dist.config import Config, ConfigError
-from awam_dist.dist.checkpoint import ModelState, OptimizerState
+from awam_dist.dist.checkpoint import ModelState, OptimizerState, completeness_problem
 from awam_dist.dist.env import DistEnv
-from awam_dist.dist.parallelize import fsdp_units, load_pretrained, materialise, parallelize
+from awam_dist.dist.parallelize import copy_into_shard, fsdp_units, load_pretrained, materialise, parallelize
 from awam_dist.model.awam import AffordanceWAM
 from awam_dist.train.optim import build_optimizer, build_schedule
 
@@ -61,6 +63,8 @@ class Engine(Protocol):
     native_load: Callable[[Path], None] | None
 
     def load_pretrained(self, path: str) -> None: ...
+
+    def load_model_weights(self, path: str) -> None: ...
 
     def micro_step(self, batch: dict, scale: float, pending: frozenset[str] = frozenset(),
                    **loss_kwargs) -> dict[str, torch.Tensor]: ...
@@ -118,6 +122,38 @@ class FSDP2Engine:
 
     def load_pretrained(self, path: str) -> None:
         load_pretrained(self.module, path)
+
+    def load_model_weights(self, path: str) -> None:
+        """Every model parameter from a checkpoint, a run directory or an exported .safetensors (``run.init_from``).
+
+        A run directory means its newest complete checkpoint. The optimiser and schedules stay
+        fresh. DCP reshards a checkpoint of any world size; a safetensors file (tools/export.py)
+        is read one tensor at a time into this rank's shards.
+        """
+        source = Path(path)
+        if (source / "checkpoints").is_dir():
+            complete = [c for c in sorted((source / "checkpoints").glob("step_*")) if not completeness_problem(c)]
+            if not complete:
+                raise ConfigError(f"run.init_from {source} is a run directory without a complete checkpoint")
+            source = complete[-1]
+        if source.is_dir():
+            problem = completeness_problem(source)
+            if problem:
+                raise ConfigError(f"run.init_from {source} is not a complete checkpoint: {problem}")
+            dcp.load({"model": ModelState(self.model)}, checkpoint_id=str(source))
+        elif source.suffix == ".safetensors" and source.is_file():
+            params = dict(self.model.named_parameters())
+            with safe_open(str(source), framework="pt") as f:
+                keys = set(f.keys())
+                if keys != params.keys():
+                    missing, extra = sorted(params.keys() - keys), sorted(keys - params.keys())
+                    raise ConfigError(f"run.init_from {source} does not hold this model's parameters "
+                                      f"(missing {missing[:5]}, unexpected {extra[:5]})")
+                for name, param in params.items():
+                    copy_into_shard(param, f.get_tensor(name))
+        else:
+            raise ConfigError(f"run.init_from {source} is neither a checkpoint directory nor a .safetensors file")
+        log.info("model weights from %s (optimiser fresh)", source)
 
     def micro_step(self, batch: dict, scale: float, pending: frozenset[str] = frozenset(),
                    **loss_kwargs) -> dict[str, torch.Tensor]:

@@ -123,8 +123,12 @@ def apply_fsdp(model: AffordanceWAM, env: DistEnv, cfg: DistConfig) -> None:
         fully_shard(modules if len(modules) > 1 else modules[0], mesh=mesh, mp_policy=fp32 if in_fp32 else compute,
                     reshard_after_forward=cfg.reshard_after_forward)
     fully_shard(model, mesh=mesh, mp_policy=compute, reshard_after_forward=cfg.reshard_after_forward)
-    for method in ("velocities", "world_features"):  # entry points besides forward (= loss)
+    # Entry points besides forward (= the objectives). Each reshards the root's own parameters when it returns, so
+    # a method that uses them after calling one of these must itself be one (pytorch's register_fsdp_forward_method).
+    for method in ("velocities", "world_features", "world_reads", "predict_world"):
         register_fsdp_forward_method(model, method)
+    if model.codec is not None:
+        register_fsdp_forward_method(model.codec, "decode")
 
 
 def parallelize(model: AffordanceWAM, env: DistEnv, cfg: DistConfig) -> AffordanceWAM:

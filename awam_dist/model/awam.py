@@ -9,6 +9,14 @@ Forward modes (DESIGN section 2):
 - fixed-World (``action_velocity_fixed_world``): the World runs on a completed World (clean
   targets or a predicted World) at tau = 0; its keys/values, optionally detached, condition
   the action.
+- predicted World (``predict_world``): the World Expert alone integrates the future streams
+  from Gaussian noise in a few Euler steps, without gradient.
+
+Objectives (``forward(batch, objective=...)``, so that FSDP2's hooks wrap every call):
+``flow`` (:meth:`loss`, Stage I), ``calibration`` (:meth:`calibration_loss`, the codec
+alone), ``adaptation`` (:meth:`adaptation_loss`, Stage II: the World frozen and run
+without autograd state, the Action Expert trained on its detached features) and
+``predict`` (:meth:`predicted_world`, for previews).
 
 Ablations are config switches (``model.streams``): no afd / no heat remove streams;
 ``heat_to_action`` lets action read heat keys; ``late_fusion`` feeds every Action block the
@@ -17,6 +25,8 @@ World only (the World is never shaped by the action loss).
 """
 
 from __future__ import annotations
+
+import time
 
 import torch
 from torch import nn
@@ -93,8 +103,12 @@ class AffordanceWAM(nn.Module):
         reused for every Action-only step (inference refinement).
         """
         tau0 = torch.zeros(history.shape[0], device=history.device)
+        return self.world_reads(world, tau0, history, text, text_mask, detach)
+
+    def world_reads(self, world, tau_w, history, text, text_mask=None, detach: bool = True) -> KV:
+        """What the Action blocks read from a World forward at per-sample times ``tau_w`` (no heads)."""
         with torch.set_grad_enabled(torch.is_grad_enabled() and not detach):
-            _, kv = self.world(world, tau0, history, text, text_mask, heads=False)
+            _, kv = self.world(world, tau_w, history, text, text_mask, heads=False)
         return self.action_reads(kv, detach=detach)
 
     def action_velocity(self, reads: KV, action, tau_a, state, text, text_mask=None) -> torch.Tensor:
@@ -106,10 +120,61 @@ class AffordanceWAM(nn.Module):
         return self.action_velocity(self.world_features(world, history, text, text_mask, detach),
                                     action, tau_a, state, text, text_mask)
 
+    @torch.no_grad()
+    def predict_world(self, history, text, text_mask, prior: dict, steps: int, shift: float = 1.0) -> dict:
+        """The model's own completed World: every future stream integrated from ``prior`` noise to tau = 0.
+
+        prior: {stream: [B, ...] Gaussian noise} for every World stream; ``steps`` Euler steps of the
+        World Expert (World-only, heads on) with the time ``shift``; no gradient.
+        """
+        streams = self.world.streams
+        state = {name: prior[name].float() for name in streams}
+        taus = flow.euler_schedule(steps, shift, device=history.device)
+        for tau, tau_next in zip(taus[:-1], taus[1:]):
+            velocity, _ = self.world(state, tau.expand(history.shape[0]), history, text, text_mask, keep_kv=False)
+            state = {name: state[name] + (tau_next - tau) * velocity[name].float() for name in streams}
+        return state
+
+    def _timed_prediction(self, terms: dict, *args) -> dict:
+        """:meth:`predict_world`; its wall time goes to ``terms['predicted_world_s']`` (logged as its cost) and
+        its sample count to ``terms['predicted_world_samples']`` (for the FLOPs count)."""
+        if torch.cuda.is_available() and args[0].is_cuda:
+            torch.cuda.synchronize(args[0].device)
+        start = time.perf_counter()
+        world = self.predict_world(*args)
+        if torch.cuda.is_available() and args[0].is_cuda:
+            torch.cuda.synchronize(args[0].device)
+        terms["predicted_world_s"] = torch.tensor(time.perf_counter() - start, device=args[0].device)
+        terms["predicted_world_samples"] = torch.tensor(args[0].shape[0])  # on the CPU: reading it never syncs
+        return world
+
     # ----------------------------------------------------------------------------- objective
-    def forward(self, batch: dict, **kwargs) -> dict[str, torch.Tensor]:
-        """``model(batch, ...)`` is :meth:`loss`, so that wrappers' forward hooks (FSDP2) run around it."""
-        return self.loss(batch, **kwargs)
+    def forward(self, batch: dict, objective: str = "flow", **kwargs) -> dict[str, torch.Tensor]:
+        """``model(batch, objective=...)`` runs that objective inside the wrappers' forward hooks (FSDP2)."""
+        objectives = {"flow": self.loss, "calibration": self.calibration_loss, "adaptation": self.adaptation_loss,
+                      "predict": self.predicted_world}
+        if objective not in objectives:
+            raise ValueError(f"objective must be one of {', '.join(objectives)}, got {objective!r}")
+        return objectives[objective](batch, **kwargs)
+
+    @torch.no_grad()
+    def predicted_world(self, batch: dict, noise: dict, steps: int) -> dict[str, torch.Tensor]:
+        """The predicted World of a batch's clips from the draws' ``prior_*`` noise, plus its afd decoded to
+        ``fields`` [B, T, H, W] by the codec (for previews; no gradient)."""
+        history = batch["rgb"][:, :, : self.cfg.history_slots]
+        prior = {k: noise[f"prior_{k}"] for k in self.world.streams}
+        world = self.predict_world(history, batch["text"], batch.get("text_mask"), prior, steps, self.cfg.loss.tau_shift)
+        if self.codec is not None:
+            world["fields"] = self.codec.decode(world["afd"]).float().clamp(0, 1)
+        return world
+
+    def calibration_loss(self, batch: dict, noise: dict | None = None) -> dict[str, torch.Tensor]:
+        """Codec calibration (the first Stage I phase): reconstruction of the afd fields only; no expert runs."""
+        if self.codec is None:
+            raise ValueError("codec calibration needs the afd stream (model.streams.afd); set "
+                             "schedule.calibration_steps: 0 for a model without it")
+        _, rec = self.codec(batch["afd"])
+        return {"loss": rec, "loss_rec": rec}
 
     def draw_noise(self, batch_size: int, generator: torch.Generator | None = None, device=None) -> dict:
         """Every random draw of one :meth:`loss` call: 'tau_w', 'tau_a' [B] and Gaussian noise per World stream
@@ -120,18 +185,23 @@ class AffordanceWAM(nn.Module):
                  "tau_a": flow.sample_tau(batch_size, shift, generator, device)}
         for name in self.world.streams + (["action"] if self.action is not None else []):
             draws[name] = torch.randn(batch_size, *shapes[name], generator=generator, device=device)
+        for name in self.world.streams:  # the starting noise of a predicted World
+            draws[f"prior_{name}"] = torch.randn(batch_size, *shapes[name], generator=generator, device=device)
         return draws
 
     def loss(self, batch: dict, generator: torch.Generator | None = None, action_path: str = "joint",
              sync_tau: bool = False, lambda_action: float | None = None, detach_fixed_world: bool = True,
-             condition_world: dict | None = None, noise: dict | None = None) -> dict[str, torch.Tensor]:
+             condition_world: dict | None = None, noise: dict | None = None, condition: str = "clean",
+             predicted_world_steps: int = 4) -> dict[str, torch.Tensor]:
         """Flow-matching objective of one micro-batch; returns 'loss' and every term by name.
 
         batch: 'rgb' [B, C, history+future slots, h, w] clean latents; 'afd' fields
         [B, T, H, W] in [0, 1]; 'heat' [B, C, future slots, h, w]; 'text' [B, L, text_dim];
         optional 'text_mask' [B, L]; robot batches add 'action' [B, T_A, d_A] and 'state'.
         ``action_path`` is 'joint' or 'fixed' (fixed-World: World at tau = 0 on
-        ``condition_world``, default the clean targets, detached if ``detach_fixed_world``).
+        ``condition_world``, default the clean targets, detached if ``detach_fixed_world``;
+        ``condition='predicted'`` makes it the model's own :meth:`predict_world` of
+        ``predicted_world_steps`` Euler steps from the draws' ``prior_*`` noise).
         With the independent-pipeline ablation the action always takes the fixed path.
         ``noise`` holds the draws of :meth:`draw_noise`; without it they come from ``generator``,
         which must then live on the batch's device.
@@ -167,6 +237,12 @@ class AffordanceWAM(nn.Module):
         else:
             pred = self.velocities(noisy, tau_w, history, text, text_mask)
             if robot:
+                if condition == "predicted":
+                    prior = {k: draws[f"prior_{k}"] for k in self.world.streams}
+                    condition_world = self._timed_prediction(terms, history, text, text_mask, prior,
+                                                             predicted_world_steps, cfg.loss.tau_shift)
+                elif condition != "clean":
+                    raise ValueError(f"condition must be 'clean' or 'predicted', got {condition!r}")
                 pred["action"] = self.action_velocity_fixed_world(
                     clean if condition_world is None else condition_world, history, text, text_mask,
                     noisy_action, tau_a, batch["state"], detach=detach_fixed_world or cfg.streams.independent_pipeline)
@@ -182,6 +258,58 @@ class AffordanceWAM(nn.Module):
             lam = weights.action if lambda_action is None else lambda_action
             total = total + lam * terms["loss_action"]
         return {"loss": total, **terms}
+
+    def adaptation_loss(self, batch: dict, noise: dict, predicted_samples: int = 0, predicted_world_steps: int = 4,
+                        lambda_action: float | None = None, fill_affordance: bool = False
+                        ) -> dict[str, torch.Tensor]:
+        """Stage II: the Action loss on a frozen World's detached features (robot batches only).
+
+        The World (and codec) run without autograd state. The first ``B - predicted_samples``
+        samples read the World's features at their own random noise level tau_W (the noisy clean
+        World, as in the joint path); the last ``predicted_samples`` read a completed predicted
+        World at tau = 0. With ``fill_affordance`` (robot data that may lack afd/heat labels) a
+        predicted World is made for every micro-batch (on every rank, whether its batch has labels or
+        not, so that all ranks run the same modules), and a batch without 'afd' or 'heat' takes those
+        streams' clean values from it: the labels the frozen World would itself give.
+        """
+        cfg = self.cfg
+        if self.action is None or "action" not in batch:
+            raise ValueError("the adaptation objective needs the Action Expert and robot batches")
+        rgb = batch["rgb"]
+        b = rgb.shape[0]
+        if not 0 <= predicted_samples <= b:
+            raise ValueError(f"predicted_samples must lie in [0, {b}], got {predicted_samples}")
+        history, text, text_mask = rgb[:, :, : cfg.history_slots], batch["text"], batch.get("text_mask")
+        terms: dict[str, torch.Tensor] = {}
+        if not fill_affordance and not {"afd", "heat"} & set(self.world.streams) <= set(batch):
+            raise ValueError("a robot batch without afd/heat labels needs fill_affordance (data.affordance_optional)")
+        keep = b - predicted_samples
+        first = 0 if fill_affordance else keep  # the predicted World covers samples first..b-1
+        with torch.no_grad():
+            if predicted_samples or fill_affordance:
+                part = slice(first, None)
+                prior = {k: noise[f"prior_{k}"][part] for k in self.world.streams}
+                mask = None if text_mask is None else text_mask[part]
+                predicted = self._timed_prediction(terms, history[part], text[part], mask, prior,
+                                                   predicted_world_steps, cfg.loss.tau_shift)
+            clean = {"rgb": rgb[:, :, cfg.history_slots:]}
+            if self.codec is not None:
+                clean["afd"] = self.codec(batch["afd"])[0] if "afd" in batch else predicted["afd"]
+            if "heat" in self.world.streams:
+                clean["heat"] = batch["heat"] if "heat" in batch else predicted["heat"]
+            tau_w = noise["tau_w"]
+            world = {k: flow.interpolate(v, noise[k].to(v.dtype), tau_w) for k, v in clean.items()}
+            if predicted_samples:
+                world = {k: torch.cat([v[:keep], predicted[k][keep - first:].to(v.dtype)]) for k, v in world.items()}
+                tau_w = torch.cat([tau_w[:keep], torch.zeros_like(tau_w[keep:])])
+            reads = self.world_reads(world, tau_w, history, text, text_mask, detach=True)
+        action = batch["action"]
+        action_noise = noise["action"].to(action.dtype)
+        tau_a = noise["tau_a"]
+        pred = self.action(flow.interpolate(action, action_noise, tau_a), tau_a, batch["state"], reads, text, text_mask)
+        terms["loss_action"] = flow.flow_loss(pred, flow.velocity_target(action, action_noise))
+        lam = cfg.loss.action if lambda_action is None else lambda_action
+        return {"loss": lam * terms["loss_action"], **terms}
 
     # ----------------------------------------------------------------------------- examples
     def shapes(self) -> dict[str, tuple[int, ...]]:

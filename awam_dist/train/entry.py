@@ -1,6 +1,7 @@
 """The shared command line of launch/stage1.py and launch/stage2.py.
 
-    accelerate launch [--config_file configs/accelerate/X.yaml] launch/stage1.py --config FILE [key=value ...]
+    accelerate launch [--config_file configs/accelerate/X.yaml] launch/stage1.py --config FILE [--config LAYER ...] \
+        [key=value ...]
 
 Parses the config (errors are printed and exit with status 2 before any process group
 exists), sets up the process group and mesh, trains, and ends every rank through
@@ -18,15 +19,20 @@ from awam_dist.config import ConfigError, load_config
 from awam_dist.dist import env as dist_env
 
 
-def main(argv: list[str] | None = None, description: str = "Train AffordanceWAM") -> None:
+def main(argv: list[str] | None = None, description: str = "Train AffordanceWAM", stage: str = "stage1") -> None:
     parser = argparse.ArgumentParser(description=description)
-    parser.add_argument("--config", required=True, help="YAML config (may list others under defaults:)")
+    parser.add_argument("--config", required=True, action="append",
+                        help="YAML config (may list others under defaults:); repeat to layer files, e.g. an ablation")
     parser.add_argument("overrides", nargs="*", help="dotted.key=value overrides, e.g. train.steps=100")
     args = parser.parse_args(argv)
     try:
         cfg = load_config(args.config, args.overrides)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    if cfg.schedule.stage != stage:
+        print(f"error: {' + '.join(args.config)} is a {cfg.schedule.stage} config (schedule.stage); this entry point runs "
+              f"{stage}: use launch/{cfg.schedule.stage}.py", file=sys.stderr)
         sys.exit(2)
 
     rank = os.environ.get("RANK", "0")

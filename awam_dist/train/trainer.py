@@ -1,9 +1,11 @@
 """The training loop, in one file: resume, then per step the SPMD micro-batch sequence, update, log, save.
 
 Per optimiser step the sampler names the kind of every micro-batch from (seed, step) alone
-(data/sampler.py), so all ranks run the same modules in the same order: a human
-micro-batch calls the World only, a robot micro-batch the World and the Action Expert
-(and every step checks that the ranks agreed). How gradients are reduced across
+(data/sampler.py) and the curriculum its path from (seed, step, micro) (schedule.py), so
+all ranks run the same modules in the same order: a human micro-batch calls the World
+only, a robot micro-batch the World and the Action Expert (World-only during the warmup;
+the codec alone during calibration; Stage II runs the frozen World without autograd), and
+every step checks that the ranks agreed. How gradients are reduced across
 micro-batches is the engine's business (engine.py). Loss terms are averaged over all ranks
 for the log; a non-finite loss or gradient norm skips the update (counted), and
 ``train.max_skipped_in_row`` such steps in a row stop the run.
@@ -42,11 +44,15 @@ from awam_dist.dist.checkpoint import (
 )
 from awam_dist.dist.engine import build_engine
 from awam_dist.dist.env import DistEnv
-from awam_dist.train.metrics import MetricsWriter
+from awam_dist.train import schedule as curriculum
+from awam_dist.train.flops import device_peak_flops, micro_batch_flops, world_tokens
+from awam_dist.train.metrics import MetricsWriter, peak_memory_bytes
+from awam_dist.train.validation import Validator
 
 log = logging.getLogger(__name__)
 
 TERMS = ("loss", "loss_rgb", "loss_afd", "loss_heat", "loss_rec", "loss_action")
+COSTS = ("predicted_world_s",)  # summed over a step's micro-batches (then averaged over ranks)
 
 
 class TooManySkippedSteps(RuntimeError):
@@ -73,13 +79,47 @@ def inject_fault(step: int, env: DistEnv) -> None:
         os.kill(os.getpid(), signal.SIGKILL)
 
 
-# The model parts each kind of micro-batch runs (the SPMD rule: human micro-batches never call the Action Expert).
-PARTS_RUN = {HUMAN: frozenset({"world", "codec"}), ROBOT: frozenset({"world", "action", "codec"})}
+# The model parts that hold gradients after a micro-batch of each path (schedule.py) or kind (its default path).
+# The SPMD rule: human micro-batches never call the Action Expert. Stage II's World runs without gradients.
+_WORLD, _JOINT = frozenset({"world", "codec"}), frozenset({"world", "action", "codec"})
+PARTS_RUN = {curriculum.CODEC_ONLY: frozenset({"codec"}), curriculum.WORLD_ONLY: _WORLD, curriculum.JOINT: _JOINT,
+             curriculum.FIXED: _JOINT, curriculum.STAGE2: frozenset({"action"}), HUMAN: _WORLD, ROBOT: _JOINT}
 
 
-def parts_pending(later_kinds: list[str]) -> frozenset[str]:
-    """Model parts that a later micro-batch of the step runs."""
-    return frozenset().union(*(PARTS_RUN[kind] for kind in later_kinds))
+def parts_pending(later: list[str]) -> frozenset[str]:
+    """Model parts that a later micro-batch of the step (given by its path or kind) runs."""
+    return frozenset().union(*(PARTS_RUN[name] for name in later))
+
+
+def loss_kwargs(plan: curriculum.MicroPlan, cfg: Config) -> dict:
+    """The model objective and options for one micro-batch's path."""
+    steps = cfg.schedule.predicted_world_steps
+    if plan.path == curriculum.CODEC_ONLY:
+        return {"objective": "calibration"}
+    if plan.path == curriculum.WORLD_ONLY:
+        return {}
+    if plan.path == curriculum.STAGE2:
+        return {"objective": "adaptation", "predicted_samples": plan.predicted_samples,
+                "predicted_world_steps": steps, "lambda_action": plan.lambda_action,
+                "fill_affordance": cfg.data.affordance_optional}
+    return {"action_path": plan.path, "sync_tau": plan.sync_tau, "lambda_action": plan.lambda_action,
+            "condition": "predicted" if plan.predicted else "clean", "predicted_world_steps": steps}
+
+
+def micro_inputs(batch: dict, plan: curriculum.MicroPlan) -> tuple[dict, dict]:
+    """(model inputs, noise draws) of one micro-batch; a path without the Action Expert drops action and state."""
+    noise = batch.pop("noise")
+    if plan.path in (curriculum.WORLD_ONLY, curriculum.CODEC_ONLY):
+        batch.pop("action", None)
+        batch.pop("state", None)
+    return batch, noise
+
+
+def micro_flops(cfg: Config, plan: curriculum.MicroPlan, batch: dict, terms: dict) -> float:
+    """Model FLOPs of one micro-batch on this rank (flops.py), with the predicted Worlds it made."""
+    return micro_batch_flops(cfg.model, plan.name, batch["text"].shape[1], batch["rgb"].shape[0],
+                             int(terms.get("predicted_world_samples", 0)), cfg.schedule.predicted_world_steps,
+                             world_trained="world" not in cfg.train.freeze)
 
 
 def reduce_terms(terms: list[tuple[str, dict[str, torch.Tensor]]], env: DistEnv, bad_samples: int) -> dict:
@@ -90,9 +130,10 @@ def reduce_terms(terms: list[tuple[str, dict[str, torch.Tensor]]], env: DistEnv,
     with an error instead of hanging in a later collective.
     """
     zero = torch.zeros((), dtype=torch.float64, device=env.device)
-    sums = torch.stack([sum((micro[name].double() for _, micro in terms if name in micro), zero) for name in TERMS]
+    names = TERMS + COSTS
+    sums = torch.stack([sum((micro[name].double() for _, micro in terms if name in micro), zero) for name in names]
                        + [zero + bad_samples])
-    counts = [sum(name in micro for _, micro in terms) for name in TERMS]
+    counts = [sum(name in micro for _, micro in terms) for name in names]
     code = float(sum(2 ** i for i, (kind, _) in enumerate(terms) if kind == ROBOT))
     guard = torch.tensor([code, -code], dtype=torch.float64, device=env.device)
     dist.all_reduce(sums)
@@ -102,7 +143,8 @@ def reduce_terms(terms: list[tuple[str, dict[str, torch.Tensor]]], env: DistEnv,
                            "is broken): the kind sequence must come from data/sampler.py alone")
     totals = sums.tolist()
     means = {name: totals[i] / (counts[i] * env.world_size) for i, name in enumerate(TERMS) if counts[i]}
-    return {**means, "bad_samples": int(totals[-1])}
+    costs = {name: totals[len(TERMS) + i] / env.world_size for i, name in enumerate(COSTS) if counts[len(TERMS) + i]}
+    return {**means, **costs, "bad_samples": int(totals[-1])}
 
 
 def check_resumed_config(cfg: Config, checkpoint: Path, env: DistEnv) -> None:
@@ -121,6 +163,7 @@ def check_resumed_config(cfg: Config, checkpoint: Path, env: DistEnv) -> None:
             saved.train.micro_batch_size * read_meta(checkpoint)["world_size"],
             cfg.train.micro_batch_size * env.world_size),
         "data": (saved.data, cfg.data),
+        "schedule": (saved.schedule, cfg.schedule),
     }
     for key, (before, now) in changes.items():
         if before != now and env.is_main:
@@ -137,7 +180,8 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
     resume = checkpointer.resolve(cfg.run.resume)
     if resume is not None:
         check_resumed_config(cfg, resume, env)
-    engine = build_engine(cfg, env, initialise=resume is None)  # a resumed model gets every value from DCP
+    # a resumed run (or one initialised from another run) gets every value from the checkpoint
+    engine = build_engine(cfg, env, initialise=resume is None and not cfg.run.init_from)
     if cfg.data.source == "shards":
         source = ShardSource.from_config(cfg, engine.module, env.rank, env.world_size)
     else:
@@ -158,7 +202,14 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
                         "step %d", env.rank, exc, state.step)
             source.restart(state.step)
 
+    schedule_json = json.dumps(asdict(cfg.schedule), sort_keys=True)
+
+    def set_curriculum(loaded: dict) -> None:  # the curriculum is a function of (schedule, step): only compare
+        if loaded["schedule"] != schedule_json and env.is_main:
+            log.warning("the checkpoint's curriculum was %s; this run's is %s", loaded["schedule"], schedule_json)
+
     states = {**engine.checkpoint_states(), "trainer": ObjectState(lambda: asdict(state), state.load),
+              "curriculum": ObjectState(lambda: {"schedule": schedule_json}, set_curriculum),
               rank_key(env.rank): ObjectState(rank_state, set_rank_state)}
 
     if resume is not None:
@@ -175,32 +226,60 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
                             env.world_size, state.step)
         if env.is_main:
             log.info("resumed from %s at step %d", resume, state.step)
+    elif cfg.run.init_from:
+        engine.load_model_weights(cfg.run.init_from)
     elif cfg.run.wan_weights:
         engine.load_pretrained(cfg.run.wan_weights)
 
-    metrics = MetricsWriter(run_dir, env.is_main, state.step, cfg.train.steps)
-    grad_accum = cfg.train.grad_accum
+    metrics = MetricsWriter(run_dir, env.is_main, state.step, cfg.train.steps, cfg.log.wandb, cfg.log.wandb_project,
+                            config=asdict(cfg))
+    validator = (Validator(cfg, engine.module, env.device, run_dir, env.is_main)
+                 if cfg.data.validation and (cfg.log.val_every or cfg.log.preview_every) else None)
+    grad_accum, batch_size = cfg.train.grad_accum, cfg.train.micro_batch_size
+    tokens_per_sample = world_tokens(cfg.model)[0]
+    peak = device_peak_flops(env.device)
     end = cfg.train.stop_at or cfg.train.steps
     while state.step < end:
         inject_fault(state.step, env)
         start = time.perf_counter()
+        plan = curriculum.step_plan(cfg.schedule, state.step)
         kinds = batch_kinds(cfg.run.seed, state.step, grad_accum, cfg.data.robot_fraction)
-        terms = []
-        for micro, kind in enumerate(kinds):
-            batch = source.batch(state.step, micro, kind, env.device)
-            noise = batch.pop("noise")
-            terms.append((kind, engine.micro_step(batch, 1 / grad_accum, parts_pending(kinds[micro + 1:]),
-                                                  noise=noise)))
+        plans = [curriculum.micro_plan(cfg.schedule, plan, cfg.run.seed, state.step, micro, kind, batch_size,
+                                       grad_accum, cfg.model.loss.action) for micro, kind in enumerate(kinds)]
+        terms, data_s, flops, tokens = [], 0.0, 0.0, 0
+        for micro, (kind, micro_plan) in enumerate(zip(kinds, plans)):
+            fetch = time.perf_counter()
+            batch, noise = micro_inputs(source.batch(state.step, micro, kind, env.device), micro_plan)
+            data_s += time.perf_counter() - fetch
+            pending = parts_pending([p.path for p in plans[micro + 1:]])
+            terms.append((kind, engine.micro_step(batch, 1 / grad_accum, pending, noise=noise,
+                                                  **loss_kwargs(micro_plan, cfg))))
+            flops += micro_flops(cfg, micro_plan, batch, terms[-1][1])
+            tokens += batch_size * tokens_per_sample * (micro_plan.path != curriculum.CODEC_ONLY)
         logged = reduce_terms(terms, env, source.bad_samples)
         report = engine.optimizer_step(skip=not all(math.isfinite(logged[name]) for name in TERMS if name in logged))
         state.step += 1
         state.skipped_steps += report.skipped
         state.skipped_in_row = state.skipped_in_row + 1 if report.skipped else 0
         elapsed = time.perf_counter() - start
-        samples = grad_accum * cfg.train.micro_batch_size * env.world_size
-        metrics.write({"step": state.step, **logged, "lr": report.lr, "grad_norm": report.grad_norm,
-                       "kinds": kinds, "robot_micro_batches": kinds.count(ROBOT), "skipped": report.skipped,
-                       "skipped_steps": state.skipped_steps, "samples_per_s": samples / elapsed})
+        ranks = env.world_size
+        row = {"step": state.step, "stage": plan.stage, "phase": plan.phase, "kind": kinds,
+               "path": [p.name for p in plans], **logged, "lambda_action": plan.lambda_action,
+               "p_joint": plan.p_joint, "p_sync": plan.p_sync, "p_predicted_world": plan.p_predicted_world,
+               "lr": report.lr, "grad_norm": report.grad_norm, "skipped": report.skipped,
+               "skipped_steps": state.skipped_steps, "samples_per_s": grad_accum * batch_size * ranks / elapsed,
+               "tokens_per_s": tokens * ranks / elapsed,
+               "mfu": flops / elapsed / peak if peak else None,  # per rank: every rank does the same work
+               "mem_peak_bytes": peak_memory_bytes(env.device), "data_wait_frac": data_s / elapsed}
+        if plan.phase == curriculum.ADAPTATION:
+            row["predicted_samples"] = sum(p.predicted_samples for p in plans) * ranks
+            row["adaptation_samples"] = grad_accum * batch_size * ranks
+        if validator is not None:  # every rank evaluates (the SPMD rule); rank 0 writes
+            if cfg.log.val_every and (state.step % cfg.log.val_every == 0 or state.step == 1):
+                row.update(validator.losses(engine.module))
+            if cfg.log.preview_every and (state.step % cfg.log.preview_every == 0 or state.step == end):
+                row.update(validator.preview(engine.module, state.step))
+        metrics.write(row)
         if state.skipped_in_row >= cfg.train.max_skipped_in_row:
             raise TooManySkippedSteps(f"{state.skipped_in_row} steps in a row had a non-finite loss or gradient "
                                       f"(last at step {state.step}); see {metrics.path}")

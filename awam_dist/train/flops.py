@@ -1,0 +1,85 @@
+"""A FLOPs model of AffordanceWAM for tokens/s and MFU, from the model config alone.
+
+Counts the matrix multiplications (2 FLOPs per multiply-add) of one sample's forward:
+
+- World block (width d, FFN f, N World tokens of which V are RGB + afd, text of L tokens of
+  width D): q/k/v/o projections 8 N d^2; masked joint attention 4 d (V V + H N) with H = N - V
+  heat queries over all World keys (the mask-free decomposition computes nothing else);
+  text cross-attention 4 N d^2 + 4 L D d + 4 N L d; FFN 4 N d f.
+- Action block (width a, FFN g, A = chunk + 1 tokens): q/k/v into the joint space and the
+  output back 8 A a d; attention over [V World keys, A action keys] 4 A (V + A) d (plus N with
+  ``heat_to_action``; late fusion changes which layer is read, not the cost); text
+  cross-attention 4 A a^2 + 4 L D a + 4 A L a; FFN 4 A a g.
+
+Embeddings, norms, modulation, heads and the codec are left out (a few per cent at full
+size). A trained pass costs 3x its forward (forward + backward for activations and
+weights), a pass without gradient 1x. MFU divides the achieved FLOPs per second by the
+device's dense BF16 peak (:func:`device_peak_flops`; None on CPU or an unknown device).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from awam_dist.config import ModelConfig
+
+# Dense BF16 tensor-core peaks (FLOP/s) by device-name substring, most specific first.
+PEAK_BF16 = (("H100 PCIe", 756e12), ("H100", 989e12), ("H200", 989e12), ("GH200", 989e12), ("B200", 2250e12),
+             ("A100", 312e12), ("L40S", 362e12), ("A10G", 125e12), ("L4", 121e12))
+
+
+def world_tokens(cfg: ModelConfig) -> tuple[int, int]:
+    """(all World tokens N, RGB + afd tokens V) of one sample."""
+    per_slot = (cfg.latent_height // cfg.patch_size[1]) * (cfg.latent_width // cfg.patch_size[2])
+    rgb = (cfg.history_slots + cfg.future_slots) * per_slot
+    afd = cfg.future_slots * per_slot if cfg.streams.afd else 0
+    heat = cfg.future_slots * per_slot if cfg.streams.heat else 0
+    return rgb + afd + heat, rgb + afd
+
+
+def world_forward_flops(cfg: ModelConfig, text_tokens: int) -> float:
+    d, f, D, L = cfg.world.dim, cfg.world.ffn_dim, cfg.world.text_dim, text_tokens
+    n, v = world_tokens(cfg)
+    heat = n - v
+    block = (8 * n * d * d + 4 * d * (v * v + heat * n) + 4 * n * d * d + 4 * L * D * d + 4 * n * L * d
+             + 4 * n * d * f)
+    return float(cfg.world.num_layers * block)
+
+
+def action_forward_flops(cfg: ModelConfig, text_tokens: int) -> float:
+    if not cfg.action.enabled:
+        return 0.0
+    a, g, d, D, L = cfg.action.dim, cfg.action.ffn_dim, cfg.world.dim, cfg.world.text_dim, text_tokens
+    n, v = world_tokens(cfg)
+    keys = (n if cfg.streams.heat_to_action else v)
+    tokens = cfg.action.chunk + 1
+    block = (8 * tokens * a * d + 4 * tokens * (keys + tokens) * d + 4 * tokens * a * a + 4 * L * D * a
+             + 4 * tokens * L * a + 4 * tokens * a * g)
+    return float(cfg.action.num_layers * block)
+
+
+def micro_batch_flops(cfg: ModelConfig, path: str, text_tokens: int, batch_size: int, predicted_samples: int = 0,
+                      predicted_world_steps: int = 0, world_trained: bool = True) -> float:
+    """FLOPs of a micro-batch of ``batch_size`` samples taking ``path`` (schedule.MicroPlan names), of which
+    ``predicted_samples`` had a predicted World made (``predicted_world_steps`` World forwards each)."""
+    world, action = world_forward_flops(cfg, text_tokens), action_forward_flops(cfg, text_tokens)
+    w = 3.0 if world_trained else 1.0
+    predicting = predicted_samples * predicted_world_steps * world
+    if path == "codec":
+        return 0.0
+    if path == "world":
+        return batch_size * w * world
+    if path == "joint":
+        return batch_size * (w * world + 3.0 * action)
+    if path in ("fixed-clean", "fixed-predicted"):  # the condition World runs once more, without gradient
+        return batch_size * (w * world + world + 3.0 * action) + predicting
+    if path == "stage2":
+        return batch_size * (world + 3.0 * action) + predicting
+    raise ValueError(f"unknown micro-batch path {path!r}")
+
+
+def device_peak_flops(device: torch.device) -> float | None:
+    if device.type != "cuda" or not torch.cuda.is_available():
+        return None
+    name = torch.cuda.get_device_name(device)
+    return next((peak for key, peak in PEAK_BF16 if key in name), None)

@@ -1,0 +1,185 @@
+"""The training curriculum as pure functions of the step (DESIGN section 5), from ``schedule`` in the run config.
+
+Stage I runs three phases, counted in optimiser updates from the start of the run:
+
+1. ``calibration`` (``calibration_steps``): the Scalar Affordance codec alone learns to
+   reconstruct the fields (L_rec); neither expert runs.
+2. ``world_warmup`` (``world_warmup_steps``; the paper: 5,000 for the 8-slot model): the
+   World objective only; robot micro-batches also run World-only.
+3. ``action``: robot micro-batches add the Action loss with weight ``loss.action x
+   lambda_action``. Every ramp below counts from the start of this phase.
+
+Stage II has one phase, ``adaptation``: the World is frozen and every robot micro-batch
+trains the Action Expert; of its samples, a fraction ``stage2_predicted_fraction`` (0.25)
+read completed predicted Worlds and the rest frozen World features at random noise levels.
+The count per micro-batch is ``floor(f (m + 1) B) - floor(f m B)`` for global micro-batch
+``m`` of ``B`` samples, so the fraction is exact over the run and equal on every rank.
+
+A :class:`Ramp` moves linearly from ``start`` to ``end`` over ``steps`` updates beginning
+``delay`` updates into the Action phase (``steps: 0`` jumps to ``end``):
+
+- ``lambda_action``: the Action loss weight, 0 -> 1;
+- ``p_joint``: probability that a robot micro-batch takes the joint path (action denoised on
+  the noisy World's features at tau_W) rather than the fixed-World path (the World completed,
+  at tau = 0, its features detached); it moves toward the joint path;
+- ``p_sync``: probability of synchronised timesteps tau_A = tau_W (otherwise independent);
+- ``p_predicted_world``: within the fixed-World path, probability that the completed World is
+  the model's own prediction (``predicted_world_steps`` Euler steps of the World Expert,
+  without gradient) rather than the detached clean targets; 0 -> 1.
+
+The draws are made **per micro-batch** from ``stable_seed(seed, step, micro)``: the paths run
+different modules (the fixed path calls the World twice, a predicted World several more
+times), and every rank must run the same ones (DESIGN section 3). Everything here is a
+function of the configuration and the step, so a resumed run continues the curriculum
+exactly; the checkpoint stores the schedule it was trained with and a resume under a
+different one is said aloud.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from awam_dist.data.sampler import ROBOT
+from awam_dist.seeding import stable_seed
+
+STAGES = ("stage1", "stage2")
+CALIBRATION, WORLD_WARMUP, ACTION, ADAPTATION = "calibration", "world_warmup", "action", "adaptation"
+HASH_RANGE = 2.0 ** 63
+
+# What one micro-batch runs (``MicroPlan.path``).
+CODEC_ONLY, WORLD_ONLY, JOINT, FIXED, STAGE2 = "codec", "world", "joint", "fixed", "stage2"
+
+
+@dataclass
+class Ramp:
+    """A value from ``start`` to ``end`` linearly over ``steps`` updates, ``delay`` updates into the Action phase."""
+
+    start: float = 0.0
+    end: float = 1.0
+    steps: int = 0  # 0: ``end`` from the first Action update on
+    delay: int = 0
+
+    def at(self, t: int) -> float:
+        """The value ``t`` updates into the Action phase (t < 0: before it, ``start``)."""
+        if t < self.delay:
+            return self.start
+        if self.steps <= 0 or t >= self.delay + self.steps:
+            return self.end
+        return self.start + (self.end - self.start) * (t - self.delay) / self.steps
+
+
+@dataclass
+class ScheduleConfig:
+    """The curriculum (see the module docstring); defaults: Stage I with no curriculum (always joint, lambda 1)."""
+
+    stage: str = "stage1"  # stage1 | stage2
+    calibration_steps: int = 0
+    world_warmup_steps: int = 0
+    lambda_action: Ramp = field(default_factory=lambda: Ramp(0.0, 1.0, 0))
+    p_joint: Ramp = field(default_factory=lambda: Ramp(1.0, 1.0, 0))
+    p_sync: Ramp = field(default_factory=lambda: Ramp(0.0, 0.0, 0))
+    p_predicted_world: Ramp = field(default_factory=lambda: Ramp(0.0, 0.0, 0))
+    predicted_world_steps: int = 4  # Euler steps of a predicted World (no gradient)
+    stage2_predicted_fraction: float = 0.25
+
+
+@dataclass(frozen=True)
+class StepPlan:
+    """What the curriculum says for one optimiser step (the values logged in metrics.jsonl)."""
+
+    stage: str
+    phase: str
+    lambda_action: float
+    p_joint: float
+    p_sync: float
+    p_predicted_world: float
+
+
+@dataclass(frozen=True)
+class MicroPlan:
+    """How one micro-batch is trained: its path, whether tau_A = tau_W, its condition World, its Action weight."""
+
+    path: str  # CODEC_ONLY | WORLD_ONLY | JOINT | FIXED | STAGE2
+    sync_tau: bool = False
+    predicted: bool = False  # FIXED: the condition is a predicted World (else the clean targets)
+    predicted_samples: int = 0  # STAGE2: samples of the micro-batch that read a predicted World
+    lambda_action: float = 0.0
+
+    @property
+    def name(self) -> str:
+        """A short label for the log: codec, world, joint, fixed-clean, fixed-predicted, stage2."""
+        return f"{FIXED}-{'predicted' if self.predicted else 'clean'}" if self.path == FIXED else self.path
+
+
+def check(cfg: ScheduleConfig) -> None:
+    """Raise ValueError naming the key for values the types cannot rule out."""
+    if cfg.stage not in STAGES:
+        raise ValueError(f"schedule.stage is {cfg.stage!r}; valid values: {', '.join(STAGES)}")
+    for name in ("calibration_steps", "world_warmup_steps"):
+        if getattr(cfg, name) < 0:
+            raise ValueError(f"schedule.{name} must be >= 0")
+    if cfg.predicted_world_steps < 1:
+        raise ValueError("schedule.predicted_world_steps must be at least 1")
+    for name in ("p_joint", "p_sync", "p_predicted_world"):
+        ramp = getattr(cfg, name)
+        if not (0 <= ramp.start <= 1 and 0 <= ramp.end <= 1):
+            raise ValueError(f"schedule.{name}.start and .end are probabilities and must lie in [0, 1]")
+    for name in ("lambda_action", "p_joint", "p_sync", "p_predicted_world"):
+        ramp = getattr(cfg, name)
+        if ramp.steps < 0 or ramp.delay < 0:
+            raise ValueError(f"schedule.{name}.steps and .delay must be >= 0")
+    if not 0 <= cfg.stage2_predicted_fraction <= 1:
+        raise ValueError("schedule.stage2_predicted_fraction must lie in [0, 1]")
+
+
+def phase_of(cfg: ScheduleConfig, step: int) -> str:
+    """The phase of the update that follows ``step`` completed updates."""
+    if cfg.stage == "stage2":
+        return ADAPTATION
+    if step < cfg.calibration_steps:
+        return CALIBRATION
+    if step < cfg.calibration_steps + cfg.world_warmup_steps:
+        return WORLD_WARMUP
+    return ACTION
+
+
+def step_plan(cfg: ScheduleConfig, step: int) -> StepPlan:
+    """The curriculum's values for the update that follows ``step`` completed updates."""
+    phase = phase_of(cfg, step)
+    if phase == ADAPTATION:
+        return StepPlan(cfg.stage, phase, cfg.lambda_action.end, 1.0, 0.0, cfg.stage2_predicted_fraction)
+    t = step - cfg.calibration_steps - cfg.world_warmup_steps  # updates into the Action phase
+    lam = cfg.lambda_action.at(t) if phase == ACTION else 0.0
+    return StepPlan(cfg.stage, phase, lam, cfg.p_joint.at(t), cfg.p_sync.at(t), cfg.p_predicted_world.at(t))
+
+
+def uniform(seed: int, step: int, micro: int, what: str) -> float:
+    """A number in [0, 1) from (seed, step, micro, what) alone: the same on every rank."""
+    return stable_seed(seed, "curriculum", step, micro, what) / HASH_RANGE
+
+
+def predicted_count(fraction: float, global_micro: int, batch_size: int) -> int:
+    """Samples of global micro-batch ``global_micro`` that read a predicted World (exact over the run)."""
+    return (math.floor(fraction * (global_micro + 1) * batch_size + 1e-9)
+            - math.floor(fraction * global_micro * batch_size + 1e-9))
+
+
+def micro_plan(cfg: ScheduleConfig, plan: StepPlan, seed: int, step: int, micro: int, kind: str,
+               batch_size: int, grad_accum: int, action_weight: float = 1.0) -> MicroPlan:
+    """The path of micro-batch ``micro`` of the update after ``step`` (``action_weight``: ``model.loss.action``)."""
+    lam = action_weight * plan.lambda_action
+    if plan.phase == CALIBRATION:
+        return MicroPlan(CODEC_ONLY)
+    if plan.phase == ADAPTATION:
+        if kind != ROBOT:
+            raise ValueError("Stage II trains on robot micro-batches only (set data.robot_fraction: 1.0)")
+        return MicroPlan(STAGE2, predicted_samples=predicted_count(
+            cfg.stage2_predicted_fraction, step * grad_accum + micro, batch_size), lambda_action=lam)
+    if kind != ROBOT or plan.phase == WORLD_WARMUP:
+        return MicroPlan(WORLD_ONLY)
+    sync = uniform(seed, step, micro, "sync") < plan.p_sync
+    if uniform(seed, step, micro, "joint") < plan.p_joint:
+        return MicroPlan(JOINT, sync_tau=sync, lambda_action=lam)
+    return MicroPlan(FIXED, sync_tau=sync, predicted=uniform(seed, step, micro, "predicted") < plan.p_predicted_world,
+                     lambda_action=lam)

@@ -1,0 +1,167 @@
+"""Held-out evaluation during training: validation flow losses and previews of a predicted World.
+
+**Validation losses** (every ``log.val_every`` steps): the first ``log.val_samples`` good
+clips of each kind in ``data.validation`` (sorted shard order, the same on every rank) with
+fixed per-sample noise and flow times, evaluated without gradient by the joint objective
+(``lambda_action`` 1): ``val_loss_rgb``, ``val_loss_afd``, ``val_loss_heat``, ``val_loss_rec``
+and, on robot clips, ``val_loss_action``. Fixed data and noise make the numbers comparable
+across steps and runs; every rank computes the same ones (the SPMD rule holds).
+
+**Preview** (every ``log.preview_every`` steps): the model's predicted World for the first
+robot validation clip (``log.preview_world_steps`` Euler steps from fixed noise) beside the
+target, written to ``previews/step_XXXXXXXX.png`` by rank 0: RGB frames (the stored source
+frames when the shards keep them, then target and predicted latents decoded by the data
+set's VAE), the afd fields (target, and predicted ones decoded by the codec) with their
+peaks ringed, and the heatmaps (decoded). The **affordance localisation error**
+``afd_peak_error_px`` is, per future latent slot (4 frames each), the mean distance in pixels
+between the predicted and the target field's peak over the frames whose target has a field:
+it grows where a prediction drifts in space or over the horizon.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image, ImageDraw
+
+from awam_dist.config import Config
+from awam_dist.data.encoders import VideoDecoder, find_vae
+from awam_dist.data.sampler import HUMAN, ROBOT
+from awam_dist.data.shards import SourceSpec, collate, read_samples, resolve_stats
+from awam_dist.data.synthetic import sample_noise
+from awam_dist.data.targets import jet
+
+log = logging.getLogger(__name__)
+
+VAL_STEP = -1  # the noise of validation sample i is sample_noise(seed, VAL_STEP, kind index, i)
+
+
+def peak_errors(predicted: np.ndarray, target: np.ndarray, frames_per_slot: int) -> list[float | None]:
+    """Per slot of ``frames_per_slot`` frames: mean pixel distance between the fields' peaks (None: no target)."""
+    errors = []
+    for start in range(0, len(target), frames_per_slot):
+        distances = []
+        for p, t in zip(predicted[start:start + frames_per_slot], target[start:start + frames_per_slot]):
+            if t.max() > 0:
+                pr, pc = np.unravel_index(np.argmax(p), p.shape)
+                tr, tc = np.unravel_index(np.argmax(t), t.shape)
+                distances.append(float(np.hypot(pr - tr, pc - tc)))
+        errors.append(float(np.mean(distances)) if distances else None)
+    return errors
+
+
+def field_picture(field: np.ndarray) -> np.ndarray:
+    """A field in [0, 1] as a jet-coloured uint8 image with its peak ringed in white."""
+    image = Image.fromarray((jet(field) * 255).round().astype(np.uint8))
+    if field.max() > 0:
+        row, col = np.unravel_index(np.argmax(field), field.shape)
+        radius = max(2, field.shape[0] // 16)
+        ImageDraw.Draw(image).ellipse((col - radius, row - radius, col + radius, row + radius), outline="white")
+    return np.asarray(image)
+
+
+def picture_grid(title: str, rows: list[tuple[str, list[np.ndarray]]], scale: int = 2) -> Image.Image:
+    """Rows of equally sized uint8 images under a title, each row with its label on the left."""
+    label_width, pad, top = 150, 4, 24
+    h, w = rows[0][1][0].shape[:2]
+    h, w = h * scale, w * scale
+    width = label_width + max(len(images) for _, images in rows) * (w + pad)
+    canvas = Image.new("RGB", (width, top + len(rows) * (h + pad)), "white")
+    draw = ImageDraw.Draw(canvas)
+    draw.text((pad, pad), title, fill="black")
+    for r, (label, images) in enumerate(rows):
+        y = top + r * (h + pad)
+        draw.multiline_text((pad, y + 2), label, fill="black")
+        for c, image in enumerate(images):
+            canvas.paste(Image.fromarray(image).resize((w, h), Image.NEAREST), (label_width + c * (w + pad), y))
+    return canvas
+
+
+class Validator:
+    """Fixed validation batches of ``data.validation``; computes validation losses and writes previews."""
+
+    def __init__(self, cfg: Config, model, device: torch.device, run_dir: Path, is_main: bool):
+        self.cfg, self.device, self.is_main = cfg, device, is_main
+        self.out = Path(run_dir) / "previews"
+        stats = resolve_stats(list(cfg.data.stats) or None)
+        self.batches, self.noise, self.first = {}, {}, {}
+        for index, kind in enumerate((HUMAN, ROBOT)):
+            if not any(SourceSpec.parse(s).kind == kind for s in cfg.data.validation):
+                continue
+            samples = read_samples(list(cfg.data.validation), kind, cfg.model, cfg.log.val_samples, stats,
+                                   cfg.data.affordance_optional, extra=("frames.npy",))
+            if not samples:
+                raise ValueError(f"data.validation has no readable {kind} sample")
+            self.first[kind] = samples[0]
+            self.batches[kind] = collate(samples, device)
+            self.noise[kind] = sample_noise(model, cfg.run.seed, VAL_STEP, index, range(len(samples)), device)
+        self.decoder = None
+        vae = Path(cfg.log.encoders) if cfg.log.encoders else find_vae(
+            Path(SourceSpec.parse(cfg.data.validation[0]).expand()[0]).parent)
+        if cfg.log.preview_every and is_main:
+            if vae is None:
+                log.warning("no saved VAE found for the previews (log.encoders); they show the afd fields only")
+            else:
+                self.decoder = VideoDecoder(vae / "vae" if (vae / "vae").is_dir() else vae, cfg.model)
+
+    @torch.no_grad()
+    def losses(self, module) -> dict[str, float]:
+        out = {}
+        for kind, batch in self.batches.items():
+            terms = module(batch, noise=self.noise[kind], action_path="joint", lambda_action=1.0)
+            for name, value in terms.items():
+                if name.startswith("loss_") and (name != "loss_action" or kind == ROBOT):
+                    out.setdefault(f"val_{name}", []).append(float(value))
+        return {name: float(np.mean(values)) for name, values in out.items()}
+
+    @torch.no_grad()
+    def preview(self, module, step: int) -> dict:
+        """The predicted World of the first robot (else human) validation clip; rank 0 writes the PNG."""
+        cfg, m = self.cfg, self.cfg.model
+        kind = ROBOT if ROBOT in self.batches else HUMAN
+        batch = {k: v[:1] for k, v in self.batches[kind].items()}
+        noise = {k: v[:1] for k, v in self.noise[kind].items()}
+        world = module(batch, objective="predict", noise=noise, steps=cfg.log.preview_world_steps)
+        fields = world["fields"][0].cpu().numpy() if "fields" in world else None
+        if not self.is_main:
+            return {}
+        row = {}
+        target_fields = batch["afd"][0].cpu().numpy() if "afd" in batch else None
+        if fields is not None and target_fields is not None:
+            row["afd_peak_error_px"] = peak_errors(fields, target_fields, m.frames_per_slot)
+        rows = self._rows(batch, world, fields, target_fields)
+        self.out.mkdir(parents=True, exist_ok=True)
+        path = self.out / f"step_{step:08d}.png"
+        sample = self.first[kind]
+        errors = row.get("afd_peak_error_px")
+        title = (f"step {step}  {sample['__key__']}  '{sample['meta']['instruction']}'  "
+                 f"afd peak error per future slot (px): {errors}")
+        picture_grid(title, rows).save(path)
+        row["preview"] = str(path)
+        return row
+
+    def _rows(self, batch, world, fields, target_fields) -> list[tuple[str, list[np.ndarray]]]:
+        m, rows = self.cfg.model, []
+        sample = self.first[ROBOT if ROBOT in self.first else HUMAN]
+        if "frames" in sample:
+            rows.append(("source frames", list(sample["frames"][m.history_frames:])))
+        if self.decoder is not None:
+            target = batch["rgb"][0].float().cpu().numpy()
+            predicted = np.concatenate([target[:, :m.history_slots], world["rgb"][0].float().cpu().numpy()], axis=1)
+            heat_t = batch["heat"][0].float().cpu().numpy() if "heat" in batch else None
+            heat_p = world["heat"][0].float().cpu().numpy() if "heat" in world else None
+            frames_t, heat_frames_t = self.decoder.decode_clip(target, heat_t)
+            frames_p, heat_frames_p = self.decoder.decode_clip(predicted, heat_p)
+            rows += [("RGB target\n(decoded)", list(frames_t[m.history_frames:])),
+                     ("RGB predicted\n(decoded)", list(frames_p[m.history_frames:]))]
+            if heat_frames_t is not None:
+                rows += [("heat target\n(decoded)", list(heat_frames_t)),
+                         ("heat predicted\n(decoded)", list(heat_frames_p))]
+        if target_fields is not None:
+            rows.append(("afd target", [field_picture(f) for f in target_fields]))
+        if fields is not None:
+            rows.append(("afd predicted\n(codec decode)", [field_picture(f) for f in fields]))
+        return rows

@@ -1,0 +1,39 @@
+# Stage II at toy size on CPU: the Action Expert adapts on the MetaWorld robot clips with the World
+# frozen, starting from the toy Stage I run's newest checkpoint (run.init_from; a run directory,
+# a checkpoint directory or an exported .safetensors).
+#   accelerate launch --config_file configs/accelerate/cpu_gloo.yaml launch/stage2.py --config configs/stage2_toy.yaml
+defaults: [model/toy.yaml]
+run:
+  dir: runs/stage2_toy
+  init_from: runs/stage1_toy
+train:
+  steps: 60
+  micro_batch_size: 2
+  grad_accum: 2
+  freeze: [world, codec]
+optim:
+  lr: 1.0e-3  # the paper's 1e-5 is for the 5B model after 10,000 Stage I updates
+  warmup_steps: 0
+checkpoint:
+  every: 30
+  keep: 2
+dist:
+  device: cpu
+schedule:
+  stage: stage2
+  predicted_world_steps: 2
+  stage2_predicted_fraction: 0.25
+log:
+  wandb: offline
+  val_every: 10
+  val_samples: 4
+  preview_every: 0
+data:
+  source: shards
+  robot_fraction: 1.0
+  affordance_optional: true  # LeRobot-style robot data without afd/heat labels is accepted
+  sources:
+    - {name: metaworld_robot, kind: robot, shards: ["data/toy/robot/*.tar"]}
+  validation:
+    - {name: metaworld_robot_val, kind: robot, shards: ["data/toy/val/robot/*.tar"]}
+  stats: [data/toy/stats.json]

@@ -1,0 +1,95 @@
+"""The training objectives beyond the joint flow loss: codec calibration, the predicted World, the fixed-World
+path on a predicted World, and Stage II adaptation on a frozen World."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from tests.conftest import random_model
+
+
+def _grad_parts(model) -> set[str]:
+    return {name.split(".")[0] for name, p in model.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+
+
+def test_calibration_trains_the_codec_alone(generator):
+    model = random_model()
+    calls = []
+    model.world.register_forward_hook(lambda *_: calls.append("world"))
+    terms = model(model.example_batch(2, generator=generator), objective="calibration")
+    terms["loss"].backward()
+    assert set(terms) == {"loss", "loss_rec"} and calls == []
+    assert _grad_parts(model) == {"codec"}
+
+
+def test_predicted_world_integrates_the_world_expert_without_gradient(generator):
+    model = random_model()
+    batch = model.example_batch(2, generator=generator)
+    history = batch["rgb"][:, :, :2]
+    noise = model.draw_noise(2, torch.Generator().manual_seed(3))
+    prior = {k: noise[f"prior_{k}"] for k in model.world.streams}
+    calls = []
+    model.world.register_forward_hook(lambda *_: calls.append(1))
+    world = model.predict_world(history, batch["text"], batch["text_mask"], prior, steps=3)
+    assert len(calls) == 3 and sorted(world) == sorted(model.world.streams)
+    assert all(not v.requires_grad and v.shape == prior[k].shape for k, v in world.items())
+    # one Euler step from pure noise is the noise minus the velocity at tau = 1
+    one = model.predict_world(history, batch["text"], batch["text_mask"], prior, steps=1)
+    velocity, _ = model.world(prior, torch.ones(2), history, batch["text"], batch["text_mask"], keep_kv=False)
+    torch.testing.assert_close(one["rgb"], prior["rgb"] - velocity["rgb"].detach())
+    again = model.predict_world(history, batch["text"], batch["text_mask"], prior, steps=3)
+    assert all(torch.equal(world[k], again[k]) for k in world)
+
+
+def test_fixed_path_on_a_predicted_world_keeps_the_action_loss_out_of_the_world(generator):
+    model = random_model()
+    batch = model.example_batch(2, generator=generator)
+    noise = model.draw_noise(2, torch.Generator().manual_seed(5))
+    terms = model(batch, noise=noise, action_path="fixed", condition="predicted", predicted_world_steps=2,
+                  lambda_action=1.0)
+    assert "predicted_world_s" in terms and terms["predicted_world_s"] > 0
+    model.zero_grad(set_to_none=True)
+    terms["loss_action"].backward()
+    assert _grad_parts(model) == {"action"}  # the condition World is detached
+    clean = model(batch, noise=noise, action_path="fixed", condition="clean")
+    assert "predicted_world_s" not in clean and not torch.equal(clean["loss_action"], terms["loss_action"])
+
+
+def test_adaptation_trains_only_the_action_expert_and_splits_by_sample(generator):
+    model = random_model()
+    for part in (model.world, model.codec):
+        part.requires_grad_(False)
+    batch = model.example_batch(4, generator=generator)
+    noise = model.draw_noise(4, torch.Generator().manual_seed(9))
+    terms = model(batch, objective="adaptation", noise=noise, predicted_samples=1, predicted_world_steps=2)
+    assert set(terms) == {"loss", "loss_action", "predicted_world_s", "predicted_world_samples"}
+    assert terms["predicted_world_samples"] == 1  # the World is predicted for the sample that reads it only
+    terms["loss"].backward()
+    assert _grad_parts(model) == {"action"}
+
+    # The last sample read the predicted World at tau = 0; the others their noisy clean World at tau_W:
+    # so the first three samples' actions do not depend on the predicted World, the last one's does.
+    seen = []
+    hook = model.world.register_forward_hook(lambda m, args, out: seen.append(args[1].clone()))
+    model(batch, objective="adaptation", noise=noise, predicted_samples=1, predicted_world_steps=2)
+    hook.remove()
+    tau_last_call = seen[-1]
+    assert torch.equal(tau_last_call[:3], noise["tau_w"][:3]) and tau_last_call[3] == 0
+
+    without_labels = {k: v for k, v in batch.items() if k not in ("afd", "heat")}
+    filled = model(without_labels, objective="adaptation", noise=noise, predicted_samples=0, predicted_world_steps=2,
+                   fill_affordance=True)
+    assert torch.isfinite(filled["loss"]) and filled["predicted_world_samples"] == 4  # every sample's labels
+    with pytest.raises(ValueError, match="fill_affordance"):
+        model(without_labels, objective="adaptation", noise=noise, predicted_world_steps=2)
+
+
+def test_adaptation_without_predicted_samples_matches_the_joint_action_loss_on_a_frozen_world(generator):
+    """With no predicted samples, Stage II's action loss is the joint path's, read through detached features."""
+    model = random_model()
+    batch = model.example_batch(3, generator=generator)
+    noise = model.draw_noise(3, torch.Generator().manual_seed(2))
+    stage2 = model(batch, objective="adaptation", noise=noise, lambda_action=1.0)
+    joint = model(batch, noise=noise, action_path="joint", lambda_action=1.0)
+    torch.testing.assert_close(stage2["loss_action"], joint["loss_action"], rtol=1e-5, atol=1e-6)
