@@ -1,0 +1,70 @@
+# Stage I at the paper's size: Wan2.2-TI2V-5B World Expert + 30 x 1024 Action Expert on 64 GPUs
+# (8 nodes x 8, HSDP: replicate across nodes, shard within a node), BF16 compute, fp32 reduction.
+#   accelerate launch --config_file configs/accelerate/8node_64gpu.yaml --machine_rank $NODE_RANK \
+#       --main_process_ip $MASTER_ADDR --max_restarts 3 launch/stage1.py --config configs/stage1_paper.yaml \
+#       run.dir=/ckpt/awam/stage1
+# Ablations layer on top: --config configs/stage1_paper.yaml --config configs/ablations/no_heat.yaml
+#
+# Batch: 4 clips per GPU per micro-batch, 2 micro-batches per update (one human, one robot: the
+# paper's 1:1), so an update sees 64 x 4 = 256 human and 256 robot clips, a usual global batch for
+# fine-tuning a video DiT. Memory is not what limits it: tools/memory_plan.py plans 12.3 GiB per GPU
+# of parameters, gradients, AdamW state and all-gather working set under HSDP 8 x 8, and with full
+# activation checkpointing a clip keeps one 3072-wide bf16 input per layer for its 880 World tokens
+# (0.15 GiB over 30 layers) plus one block being recomputed (estimated 0.2 GiB), so 4 clips need about
+# 2 GiB more. The batch is set by the update count: 30,000 updates x 512 clips. Without checkpointing
+# (estimated 6 GiB per clip) 4 clips would still fit an 80 GiB H100 and save the recompute (about a
+# third more compute); measure it with tools/bench_train.py --gpu before switching it off.
+defaults: [model/awam_5b.yaml]
+run:
+  dir: /ckpt/awam/stage1
+  seed: 0
+  wan_weights: /data/Wan2.2-TI2V-5B  # local Wan2.2-TI2V-5B weights (official or diffusers layout)
+train:
+  steps: 30000
+  micro_batch_size: 4
+  grad_accum: 2
+  grad_clip: 1.0
+optim:
+  lr: 1.0e-4
+  weight_decay: 0.01
+  betas: [0.9, 0.999]
+  warmup_steps: 1000
+  schedule: cosine
+  min_lr_ratio: 0.1
+checkpoint:
+  every: 500
+  keep: 3
+  async_save: true
+dist:
+  device: cuda
+  mesh: hsdp
+  param_dtype: bf16
+  reduce_dtype: fp32
+  activation_checkpointing: full
+schedule:
+  calibration_steps: 500          # codec reconstruction only
+  world_warmup_steps: 5000        # the paper: 5,000 World-only updates for the 8-slot configuration
+  lambda_action: {start: 0.0, end: 1.0, steps: 2000}
+  p_joint: {start: 0.5, end: 0.9, steps: 15000}
+  p_sync: {start: 0.0, end: 0.5, steps: 15000}
+  p_predicted_world: {start: 0.0, end: 1.0, steps: 15000}
+  predicted_world_steps: 10       # Euler steps of a predicted World (inference uses 35; see README)
+log:
+  wandb: offline                  # log.wandb=online where the nodes reach the W&B server
+  val_every: 250
+  val_samples: 8
+  preview_every: 1000
+  preview_world_steps: 35
+  encoders: /data/awam/encoders   # the frozen encoders the shards were built with (vae/ decodes previews)
+data:
+  source: shards
+  robot_fraction: 0.5
+  num_workers: 4
+  shuffle_buffer: 1000
+  sources:  # built by tools/build_lerobot.py / tools/build_metaworld.py with the real encoders
+    - {name: human_video, kind: human, shards: ["/data/awam/human/*.tar"]}
+    - {name: robot_pretrain, kind: robot, shards: ["/data/awam/robot/*.tar"]}
+  validation:
+    - {name: human_video_val, kind: human, shards: ["/data/awam/val/human/*.tar"]}
+    - {name: robot_pretrain_val, kind: robot, shards: ["/data/awam/val/robot/*.tar"]}
+  stats: [/data/awam/robot/stats.json]

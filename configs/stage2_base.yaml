@@ -1,0 +1,44 @@
+# Settings shared by the Stage II configs (stage2_robocasa.yaml, stage2_calvin.yaml, stage2_real.yaml);
+# not run on its own (its data sources are the benchmark files' job).
+# The paper: World frozen, Action Expert only, lr 1e-5, 10,000 updates; per batch 75% of clips read the
+# frozen World's features at random noise levels, 25% read completed predicted Worlds.
+defaults: [model/awam_5b.yaml]
+run:
+  init_from: /ckpt/awam/stage1  # the Stage I run: its newest complete checkpoint (or an exported .safetensors)
+train:
+  steps: 10000
+  micro_batch_size: 8
+  grad_accum: 1
+  grad_clip: 1.0
+  freeze: [world, codec]
+optim:
+  lr: 1.0e-5
+  weight_decay: 0.01
+  warmup_steps: 200
+  schedule: cosine
+  min_lr_ratio: 0.1
+checkpoint:
+  every: 500
+  keep: 3
+  async_save: true
+dist:
+  device: cuda
+  mesh: hsdp
+  param_dtype: bf16
+  reduce_dtype: fp32
+  activation_checkpointing: full
+schedule:
+  stage: stage2
+  predicted_world_steps: 10
+  stage2_predicted_fraction: 0.25
+log:
+  wandb: offline
+  val_every: 250
+  val_samples: 8
+  preview_every: 0
+data:
+  source: shards
+  robot_fraction: 1.0
+  affordance_optional: true
+  num_workers: 4
+  shuffle_buffer: 1000
