@@ -28,10 +28,15 @@ data/toy/report.json: | setup
 
 data: data/toy/report.json
 
-# Stage I of the toy model on 2 gloo ranks, through the same launcher as a GPU run.
+# The end-to-end demo on 2 gloo ranks, through the same launcher as a GPU run: Stage I (codec calibration,
+# World-only warmup, Action pre-training), then Stage II from Stage I's newest checkpoint, then the curves.
+# A finished demo is not redone (each stage resumes: rm -rf runs/demo to run it again from scratch).
+DEMO := runs/demo
+LAUNCH := $(VENV)/bin/accelerate launch --config_file configs/accelerate/cpu_gloo.yaml
 demo: setup data
-	$(VENV)/bin/accelerate launch --config_file configs/accelerate/cpu_gloo.yaml \
-		launch/stage1.py --config configs/stage1_toy.yaml run.dir=runs/demo run.resume=never
+	$(LAUNCH) launch/stage1.py --config configs/stage1_toy.yaml run.dir=$(DEMO)/stage1
+	$(LAUNCH) launch/stage2.py --config configs/stage2_toy.yaml run.dir=$(DEMO)/stage2 run.init_from=$(DEMO)/stage1
+	$(PY) tools/plot_metrics.py $(DEMO)/stage1 $(DEMO)/stage2 --out $(DEMO)/curves.png
 
 test: setup
 	$(PY) -m pytest -q

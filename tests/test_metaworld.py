@@ -172,11 +172,18 @@ def test_rerun_skips_finished_units_and_refuses_other_settings(built, tmp_path):
 
 @pytest.mark.slow
 def test_toy_config_trains_on_the_embedded_metaworld_data(toy_data, tmp_path):
-    """configs/stage1_toy.yaml as a user runs it: data/toy shards on 2 gloo ranks."""
+    """configs/stage1_toy.yaml as a user runs it: data/toy shards on 2 gloo ranks, validation, previews, W&B."""
     from tests.launch import STAGE1_TOY, launch, metrics
 
-    launch(2, tmp_path, "data.source=shards", "train.steps=3", "checkpoint.every=3", config=STAGE1_TOY)
+    launch(2, tmp_path, "data.source=shards", "train.steps=3", "checkpoint.every=3", "log.wandb=offline",
+           "log.val_every=2", "log.preview_every=3", "log.preview_world_steps=2", config=STAGE1_TOY)
     rows = metrics(tmp_path)
     assert [r["step"] for r in rows] == [1, 2, 3]
     assert all(np.isfinite(r["loss"]) and r["bad_samples"] == 0 for r in rows)
+    assert [("val_loss_rgb" in r, "val_loss_action" in r) for r in rows] == [(True, True), (True, True),
+                                                                             (False, False)]  # step 1, then every 2
+    preview = tmp_path / "previews" / "step_00000003.png"
+    assert rows[2]["preview"] == str(preview) and preview.stat().st_size > 0
+    assert len(rows[2]["afd_peak_error_px"]) == CFG.model.future_slots
+    assert list((tmp_path / "wandb").glob("offline-run-*")), "W&B (offline) wrote no run"
     assert (toy_data / "robot").is_dir() and json.loads((toy_data / "report.json").read_text())["samples"]["robot"] > 0

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 import resource
+import secrets
 from pathlib import Path
 
 import torch
@@ -48,7 +49,7 @@ def _start_wandb(run_dir: Path, mode: str, project: str, config: dict | None):
     import wandb
 
     id_file = run_dir / "wandb_id"
-    run_id = id_file.read_text().strip() if id_file.exists() else wandb.util.generate_id()
+    run_id = id_file.read_text().strip() if id_file.exists() else secrets.token_hex(4)
     write_text_atomically(id_file, run_id + "\n")
     return wandb.init(project=project, id=run_id, resume="allow", mode=mode, dir=str(run_dir), config=config,
                       name=run_dir.name)
