@@ -2,17 +2,20 @@
 
 Counts the matrix multiplications (2 FLOPs per multiply-add) of one sample's forward:
 
-- World block (width d, FFN f, N World tokens of which V are RGB + afd, text of L tokens of
-  width D): q/k/v/o projections 8 N d^2; masked joint attention 4 d (V V + H N) with H = N - V
-  heat queries over all World keys (the mask-free decomposition computes nothing else);
-  text cross-attention 4 N d^2 + 4 L D d + 4 N L d; FFN 4 N d f.
+- World block (width d, FFN f, N World tokens of which V are RGB + afd, text of L tokens):
+  q/k/v/o projections 8 N d^2; masked joint attention 4 d (V V + H N) with H = N - V heat
+  queries over all World keys (the mask-free decomposition computes nothing else); text
+  cross-attention 4 N d^2 + 4 L d^2 + 4 N L d (keys and values from the d-wide text
+  embedding); FFN 4 N d f.
 - Action block (width a, FFN g, A = chunk + 1 tokens): q/k/v into the joint space and the
-  output back 8 A a d; attention over [V World keys, A action keys] 4 A (V + A) d (plus N with
+  output back 8 A a d; attention over [V World keys, A action keys] 4 A (V + A) d (N + A with
   ``heat_to_action``; late fusion changes which layer is read, not the cost); text
-  cross-attention 4 A a^2 + 4 L D a + 4 A L a; FFN 4 A a g.
+  cross-attention 4 A a^2 + 4 L a^2 + 4 A L a; FFN 4 A a g.
+- Each expert embeds the text (width D) once per call: 2 L (D w + w^2) for its width w.
 
-Embeddings, norms, modulation, heads and the codec are left out (a few per cent at full
-size). A trained pass costs 3x its forward (forward + backward for activations and
+Patch and time embeddings, norms, modulation, heads and the codec are left out (about 1% of
+the World at full size). tests/test_flops.py checks the blocks against PyTorch's
+FlopCounterMode. A trained pass costs 3x its forward (forward + backward for activations and
 weights), a pass without gradient 1x. MFU divides the achieved FLOPs per second by the
 device's dense BF16 peak (:func:`device_peak_flops`; None on CPU or an unknown device).
 """
@@ -37,25 +40,38 @@ def world_tokens(cfg: ModelConfig) -> tuple[int, int]:
     return rgb + afd + heat, rgb + afd
 
 
-def world_forward_flops(cfg: ModelConfig, text_tokens: int) -> float:
-    d, f, D, L = cfg.world.dim, cfg.world.ffn_dim, cfg.world.text_dim, text_tokens
+def world_block_flops(cfg: ModelConfig, text_tokens: int) -> float:
+    d, f, L = cfg.world.dim, cfg.world.ffn_dim, text_tokens
     n, v = world_tokens(cfg)
     heat = n - v
-    block = (8 * n * d * d + 4 * d * (v * v + heat * n) + 4 * n * d * d + 4 * L * D * d + 4 * n * L * d
-             + 4 * n * d * f)
-    return float(cfg.world.num_layers * block)
+    return float(8 * n * d * d + 4 * d * (v * v + heat * n) + 4 * n * d * d + 4 * L * d * d + 4 * n * L * d
+                 + 4 * n * d * f)
+
+
+def action_block_flops(cfg: ModelConfig, text_tokens: int) -> float:
+    a, g, d, L = cfg.action.dim, cfg.action.ffn_dim, cfg.world.dim, text_tokens
+    n, v = world_tokens(cfg)
+    keys = n if cfg.streams.heat_to_action else v
+    tokens = cfg.action.chunk + 1
+    return float(8 * tokens * a * d + 4 * tokens * (keys + tokens) * d + 4 * tokens * a * a + 4 * L * a * a
+                 + 4 * tokens * L * a + 4 * tokens * a * g)
+
+
+def text_embedding_flops(text_dim: int, dim: int, text_tokens: int) -> float:
+    """Linear(text_dim, dim), GELU, Linear(dim, dim) over the text tokens: once per expert call."""
+    return float(2 * text_tokens * (text_dim * dim + dim * dim))
+
+
+def world_forward_flops(cfg: ModelConfig, text_tokens: int) -> float:
+    return (cfg.world.num_layers * world_block_flops(cfg, text_tokens)
+            + text_embedding_flops(cfg.world.text_dim, cfg.world.dim, text_tokens))
 
 
 def action_forward_flops(cfg: ModelConfig, text_tokens: int) -> float:
     if not cfg.action.enabled:
         return 0.0
-    a, g, d, D, L = cfg.action.dim, cfg.action.ffn_dim, cfg.world.dim, cfg.world.text_dim, text_tokens
-    n, v = world_tokens(cfg)
-    keys = (n if cfg.streams.heat_to_action else v)
-    tokens = cfg.action.chunk + 1
-    block = (8 * tokens * a * d + 4 * tokens * (keys + tokens) * d + 4 * tokens * a * a + 4 * L * D * a
-             + 4 * tokens * L * a + 4 * tokens * a * g)
-    return float(cfg.action.num_layers * block)
+    return (cfg.action.num_layers * action_block_flops(cfg, text_tokens)
+            + text_embedding_flops(cfg.world.text_dim, cfg.action.dim, text_tokens))
 
 
 def micro_batch_flops(cfg: ModelConfig, path: str, text_tokens: int, batch_size: int, predicted_samples: int = 0,
