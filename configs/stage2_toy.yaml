@@ -7,7 +7,7 @@ run:
   dir: runs/stage2_toy
   init_from: runs/stage1_toy
 train:
-  steps: 60
+  steps: 120
   micro_batch_size: 2
   grad_accum: 2
   freeze: [world, codec]
@@ -15,7 +15,7 @@ optim:
   lr: 1.0e-3  # the paper's 1e-5 is for the 5B model after 10,000 Stage I updates
   warmup_steps: 0
 checkpoint:
-  every: 30
+  every: 60
   keep: 2
 dist:
   device: cpu

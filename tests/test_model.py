@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -257,3 +258,36 @@ def test_meta_build_then_materialise_and_init():
     assert torch.equal(norm.weight, torch.ones_like(norm.weight))
     terms = model.loss(model.example_batch(2, generator=torch.Generator().manual_seed(0)))
     assert torch.isfinite(terms["loss"])
+
+
+@pytest.mark.slow
+def test_codec_learns_where_a_small_peak_is():
+    """Mostly empty fields with one small Gaussian (what the data set holds): the reconstruction keeps the peak.
+
+    A sigmoid output collapses to an empty field here (peak error ~ the frame size); see codec.py.
+    """
+    from awam_dist.data.targets import FrameAnnotation, rasterize
+    from awam_dist.train.validation import peak_errors
+
+    torch.manual_seed(0)
+    cfg = toy_config().model
+    codec = AffordanceWAM(cfg).codec
+    rng = np.random.default_rng(0)
+    h, w = cfg.image_height, cfg.image_width
+
+    def clips(n):  # a peak moving along a random straight line over the 12 frames of each clip
+        start, end = rng.uniform(8, [w - 8, h - 8], (n, 2)), rng.uniform(8, [w - 8, h - 8], (n, 2))
+        return torch.tensor(np.stack([[rasterize(FrameAnnotation(time=t, points=(a + (b - a) * t / 11)[None]), h, w)
+                                       for t in range(12)] for a, b in zip(start, end)]), dtype=torch.float32)
+
+    train, val = clips(32), clips(4)
+    opt = torch.optim.AdamW(codec.parameters(), lr=2e-3)
+    for _ in range(200):
+        loss = codec(train[torch.randint(0, 32, (2,))])[1]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        decoded = codec.decode(codec.encode(val))
+    errors = [e for i in range(4) for e in peak_errors(decoded[i].numpy(), val[i].numpy(), cfg.frames_per_slot)]
+    assert np.mean(errors) < 4.0, errors  # an empty reconstruction is about 40 px off

@@ -23,7 +23,8 @@ def test_ramp_boundaries():
 
 def test_phases_and_every_ramp_count_from_the_action_phase():
     cfg = S.ScheduleConfig(calibration_steps=3, world_warmup_steps=2, lambda_action=S.Ramp(0, 1, 4),
-                           p_joint=S.Ramp(0.2, 0.8, 2), p_sync=S.Ramp(0, 1, 5), p_predicted_world=S.Ramp(0, 1, 1, delay=1))
+                           p_joint=S.Ramp(0.2, 0.8, 2), p_sync=S.Ramp(0, 1, 5),
+                           p_predicted_world=S.Ramp(0, 1, 1, delay=1))
     phases = [S.phase_of(cfg, step) for step in range(7)]
     assert phases == ["calibration"] * 3 + ["world_warmup"] * 2 + ["action"] * 2
     plans = [S.step_plan(cfg, step) for step in range(12)]

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from awam_dist.config import ModelConfig
+from awam_dist.data.schema import clip_frames
 
 SPATIAL_STRIDE = 16  # Wan2.2 VAE: patch 2 then three 2x downsamples
 TEMPORAL_STRIDE = 4
@@ -34,6 +35,24 @@ RANDOM_MARK = "RANDOM"  # file beside saved tiny encoders
 
 class EncoderMismatch(ValueError):
     """Encoders whose output shapes do not fit the model config."""
+
+
+def calibrate_latents(vae, cfg: ModelConfig, videos: int = 4) -> None:
+    """Set a random VAE's ``latents_mean``/``latents_std`` so that its latents have about unit scale.
+
+    Wan2.2's VAE ships per-channel statistics measured on real video; a random one has none
+    (its raw latents have a std of about 0.17). They are measured here on fixed smooth random
+    videos (low-resolution uniform noise in [-1, 1], upsampled trilinearly), which MetaWorld
+    frames resemble closely enough: normalised by these, the toy data set's latents have a std
+    of 0.9 (0.7 to 1.1 per channel). Stored in the VAE config, so they travel with the saved encoders.
+    """
+    g = torch.Generator().manual_seed(0)
+    frames = clip_frames(cfg)
+    coarse = torch.rand(videos, 3, frames, 4, 5, generator=g) * 2 - 1
+    video = torch.nn.functional.interpolate(coarse, size=(frames, cfg.image_height, cfg.image_width), mode="trilinear")
+    with torch.no_grad():
+        z = vae.encode(video).latent_dist.mode()
+    vae.register_to_config(latents_mean=z.mean(dim=(0, 2, 3, 4)).tolist(), latents_std=z.std(dim=(0, 2, 3, 4)).tolist())
 
 
 class FrozenEncoders:
@@ -75,6 +94,7 @@ class FrozenEncoders:
                                    out_channels=12, patch_size=2, is_residual=True,
                                    scale_factor_spatial=SPATIAL_STRIDE, scale_factor_temporal=TEMPORAL_STRIDE,
                                    latents_mean=[0.0] * cfg.latent_channels, latents_std=[1.0] * cfg.latent_channels)
+            calibrate_latents(vae, cfg)
             tokenizer = ByT5Tokenizer()
             width = cfg.world.text_dim
             text = UMT5EncoderModel(UMT5Config(vocab_size=len(tokenizer), d_model=width, d_kv=max(width // 4, 8),
@@ -136,6 +156,18 @@ class FrozenEncoders:
         x = self.vae.decode(z.to(self.dtype)).sample.float().clamp(-1, 1)
         return ((x + 1.0) * 127.5).round().to(torch.uint8).permute(0, 2, 3, 4, 1).cpu().numpy()
 
+    def decode_clip(self, rgb: np.ndarray, heat: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """A clip's RGB frames [T, H, W, 3] from its latents [C, S, h, w], and its heatmap's future frames.
+
+        The VAE is causal, so heat's future slots decode behind the clip's history slots."""
+        batch = [np.asarray(rgb, dtype=np.float32)]
+        if heat is not None:
+            batch.append(np.concatenate([batch[0][:, :self.cfg.history_slots], np.asarray(heat, np.float32)], axis=1))
+        frames = self.decode_video(np.stack(batch))
+        if heat is None:
+            return frames[0], None
+        return frames[0], frames[1][-heat.shape[1] * self.cfg.frames_per_slot:]
+
     @torch.no_grad()
     def encode_text(self, text: str) -> np.ndarray:
         """One instruction -> ``[L, text_dim]`` float16, L = its token count (at most ``max_text_tokens``)."""
@@ -151,7 +183,9 @@ class FrozenEncoders:
 class VideoDecoder:
     """The frozen video VAE alone, for pictures (inspection, previews): decodes as :class:`FrozenEncoders` does."""
 
-    decode_video = FrozenEncoders.decode_video  # uses vae, device, dtype, latents_mean and latents_std only
+    # these use vae, device, dtype, latents_mean, latents_std and cfg only
+    decode_video = FrozenEncoders.decode_video
+    decode_clip = FrozenEncoders.decode_clip
 
     def __init__(self, directory: str | Path, cfg: ModelConfig, device: str | torch.device = "cpu"):
         from diffusers import AutoencoderKLWan
@@ -164,18 +198,6 @@ class VideoDecoder:
                                   f"{cfg.latent_channels}")
         self.latents_mean = torch.tensor(self.vae.config.latents_mean, device=self.device).view(1, -1, 1, 1, 1)
         self.latents_std = torch.tensor(self.vae.config.latents_std, device=self.device).view(1, -1, 1, 1, 1)
-
-    def decode_clip(self, rgb: np.ndarray, heat: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-        """A clip's RGB frames [T, H, W, 3] from its latents [C, S, h, w], and its heatmap's future frames.
-
-        The VAE is causal, so heat's future slots decode behind the clip's history slots."""
-        batch = [np.asarray(rgb, dtype=np.float32)]
-        if heat is not None:
-            batch.append(np.concatenate([batch[0][:, :self.cfg.history_slots], np.asarray(heat, np.float32)], axis=1))
-        frames = self.decode_video(np.stack(batch))
-        if heat is None:
-            return frames[0], None
-        return frames[0], frames[1][-heat.shape[1] * self.cfg.frames_per_slot:]
 
 
 def find_vae(start: str | Path) -> Path | None:

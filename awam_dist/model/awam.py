@@ -163,7 +163,8 @@ class AffordanceWAM(nn.Module):
         ``fields`` [B, T, H, W] by the codec (for previews; no gradient)."""
         history = batch["rgb"][:, :, : self.cfg.history_slots]
         prior = {k: noise[f"prior_{k}"] for k in self.world.streams}
-        world = self.predict_world(history, batch["text"], batch.get("text_mask"), prior, steps, self.cfg.loss.tau_shift)
+        world = self.predict_world(history, batch["text"], batch.get("text_mask"), prior, steps,
+                                   self.cfg.loss.tau_shift)
         if self.codec is not None:
             world["fields"] = self.codec.decode(world["afd"]).float().clamp(0, 1)
         return world

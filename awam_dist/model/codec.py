@@ -4,8 +4,12 @@ The fields are values in [0, 1] at full frame size. Each latent slot holds the
 ``frames_per_slot`` consecutive fields of one future latent slot as input channels; a stack
 of stride-2 convolutions brings them to the latent grid, and the latent is RMS-normalised
 over channels so that it has the unit scale the flow's Gaussian noise assumes. The decoder
-mirrors it with transposed convolutions and a sigmoid. The codec trains with the
-reconstruction MSE; its (detached) latent is the afd stream's flow target.
+mirrors it with transposed convolutions and a linear output: the codec trains with the
+reconstruction MSE on that output, and :meth:`decode` clamps it to [0, 1]. (A sigmoid output
+collapses: the fields are mostly empty, the sigmoid saturates at 0 there, and its vanishing
+gradient never lets the small peak be learned; on the toy MetaWorld fields the peak error of
+a sigmoid codec stayed at 44 px, the linear one reached 1.1 px in 300 updates.) The codec's
+(detached) latent is the afd stream's flow target.
 """
 
 from __future__ import annotations
@@ -52,14 +56,17 @@ class AffordanceCodec(nn.Module):
         z = F.rms_norm(z.float().transpose(1, -1), (z.shape[1],)).transpose(1, -1).type_as(z)
         return z.unflatten(0, (b, self.slots)).transpose(1, 2)
 
-    def decode(self, latent: torch.Tensor) -> torch.Tensor:
-        """latent [B, C_afd, slots, h, w] -> fields [B, T, H, W] in [0, 1]."""
+    def _decode_linear(self, latent: torch.Tensor) -> torch.Tensor:
         b = latent.shape[0]
         x = latent.transpose(1, 2).flatten(0, 1).to(self.decoder[0].weight.dtype)
-        fields = torch.sigmoid(self.decoder(x))
+        fields = self.decoder(x)
         return fields.reshape(b, self.slots * self.frames, *fields.shape[-2:])
+
+    def decode(self, latent: torch.Tensor) -> torch.Tensor:
+        """latent [B, C_afd, slots, h, w] -> fields [B, T, H, W] in [0, 1]."""
+        return self._decode_linear(latent).clamp(0, 1)
 
     def forward(self, fields: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(latent, reconstruction MSE) of a batch of fields; called as a module so FSDP hooks run."""
         latent = self.encode(fields)
-        return latent, F.mse_loss(self.decode(latent).float(), fields.float())
+        return latent, F.mse_loss(self._decode_linear(latent).float(), fields.float())

@@ -31,8 +31,8 @@ def main(argv: list[str] | None = None, description: str = "Train AffordanceWAM"
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
     if cfg.schedule.stage != stage:
-        print(f"error: {' + '.join(args.config)} is a {cfg.schedule.stage} config (schedule.stage); this entry point runs "
-              f"{stage}: use launch/{cfg.schedule.stage}.py", file=sys.stderr)
+        print(f"error: {' + '.join(args.config)} is a {cfg.schedule.stage} config (schedule.stage); this entry point "
+              f"runs {stage}: use launch/{cfg.schedule.stage}.py", file=sys.stderr)
         sys.exit(2)
 
     rank = os.environ.get("RANK", "0")

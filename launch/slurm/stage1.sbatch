@@ -1,6 +1,8 @@
 #!/bin/bash
 # Stage I on 8 nodes x 8 GPUs with HSDP (replicate across nodes, shard within a node).
 #   mkdir -p logs && sbatch launch/slurm/stage1.sbatch [key=value ...]   (extra arguments are config overrides)
+# Stage II through the same script:
+#   ENTRY=launch/stage2.py CONFIG=configs/stage2_robocasa.yaml sbatch launch/slurm/stage1.sbatch
 # Restarts: torchrun (under accelerate) restarts all ranks up to 3 times after a failure; every
 # restart resumes from the newest complete checkpoint (run.resume=auto).
 #SBATCH --job-name=awam-stage1
@@ -12,7 +14,8 @@
 #SBATCH --output=logs/%x-%j.out
 set -euo pipefail
 
-CONFIG=${CONFIG:-configs/model/awam_5b.yaml}
+ENTRY=${ENTRY:-launch/stage1.py}
+CONFIG=${CONFIG:-configs/stage1_paper.yaml}
 MASTER_ADDR=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)
 MASTER_PORT=${MASTER_PORT:-29500}
 export OMP_NUM_THREADS=8
@@ -25,4 +28,4 @@ srun --kill-on-bad-exit=1 bash -c "accelerate launch \
   --num_machines $SLURM_NNODES --num_processes $((SLURM_NNODES * 8)) \
   --machine_rank \$SLURM_NODEID --main_process_ip $MASTER_ADDR --main_process_port $MASTER_PORT \
   --max_restarts 3 \
-  launch/stage1.py --config $CONFIG dist.mesh=hsdp $*"
+  $ENTRY --config $CONFIG dist.mesh=hsdp $*"
