@@ -38,6 +38,17 @@ def toy_data() -> Path:
     return TOY_DATA
 
 
+@pytest.fixture(scope="session")
+def toy_run(toy_data, tmp_path_factory) -> Path:
+    """A 2-step Stage I run of configs/stage1_toy.yaml on the toy shards (2 gloo ranks): a checkpoint to infer with."""
+    from tests.launch import STAGE1_TOY, launch
+
+    run = tmp_path_factory.mktemp("toy_run")
+    launch(2, run, "data.source=shards", "train.steps=2", "checkpoint.every=2", "log.val_every=0",
+           "log.preview_every=0", config=STAGE1_TOY)
+    return run
+
+
 @pytest.fixture
 def generator():
     return torch.Generator().manual_seed(1234)

@@ -288,6 +288,22 @@ class Checkpointer:
         return meta
 
 
+def model_checkpoint(path: str | Path) -> Path:
+    """A checkpoint directory, or a run directory's newest complete checkpoint; ValueError naming the path."""
+    source = Path(path)
+    if (source / "checkpoints").is_dir():
+        complete = [c for c in sorted((source / "checkpoints").glob("step_*")) if not completeness_problem(c)]
+        if not complete:
+            raise ValueError(f"{source} is a run directory without a complete checkpoint")
+        return complete[-1]
+    if not source.is_dir():
+        raise ValueError(f"{source} is not a checkpoint or run directory")
+    problem = completeness_problem(source)
+    if problem:
+        raise ValueError(f"{source} is not a complete checkpoint: {problem}")
+    return source
+
+
 def consolidated_model_state(path: str | Path) -> dict[str, torch.Tensor]:
     """The full model parameters of a DCP checkpoint, by module name, read in one process (no process group).
 

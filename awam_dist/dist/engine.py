@@ -38,7 +38,7 @@ import torch.distributed.checkpoint as dcp
 from safetensors import safe_open
 
 from awam_dist.config import Config, ConfigError
-from awam_dist.dist.checkpoint import ModelState, OptimizerState, completeness_problem
+from awam_dist.dist.checkpoint import ModelState, OptimizerState, model_checkpoint
 from awam_dist.dist.env import DistEnv
 from awam_dist.dist.parallelize import copy_into_shard, fsdp_units, load_pretrained, materialise, parallelize
 from awam_dist.model.awam import AffordanceWAM
@@ -131,17 +131,13 @@ class FSDP2Engine:
         is read one tensor at a time into this rank's shards.
         """
         source = Path(path)
-        if (source / "checkpoints").is_dir():
-            complete = [c for c in sorted((source / "checkpoints").glob("step_*")) if not completeness_problem(c)]
-            if not complete:
-                raise ConfigError(f"run.init_from {source} is a run directory without a complete checkpoint")
-            source = complete[-1]
-        if source.is_dir():
-            problem = completeness_problem(source)
-            if problem:
-                raise ConfigError(f"run.init_from {source} is not a complete checkpoint: {problem}")
+        if source.suffix != ".safetensors":
+            try:
+                source = model_checkpoint(source)
+            except ValueError as exc:
+                raise ConfigError(f"run.init_from: {exc}") from None
             dcp.load({"model": ModelState(self.model)}, checkpoint_id=str(source))
-        elif source.suffix == ".safetensors" and source.is_file():
+        elif source.is_file():
             params = dict(self.model.named_parameters())
             with safe_open(str(source), framework="pt") as f:
                 keys = set(f.keys())
@@ -152,7 +148,7 @@ class FSDP2Engine:
                 for name, param in params.items():
                     copy_into_shard(param, f.get_tensor(name))
         else:
-            raise ConfigError(f"run.init_from {source} is neither a checkpoint directory nor a .safetensors file")
+            raise ConfigError(f"run.init_from {source} does not exist")
         log.info("model weights from %s (optimiser fresh)", source)
 
     def micro_step(self, batch: dict, scale: float, pending: frozenset[str] = frozenset(),

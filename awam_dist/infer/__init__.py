@@ -1,0 +1,1 @@
+"""Inference: sampling, policy loading, the policy server and its client."""

@@ -1,0 +1,132 @@
+"""A trained policy on one device, without the training stack: observation frames + instruction + state -> actions.
+
+:func:`load_policy` reads the model from a DCP checkpoint (a checkpoint directory, or a run
+directory's newest complete one; read in one process, no process group) or from an exported
+``.safetensors`` file (tools/export.py), each with the resolved config saved beside it
+(``config.yaml`` in the checkpoint, ``FILE.yaml`` beside the export). It also needs the frozen
+encoders the training data was built with (``encoders/`` with ``vae/``, ``text_encoder/``,
+``tokenizer/``: ``log.encoders``, or found beside the config's data shards, or given) and the
+data set's normalisation statistics (``data.stats``, or given).
+
+:meth:`Policy.act` encodes the ``history_frames`` observed frames with the video VAE (causal in
+time, so 5 frames give exactly the 2 history latent slots that the training clips' first 5
+frames gave), the instruction with the text encoder, normalises the state, runs
+:func:`awam_dist.infer.sampler.generate` and returns the de-normalised chunk. The model runs in
+BF16 on a GPU and fp32 on the CPU.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file
+
+from awam_dist.config import Config, load_config
+from awam_dist.data.encoders import FrozenEncoders
+from awam_dist.data.shards import MIN_STD, SourceSpec, load_stats
+from awam_dist.dist.checkpoint import CONFIG, consolidated_model_state, model_checkpoint
+from awam_dist.infer.sampler import ActionScale, Generation, SamplerConfig, generate
+from awam_dist.model.awam import AffordanceWAM
+
+log = logging.getLogger(__name__)
+
+
+def checkpoint_config(path: str | Path) -> Config:
+    """The resolved config saved with a checkpoint directory, a run directory's newest checkpoint or an export."""
+    path = Path(path)
+    if path.suffix == ".safetensors":
+        config = path.with_suffix(".yaml")
+        if not path.is_file() or not config.is_file():
+            raise ValueError(f"{path} and its config {config} must both exist (tools/export.py writes them)")
+        return load_config(config)
+    checkpoint = model_checkpoint(path)
+    if not (checkpoint / CONFIG).is_file():
+        raise ValueError(f"{checkpoint} has no {CONFIG}")
+    return load_config(checkpoint / CONFIG)
+
+
+def read_checkpoint(path: str | Path) -> tuple[Config, dict[str, torch.Tensor]]:
+    """(config, model parameters) of a checkpoint directory, a run directory or an exported .safetensors file."""
+    cfg, path = checkpoint_config(path), Path(path)
+    if path.suffix == ".safetensors":
+        return cfg, load_file(str(path))
+    return cfg, consolidated_model_state(model_checkpoint(path))
+
+
+def find_encoders(cfg: Config) -> Path | None:
+    """``log.encoders``, else an ``encoders/`` directory beside or above the config's validation or training shards."""
+    if cfg.log.encoders:
+        return Path(cfg.log.encoders)
+    for entry in [*cfg.data.validation, *cfg.data.sources]:
+        for shard in SourceSpec.parse(entry).expand()[:1]:
+            for directory in Path(shard).parents:
+                if (directory / "encoders" / "tokenizer").is_dir():
+                    return directory / "encoders"
+    return None
+
+
+class Policy:
+    """A model with its encoders and statistics; :meth:`act` is one inference call for one observation."""
+
+    def __init__(self, model: AffordanceWAM, cfg: Config, encoders: FrozenEncoders, stats: dict,
+                 dataset: str | None = None, sampler: SamplerConfig | None = None):
+        self.model, self.cfg, self.encoders = model.eval(), cfg, encoders
+        self.sampler = sampler or SamplerConfig()
+        self.device = next(model.parameters()).device
+        self.action_scale = ActionScale.from_stats(stats, dataset)
+        dataset = dataset or next(iter(stats))
+        state = stats[dataset]["state"]
+        self.state_mean = torch.tensor(state["mean"], dtype=torch.float32)
+        std = torch.tensor(state["std"], dtype=torch.float32)
+        self.state_std = torch.where(std < MIN_STD, torch.ones_like(std), std)
+
+    def check(self, frames: np.ndarray, state: np.ndarray) -> None:
+        m = self.cfg.model
+        want = (m.history_frames, m.image_height, m.image_width, 3)
+        if not isinstance(frames, np.ndarray) or frames.dtype != np.uint8 or frames.shape != want:
+            got = f"{frames.dtype} {list(frames.shape)}" if isinstance(frames, np.ndarray) else type(frames).__name__
+            raise ValueError(f"frames must be uint8 {list(want)} (the last {m.history_frames} observed frames, "
+                             f"oldest first), got {got}")
+        if not isinstance(state, np.ndarray) or state.shape != (m.action.state_dim,) or not np.isfinite(state).all():
+            raise ValueError(f"state must be a finite float array of shape [{m.action.state_dim}]")
+
+    @torch.no_grad()
+    def generate(self, frames: np.ndarray, instruction: str, state: np.ndarray, seed: int | None = None) -> Generation:
+        """The whole :class:`Generation` (predicted World too) for one observation."""
+        self.check(frames, state)
+        if not isinstance(instruction, str) or not instruction:
+            raise ValueError("instruction must be a non-empty string")
+        history = torch.from_numpy(self.encoders.encode_video(frames[None]).astype(np.float32)).to(self.device)
+        text = torch.from_numpy(self.encoders.encode_text(instruction).astype(np.float32))[None].to(self.device)
+        normalised = (torch.as_tensor(state, dtype=torch.float32) - self.state_mean) / self.state_std
+        generator = torch.Generator(self.device).manual_seed(int(seed) if seed is not None else 0)
+        return generate(self.model, history, text, None, normalised[None].to(self.device), self.sampler, generator)
+
+    def act(self, frames: np.ndarray, instruction: str, state: np.ndarray, seed: int | None = None) -> np.ndarray:
+        """The de-normalised action chunk float32 [T_A, d_A] for frames uint8 [P, H, W, 3] and state [d_s]."""
+        out = self.generate(frames, instruction, state, seed)
+        return self.action_scale(out.action[0]).cpu().numpy().astype(np.float32)
+
+
+def load_policy(checkpoint: str | Path, encoders: str | Path | None = None, device: str = "cpu",
+                stats: str | Path | None = None, dataset: str | None = None,
+                sampler: SamplerConfig | None = None) -> Policy:
+    """A :class:`Policy` from a checkpoint (see the module docstring); ``device`` 'cpu' (fp32) or 'cuda' (BF16)."""
+    cfg, params = read_checkpoint(checkpoint)
+    model = AffordanceWAM(cfg.model)
+    model.load_state_dict(params)
+    dtype = torch.bfloat16 if torch.device(device).type == "cuda" else torch.float32
+    model.to(device=device, dtype=dtype)
+    directory = Path(encoders) if encoders else find_encoders(cfg)
+    if directory is None or not (directory / "tokenizer").is_dir():
+        raise ValueError(f"no frozen encoders found for {checkpoint} (looked at {directory}); pass the encoders/ "
+                         "directory the training data was built with")
+    stats_files = [stats] if stats else list(cfg.data.stats)
+    if not stats_files:
+        raise ValueError("no normalisation statistics: the config has no data.stats; pass the stats.json file")
+    log.info("policy from %s on %s (%s), encoders %s", checkpoint, device, dtype, directory)
+    return Policy(model, cfg, FrozenEncoders.load(directory, cfg.model, device), load_stats(stats_files), dataset,
+                  sampler)

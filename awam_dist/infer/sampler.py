@@ -1,0 +1,171 @@
+"""The paper's inference (DESIGN section 6): joint World + Action generation, then Action refinement on a cached World.
+
+1. **Joint generation.** The future RGB, afd and heat latents and the action chunk start from
+   independent Gaussian noise. Each model evaluation is one joint forward: the World blocks
+   expose their RGB+afd keys/values and the Action blocks read them in the same pass (Masked
+   Joint Self-Attention). The World and the Action follow their own Euler schedules
+   (``world_steps`` / ``action_steps`` steps from tau = 1 to 0, each with its own time shift);
+   when the counts differ, the expert with fewer steps is held at tau = 0 for the remaining
+   evaluations (its updates are then zero). The clean history is an input of every World
+   forward, never a state of the integrator, so it is re-imposed after every World update by
+   construction and comes back unchanged.
+2. **Refinement.** The completed predicted World is held fixed: its per-layer RGB+afd
+   keys/values at tau = 0 are computed **once** (:func:`world_cache`) and reused by every
+   refinement step, since the Action Expert never changes them. The chunk is re-noised to
+   tau = ``refine_strength`` (0.25) with fresh noise and integrated to 0 in ``refine_steps``
+   (8) Action-only steps. ``cache=False`` recomputes the World every step (the reference the
+   tests compare against).
+3. **Independent pipeline** (ablation ``model.streams.independent_pipeline``): the World is
+   completed alone first (World-only integration), then the action is generated from noise
+   and refined on the same cache.
+
+Everything random comes from one ``torch.Generator``, so a seed gives the same actions. The
+model runs in the dtype of its parameters (BF16 on a GPU, fp32 on the CPU); latents and the
+integrator state stay fp32. Actions come out normalised; :class:`ActionScale` maps them back
+to the data set's units.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from awam_dist.data.shards import MIN_STD
+from awam_dist.model import flow
+from awam_dist.model.awam import KV, AffordanceWAM
+
+
+@dataclass
+class SamplerConfig:
+    world_steps: int = 35
+    action_steps: int = 35
+    world_shift: float = 5.0  # Wan2.2-TI2V-5B's sampling shift
+    action_shift: float = 1.0
+    refine_strength: float = 0.25  # re-noise the chunk to this tau, then integrate to 0
+    refine_steps: int = 8  # 0: no refinement
+
+    def check(self) -> None:
+        if self.world_steps < 1 or self.action_steps < 1 or self.refine_steps < 0:
+            raise ValueError("world_steps and action_steps must be >= 1 and refine_steps >= 0")
+        if not 0 < self.refine_strength <= 1:
+            raise ValueError("refine_strength must lie in (0, 1]")
+
+
+@dataclass
+class Generation:
+    """One inference call's outputs (batch first): latents fp32, fields in [0, 1], actions normalised."""
+
+    rgb: torch.Tensor  # [B, C, history + future slots, h, w]: the given history, then the predicted future
+    world: dict[str, torch.Tensor]  # the completed future streams: rgb, afd, heat (as the model has them)
+    fields: torch.Tensor | None  # [B, T, H, W] the afd latents decoded by the codec
+    action: torch.Tensor  # [B, T_A, d_A] after refinement
+    action_before_refinement: torch.Tensor
+
+
+class ActionScale:
+    """Normalised actions back to a data set's units: ``a * std + mean`` (the statistics files of data/shards.py)."""
+
+    def __init__(self, mean, std):
+        self.mean = torch.as_tensor(mean, dtype=torch.float32)
+        self.std = torch.as_tensor(std, dtype=torch.float32)
+
+    @classmethod
+    def from_stats(cls, stats: dict, dataset: str | None = None) -> ActionScale:
+        """From loaded statistics ``{data set: {action: {mean, std}}}``; ``dataset`` may be left out if there is one."""
+        if dataset is None:
+            if len(stats) != 1:
+                raise ValueError(f"the statistics cover several data sets ({', '.join(sorted(stats))}); name one")
+            dataset = next(iter(stats))
+        if dataset not in stats:
+            raise ValueError(f"no statistics for data set '{dataset}' (they cover: {', '.join(sorted(stats))})")
+        entry = stats[dataset]["action"]
+        std = torch.as_tensor(entry["std"], dtype=torch.float32)
+        return cls(entry["mean"], torch.where(std < MIN_STD, torch.ones_like(std), std))
+
+    def __call__(self, action: torch.Tensor) -> torch.Tensor:
+        return action.float() * self.std.to(action.device) + self.mean.to(action.device)
+
+
+def padded_schedule(steps: int, evaluations: int, shift: float, start: float = 1.0, device=None) -> torch.Tensor:
+    """``evaluations + 1`` times: the Euler schedule of ``steps`` steps, then held at 0."""
+    taus = flow.euler_schedule(steps, shift, start, device=device)
+    return torch.cat([taus, taus.new_zeros(evaluations - steps)])
+
+
+def world_cache(model: AffordanceWAM, world: dict, history, text, text_mask) -> KV:
+    """Per Action block, the keys/values it reads from the completed ``world`` at tau = 0 (no autograd state)."""
+    return model.world_features({k: v.to(history.dtype) for k, v in world.items()}, history, text, text_mask,
+                                detach=True)
+
+
+def _model_dtype(model: AffordanceWAM) -> torch.dtype:
+    return next(model.world.parameters()).dtype
+
+
+def _tau(value: torch.Tensor, batch: int) -> torch.Tensor:
+    return value.expand(batch)
+
+
+def refine(model: AffordanceWAM, world: dict, history, text, text_mask, state, action: torch.Tensor,
+           cfg: SamplerConfig, generator: torch.Generator, cache: bool = True, reads: KV | None = None
+           ) -> torch.Tensor:
+    """Re-noise ``action`` to tau = refine_strength and integrate it to 0 on the fixed ``world``.
+
+    With ``cache`` the World's keys/values are computed once (or taken from ``reads``); without,
+    every step recomputes them from ``world``.
+    """
+    if cfg.refine_steps == 0:
+        return action
+    b, dtype = action.shape[0], _model_dtype(model)
+    noise = torch.randn(action.shape, generator=generator, device=action.device)
+    a = flow.interpolate(action, noise, torch.full((b,), cfg.refine_strength, device=action.device))
+    if cache and reads is None:
+        reads = world_cache(model, world, history, text, text_mask)
+    taus = flow.euler_schedule(cfg.refine_steps, cfg.action_shift, cfg.refine_strength, device=action.device)
+    for tau, tau_next in zip(taus[:-1], taus[1:]):
+        step_reads = reads if cache else world_cache(model, world, history, text, text_mask)
+        v = model.action_velocity(step_reads, a.to(dtype), _tau(tau, b), state.to(dtype), text, text_mask)
+        a = a + (tau_next - tau) * v.float()
+    return a
+
+
+@torch.no_grad()
+def generate(model: AffordanceWAM, history: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor | None,
+             state: torch.Tensor, cfg: SamplerConfig, generator: torch.Generator, cache: bool = True) -> Generation:
+    """The paper's inference for a batch: history [B, C, history_slots, h, w] clean latents, text [B, L, text_dim]
+    with text_mask [B, L] (or None), state [B, d_s] normalised. ``generator`` lives on the model's device."""
+    cfg.check()
+    if model.action is None:
+        raise ValueError("this model has no Action Expert (model.action.enabled is false)")
+    b, device, dtype = history.shape[0], history.device, _model_dtype(model)
+    shapes = model.shapes()
+    streams = model.world.streams
+    world = {name: torch.randn(b, *shapes[name], generator=generator, device=device) for name in streams}
+    action = torch.randn(b, *shapes["action"], generator=generator, device=device)
+    given = history
+    history, text, state = history.to(dtype), text.to(dtype), state.to(dtype)
+
+    if model.cfg.streams.independent_pipeline:
+        world = model.predict_world(history, text, text_mask, world, cfg.world_steps, cfg.world_shift)
+        reads = world_cache(model, world, history, text, text_mask)
+        taus = flow.euler_schedule(cfg.action_steps, cfg.action_shift, device=device)
+        for tau, tau_next in zip(taus[:-1], taus[1:]):
+            v = model.action_velocity(reads, action.to(dtype), _tau(tau, b), state, text, text_mask)
+            action = action + (tau_next - tau) * v.float()
+    else:
+        reads = None
+        evaluations = max(cfg.world_steps, cfg.action_steps)
+        tau_w = padded_schedule(cfg.world_steps, evaluations, cfg.world_shift, device=device)
+        tau_a = padded_schedule(cfg.action_steps, evaluations, cfg.action_shift, device=device)
+        for i in range(evaluations):
+            out = model.velocities({k: v.to(dtype) for k, v in world.items()}, _tau(tau_w[i], b), history, text,
+                                   text_mask, action=action.to(dtype), tau_a=_tau(tau_a[i], b), state=state)
+            world = {k: v + (tau_w[i + 1] - tau_w[i]) * out[k].float() for k, v in world.items()}
+            action = action + (tau_a[i + 1] - tau_a[i]) * out["action"].float()
+
+    refined = refine(model, world, history, text, text_mask, state, action, cfg, generator, cache, reads)
+    fields = model.codec.decode(world["afd"].to(dtype)).float() if model.codec is not None else None
+    rgb = torch.cat([given, world["rgb"].to(given.dtype)], dim=2)
+    return Generation(rgb=rgb, world=world, fields=fields, action=refined, action_before_refinement=action)
+

@@ -1,0 +1,179 @@
+"""Closed-loop evaluation on MetaWorld through the policy client, beside the scripted experts on the same episodes.
+
+    python tools/eval_metaworld.py --checkpoint runs/demo/stage2 --tasks reach-v3,button-press-v3 --episodes 5 \
+        --out eval.json [--server ws://127.0.0.1:8765] [--execute 4] [--max-frames 60] [--seed 1000]
+
+Without ``--server`` it starts a policy server on loopback in this process (the same server as
+``tools/serve_policy.py``) and talks to it through :class:`awam_dist.infer.client.PolicyClient`,
+so the harness is the one a RoboCasa, CALVIN or real-robot controller uses. Per task and
+episode i, the placement and reset seed come from ``episode_seeds(--seed, task, i)`` (the
+default seed 1000 differs from the builders' 0, so these placements are not the training
+episodes'); the policy and MetaWorld's scripted expert run the same episodes.
+
+Control follows the data set's recording (awam_dist/data/sources/metaworld.py): one action
+per frame, held for ``steps_per_frame`` (4) simulator steps (20 FPS); the robot camera
+renders each frame at the model's image size; the policy sees the last ``history_frames``
+frames (frame 0 repeated before the start, as the training clips do) and the proprio state.
+Receding horizon: of each 12-step chunk the first ``--execute`` actions run, then the policy
+is asked again. The 7-D action maps back to MetaWorld's ``(dx, dy, dz, grip)`` (dimensions 0,
+1, 2 and 6, clipped to [-1, 1]). An episode succeeds when MetaWorld reports success within
+``--max-frames`` frames. Writes per-task and overall success rates with episode counts, seeds
+and settings as JSON, and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from awam_dist.data.sources.metaworld import (RecordSettings, Recorder, episode_seeds, make_env,  # noqa: E402
+                                              proprio, scripted_policy, task_spec)
+from awam_dist.infer.client import PolicyClient  # noqa: E402
+from awam_dist.infer.sampler import SamplerConfig  # noqa: E402
+
+
+def metaworld_action(action7: np.ndarray) -> np.ndarray:
+    """(dx, dy, dz, 0, 0, 0, grip) -> MetaWorld's (dx, dy, dz, grip), clipped as the simulator clips it."""
+    return np.clip(np.asarray(action7, dtype=np.float64)[[0, 1, 2, 6]], -1.0, 1.0)
+
+
+def run_episode(task: str, index: int, seed: int, act, settings: RecordSettings, history: int, max_frames: int,
+                execute: int) -> dict:
+    """One episode; ``act(frames, instruction, state)`` gives a chunk (policy) or None (the scripted expert)."""
+    variant, reset_seed, pick = episode_seeds(seed, task, index)
+    spec = task_spec(task)
+    instruction = spec.instructions[pick % len(spec.instructions)]
+    env = make_env(task, seed, variant)
+    expert = scripted_policy(task)
+    obs, _ = env.reset(seed=reset_seed)
+    recorder = Recorder(env, [settings.robot_camera], settings.height, settings.width)
+    frames, plan, queries, success = [], [], 0, None
+    try:
+        for n in range(max_frames):
+            frames.append(recorder.rgb(settings.robot_camera))
+            if act is None:
+                action = np.clip(expert.get_action(obs), -1.0, 1.0)
+            else:
+                if not plan:
+                    window = [frames[max(0, len(frames) - history + k)] for k in range(history)]
+                    chunk = act(np.stack(window), instruction, proprio(obs))
+                    plan, queries = list(chunk[:execute]), queries + 1
+                action = metaworld_action(plan.pop(0))
+            for _ in range(settings.steps_per_frame):
+                obs, _, _, _, info = env.step(action)
+                if info.get("success"):
+                    success = n + 1
+                    break
+            if success is not None:
+                break
+    finally:
+        recorder.close()
+        env.close()
+    return {"task": task, "episode": index, "variant": variant, "reset_seed": reset_seed, "instruction": instruction,
+            "success": success is not None, "success_frame": success, "queries": queries}
+
+
+def rates(episodes: list[dict]) -> dict:
+    wins = sum(e["success"] for e in episodes)
+    return {"successes": wins, "episodes": len(episodes), "rate": wins / len(episodes) if episodes else None}
+
+
+def table(report: dict) -> str:
+    lines = [f"{'task':<18} {'policy':>16} {'scripted expert':>16}"]
+    for task, row in [*report["tasks"].items(), ("overall", report["overall"])]:
+        cells = [f"{r['rate']:.2f} ({r['successes']}/{r['episodes']})" for r in (row["policy"], row["scripted"])]
+        lines.append(f"{task:<18} {cells[0]:>16} {cells[1]:>16}")
+    return "\n".join(lines)
+
+
+def parse(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", required=True, help="run directory, checkpoint directory or exported .safetensors")
+    p.add_argument("--tasks", default="reach-v3", help="comma-separated MetaWorld v3 tasks")
+    p.add_argument("--episodes", type=int, default=5, help="episodes per task")
+    p.add_argument("--out", required=True, type=Path, help="JSON report")
+    p.add_argument("--seed", type=int, default=1000, help="placement and reset seeds of the episodes")
+    p.add_argument("--server", help="an already running policy server's URL (default: start one here)")
+    p.add_argument("--encoders", help="the frozen encoders the training data was built with (default: found)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--execute", type=int, default=4, help="actions of each chunk executed before asking again")
+    p.add_argument("--max-frames", type=int, default=60, help="frames (of 4 simulator steps) per episode")
+    defaults = SamplerConfig()
+    p.add_argument("--world-steps", type=int, default=defaults.world_steps)
+    p.add_argument("--action-steps", type=int, default=defaults.action_steps)
+    p.add_argument("--refine-steps", type=int, default=defaults.refine_steps)
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> dict:
+    args = parse(argv)
+    tasks = [t for t in args.tasks.split(",") if t]
+    for task in tasks:
+        task_spec(task)
+    server = None
+    if args.server:
+        from awam_dist.infer.policy import checkpoint_config
+
+        url, cfg = args.server, checkpoint_config(args.checkpoint)
+    else:
+        from awam_dist.infer.policy import load_policy
+        from awam_dist.infer.server import PolicyServer, policy_handler
+
+        sampler = SamplerConfig(world_steps=args.world_steps, action_steps=args.action_steps,
+                                refine_steps=args.refine_steps)
+        policy = load_policy(args.checkpoint, args.encoders, args.device, sampler=sampler)
+        cfg = policy.cfg
+        server = PolicyServer(policy_handler(policy), port=0)
+        server.start()
+        url = f"ws://127.0.0.1:{server.port}"
+    m = cfg.model
+    settings = RecordSettings(height=m.image_height, width=m.image_width)
+    report = {"checkpoint": str(args.checkpoint), "seed": args.seed, "episodes_per_task": args.episodes,
+              "execute": args.execute, "max_frames": args.max_frames, "steps_per_frame": settings.steps_per_frame,
+              "camera": settings.robot_camera, "sampler": {"world_steps": args.world_steps,
+                                                           "action_steps": args.action_steps,
+                                                           "refine_steps": args.refine_steps},
+              "tasks": {}, "episodes": []}
+    start = time.perf_counter()
+    try:
+        with PolicyClient(url) as client:
+            bar = tqdm(total=2 * len(tasks) * args.episodes, desc="episodes", unit="ep")
+            for task in tasks:
+                rows = {"policy": [], "scripted": []}
+                for index in range(args.episodes):
+                    for who, act in (("policy", lambda f, i, s, index=index: client.act(f, i, s, seed=index)),
+                                     ("scripted", None)):
+                        episode = run_episode(task, index, args.seed, act, settings, m.history_frames,
+                                              args.max_frames, args.execute)
+                        rows[who].append(episode)
+                        report["episodes"].append({"who": who, **episode})
+                        bar.update(1)
+                        bar.set_postfix(task=task, policy=sum(e["success"] for e in rows["policy"]),
+                                        scripted=sum(e["success"] for e in rows["scripted"]))
+                report["tasks"][task] = {who: rates(episodes) for who, episodes in rows.items()}
+            bar.close()
+    finally:
+        if server is not None:
+            server.stop()
+    every = {who: [e for e in report["episodes"] if e["who"] == who] for who in ("policy", "scripted")}
+    report["overall"] = {who: rates(episodes) for who, episodes in every.items()}
+    report["seconds"] = round(time.perf_counter() - start, 1)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=1))
+    print(table(report))
+    print(f"wrote {args.out} ({report['seconds']} s)")
+    return report
+
+
+if __name__ == "__main__":
+    main()
