@@ -74,6 +74,17 @@ def test_sample_tool_writes_the_chunk_and_the_preview(toy_run, toy_data, tmp_pat
     with pytest.raises(SystemExit, match="out of range"):
         main(["--checkpoint", str(toy_run), "--shard", str(shard), "--index", "999", "--out", str(tmp_path)])
 
+    # frames plus an instruction, encoded as the policy server encodes them
+    from awam_dist.config import load_config
+
+    _, frames, instruction = observation(load_config(STAGE1_TOY))
+    np.save(tmp_path / "obs.npy", frames)
+    report = main(["--checkpoint", str(toy_run), "--frames", str(tmp_path / "obs.npy"), "--instruction", instruction,
+                   "--state", "0.1,0.6,0.2,0,0,0,1", "--out", str(tmp_path / "frames"), "--world-steps", "2",
+                   "--action-steps", "2", "--refine-steps", "2"])
+    assert "target" not in report and len(json.loads((tmp_path / "frames" / "actions.json").read_text())) == 12
+    assert (tmp_path / "frames" / "preview.png").is_file()
+
 
 @pytest.mark.slow
 def test_the_policy_server_serves_the_real_policy_in_order_and_survives_bad_requests(toy_run):

@@ -28,6 +28,7 @@ import json
 import os
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from awam_dist.data.sources.metaworld import (RecordSettings, Recorder, episode_seeds, make_env,  # noqa: E402
                                               proprio, scripted_policy, task_spec)
 from awam_dist.infer.client import PolicyClient  # noqa: E402
-from awam_dist.infer.sampler import SamplerConfig  # noqa: E402
+from awam_dist.infer.sampler import add_sampler_arguments, sampler_from_arguments  # noqa: E402
 
 
 def metaworld_action(action7: np.ndarray) -> np.ndarray:
@@ -108,10 +109,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--device", default="cpu")
     p.add_argument("--execute", type=int, default=4, help="actions of each chunk executed before asking again")
     p.add_argument("--max-frames", type=int, default=60, help="frames (of 4 simulator steps) per episode")
-    defaults = SamplerConfig()
-    p.add_argument("--world-steps", type=int, default=defaults.world_steps)
-    p.add_argument("--action-steps", type=int, default=defaults.action_steps)
-    p.add_argument("--refine-steps", type=int, default=defaults.refine_steps)
+    add_sampler_arguments(p)
     return p.parse_args(argv)
 
 
@@ -129,9 +127,7 @@ def main(argv=None) -> dict:
         from awam_dist.infer.policy import load_policy
         from awam_dist.infer.server import PolicyServer, policy_handler
 
-        sampler = SamplerConfig(world_steps=args.world_steps, action_steps=args.action_steps,
-                                refine_steps=args.refine_steps)
-        policy = load_policy(args.checkpoint, args.encoders, args.device, sampler=sampler)
+        policy = load_policy(args.checkpoint, args.encoders, args.device, sampler=sampler_from_arguments(args))
         cfg = policy.cfg
         server = PolicyServer(policy_handler(policy), port=0)
         server.start()
@@ -140,9 +136,7 @@ def main(argv=None) -> dict:
     settings = RecordSettings(height=m.image_height, width=m.image_width)
     report = {"checkpoint": str(args.checkpoint), "seed": args.seed, "episodes_per_task": args.episodes,
               "execute": args.execute, "max_frames": args.max_frames, "steps_per_frame": settings.steps_per_frame,
-              "camera": settings.robot_camera, "sampler": {"world_steps": args.world_steps,
-                                                           "action_steps": args.action_steps,
-                                                           "refine_steps": args.refine_steps},
+              "camera": settings.robot_camera, "sampler": asdict(sampler_from_arguments(args)),
               "tasks": {}, "episodes": []}
     start = time.perf_counter()
     try:

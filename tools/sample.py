@@ -2,10 +2,14 @@
 
     python tools/sample.py --checkpoint runs/demo/stage2 --shard data/toy/val/robot/SHARD.tar --index 0 --out out/
         [--seed 0] [--encoders DIR] [--world-steps 35] [--action-steps 35] [--refine-steps 8] [--device cpu]
+    python tools/sample.py --checkpoint runs/demo/stage2 --frames obs.npy --instruction "open the drawer" \
+        [--state 0.1,0.6,0.2,0,0,0,1] --out out/
 
 ``--checkpoint`` is a run directory (its newest complete checkpoint), a checkpoint directory or
-an exported ``.safetensors`` (awam_dist/infer/policy.py). The clip's stored latents are the
-input (history RGB slots, text features, state); it writes
+an exported ``.safetensors`` (awam_dist/infer/policy.py). With ``--shard`` the clip's stored
+latents are the input (history RGB slots, text features, state) and its future is the
+target; with ``--frames`` the observed frames are encoded by the data set's encoders, as the
+policy server does, and there is no target. It writes
 
 - ``OUT/actions.json``: the de-normalised T_A x d_A action chunk (a list of lists);
 - ``OUT/sample.json``: the clip's key, instruction, seed, sampler settings, the target chunk
@@ -31,89 +35,120 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from awam_dist.data.sampler import ROBOT  # noqa: E402
 from awam_dist.data.shards import collate, read_samples  # noqa: E402
-from awam_dist.infer.policy import load_policy  # noqa: E402
-from awam_dist.infer.sampler import SamplerConfig, generate  # noqa: E402
+from awam_dist.infer.policy import Policy, load_policy  # noqa: E402
+from awam_dist.infer.sampler import Generation, add_sampler_arguments, generate, sampler_from_arguments  # noqa: E402
 from awam_dist.train.validation import field_picture, peak_errors, picture_grid  # noqa: E402
 from tools.inspect_shard import plot_actions  # noqa: E402
 
 
 def parse(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--checkpoint", required=True)
-    p.add_argument("--shard", required=True, type=Path, help="a robot shard (.tar)")
+    p.add_argument("--shard", type=Path, help="a robot shard (.tar): the clip's stored latents are the input")
     p.add_argument("--index", type=int, default=0, help="the clip's position among the shard's good samples")
+    p.add_argument("--frames", type=Path, help="instead of --shard: a .npy of uint8 [P, H, W, 3] observed frames")
+    p.add_argument("--instruction", help="with --frames: the instruction")
+    p.add_argument("--state", help="with --frames: the proprio state, comma-separated (default: zeros)")
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--encoders", help="the encoders/ directory the data was built with (default: found)")
     p.add_argument("--stats", help="normalisation statistics (default: the run's data.stats)")
     p.add_argument("--device", default="cpu")
-    defaults = SamplerConfig()
-    p.add_argument("--world-steps", type=int, default=defaults.world_steps)
-    p.add_argument("--action-steps", type=int, default=defaults.action_steps)
-    p.add_argument("--refine-steps", type=int, default=defaults.refine_steps)
-    return p.parse_args(argv)
+    add_sampler_arguments(p)
+    args = p.parse_args(argv)
+    if (args.shard is None) == (args.frames is None) or (args.frames is not None and not args.instruction):
+        p.error("give --shard FILE, or --frames FILE.npy with --instruction TEXT")
+    return args
 
 
-def main(argv=None) -> dict:
-    args = parse(argv)
-    sampler = SamplerConfig(world_steps=args.world_steps, action_steps=args.action_steps,
-                            refine_steps=args.refine_steps)
-    try:
-        policy = load_policy(args.checkpoint, args.encoders, args.device, args.stats, sampler=sampler)
-    except ValueError as exc:
-        sys.exit(f"error: {exc}")
+def from_shard(args, policy: Policy) -> tuple[dict, dict, Generation]:
+    """(the clip, its batch of stored latents, the generation) for --shard."""
     cfg, m = policy.cfg, policy.cfg.model
     source = {"name": "sample", "kind": ROBOT, "shards": [str(args.shard)]}
     samples = read_samples([source], ROBOT, m, args.index + 1, args.stats or list(cfg.data.stats) or None,
                            affordance_optional=True, extra=("frames.npy",))
     if len(samples) <= args.index:
         sys.exit(f"error: {args.shard} has {len(samples)} good robot samples; --index {args.index} is out of range")
-    sample = samples[args.index]
-    batch = collate([sample], policy.device)
+    batch = collate([samples[args.index]], policy.device)
     generator = torch.Generator(policy.device).manual_seed(args.seed)
     out = generate(policy.model, batch["rgb"][:, :, : m.history_slots], batch["text"], batch.get("text_mask"),
-                   batch["state"], sampler, generator)
-    actions = policy.action_scale(out.action[0]).cpu().numpy()
-    target = policy.action_scale(batch["action"][0]).cpu().numpy()
+                   batch["state"], policy.sampler, generator)
+    return samples[args.index], batch, out
 
+
+def from_frames(args, policy: Policy) -> tuple[dict, dict, Generation]:
+    """(a clip-like record, no target batch, the generation) for --frames/--instruction/--state."""
+    frames = np.load(args.frames, allow_pickle=False)
+    dim = policy.cfg.model.action.state_dim
+    state = np.zeros(dim, np.float32) if not args.state else np.array(args.state.split(","), dtype=np.float32)
+    try:
+        out = policy.generate(frames, args.instruction, state, args.seed)
+    except ValueError as exc:
+        sys.exit(f"error: {exc}")
+    record = {"__key__": args.frames.name, "meta": {"instruction": args.instruction}, "frames": frames}
+    return record, {}, out
+
+
+def main(argv=None) -> dict:
+    args = parse(argv)
+    try:
+        policy = load_policy(args.checkpoint, args.encoders, args.device, args.stats,
+                             sampler=sampler_from_arguments(args))
+    except ValueError as exc:
+        sys.exit(f"error: {exc}")
+    sample, batch, out = from_shard(args, policy) if args.shard else from_frames(args, policy)
+    actions = policy.action_scale(out.action[0]).cpu().numpy()
+    report = {"key": sample["__key__"], "instruction": sample["meta"]["instruction"], "seed": args.seed,
+              "checkpoint": str(args.checkpoint), "sampler": asdict(policy.sampler)}
+    target = None
+    if "action" in batch:
+        target = policy.action_scale(batch["action"][0]).cpu().numpy()
+        report.update(target=target.round(6).tolist(), action_mae=float(np.abs(actions - target).mean()),
+                      action_mse_normalised=float(((out.action[0] - batch["action"][0].float()) ** 2).mean()))
+    if out.fields is not None and "afd" in batch:
+        report["afd_peak_error_px"] = peak_errors(out.fields[0].cpu().numpy(), batch["afd"][0].cpu().numpy(),
+                                                  policy.cfg.model.frames_per_slot)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "actions.json").write_text(json.dumps(actions.round(6).tolist()))
-    errors = {"action_mse_normalised": float(((out.action[0] - batch["action"][0].float()) ** 2).mean()),
-              "action_mae": float(np.abs(actions - target).mean())}
-    if out.fields is not None and "afd" in batch:
-        errors["afd_peak_error_px"] = peak_errors(out.fields[0].cpu().numpy(), batch["afd"][0].cpu().numpy(),
-                                                  m.frames_per_slot)
-    report = {"key": sample["__key__"], "instruction": sample["meta"]["instruction"], "seed": args.seed,
-              "checkpoint": str(args.checkpoint), "sampler": asdict(sampler), "target": target.round(6).tolist(),
-              **errors}
     (args.out / "sample.json").write_text(json.dumps(report, indent=1))
-    preview(args, policy, sample, batch, out, actions, target, report).save(args.out / "preview.png")
-    peaks = [None if e is None else round(e, 1) for e in errors.get("afd_peak_error_px", [])]
-    print(f"{sample['__key__']} '{report['instruction']}': action MAE {errors['action_mae']:.4f} vs the target"
+    preview(policy, sample, batch, out, actions, target, report).save(args.out / "preview.png")
+    peaks = [None if e is None else round(e, 1) for e in report.get("afd_peak_error_px", [])]
+    print(f"{report['key']} '{report['instruction']}'"
+          + (f": action MAE {report['action_mae']:.4f} vs the target" if target is not None else "")
           + (f", afd peak error per slot {peaks} px" if peaks else ""))
     print(f"wrote {args.out / 'actions.json'}, {args.out / 'sample.json'}, {args.out / 'preview.png'}")
     return report
 
 
-def preview(args, policy, sample, batch, out, actions, target, report) -> Image.Image:
+def preview(policy: Policy, sample: dict, batch: dict, out: Generation, actions: np.ndarray,
+            target: np.ndarray | None, report: dict) -> Image.Image:
+    """Predicted vs target (where the clip has one) RGB, heatmaps and afd fields, then the action chunks."""
     m, encoders = policy.cfg.model, policy.encoders
     rows = []
     if "frames" in sample:
-        rows.append(("source frames", list(sample["frames"][m.history_frames:])))
-    heat_t = batch["heat"][0].float().cpu().numpy() if "heat" in batch else None
+        rows.append(("observed frames" if not batch else "source frames",
+                     list(sample["frames"][m.history_frames:] if batch else sample["frames"])))
     heat_p = out.world["heat"][0].cpu().numpy() if "heat" in out.world else None
-    frames_t, heat_frames_t = encoders.decode_clip(batch["rgb"][0].float().cpu().numpy(), heat_t)
     frames_p, heat_frames_p = encoders.decode_clip(out.rgb[0].cpu().numpy(), heat_p)
-    rows += [("RGB target", list(frames_t[m.history_frames:])), ("RGB predicted", list(frames_p[m.history_frames:]))]
-    if heat_frames_t is not None and heat_frames_p is not None:
-        rows += [("heat target", list(heat_frames_t)), ("heat predicted", list(heat_frames_p))]
+    if "rgb" in batch:
+        heat_t = batch["heat"][0].float().cpu().numpy() if "heat" in batch else None
+        frames_t, heat_frames_t = encoders.decode_clip(batch["rgb"][0].float().cpu().numpy(), heat_t)
+        rows.append(("RGB target", list(frames_t[m.history_frames:])))
+    rows.append(("RGB predicted", list(frames_p[m.history_frames:])))
+    if "rgb" in batch and heat_frames_t is not None:
+        rows.append(("heat target", list(heat_frames_t)))
+    if heat_frames_p is not None:
+        rows.append(("heat predicted", list(heat_frames_p)))
     if "afd" in batch:
         rows.append(("afd target", [field_picture(f) for f in batch["afd"][0].cpu().numpy()]))
     if out.fields is not None:
         rows.append(("afd predicted", [field_picture(f) for f in out.fields[0].cpu().numpy()]))
-    grid = picture_grid(f"{report['key']}  '{report['instruction']}'  seed {args.seed}  "
-                        f"action MAE {report['action_mae']:.4f}", rows)
-    plots = [("target actions", plot_actions(target)), ("predicted actions", plot_actions(actions))]
+    title = f"{report['key']}  '{report['instruction']}'  seed {report['seed']}"
+    if target is not None:
+        title += f"  action MAE {report['action_mae']:.4f}"
+    grid = picture_grid(title, rows)
+    plots = ([("target actions", plot_actions(target))] if target is not None else []) + [
+        ("predicted actions", plot_actions(actions))]
     canvas = Image.new("RGB", (max(grid.width, 150 + sum(p.width + 20 for _, p in plots)),
                                grid.height + plots[0][1].height + 20), "white")
     canvas.paste(grid, (0, 0))

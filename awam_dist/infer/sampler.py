@@ -52,6 +52,19 @@ class SamplerConfig:
             raise ValueError("refine_strength must lie in (0, 1]")
 
 
+def add_sampler_arguments(parser) -> None:
+    """The command-line options of the tools that sample (tools/sample.py, tools/eval_metaworld.py)."""
+    defaults = SamplerConfig()
+    for name in ("world_steps", "action_steps", "refine_steps"):
+        parser.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name))
+    for name in ("world_shift", "action_shift", "refine_strength"):
+        parser.add_argument(f"--{name.replace('_', '-')}", type=float, default=getattr(defaults, name))
+
+
+def sampler_from_arguments(args) -> SamplerConfig:
+    return SamplerConfig(**{name: getattr(args, name) for name in SamplerConfig.__dataclass_fields__})
+
+
 @dataclass
 class Generation:
     """One inference call's outputs (batch first): latents fp32, fields in [0, 1], actions normalised."""
