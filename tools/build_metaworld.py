@@ -73,8 +73,9 @@ def parse(argv=None) -> argparse.Namespace:
 
 def settings_of(args: argparse.Namespace, cfg) -> dict:
     """What the data depends on (recorded in OUT/build.json; a rerun must match)."""
-    return {"builder": "metaworld", "val_episodes": args.val_episodes, "config": str(args.config.resolve().relative_to(REPO)) if args.config.resolve(
-            ).is_relative_to(REPO) else str(args.config), "episodes": args.episodes, "tasks": args.tasks,
+    config = args.config.resolve()
+    return {"builder": "metaworld", "config": str(config.relative_to(REPO)) if config.is_relative_to(REPO)
+            else str(args.config), "episodes": args.episodes, "val_episodes": args.val_episodes, "tasks": args.tasks,
             "seed": args.seed, "frames": args.frames, "steps_per_frame": args.steps_per_frame,
             "clips_per_episode": args.clips_per_episode, "episodes_per_shard": args.episodes_per_shard,
             "robot_camera": args.robot_camera, "human_camera": args.human_camera,

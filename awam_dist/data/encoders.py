@@ -200,6 +200,15 @@ class VideoDecoder:
         self.latents_std = torch.tensor(self.vae.config.latents_std, device=self.device).view(1, -1, 1, 1, 1)
 
 
+def find_encoders(start: str | Path) -> Path | None:
+    """The ``encoders`` folder (``vae/``, ``text_encoder/``, ``tokenizer/``) a builder saved beside a data set:
+    searched from ``start`` upward."""
+    for directory in [Path(start), *Path(start).parents]:
+        if (directory / "encoders" / "tokenizer").is_dir():
+            return directory / "encoders"
+    return None
+
+
 def find_vae(start: str | Path) -> Path | None:
     """The ``encoders/vae`` folder a builder saved beside a data set: searched from ``start`` upward."""
     for directory in [Path(start), *Path(start).parents]:

@@ -25,7 +25,7 @@ import torch
 from safetensors.torch import load_file
 
 from awam_dist.config import Config, load_config
-from awam_dist.data.encoders import FrozenEncoders
+from awam_dist.data.encoders import FrozenEncoders, find_encoders
 from awam_dist.data.shards import MIN_STD, SourceSpec, load_stats
 from awam_dist.dist.checkpoint import CONFIG, consolidated_model_state, model_checkpoint
 from awam_dist.infer.sampler import ActionScale, Generation, SamplerConfig, generate
@@ -56,15 +56,15 @@ def read_checkpoint(path: str | Path) -> tuple[Config, dict[str, torch.Tensor]]:
     return cfg, consolidated_model_state(model_checkpoint(path))
 
 
-def find_encoders(cfg: Config) -> Path | None:
+def encoders_of(cfg: Config) -> Path | None:
     """``log.encoders``, else an ``encoders/`` directory beside or above the config's validation or training shards."""
     if cfg.log.encoders:
         return Path(cfg.log.encoders)
     for entry in [*cfg.data.validation, *cfg.data.sources]:
         for shard in SourceSpec.parse(entry).expand()[:1]:
-            for directory in Path(shard).parents:
-                if (directory / "encoders" / "tokenizer").is_dir():
-                    return directory / "encoders"
+            found = find_encoders(Path(shard).parent)
+            if found is not None:
+                return found
     return None
 
 
@@ -120,7 +120,7 @@ def load_policy(checkpoint: str | Path, encoders: str | Path | None = None, devi
     model.load_state_dict(params)
     dtype = torch.bfloat16 if torch.device(device).type == "cuda" else torch.float32
     model.to(device=device, dtype=dtype)
-    directory = Path(encoders) if encoders else find_encoders(cfg)
+    directory = Path(encoders) if encoders else encoders_of(cfg)
     if directory is None or not (directory / "tokenizer").is_dir():
         raise ValueError(f"no frozen encoders found for {checkpoint} (looked at {directory}); pass the encoders/ "
                          "directory the training data was built with")
