@@ -52,7 +52,6 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-import torch
 from PIL import Image, ImageDraw, ImageFont
 
 from awam_dist.config import Config, ModelConfig, load_config

@@ -37,7 +37,7 @@ from awam_dist.data.sampler import ROBOT  # noqa: E402
 from awam_dist.data.shards import collate, read_samples  # noqa: E402
 from awam_dist.infer.policy import Policy, load_policy  # noqa: E402
 from awam_dist.infer.sampler import Generation, add_sampler_arguments, generate, sampler_from_arguments  # noqa: E402
-from awam_dist.train.validation import field_picture, peak_errors, picture_grid  # noqa: E402
+from awam_dist.train.validation import peak_errors, picture_grid, world_rows  # noqa: E402
 from tools.inspect_shard import plot_actions  # noqa: E402
 
 
@@ -121,33 +121,21 @@ def main(argv=None) -> dict:
 
 
 def preview(policy: Policy, sample: dict, batch: dict, out: Generation, actions: np.ndarray,
-            target: np.ndarray | None, report: dict) -> Image.Image:
+            target_actions: np.ndarray | None, report: dict) -> Image.Image:
     """Predicted vs target (where the clip has one) RGB, heatmaps and afd fields, then the action chunks."""
-    m, encoders = policy.cfg.model, policy.encoders
-    rows = []
-    if "frames" in sample:
-        rows.append(("observed frames" if not batch else "source frames",
-                     list(sample["frames"][m.history_frames:] if batch else sample["frames"])))
-    heat_p = out.world["heat"][0].cpu().numpy() if "heat" in out.world else None
-    frames_p, heat_frames_p = encoders.decode_clip(out.rgb[0].cpu().numpy(), heat_p)
-    if "rgb" in batch:
-        heat_t = batch["heat"][0].float().cpu().numpy() if "heat" in batch else None
-        frames_t, heat_frames_t = encoders.decode_clip(batch["rgb"][0].float().cpu().numpy(), heat_t)
-        rows.append(("RGB target", list(frames_t[m.history_frames:])))
-    rows.append(("RGB predicted", list(frames_p[m.history_frames:])))
-    if "rgb" in batch and heat_frames_t is not None:
-        rows.append(("heat target", list(heat_frames_t)))
-    if heat_frames_p is not None:
-        rows.append(("heat predicted", list(heat_frames_p)))
-    if "afd" in batch:
-        rows.append(("afd target", [field_picture(f) for f in batch["afd"][0].cpu().numpy()]))
-    if out.fields is not None:
-        rows.append(("afd predicted", [field_picture(f) for f in out.fields[0].cpu().numpy()]))
+    target = None if "rgb" not in batch else {
+        "rgb": batch["rgb"][0].float().cpu().numpy(),
+        "heat": batch["heat"][0].float().cpu().numpy() if "heat" in batch else None,
+        "fields": batch["afd"][0].cpu().numpy() if "afd" in batch else None}
+    predicted = {"rgb": out.rgb[0].cpu().numpy(),
+                 "heat": out.world["heat"][0].cpu().numpy() if "heat" in out.world else None,
+                 "fields": out.fields[0].cpu().numpy() if out.fields is not None else None}
+    rows = world_rows(policy.cfg.model, policy.encoders, sample.get("frames"), target, predicted)
     title = f"{report['key']}  '{report['instruction']}'  seed {report['seed']}"
-    if target is not None:
+    if target_actions is not None:
         title += f"  action MAE {report['action_mae']:.4f}"
     grid = picture_grid(title, rows)
-    plots = ([("target actions", plot_actions(target))] if target is not None else []) + [
+    plots = ([("target actions", plot_actions(target_actions))] if target_actions is not None else []) + [
         ("predicted actions", plot_actions(actions))]
     canvas = Image.new("RGB", (max(grid.width, 150 + sum(p.width + 20 for _, p in plots)),
                                grid.height + plots[0][1].height + 20), "white")

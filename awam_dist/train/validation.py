@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw
 
-from awam_dist.config import Config
+from awam_dist.config import Config, ModelConfig
 from awam_dist.data.encoders import VideoDecoder, find_vae
 from awam_dist.data.sampler import HUMAN, ROBOT
 from awam_dist.data.shards import SourceSpec, collate, read_samples, resolve_stats
@@ -78,6 +78,31 @@ def picture_grid(title: str, rows: list[tuple[str, list[np.ndarray]]], scale: in
         for c, image in enumerate(images):
             canvas.paste(Image.fromarray(image).resize((w, h), Image.NEAREST), (label_width + c * (w + pad), y))
     return canvas
+
+
+def world_rows(cfg: ModelConfig, decoder, frames: np.ndarray | None, target: dict | None,
+               predicted: dict) -> list[tuple[str, list[np.ndarray]]]:
+    """The picture rows of a predicted World beside its target (training previews, tools/sample.py).
+
+    ``frames``: the clip's 17 source frames (or only the observed ones when there is no target),
+    shown from the first future frame on; ``target`` and ``predicted``: {'rgb': [C, S, h, w] with
+    the history slots, 'heat': [C, future slots, h, w] or None, 'fields': [T, H, W] or None};
+    ``decoder`` (a :class:`VideoDecoder` or the :class:`FrozenEncoders`, None: no RGB or heat rows)
+    decodes the latents.
+    """
+    rows = []
+    if frames is not None:
+        rows.append(("source frames", list(frames[cfg.history_frames:])) if target is not None
+                    else ("observed frames", list(frames)))
+    worlds = [("target", target), ("predicted", predicted)] if target is not None else [("predicted", predicted)]
+    if decoder is not None:
+        decoded = {name: decoder.decode_clip(world["rgb"], world["heat"]) for name, world in worlds}
+        rows += [(f"RGB {name}\n(decoded)", list(decoded[name][0][cfg.history_frames:])) for name, _ in worlds]
+        rows += [(f"heat {name}\n(decoded)", list(decoded[name][1])) for name, _ in worlds
+                 if decoded[name][1] is not None]
+    rows += [(f"afd {name}", [field_picture(f) for f in world["fields"]]) for name, world in worlds
+             if world["fields"] is not None]
+    return rows
 
 
 class Validator:
@@ -132,36 +157,18 @@ class Validator:
         target_fields = batch["afd"][0].cpu().numpy() if "afd" in batch else None
         if fields is not None and target_fields is not None:
             row["afd_peak_error_px"] = peak_errors(fields, target_fields, m.frames_per_slot)
-        rows = self._rows(batch, world, fields, target_fields)
+        sample = self.first[kind]
+        history = batch["rgb"][0, :, : m.history_slots].float().cpu().numpy()
+        predicted = {"rgb": np.concatenate([history, world["rgb"][0].float().cpu().numpy()], axis=1),
+                     "heat": world["heat"][0].float().cpu().numpy() if "heat" in world else None, "fields": fields}
+        target = {"rgb": batch["rgb"][0].float().cpu().numpy(),
+                  "heat": batch["heat"][0].float().cpu().numpy() if "heat" in batch else None, "fields": target_fields}
+        rows = world_rows(m, self.decoder, sample.get("frames"), target, predicted)
         self.out.mkdir(parents=True, exist_ok=True)
         path = self.out / f"step_{step:08d}.png"
-        sample = self.first[kind]
         errors = row.get("afd_peak_error_px")
         title = (f"step {step}  {sample['__key__']}  '{sample['meta']['instruction']}'  "
                  f"afd peak error per future slot (px): {errors}")
         picture_grid(title, rows).save(path)
         row["preview"] = str(path)
         return row
-
-    def _rows(self, batch, world, fields, target_fields) -> list[tuple[str, list[np.ndarray]]]:
-        m, rows = self.cfg.model, []
-        sample = self.first[ROBOT if ROBOT in self.first else HUMAN]
-        if "frames" in sample:
-            rows.append(("source frames", list(sample["frames"][m.history_frames:])))
-        if self.decoder is not None:
-            target = batch["rgb"][0].float().cpu().numpy()
-            predicted = np.concatenate([target[:, :m.history_slots], world["rgb"][0].float().cpu().numpy()], axis=1)
-            heat_t = batch["heat"][0].float().cpu().numpy() if "heat" in batch else None
-            heat_p = world["heat"][0].float().cpu().numpy() if "heat" in world else None
-            frames_t, heat_frames_t = self.decoder.decode_clip(target, heat_t)
-            frames_p, heat_frames_p = self.decoder.decode_clip(predicted, heat_p)
-            rows += [("RGB target\n(decoded)", list(frames_t[m.history_frames:])),
-                     ("RGB predicted\n(decoded)", list(frames_p[m.history_frames:]))]
-            if heat_frames_t is not None:
-                rows += [("heat target\n(decoded)", list(heat_frames_t)),
-                         ("heat predicted\n(decoded)", list(heat_frames_p))]
-        if target_fields is not None:
-            rows.append(("afd target", [field_picture(f) for f in target_fields]))
-        if fields is not None:
-            rows.append(("afd predicted\n(codec decode)", [field_picture(f) for f in fields]))
-        return rows
