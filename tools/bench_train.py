@@ -35,20 +35,19 @@ from awam_dist/train/flops.py against the device's dense BF16 peak.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import subprocess
 import sys
-import tempfile
 import time
-import traceback
 from pathlib import Path
 
 import torch
 
-from awam_dist.config import load_config
-from awam_dist.data.sampler import batch_kinds
-from awam_dist.train import schedule as curriculum
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from awam_dist.config import load_config  # noqa: E402
+from awam_dist.data.sampler import batch_kinds  # noqa: E402
+from awam_dist.train import schedule as curriculum  # noqa: E402
+from tools.ranks import launch_workers, worker_main  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -156,33 +155,14 @@ def run_steps(cfg, env, steps: int, warmup: int, start_step: int) -> dict:
 
 def worker(args: argparse.Namespace) -> None:
     """One rank under torchrun: time the steps; rank 0 writes its means to --out."""
-    from awam_dist.dist import env as dist_env
-
     cfg = load_config(args.config, [*BENCH, *args.overrides])
-    env = dist_env.setup(cfg.dist)
-    status = 0
-    try:
-        start = args.step if args.step >= 0 else steady_step(cfg)
-        out = run_steps(cfg, env, args.steps, args.warmup, start)
-        if env.is_main:
-            Path(args.out).write_text(json.dumps(out))
-    except Exception:
-        traceback.print_exc()
-        status = 1
-    dist_env.finish(status)
+    start = args.step if args.step >= 0 else steady_step(cfg)
+    worker_main(cfg.dist, lambda env: run_steps(cfg, env, args.steps, args.warmup, start), args.out)
 
 
 def launch(args: argparse.Namespace, ranks: int, threads: int) -> dict:
-    with tempfile.TemporaryDirectory(prefix="bench_train-") as tmp:
-        out = Path(tmp) / "rank0.json"
-        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={ranks}",
-               str(Path(__file__).resolve()), "--worker", "--config", str(args.config), "--out", str(out),
-               "--steps", str(args.steps), "--warmup", str(args.warmup), "--step", str(args.step), *args.overrides]
-        env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
-        proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=3600)
-        if proc.returncode != 0 or not out.exists():
-            raise SystemExit(f"{' '.join(cmd)} failed with status {proc.returncode}:\n{proc.stderr[-6000:]}")
-        return json.loads(out.read_text())
+    return launch_workers(__file__, ranks, ["--config", str(args.config), "--steps", str(args.steps), "--warmup",
+                                            str(args.warmup), "--step", str(args.step), *args.overrides], threads)
 
 
 def print_results(results: list[dict]) -> None:

@@ -95,24 +95,22 @@ from __future__ import annotations
 import argparse
 import gc
 import itertools
-import json
 import math
-import os
-import subprocess
 import sys
-import tempfile
 import time
-import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-from awam_dist.config import load_config
-from awam_dist.data.sampler import HUMAN, ROBOT
-from awam_dist.dist.parallelize import fsdp_groups
-from awam_dist.model.awam import AffordanceWAM
-from awam_dist.train.trainer import PARTS_RUN, parts_pending
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from awam_dist.config import load_config  # noqa: E402
+from awam_dist.data.sampler import HUMAN, ROBOT  # noqa: E402
+from awam_dist.dist.parallelize import fsdp_groups  # noqa: E402
+from awam_dist.model.awam import AffordanceWAM  # noqa: E402
+from awam_dist.train.trainer import PARTS_RUN, parts_pending  # noqa: E402
+from tools.ranks import launch_workers, worker_main  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 TOY = REPO / "configs" / "stage1_toy.yaml"
@@ -281,37 +279,23 @@ def one_step(cfg, env) -> dict:
 
 def worker(args: argparse.Namespace) -> None:
     """One rank under torchrun: the default and the defer pass; rank 0 writes its byte counts to --out."""
-    from awam_dist.dist import env as dist_env
-
     configs = {name: load_config(args.config, [*args.overrides, "dist.device=cpu", *extra])
                for name, extra in PASSES.items()}
-    env = dist_env.setup(configs["default"].dist)  # the passes differ only in defer_reduce_scatter, which setup ignores
-    status = 0
-    try:
+
+    def work(env) -> dict:
         out = {"world_size": env.world_size}
         for name, cfg in configs.items():
             out[name] = one_step(cfg, env)
             gc.collect()  # the previous pass's engine
-        if env.is_main:
-            Path(args.out).write_text(json.dumps(out))
-    except Exception:
-        traceback.print_exc()
-        status = 1
-    dist_env.finish(status)
+        return out
+
+    # the passes differ only in defer_reduce_scatter, which the process-group setup ignores
+    worker_main(configs["default"].dist, work, args.out)
 
 
 def measure(config: str, world_size: int, overrides: list[str]) -> dict:
     """Launch ``world_size`` gloo ranks of this file in --worker mode; return rank 0's numbers."""
-    with tempfile.TemporaryDirectory(prefix="memory_plan-") as tmp:
-        out = Path(tmp) / "rank0.json"
-        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={world_size}",
-               str(Path(__file__).resolve()), "--worker", "--config", str(config), "--out", str(out), *overrides]
-        env = {**os.environ, "OMP_NUM_THREADS": "1"}
-        proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
-        if proc.returncode != 0 or not out.exists():
-            raise RuntimeError(f"{' '.join(cmd)} failed with status {proc.returncode}:\n"
-                               f"{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}")
-        return json.loads(out.read_text())
+    return launch_workers(__file__, world_size, ["--config", str(config), *overrides], threads=1, timeout=600)
 
 
 # ------------------------------------------------------------------------------------ printing
