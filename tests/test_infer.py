@@ -101,14 +101,18 @@ def test_bf16_runs_and_stays_close_to_fp32():
 
 
 def test_actions_are_denormalised_with_the_data_set_statistics():
-    stats = {"metaworld": {"action": {"mean": [1.0] * 7, "std": [2.0] * 6 + [0.0]}}}
-    scale = ActionScale.from_stats(stats)
+    from awam_dist.data.shards import Normalizer
+
+    cfg = random_model().cfg
+    moments = {"mean": [1.0] * 7, "std": [2.0] * 6 + [0.0]}
+    stats = {"metaworld": {"action": moments, "state": moments}}
+    scale = ActionScale(*Normalizer(stats, cfg).moments()["action"])
     out = scale(torch.ones(1, 12, 7))
     assert out[0, 0].tolist() == [3.0] * 6 + [2.0]  # a constant dimension keeps std 1, as on load
     with pytest.raises(ValueError, match="name one"):
-        ActionScale.from_stats({**stats, "other": stats["metaworld"]})
-    with pytest.raises(ValueError, match="no statistics"):
-        ActionScale.from_stats(stats, "calvin")
+        Normalizer({**stats, "other": stats["metaworld"]}, cfg).moments()
+    with pytest.raises(ValueError, match="no normalisation statistics"):
+        Normalizer(stats, cfg).moments("calvin")
 
 
 def test_bad_sampler_settings_are_named():

@@ -276,12 +276,20 @@ class Normalizer:
                 table[part] = (mean, torch.where(std < MIN_STD, torch.ones_like(std), std))
             self.tables[name] = table
 
-    def __call__(self, sample: dict) -> dict:
-        dataset = sample["meta"]["dataset"]
+    def moments(self, dataset: str | None = None) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+        """``{'action' | 'state': (mean, std)}`` of ``dataset``, which may be left out when there is only one."""
+        if dataset is None:
+            if len(self.tables) != 1:
+                raise StatsError(f"the statistics cover {len(self.tables)} data sets "
+                                 f"({', '.join(sorted(self.tables)) or 'none'}); name one")
+            dataset = next(iter(self.tables))
         if dataset not in self.tables:
             raise StatsError(f"no normalisation statistics for data set '{dataset}' (statistics cover: "
                              f"{', '.join(sorted(self.tables)) or 'nothing'})")
-        for part, (mean, std) in self.tables[dataset].items():
+        return self.tables[dataset]
+
+    def __call__(self, sample: dict) -> dict:
+        for part, (mean, std) in self.moments(sample["meta"]["dataset"]).items():
             if part in sample:
                 sample[part] = (sample[part] - mean) / std
         return sample

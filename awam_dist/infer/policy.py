@@ -26,7 +26,7 @@ from safetensors.torch import load_file
 
 from awam_dist.config import Config, load_config
 from awam_dist.data.encoders import FrozenEncoders, find_encoders
-from awam_dist.data.shards import MIN_STD, SourceSpec, load_stats
+from awam_dist.data.shards import Normalizer, SourceSpec, load_stats
 from awam_dist.dist.checkpoint import CONFIG, consolidated_model_state, model_checkpoint
 from awam_dist.infer.sampler import ActionScale, Generation, SamplerConfig, generate
 from awam_dist.model.awam import AffordanceWAM
@@ -76,12 +76,9 @@ class Policy:
         self.model, self.cfg, self.encoders = model.eval(), cfg, encoders
         self.sampler = sampler or SamplerConfig()
         self.device = next(model.parameters()).device
-        self.action_scale = ActionScale.from_stats(stats, dataset)
-        dataset = dataset or next(iter(stats))
-        state = stats[dataset]["state"]
-        self.state_mean = torch.tensor(state["mean"], dtype=torch.float32)
-        std = torch.tensor(state["std"], dtype=torch.float32)
-        self.state_std = torch.where(std < MIN_STD, torch.ones_like(std), std)
+        moments = Normalizer(stats, cfg.model).moments(dataset)
+        self.action_scale = ActionScale(*moments["action"])
+        self.state_mean, self.state_std = moments["state"]
 
     def check(self, frames: np.ndarray, state: np.ndarray) -> None:
         m = self.cfg.model

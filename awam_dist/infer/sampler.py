@@ -31,7 +31,6 @@ from dataclasses import dataclass
 
 import torch
 
-from awam_dist.data.shards import MIN_STD
 from awam_dist.model import flow
 from awam_dist.model.awam import KV, AffordanceWAM
 
@@ -77,24 +76,12 @@ class Generation:
 
 
 class ActionScale:
-    """Normalised actions back to a data set's units: ``a * std + mean`` (the statistics files of data/shards.py)."""
+    """Normalised actions back to a data set's units: ``a * std + mean``, the (mean, std) that
+    :meth:`awam_dist.data.shards.Normalizer.moments` gives (what normalised them on load)."""
 
     def __init__(self, mean, std):
         self.mean = torch.as_tensor(mean, dtype=torch.float32)
         self.std = torch.as_tensor(std, dtype=torch.float32)
-
-    @classmethod
-    def from_stats(cls, stats: dict, dataset: str | None = None) -> ActionScale:
-        """From loaded statistics ``{data set: {action: {mean, std}}}``; ``dataset`` may be left out if there is one."""
-        if dataset is None:
-            if len(stats) != 1:
-                raise ValueError(f"the statistics cover several data sets ({', '.join(sorted(stats))}); name one")
-            dataset = next(iter(stats))
-        if dataset not in stats:
-            raise ValueError(f"no statistics for data set '{dataset}' (they cover: {', '.join(sorted(stats))})")
-        entry = stats[dataset]["action"]
-        std = torch.as_tensor(entry["std"], dtype=torch.float32)
-        return cls(entry["mean"], torch.where(std < MIN_STD, torch.ones_like(std), std))
 
     def __call__(self, action: torch.Tensor) -> torch.Tensor:
         return action.float() * self.std.to(action.device) + self.mean.to(action.device)
