@@ -27,6 +27,7 @@ to the data set's units.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -107,6 +108,16 @@ def _tau(value: torch.Tensor, batch: int) -> torch.Tensor:
     return value.expand(batch)
 
 
+def integrate_action(model: AffordanceWAM, action: torch.Tensor, taus: torch.Tensor, state, text, text_mask,
+                     reads: Callable[[], KV]) -> torch.Tensor:
+    """Action-only Euler steps along ``taus`` on the World keys/values ``reads()`` gives at each step."""
+    b, dtype = action.shape[0], _model_dtype(model)
+    for tau, tau_next in zip(taus[:-1], taus[1:]):
+        v = model.action_velocity(reads(), action.to(dtype), _tau(tau, b), state.to(dtype), text, text_mask)
+        action = action + (tau_next - tau) * v.float()
+    return action
+
+
 def refine(model: AffordanceWAM, world: dict, history, text, text_mask, state, action: torch.Tensor,
            cfg: SamplerConfig, generator: torch.Generator, cache: bool = True, reads: KV | None = None
            ) -> torch.Tensor:
@@ -117,17 +128,13 @@ def refine(model: AffordanceWAM, world: dict, history, text, text_mask, state, a
     """
     if cfg.refine_steps == 0:
         return action
-    b, dtype = action.shape[0], _model_dtype(model)
     noise = torch.randn(action.shape, generator=generator, device=action.device)
-    a = flow.interpolate(action, noise, torch.full((b,), cfg.refine_strength, device=action.device))
+    a = flow.interpolate(action, noise, torch.full((action.shape[0],), cfg.refine_strength, device=action.device))
     if cache and reads is None:
         reads = world_cache(model, world, history, text, text_mask)
     taus = flow.euler_schedule(cfg.refine_steps, cfg.action_shift, cfg.refine_strength, device=action.device)
-    for tau, tau_next in zip(taus[:-1], taus[1:]):
-        step_reads = reads if cache else world_cache(model, world, history, text, text_mask)
-        v = model.action_velocity(step_reads, a.to(dtype), _tau(tau, b), state.to(dtype), text, text_mask)
-        a = a + (tau_next - tau) * v.float()
-    return a
+    return integrate_action(model, a, taus, state, text, text_mask,
+                            (lambda: reads) if cache else (lambda: world_cache(model, world, history, text, text_mask)))
 
 
 @torch.no_grad()
@@ -149,10 +156,8 @@ def generate(model: AffordanceWAM, history: torch.Tensor, text: torch.Tensor, te
     if model.cfg.streams.independent_pipeline:
         world = model.predict_world(history, text, text_mask, world, cfg.world_steps, cfg.world_shift)
         reads = world_cache(model, world, history, text, text_mask)
-        taus = flow.euler_schedule(cfg.action_steps, cfg.action_shift, device=device)
-        for tau, tau_next in zip(taus[:-1], taus[1:]):
-            v = model.action_velocity(reads, action.to(dtype), _tau(tau, b), state, text, text_mask)
-            action = action + (tau_next - tau) * v.float()
+        action = integrate_action(model, action, flow.euler_schedule(cfg.action_steps, cfg.action_shift, device=device),
+                                  state, text, text_mask, lambda: reads)
     else:
         reads = None
         evaluations = max(cfg.world_steps, cfg.action_steps)
