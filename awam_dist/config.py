@@ -23,9 +23,6 @@ from typing import Any
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from awam_dist.data.targets import TargetConfig
-from awam_dist.train.schedule import ScheduleConfig
-from awam_dist.train.schedule import check as check_schedule
 
 
 class ConfigError(ValueError):
@@ -173,6 +170,23 @@ class DistConfig:
 
 
 @dataclass
+class TargetConfig:
+    """Affordance-target settings (``data.targets``; data/targets.py uses them)."""
+
+    point_sigma: float = 0.02  # default point sigma, as a fraction of the frame diagonal
+    box_sigma_scale: float = 0.25  # box Gaussian sigma per axis = scale * box side
+    mask_sigma: float = 0.01  # mask blur sigma, as a fraction of the frame diagonal
+    min_sigma_px: float = 1.0  # floor on every sigma, in pixels
+    align_tolerance: float = 0.5  # max |annotation time - frame time|, in median clip-frame spacings
+    max_gap: int = 2  # longest run of unannotated frames filled by interpolation
+    alpha_max: float = 0.6  # heatmap opacity where the field is 1
+    max_camera_motion_px: float = 4.0  # camera-shake filter: max per-frame translation, pixels
+    motion_downsample: int = 2  # block-average factor before phase correlation
+    central_fraction: float = 0.75  # side fraction of the central region (0.75^2 = 9/16 of the area)
+    max_outside_fraction: float = 0.0  # central filter: tolerated fraction of valid frames peaking outside
+
+
+@dataclass
 class DataSourceConfig:
     """One data set: webdataset shards of one kind, mixed with the others of its kind by weight."""
 
@@ -197,6 +211,42 @@ class DataConfig:
     affordance_optional: bool = False  # robot samples may lack afd/heat (Stage II)
     validation: list[DataSourceConfig] = field(default_factory=list)  # held-out sources (log.val_every)
     targets: TargetConfig = field(default_factory=TargetConfig)  # affordance target construction (builders)
+
+
+STAGES = ("stage1", "stage2")
+
+
+@dataclass
+class Ramp:
+    """A value from ``start`` to ``end`` linearly over ``steps`` updates, ``delay`` updates into the Action phase."""
+
+    start: float = 0.0
+    end: float = 1.0
+    steps: int = 0  # 0: ``end`` from the first Action update on
+    delay: int = 0
+
+    def at(self, t: int) -> float:
+        """The value ``t`` updates into the Action phase (t < 0: before it, ``start``)."""
+        if t < self.delay:
+            return self.start
+        if self.steps <= 0 or t >= self.delay + self.steps:
+            return self.end
+        return self.start + (self.end - self.start) * (t - self.delay) / self.steps
+
+
+@dataclass
+class ScheduleConfig:
+    """The curriculum (train/schedule.py explains it); defaults: Stage I with no curriculum (always joint, lambda 1)."""
+
+    stage: str = "stage1"  # stage1 | stage2
+    calibration_steps: int = 0
+    world_warmup_steps: int = 0
+    lambda_action: Ramp = field(default_factory=lambda: Ramp(0.0, 1.0, 0))
+    p_joint: Ramp = field(default_factory=lambda: Ramp(1.0, 1.0, 0))
+    p_sync: Ramp = field(default_factory=lambda: Ramp(0.0, 0.0, 0))
+    p_predicted_world: Ramp = field(default_factory=lambda: Ramp(0.0, 0.0, 0))
+    predicted_world_steps: int = 4  # Euler steps of a predicted World (no gradient)
+    stage2_predicted_fraction: float = 0.25
 
 
 @dataclass
@@ -334,7 +384,7 @@ def _validate(cfg: Config) -> None:
     if (cfg.log.val_every or cfg.log.preview_every) and not cfg.data.validation:
         raise ConfigError("log.val_every / log.preview_every need held-out data in data.validation")
     try:
-        check_schedule(cfg.schedule)
+        _check_schedule(cfg.schedule)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     if cfg.schedule.calibration_steps and not cfg.model.streams.afd:
@@ -376,6 +426,27 @@ def _validate(cfg: Config) -> None:
             raise ConfigError("model.action.dim must be divisible by model.action.cross_head_dim")
     if m.history_frames + m.action.chunk > (m.history_slots + m.future_slots - 1) * m.frames_per_slot + 1:
         raise ConfigError("model.history_frames + model.action.chunk exceeds the frames covered by the latent slots")
+
+
+def _check_schedule(cfg: ScheduleConfig) -> None:
+    """Raise ValueError naming the key for values the types cannot rule out."""
+    if cfg.stage not in STAGES:
+        raise ValueError(f"schedule.stage is {cfg.stage!r}; valid values: {', '.join(STAGES)}")
+    for name in ("calibration_steps", "world_warmup_steps"):
+        if getattr(cfg, name) < 0:
+            raise ValueError(f"schedule.{name} must be >= 0")
+    if cfg.predicted_world_steps < 1:
+        raise ValueError("schedule.predicted_world_steps must be at least 1")
+    for name in ("p_joint", "p_sync", "p_predicted_world"):
+        ramp = getattr(cfg, name)
+        if not (0 <= ramp.start <= 1 and 0 <= ramp.end <= 1):
+            raise ValueError(f"schedule.{name}.start and .end are probabilities and must lie in [0, 1]")
+    for name in ("lambda_action", "p_joint", "p_sync", "p_predicted_world"):
+        ramp = getattr(cfg, name)
+        if ramp.steps < 0 or ramp.delay < 0:
+            raise ValueError(f"schedule.{name}.steps and .delay must be >= 0")
+    if not 0 <= cfg.stage2_predicted_fraction <= 1:
+        raise ValueError("schedule.stage2_predicted_fraction must lie in [0, 1]")
 
 
 def _validate_sources(data: DataConfig) -> None:

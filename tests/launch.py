@@ -12,7 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from awam_dist.dist.checkpoint import consolidated_model_state
+from awam_dist.distributed.checkpoint import consolidated_model_state
 
 REPO = Path(__file__).resolve().parents[1]
 STAGE1 = REPO / "launch" / "stage1.py"
@@ -59,7 +59,7 @@ def final_params(run_dir: Path) -> dict:
     """The model parameters of the run's newest checkpoint."""
     latest = run_dir / "checkpoints" / (run_dir / "checkpoints" / "latest").read_text().strip()
     if (latest / "deepspeed").is_dir():
-        from awam_dist.dist.deepspeed import consolidated_model_state_deepspeed
+        from awam_dist.distributed.deepspeed import consolidated_model_state_deepspeed
 
         return consolidated_model_state_deepspeed(latest)
     return consolidated_model_state(latest)

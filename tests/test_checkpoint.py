@@ -5,7 +5,7 @@ import json
 import pytest
 
 from awam_dist.config import CheckpointConfig, OptimConfig
-from awam_dist.dist.checkpoint import COMPLETE, Checkpointer, completeness_problem
+from awam_dist.distributed.checkpoint import COMPLETE, Checkpointer, completeness_problem
 from awam_dist.train.optim import decays, lr_factor, parameter_groups
 from tests.conftest import random_model
 
@@ -59,7 +59,7 @@ def test_rank_state_round_trips():
 
     import torch
 
-    from awam_dist.dist.checkpoint import rng_state, set_rng_state
+    from awam_dist.distributed.checkpoint import rng_state, set_rng_state
 
     state = rng_state()
     expected = (torch.rand(3), random.random())

@@ -17,8 +17,8 @@ from safetensors.torch import save_file
 
 pytest.importorskip("deepspeed")  # an optional dependency of the package
 
-from awam_dist.dist.checkpoint import completeness_problem, read_meta  # noqa: E402
-from awam_dist.dist.deepspeed import consolidated_model_state_deepspeed  # noqa: E402
+from awam_dist.distributed.checkpoint import completeness_problem, read_meta  # noqa: E402
+from awam_dist.distributed.deepspeed import consolidated_model_state_deepspeed  # noqa: E402
 from awam_dist.model import AffordanceWAM  # noqa: E402
 from tests.conftest import random_model, toy_config  # noqa: E402
 from tests.launch import FAST, REPO, computed, final_params, launch, max_difference, metrics  # noqa: E402

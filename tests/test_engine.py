@@ -13,7 +13,7 @@ import sys
 
 import pytest
 
-from awam_dist.dist.checkpoint import Checkpointer, consolidated_model_state
+from awam_dist.distributed.checkpoint import Checkpointer, consolidated_model_state
 from awam_dist.config import CheckpointConfig
 from tests.launch import REPO, computed, final_params, launch, max_difference, metrics
 

@@ -35,8 +35,8 @@ from awam_dist.config import load_config
 from awam_dist.data.sampler import HUMAN, ROBOT, batch_kinds
 from awam_dist.data.shards import ShardSource, ShardWriter
 from awam_dist.data.synthetic import random_shard_sample
-from awam_dist.dist import env as dist_env
-from awam_dist.dist.engine import FSDP2Engine
+from awam_dist.distributed import env as dist_env
+from awam_dist.distributed.engine import FSDP2Engine
 from awam_dist.train.trainer import parts_pending
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "stage1_toy.yaml"

@@ -94,7 +94,7 @@ def run_steps(cfg, env, steps: int, warmup: int, start_step: int) -> dict:
     """The trainer's step, ``warmup`` + ``steps`` times from ``start_step``; mean seconds per part and step."""
     from awam_dist.data.shards import ShardSource
     from awam_dist.data.synthetic import SyntheticSource
-    from awam_dist.dist.engine import build_engine
+    from awam_dist.distributed.engine import build_engine
     from awam_dist.train.flops import device_peak_flops, world_tokens
     from awam_dist.train.trainer import loss_kwargs, micro_flops, micro_inputs, parts_pending
 

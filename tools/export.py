@@ -19,14 +19,14 @@ from pathlib import Path
 import torch
 from safetensors.torch import save_file
 
-from awam_dist.dist.checkpoint import completeness_problem, consolidated_model_state
-from awam_dist.dist.parallelize import DTYPES
+from awam_dist.distributed.checkpoint import completeness_problem, consolidated_model_state
+from awam_dist.distributed.parallelize import DTYPES
 
 
 
 def model_state(checkpoint: Path) -> dict[str, torch.Tensor]:
     if (checkpoint / "deepspeed").is_dir():
-        from awam_dist.dist.deepspeed import consolidated_model_state_deepspeed
+        from awam_dist.distributed.deepspeed import consolidated_model_state_deepspeed
 
         return consolidated_model_state_deepspeed(checkpoint)
     return consolidated_model_state(checkpoint)

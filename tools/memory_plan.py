@@ -32,7 +32,7 @@ Two tables:
    the sum params + grads + adamw of the default pass, its ratio to the first world size's
    sum (ideal 1/N), and what the planner below predicts for the same config, shard count and
    micro-batch kinds (a check of the planner). Each worker ends through
-   ``awam_dist.dist.env.finish`` (DESIGN section 9).
+   ``awam_dist.distributed.env.finish`` (DESIGN section 9).
 
 2. **Planned, awam_5b on 64 GPUs** (computed on the meta device, nothing is run).
    ``AffordanceWAM(load_config("configs/model/awam_5b.yaml").model)`` is built under
@@ -107,7 +107,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from awam_dist.config import load_config  # noqa: E402
 from awam_dist.data.sampler import HUMAN, ROBOT  # noqa: E402
-from awam_dist.dist.parallelize import fsdp_groups  # noqa: E402
+from awam_dist.distributed.parallelize import fsdp_groups  # noqa: E402
 from awam_dist.model.awam import AffordanceWAM  # noqa: E402
 from awam_dist.train.trainer import PARTS_RUN, parts_pending  # noqa: E402
 from tools.ranks import launch_workers, worker_main  # noqa: E402
@@ -252,7 +252,7 @@ def one_step(cfg, env) -> dict:
     """Build an engine, run step 0's micro-batches as the trainer does and one optimiser step; rank-local bytes."""
     from awam_dist.data.sampler import batch_kinds
     from awam_dist.data.synthetic import SyntheticSource
-    from awam_dist.dist.engine import FSDP2Engine
+    from awam_dist.distributed.engine import FSDP2Engine
 
     torch.manual_seed(cfg.run.seed)
     start = time.perf_counter()

@@ -3,7 +3,7 @@
 Used by tools/memory_plan.py and tools/bench_train.py. :func:`launch_workers` starts the ranks
 (``python -m torch.distributed.run --standalone``) and returns what rank 0 wrote to ``--out``;
 :func:`worker_main` is a worker's body: process group from the config, the work, rank 0's
-result to ``--out``, and the exit through ``awam_dist.dist.env.finish`` (DESIGN section 9).
+result to ``--out``, and the exit through ``awam_dist.distributed.env.finish`` (DESIGN section 9).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def launch_workers(script: str | Path, ranks: int, worker_args: list[str], threa
 
 def worker_main(dist_config, work: Callable, out: str | Path) -> NoReturn:
     """Set up the process group from ``dist_config``, run ``work(env)``, write rank 0's result to ``out``, exit."""
-    from awam_dist.dist import env as dist_env
+    from awam_dist.distributed import env as dist_env
 
     env = dist_env.setup(dist_config)
     status = 0

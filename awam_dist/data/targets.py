@@ -69,22 +69,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-
-@dataclass
-class TargetConfig:
-    """Affordance-target settings (to live at ``data.targets`` in the run config)."""
-
-    point_sigma: float = 0.02  # default point sigma, as a fraction of the frame diagonal
-    box_sigma_scale: float = 0.25  # box Gaussian sigma per axis = scale * box side
-    mask_sigma: float = 0.01  # mask blur sigma, as a fraction of the frame diagonal
-    min_sigma_px: float = 1.0  # floor on every sigma, in pixels
-    align_tolerance: float = 0.5  # max |annotation time - frame time|, in median clip-frame spacings
-    max_gap: int = 2  # longest run of unannotated frames filled by interpolation
-    alpha_max: float = 0.6  # heatmap opacity where the field is 1
-    max_camera_motion_px: float = 4.0  # camera-shake filter: max per-frame translation, pixels
-    motion_downsample: int = 2  # block-average factor before phase correlation
-    central_fraction: float = 0.75  # side fraction of the central region (0.75^2 = 9/16 of the area)
-    max_outside_fraction: float = 0.0  # central filter: tolerated fraction of valid frames peaking outside
+from awam_dist.config import TargetConfig  # noqa: F401 (settings of the builders' targets)
 
 
 # ----------------------------------------------------------------------------- annotations

@@ -27,7 +27,7 @@ from safetensors.torch import load_file
 from awam_dist.config import Config, load_config
 from awam_dist.data.encoders import FrozenEncoders, find_encoders
 from awam_dist.data.shards import Normalizer, SourceSpec, load_stats
-from awam_dist.dist.checkpoint import CONFIG, consolidated_model_state, model_checkpoint
+from awam_dist.distributed.checkpoint import CONFIG, consolidated_model_state, model_checkpoint
 from awam_dist.infer.sampler import ActionScale, Generation, SamplerConfig, generate
 from awam_dist.model.awam import AffordanceWAM
 

@@ -16,7 +16,7 @@ import os
 import sys
 
 from awam_dist.config import ConfigError, load_config
-from awam_dist.dist import env as dist_env
+from awam_dist.distributed import env as dist_env
 
 
 def main(argv: list[str] | None = None, description: str = "Train AffordanceWAM", stage: str = "stage1") -> None:

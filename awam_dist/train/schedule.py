@@ -38,50 +38,17 @@ different one is said aloud.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
+from awam_dist.config import Ramp, ScheduleConfig  # noqa: F401 (the curriculum's schema)
 from awam_dist.data.sampler import ROBOT
 from awam_dist.seeding import stable_seed
 
-STAGES = ("stage1", "stage2")
 CALIBRATION, WORLD_WARMUP, ACTION, ADAPTATION = "calibration", "world_warmup", "action", "adaptation"
 HASH_RANGE = 2.0 ** 63
 
 # What one micro-batch runs (``MicroPlan.path``).
 CODEC_ONLY, WORLD_ONLY, JOINT, FIXED, STAGE2 = "codec", "world", "joint", "fixed", "stage2"
-
-
-@dataclass
-class Ramp:
-    """A value from ``start`` to ``end`` linearly over ``steps`` updates, ``delay`` updates into the Action phase."""
-
-    start: float = 0.0
-    end: float = 1.0
-    steps: int = 0  # 0: ``end`` from the first Action update on
-    delay: int = 0
-
-    def at(self, t: int) -> float:
-        """The value ``t`` updates into the Action phase (t < 0: before it, ``start``)."""
-        if t < self.delay:
-            return self.start
-        if self.steps <= 0 or t >= self.delay + self.steps:
-            return self.end
-        return self.start + (self.end - self.start) * (t - self.delay) / self.steps
-
-
-@dataclass
-class ScheduleConfig:
-    """The curriculum (see the module docstring); defaults: Stage I with no curriculum (always joint, lambda 1)."""
-
-    stage: str = "stage1"  # stage1 | stage2
-    calibration_steps: int = 0
-    world_warmup_steps: int = 0
-    lambda_action: Ramp = field(default_factory=lambda: Ramp(0.0, 1.0, 0))
-    p_joint: Ramp = field(default_factory=lambda: Ramp(1.0, 1.0, 0))
-    p_sync: Ramp = field(default_factory=lambda: Ramp(0.0, 0.0, 0))
-    p_predicted_world: Ramp = field(default_factory=lambda: Ramp(0.0, 0.0, 0))
-    predicted_world_steps: int = 4  # Euler steps of a predicted World (no gradient)
-    stage2_predicted_fraction: float = 0.25
 
 
 @dataclass(frozen=True)
@@ -110,27 +77,6 @@ class MicroPlan:
     def name(self) -> str:
         """A short label for the log: codec, world, joint, fixed-clean, fixed-predicted, stage2."""
         return f"{FIXED}-{'predicted' if self.predicted else 'clean'}" if self.path == FIXED else self.path
-
-
-def check(cfg: ScheduleConfig) -> None:
-    """Raise ValueError naming the key for values the types cannot rule out."""
-    if cfg.stage not in STAGES:
-        raise ValueError(f"schedule.stage is {cfg.stage!r}; valid values: {', '.join(STAGES)}")
-    for name in ("calibration_steps", "world_warmup_steps"):
-        if getattr(cfg, name) < 0:
-            raise ValueError(f"schedule.{name} must be >= 0")
-    if cfg.predicted_world_steps < 1:
-        raise ValueError("schedule.predicted_world_steps must be at least 1")
-    for name in ("p_joint", "p_sync", "p_predicted_world"):
-        ramp = getattr(cfg, name)
-        if not (0 <= ramp.start <= 1 and 0 <= ramp.end <= 1):
-            raise ValueError(f"schedule.{name}.start and .end are probabilities and must lie in [0, 1]")
-    for name in ("lambda_action", "p_joint", "p_sync", "p_predicted_world"):
-        ramp = getattr(cfg, name)
-        if ramp.steps < 0 or ramp.delay < 0:
-            raise ValueError(f"schedule.{name}.steps and .delay must be >= 0")
-    if not 0 <= cfg.stage2_predicted_fraction <= 1:
-        raise ValueError("schedule.stage2_predicted_fraction must lie in [0, 1]")
 
 
 def phase_of(cfg: ScheduleConfig, step: int) -> str:

@@ -33,7 +33,7 @@ from awam_dist.config import Config, ConfigError, load_config, to_yaml
 from awam_dist.data.sampler import HUMAN, ROBOT, batch_kinds
 from awam_dist.data.shards import ShardSource
 from awam_dist.data.synthetic import SyntheticSource
-from awam_dist.dist.checkpoint import (
+from awam_dist.distributed.checkpoint import (
     CONFIG,
     Checkpointer,
     ObjectState,
@@ -42,8 +42,8 @@ from awam_dist.dist.checkpoint import (
     rng_state,
     set_rng_state,
 )
-from awam_dist.dist.engine import build_engine
-from awam_dist.dist.env import DistEnv
+from awam_dist.distributed.engine import build_engine
+from awam_dist.distributed.env import DistEnv
 from awam_dist.train import schedule as curriculum
 from awam_dist.train.flops import device_peak_flops, micro_batch_flops, world_tokens
 from awam_dist.train.metrics import MetricsWriter, peak_memory_bytes

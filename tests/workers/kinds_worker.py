@@ -9,7 +9,7 @@ import torch.distributed as dist
 
 from awam_dist.config import DistConfig
 from awam_dist.data.sampler import batch_kinds
-from awam_dist.dist.env import finish, setup
+from awam_dist.distributed.env import finish, setup
 
 
 def main() -> None:

@@ -16,8 +16,8 @@ import torch.distributed as dist
 from awam_dist.config import load_config
 from awam_dist.data.sampler import HUMAN, ROBOT, batch_kinds
 from awam_dist.data.synthetic import SyntheticSource
-from awam_dist.dist.engine import FSDP2Engine
-from awam_dist.dist.env import finish, setup
+from awam_dist.distributed.engine import FSDP2Engine
+from awam_dist.distributed.env import finish, setup
 from awam_dist.train.trainer import parts_pending, reduce_terms
 
 

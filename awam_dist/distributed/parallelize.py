@@ -29,7 +29,7 @@ from torch.distributed.tensor import DTensor, distribute_tensor
 from torch.utils.checkpoint import CheckpointPolicy, create_selective_checkpoint_contexts
 
 from awam_dist.config import ConfigError, DistConfig
-from awam_dist.dist.env import DistEnv
+from awam_dist.distributed.env import DistEnv
 from awam_dist.model.awam import AffordanceWAM
 from awam_dist.model.weights import load_wan_weights
 

@@ -38,9 +38,9 @@ import torch.distributed.checkpoint as dcp
 from safetensors import safe_open
 
 from awam_dist.config import Config, ConfigError
-from awam_dist.dist.checkpoint import ModelState, OptimizerState, model_checkpoint
-from awam_dist.dist.env import DistEnv
-from awam_dist.dist.parallelize import copy_into_shard, fsdp_units, load_pretrained, materialise, parallelize
+from awam_dist.distributed.checkpoint import ModelState, OptimizerState, model_checkpoint
+from awam_dist.distributed.env import DistEnv
+from awam_dist.distributed.parallelize import copy_into_shard, fsdp_units, load_pretrained, materialise, parallelize
 from awam_dist.model.awam import AffordanceWAM
 from awam_dist.train.optim import build_optimizer, build_schedule
 
@@ -187,7 +187,7 @@ class FSDP2Engine:
 def build_engine(cfg: Config, env: DistEnv, initialise: bool = True) -> Engine:
     """The backend ``dist.backend`` names; ``initialise=False`` when a checkpoint will fill every value."""
     if cfg.dist.backend == "deepspeed":
-        from awam_dist.dist.deepspeed import DeepSpeedEngine  # imported only when used: deepspeed is heavy
+        from awam_dist.distributed.deepspeed import DeepSpeedEngine  # imported only when used: deepspeed is heavy
 
         return DeepSpeedEngine(cfg, env)  # initialises block by block in any case
     return FSDP2Engine(cfg, env, initialise)
