@@ -6,7 +6,7 @@ import pytest
 
 from awam_dist.config import CheckpointConfig, OptimConfig
 from awam_dist.distributed.checkpoint import COMPLETE, Checkpointer, completeness_problem
-from awam_dist.train.optim import decays, lr_factor, parameter_groups
+from awam_dist.distributed.optim import decays, lr_factor, parameter_groups
 from tests.conftest import random_model
 
 

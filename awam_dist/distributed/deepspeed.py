@@ -15,7 +15,7 @@
   reduce and prefetch buckets, tensors under 1e5 elements (norms, biases, modulation) kept
   gathered, fp32 gradient accumulation.
 - ZeRO-3 parameters are 1-D placeholders outside the forward, so shape-reading code (the
-  no-decay rule of train/optim.py's parameter groups, the Wan loader's checks) runs on a
+  no-decay rule of distributed/optim.py's parameter groups, the Wan loader's checks) runs on a
   meta-device twin with the same names, and the loader writes into the real partitions.
 - DeepSpeed owns the LambdaLR (warmup, then constant or cosine) and checkpoints it, so
   ``checkpoint_states()`` is empty; it steps it after applied updates only, and the engine
@@ -61,7 +61,7 @@ from awam_dist.distributed.env import DistEnv
 from awam_dist.distributed.parallelize import DTYPES, blocks
 from awam_dist.model.awam import AffordanceWAM
 from awam_dist.model.weights import load_wan_weights
-from awam_dist.train.optim import build_schedule, implementation_flags, parameter_groups
+from awam_dist.distributed.optim import build_schedule, implementation_flags, parameter_groups
 
 log = logging.getLogger(__name__)
 # DeepSpeed 0.19.8 calls these deprecated collectives on every step.
@@ -83,7 +83,7 @@ def _fill(section: dict, key: str, value, source: str, where: str = "") -> None:
 
 
 def _adamw(cfg: OptimConfig, device: torch.device) -> dict:
-    """The optimizer section: torch's AdamW (as train/optim.py builds it for FSDP2)."""
+    """The optimizer section: torch's AdamW (as distributed/optim.py builds it for FSDP2)."""
     return {"type": "AdamW", "params": {"lr": cfg.lr, "betas": list(cfg.betas), "eps": cfg.eps,
                                         "weight_decay": cfg.weight_decay, "torch_adam": True,
                                         **implementation_flags(cfg, device)}}

@@ -42,7 +42,7 @@ from awam_dist.distributed.checkpoint import ModelState, OptimizerState, model_c
 from awam_dist.distributed.env import DistEnv
 from awam_dist.distributed.parallelize import copy_into_shard, fsdp_units, load_pretrained, materialise, parallelize
 from awam_dist.model.awam import AffordanceWAM
-from awam_dist.train.optim import build_optimizer, build_schedule
+from awam_dist.distributed.optim import build_optimizer, build_schedule
 
 log = logging.getLogger(__name__)
 
