@@ -1,7 +1,7 @@
 """The shard sample format (DESIGN section 4) in one place, and the check every sample passes on load.
 
 A sample is the group of tar members that share a key, named ``<key>.<member>`` as webdataset
-does. Shapes come from the :class:`~awam_dist.config.ModelConfig` (``C`` latent channels,
+does. Shapes come from :mod:`awam_dist.shapes` (``C`` latent channels,
 ``h x w`` latent grid, ``H x W`` frame size, ``S = history_slots + future_slots`` latent
 slots, ``F = future_slots``, ``T = F * frames_per_slot`` affordance fields)::
 
@@ -46,6 +46,7 @@ import torch
 
 from awam_dist.config import ModelConfig
 from awam_dist.data.sampler import HUMAN, ROBOT
+from awam_dist.shapes import clip_frames, sample_shapes
 
 KINDS = (HUMAN, ROBOT)
 
@@ -87,33 +88,23 @@ class MemberSpec:
     max_len: int = 0
 
 
-def clip_frames(cfg: ModelConfig) -> int:
-    """Frames one clip covers: the first latent slot holds one frame, every other slot frames_per_slot."""
-    return (cfg.history_slots + cfg.future_slots - 1) * cfg.frames_per_slot + 1
-
-
 def sample_spec(cfg: ModelConfig, kind: str, affordance_optional: bool = False) -> list[MemberSpec]:
     """The array members a sample of ``kind`` is read for (meta.json is always required besides)."""
     if kind not in KINDS:
         raise ValueError(f"sample kind must be one of {KINDS}, got {kind!r}")
-    grid = (cfg.latent_height, cfg.latent_width)
+    shapes = sample_shapes(cfg)
     optional_afd = affordance_optional and kind == ROBOT
     specs = [
-        MemberSpec("rgb", MEMBERS["rgb"], LATENT_DTYPES,
-                   (cfg.latent_channels, cfg.history_slots + cfg.future_slots, *grid), True),
-        MemberSpec("text", MEMBERS["text"], LATENT_DTYPES, (None, cfg.world.text_dim), True, cfg.max_text_tokens),
+        MemberSpec("rgb", MEMBERS["rgb"], LATENT_DTYPES, shapes["clip"], True),
+        MemberSpec("text", MEMBERS["text"], LATENT_DTYPES, (None, *shapes["text"]), True, cfg.max_text_tokens),
     ]
     if cfg.streams.afd:
-        specs.append(MemberSpec("afd", MEMBERS["afd"], AFD_DTYPES,
-                                (cfg.future_slots * cfg.frames_per_slot, cfg.image_height, cfg.image_width),
-                                not optional_afd))
+        specs.append(MemberSpec("afd", MEMBERS["afd"], AFD_DTYPES, shapes["fields"], not optional_afd))
     if cfg.streams.heat:
-        specs.append(MemberSpec("heat", MEMBERS["heat"], LATENT_DTYPES, (cfg.latent_channels, cfg.future_slots, *grid),
-                                not optional_afd))
+        specs.append(MemberSpec("heat", MEMBERS["heat"], LATENT_DTYPES, shapes["heat"], not optional_afd))
     if kind == ROBOT and cfg.action.enabled:
-        specs.append(MemberSpec("state", MEMBERS["state"], PROPRIO_DTYPES, (cfg.action.state_dim,), True))
-        specs.append(MemberSpec("action", MEMBERS["action"], PROPRIO_DTYPES,
-                                (cfg.action.chunk, cfg.action.action_dim), True))
+        specs.append(MemberSpec("state", MEMBERS["state"], PROPRIO_DTYPES, shapes["state"], True))
+        specs.append(MemberSpec("action", MEMBERS["action"], PROPRIO_DTYPES, shapes["action"], True))
     return specs
 
 

@@ -21,15 +21,15 @@ import torch
 
 from awam_dist.config import Config, ModelConfig
 from awam_dist.data.sampler import HUMAN, ROBOT
-from awam_dist.data.schema import clip_frames, sample_spec
-from awam_dist.model.awam import AffordanceWAM
+from awam_dist.data.schema import sample_spec
 from awam_dist.seeding import stable_seed
+from awam_dist.shapes import clip_frames, sample_shapes
 
 PROTOTYPES = 4
 
 
 class SyntheticSource:
-    def __init__(self, cfg: Config, model: AffordanceWAM, rank: int, world_size: int):
+    def __init__(self, cfg: Config, model, rank: int, world_size: int):
         self.cfg, self.model = cfg, model
         self.rank, self.world_size = rank, world_size
         self.batch_size = cfg.train.micro_batch_size
@@ -38,12 +38,11 @@ class SyntheticSource:
         self.prototypes = [self._random_sample(g, robot=True) for _ in range(PROTOTYPES)]
 
     def _random_sample(self, g: torch.Generator, robot: bool) -> dict:
-        shapes = self.model.shapes()
         m = self.cfg.model
+        shapes = sample_shapes(m)
         sample = {
-            "rgb": torch.randn(m.latent_channels, m.history_slots + m.future_slots, m.latent_height, m.latent_width,
-                               generator=g),
-            "text": torch.randn(self.cfg.data.text_tokens, m.world.text_dim, generator=g),
+            "rgb": torch.randn(*shapes["clip"], generator=g),
+            "text": torch.randn(self.cfg.data.text_tokens, *shapes["text"], generator=g),
         }
         if m.streams.afd:
             sample["afd"] = torch.rand(*shapes["fields"], generator=g)
@@ -91,8 +90,8 @@ class SyntheticSource:
         self.cursor = step * self.cfg.train.grad_accum
 
 
-def sample_noise(model: AffordanceWAM, seed: int, step: int, micro: int, indices, device) -> dict:
-    """Per-sample loss draws (see ``AffordanceWAM.draw_noise``), seeded by the global sample index."""
+def sample_noise(model, seed: int, step: int, micro: int, indices, device) -> dict:
+    """Per-sample loss draws of ``model.draw_noise`` (the AffordanceWAM's), seeded by the global sample index."""
     draws = [model.draw_noise(1, torch.Generator().manual_seed(stable_seed(seed, "noise", step, micro, i)))
              for i in indices]
     return {k: torch.cat([d[k] for d in draws]).to(device) for k in draws[0]}

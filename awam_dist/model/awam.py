@@ -10,7 +10,11 @@ Forward modes (DESIGN section 2):
   targets or a predicted World) at tau = 0; its keys/values, optionally detached, condition
   the action.
 - predicted World (``predict_world``): the World Expert alone integrates the future streams
-  from Gaussian noise in a few Euler steps, without gradient.
+  from Gaussian noise to tau = 0, without gradient. It is the one function that makes a
+  predicted World, and its default schedule is inference's (``SamplerConfig``: 35 steps at
+  shift 5): inference's joint generation gives the same World from the same noise (World
+  tokens never read action tokens), so the Worlds that train refinement are the Worlds
+  refinement gets. Fewer steps are a cost option of the caller (``schedule.predicted_world_steps``).
 
 Objectives (``forward(batch, objective=...)``, so that FSDP2's hooks wrap every call):
 ``flow`` (:meth:`loss`, Stage I), ``calibration`` (:meth:`calibration_loss`, the codec
@@ -18,10 +22,13 @@ alone), ``adaptation`` (:meth:`adaptation_loss`, Stage II: the World frozen and 
 without autograd state, the Action Expert trained on its detached features) and
 ``predict`` (:meth:`predicted_world`, for previews).
 
-Ablations are config switches (``model.streams``): no afd / no heat remove streams;
-``heat_to_action`` lets action read heat keys; ``late_fusion`` feeds every Action block the
-last World layer; ``independent_pipeline`` makes the action read a completed, detached
-World only (the World is never shaped by the action loss).
+Ablations are config switches (``model.streams``): no afd / no heat remove streams (heat
+without afd: heat reads RGB + heat, action reads RGB); ``heat_to_action`` lets action read heat
+keys; ``late_fusion`` makes the last Action block the only World-to-Action fusion (it reads the
+last World layer; the other Action blocks read no World), with the full model's parameters and
+tokens; ``independent_pipeline`` makes the action read a completed, detached World only, in
+Stage I and Stage II (the World is never shaped by the action loss, and the action never sees
+a noisy World).
 """
 
 from __future__ import annotations
@@ -31,8 +38,9 @@ import time
 import torch
 from torch import nn
 
-from awam_dist.config import ModelConfig
+from awam_dist.config import ModelConfig, SamplerConfig
 from awam_dist.seeding import stable_seed
+from awam_dist.shapes import sample_shapes
 from awam_dist.model import flow
 from awam_dist.model.action import ActionExpert
 from awam_dist.model.codec import AffordanceCodec
@@ -75,11 +83,11 @@ class AffordanceWAM(nn.Module):
         """Per Action block, the World keys/values it attends to (masking rule (c), ablations)."""
         s = self.cfg.streams
         n = self.world.num_tokens if s.heat_to_action else self.world.visible_tokens
-        reads = [(k[:, :, :n], v[:, :, :n]) for k, v in world_kv]
-        if s.late_fusion:
-            reads = [reads[-1]] * len(self.action.blocks)
+        if s.late_fusion:  # one fusion point: the last Action block reads the last World layer, the others none
+            world_kv = [None] * (len(self.action.blocks) - 1) + [world_kv[-1]]
+        reads = [None if kv is None else (kv[0][:, :, :n], kv[1][:, :, :n]) for kv in world_kv]
         if detach or s.independent_pipeline:
-            reads = [(k.detach(), v.detach()) for k, v in reads]
+            reads = [None if kv is None else (kv[0].detach(), kv[1].detach()) for kv in reads]
         return reads
 
     def velocities(self, world, tau_w, history, text, text_mask=None, action=None, tau_a=None, state=None):
@@ -121,11 +129,13 @@ class AffordanceWAM(nn.Module):
                                     action, tau_a, state, text, text_mask)
 
     @torch.no_grad()
-    def predict_world(self, history, text, text_mask, prior: dict, steps: int, shift: float = 1.0) -> dict:
+    def predict_world(self, history, text, text_mask, prior: dict, steps: int = SamplerConfig.world_steps,
+                      shift: float = SamplerConfig.world_shift) -> dict:
         """The model's own completed World: every future stream integrated from ``prior`` noise to tau = 0.
 
         prior: {stream: [B, ...] Gaussian noise} for every World stream; ``steps`` Euler steps of the
-        World Expert (World-only, heads on) with the time ``shift``; no gradient.
+        World Expert (World-only, heads on) with the time ``shift``, by default inference's World
+        schedule; no gradient.
         """
         streams = self.world.streams
         state = {name: prior[name].float() for name in streams}
@@ -158,13 +168,13 @@ class AffordanceWAM(nn.Module):
         return objectives[objective](batch, **kwargs)
 
     @torch.no_grad()
-    def predicted_world(self, batch: dict, noise: dict, steps: int) -> dict[str, torch.Tensor]:
+    def predicted_world(self, batch: dict, noise: dict, steps: int = SamplerConfig.world_steps,
+                        shift: float = SamplerConfig.world_shift) -> dict[str, torch.Tensor]:
         """The predicted World of a batch's clips from the draws' ``prior_*`` noise, plus its afd decoded to
         ``fields`` [B, T, H, W] by the codec (for previews; no gradient)."""
         history = batch["rgb"][:, :, : self.cfg.history_slots]
         prior = {k: noise[f"prior_{k}"] for k in self.world.streams}
-        world = self.predict_world(history, batch["text"], batch.get("text_mask"), prior, steps,
-                                   self.cfg.loss.tau_shift)
+        world = self.predict_world(history, batch["text"], batch.get("text_mask"), prior, steps, shift)
         if self.codec is not None:
             world["fields"] = self.codec.decode(world["afd"]).float().clamp(0, 1)
         return world
@@ -193,7 +203,8 @@ class AffordanceWAM(nn.Module):
     def loss(self, batch: dict, generator: torch.Generator | None = None, action_path: str = "joint",
              sync_tau: bool = False, lambda_action: float | None = None, detach_fixed_world: bool = True,
              condition_world: dict | None = None, noise: dict | None = None, condition: str = "clean",
-             predicted_world_steps: int = 4) -> dict[str, torch.Tensor]:
+             predicted_world_steps: int = SamplerConfig.world_steps,
+             predicted_world_shift: float = SamplerConfig.world_shift) -> dict[str, torch.Tensor]:
         """Flow-matching objective of one micro-batch; returns 'loss' and every term by name.
 
         batch: 'rgb' [B, C, history+future slots, h, w] clean latents; 'afd' fields
@@ -202,7 +213,7 @@ class AffordanceWAM(nn.Module):
         ``action_path`` is 'joint' or 'fixed' (fixed-World: World at tau = 0 on
         ``condition_world``, default the clean targets, detached if ``detach_fixed_world``;
         ``condition='predicted'`` makes it the model's own :meth:`predict_world` of
-        ``predicted_world_steps`` Euler steps from the draws' ``prior_*`` noise).
+        ``predicted_world_steps`` Euler steps at ``predicted_world_shift`` from the draws' ``prior_*`` noise).
         With the independent-pipeline ablation the action always takes the fixed path.
         ``noise`` holds the draws of :meth:`draw_noise`; without it they come from ``generator``,
         which must then live on the batch's device.
@@ -241,7 +252,7 @@ class AffordanceWAM(nn.Module):
                 if condition == "predicted":
                     prior = {k: draws[f"prior_{k}"] for k in self.world.streams}
                     condition_world = self._timed_prediction(terms, history, text, text_mask, prior,
-                                                             predicted_world_steps, cfg.loss.tau_shift)
+                                                             predicted_world_steps, predicted_world_shift)
                 elif condition != "clean":
                     raise ValueError(f"condition must be 'clean' or 'predicted', got {condition!r}")
                 pred["action"] = self.action_velocity_fixed_world(
@@ -260,18 +271,22 @@ class AffordanceWAM(nn.Module):
             total = total + lam * terms["loss_action"]
         return {"loss": total, **terms}
 
-    def adaptation_loss(self, batch: dict, noise: dict, predicted_samples: int = 0, predicted_world_steps: int = 4,
+    def adaptation_loss(self, batch: dict, noise: dict, predicted_samples: int = 0,
+                        predicted_world_steps: int = SamplerConfig.world_steps,
+                        predicted_world_shift: float = SamplerConfig.world_shift,
                         lambda_action: float | None = None, fill_affordance: bool = False
                         ) -> dict[str, torch.Tensor]:
         """Stage II: the Action loss on a frozen World's detached features (robot batches only).
 
         The World (and codec) run without autograd state. The first ``B - predicted_samples``
         samples read the World's features at their own random noise level tau_W (the noisy clean
-        World, as in the joint path); the last ``predicted_samples`` read a completed predicted
-        World at tau = 0. With ``fill_affordance`` (robot data that may lack afd/heat labels) a
-        predicted World is made for every micro-batch (on every rank, whether its batch has labels or
-        not, so that all ranks run the same modules), and a batch without 'afd' or 'heat' takes those
-        streams' clean values from it: the labels the frozen World would itself give.
+        World, as in the joint path; with the independent pipeline, the completed clean World at
+        tau = 0, its fixed condition); the last ``predicted_samples`` read a completed predicted
+        World at tau = 0. ``fill_affordance`` is for configs with robot sources without afd/heat
+        labels (``has_affordance: false``), decided from the config so that every rank runs the same
+        modules: a predicted World is made for every sample of every micro-batch, and a batch without
+        'afd' or 'heat' takes those streams' clean values from it (the labels the frozen World would
+        itself give). Without it and without predicted samples, no World prediction runs at all.
         """
         cfg = self.cfg
         if self.action is None or "action" not in batch:
@@ -283,7 +298,8 @@ class AffordanceWAM(nn.Module):
         history, text, text_mask = rgb[:, :, : cfg.history_slots], batch["text"], batch.get("text_mask")
         terms: dict[str, torch.Tensor] = {}
         if not fill_affordance and not {"afd", "heat"} & set(self.world.streams) <= set(batch):
-            raise ValueError("a robot batch without afd/heat labels needs fill_affordance (data.affordance_optional)")
+            raise ValueError("a robot batch without afd/heat labels needs fill_affordance (a data source with "
+                             "has_affordance: false)")
         keep = b - predicted_samples
         first = 0 if fill_affordance else keep  # the predicted World covers samples first..b-1
         with torch.no_grad():
@@ -292,13 +308,13 @@ class AffordanceWAM(nn.Module):
                 prior = {k: noise[f"prior_{k}"][part] for k in self.world.streams}
                 mask = None if text_mask is None else text_mask[part]
                 predicted = self._timed_prediction(terms, history[part], text[part], mask, prior,
-                                                   predicted_world_steps, cfg.loss.tau_shift)
+                                                   predicted_world_steps, predicted_world_shift)
             clean = {"rgb": rgb[:, :, cfg.history_slots:]}
             if self.codec is not None:
                 clean["afd"] = self.codec(batch["afd"])[0] if "afd" in batch else predicted["afd"]
             if "heat" in self.world.streams:
                 clean["heat"] = batch["heat"] if "heat" in batch else predicted["heat"]
-            tau_w = noise["tau_w"]
+            tau_w = torch.zeros_like(noise["tau_w"]) if cfg.streams.independent_pipeline else noise["tau_w"]
             world = {k: flow.interpolate(v, noise[k].to(v.dtype), tau_w) for k, v in clean.items()}
             if predicted_samples:
                 world = {k: torch.cat([v[:keep], predicted[k][keep - first:].to(v.dtype)]) for k, v in world.items()}
@@ -314,22 +330,8 @@ class AffordanceWAM(nn.Module):
 
     # ----------------------------------------------------------------------------- examples
     def shapes(self) -> dict[str, tuple[int, ...]]:
-        """Per-sample shapes of every model input (no batch dimension)."""
-        c = self.cfg
-        grid = (c.latent_height, c.latent_width)
-        shapes = {
-            "rgb": (c.latent_channels, c.future_slots, *grid),
-            "history": (c.latent_channels, c.history_slots, *grid),
-            "fields": (c.future_slots * c.frames_per_slot, c.image_height, c.image_width),
-        }
-        if c.streams.afd:
-            shapes["afd"] = (c.codec.latent_channels, c.future_slots, *grid)
-        if c.streams.heat:
-            shapes["heat"] = (c.latent_channels, c.future_slots, *grid)
-        if c.action.enabled:
-            shapes["action"] = (c.action.chunk, c.action.action_dim)
-            shapes["state"] = (c.action.state_dim,)
-        return shapes
+        """Per-sample shapes of every model input (no batch dimension); see awam_dist/shapes.py."""
+        return {k: v for k, v in sample_shapes(self.cfg).items() if k not in ("clip", "text")}
 
     def example_inputs(self, batch_size: int, generator: torch.Generator | None = None,
                        text_tokens: int = 16, device=None) -> dict:

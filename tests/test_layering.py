@@ -1,0 +1,85 @@
+"""The one-way dependency rule between the packages of awam_dist, read from the source with ast.
+
+config is the ground (it imports nothing of the project); model knows nothing of data,
+distribution, training or inference; data knows nothing of the model or what runs it; the
+engine (distributed/) knows nothing of the trainer; inference reads checkpoints through
+``awam_dist.distributed.checkpoint`` and nothing else of the engine or the trainer.
+Top-level helper modules (files.py, seeding.py, shapes.py) may be imported by any package.
+Every import counts, including those inside functions and under ``TYPE_CHECKING``.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "awam_dist"
+
+# importer -> the parts of the project it must not import
+FORBIDDEN = {
+    "model": ("distributed", "train", "data", "infer"),
+    "data": ("model", "train", "distributed", "infer"),
+    "distributed": ("train",),
+    "infer": ("train", "distributed"),
+}
+ALLOWED = {("infer", "awam_dist.distributed.checkpoint")}  # policies load checkpoints
+
+
+def part_of(path: Path) -> str:
+    """'config' for awam_dist/config.py, 'model' for awam_dist/model/..., and so on."""
+    return path.relative_to(PACKAGE).parts[0].removesuffix(".py")
+
+
+def project_imports(path: Path) -> list[tuple[int, str]]:
+    """(line, module) for every import of an awam_dist module in the file (relative imports resolved)."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    here = ["awam_dist", *path.relative_to(PACKAGE).with_suffix("").parts]
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found += [(node.lineno, alias.name) for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = ".".join(here[: len(here) - node.level])
+                module = f"{base}.{node.module}" if node.module else base
+            else:
+                module = node.module
+            found.append((node.lineno, module))
+            # 'from awam_dist import model' imports the package awam_dist.model
+            found += [(node.lineno, f"{module}.{alias.name}") for alias in node.names if module == "awam_dist"]
+    return [(line, m) for line, m in found if m == "awam_dist" or m.startswith("awam_dist.")]
+
+
+def violations(importer: str, forbidden: tuple[str, ...]) -> list[str]:
+    bad = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        if part_of(path) != importer:
+            continue
+        for line, module in project_imports(path):
+            parts = module.split(".")
+            target = parts[1] if len(parts) > 1 else "awam_dist"
+            if target in forbidden and (importer, module) not in ALLOWED:
+                bad.append(f"{path.relative_to(PACKAGE.parent)}:{line} imports {module}")
+    return bad
+
+
+def test_the_parser_sees_imports():
+    awam = {m for _, m in project_imports(PACKAGE / "model" / "awam.py")}
+    assert {"awam_dist.config", "awam_dist.shapes", "awam_dist.model.action"} <= awam
+    policy = {m for _, m in project_imports(PACKAGE / "infer" / "policy.py")}
+    assert "awam_dist.distributed.checkpoint" in policy  # the one allowed edge into the engine
+
+
+def test_config_imports_nothing_of_the_project():
+    assert project_imports(PACKAGE / "config.py") == []
+
+
+def test_shapes_depend_on_config_only():
+    assert {m for _, m in project_imports(PACKAGE / "shapes.py")} == {"awam_dist.config"}
+
+
+@pytest.mark.parametrize("importer", sorted(FORBIDDEN))
+def test_one_way_dependencies(importer):
+    assert violations(importer, FORBIDDEN[importer]) == []
