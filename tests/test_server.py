@@ -1,4 +1,6 @@
-"""The policy server, its client and wire format: real websocket connections on loopback."""
+"""The policy server, its client and wire format: real websocket connections on loopback.
+
+openpi's protocol byte for byte and openpi-client itself: tests/test_openpi_protocol.py."""
 
 from __future__ import annotations
 
@@ -23,7 +25,7 @@ from websockets.sync.client import connect
 
 from awam_dist.infer.client import PolicyClient, PolicyError
 from awam_dist.infer.server import PolicyServer, policy_handler
-from awam_dist.infer.wire import ARRAY_EXT, DTYPES, MAX_MESSAGE_BYTES, WireError, pack, unpack
+from awam_dist.infer.wire import DTYPES, MAX_MESSAGE_BYTES, WireError, pack, unpack
 
 
 class EchoHandler:
@@ -41,7 +43,7 @@ class EchoHandler:
         try:
             self.calls += 1
             time.sleep(self.delay)
-            frames, instruction, state = request["frames"], request["instruction"], request["state"]
+            frames, instruction, state = request["frames"], request["prompt"], request["state"]
             if instruction == "crash":
                 raise RuntimeError("boom")
             if instruction.startswith("sleep"):
@@ -59,12 +61,29 @@ def expected_actions(frames: np.ndarray, state: np.ndarray) -> np.ndarray:
 
 
 def request(value: int = 3, instruction: str = "pick", seed: int | None = 0) -> dict:
-    return {"frames": np.full((2, 4, 4, 3), value, np.uint8), "instruction": instruction,
+    return {"frames": np.full((2, 4, 4, 3), value, np.uint8), "prompt": instruction,
             "state": np.arange(5, dtype=np.float32) * value, "seed": seed}
 
 
-def array_ext(name: object, shape: object, data: object) -> bytes:
-    return msgpack.packb(msgpack.ExtType(ARRAY_EXT, msgpack.packb([name, shape, data], use_bin_type=True)))
+def ndarray_map(dtype: object, shape: object, data: object, **extra: object) -> bytes:
+    """An array in openpi's map encoding, with whatever (possibly lying) fields a client puts in it."""
+    fields = {b"__ndarray__": True, b"data": data, b"dtype": dtype, b"shape": shape}
+    fields.update({k.encode(): v for k, v in extra.items()})
+    return msgpack.packb({"x": fields}, use_bin_type=True)
+
+
+def recv_metadata(ws) -> dict:
+    """The metadata frame every connection gets first."""
+    first = ws.recv(timeout=5)
+    assert isinstance(first, bytes)
+    return unpack(first)
+
+
+def error_reply(ws) -> str:
+    """The next reply, which must be an error: openpi's text frame."""
+    reply = ws.recv(timeout=5)
+    assert isinstance(reply, str) and reply, reply
+    return reply
 
 
 class WriteMarker:
@@ -124,6 +143,7 @@ def test_wire_round_trip_is_bit_exact():
         same(message[key], out[key])
     assert out["big_endian"].tolist() == [[0, 1, 2], [3, 4, 5]]
     assert out["numpy_scalars"] == [1.5, -3, True]
+    assert [type(v) for v in out["numpy_scalars"]] == [np.float32, np.int64, np.bool_]
     assert out["plain"] == message["plain"]
 
 
@@ -140,16 +160,30 @@ def test_pack_refuses_unknown_objects():
 
 
 @pytest.mark.parametrize("data, match", [
-    (array_ext("complex64", [2], b"\x00" * 16), "not allowed"),
-    (array_ext("object", [1], b"\x00" * 8), "not allowed"),
-    (array_ext("<f4", [1], b"\x00" * 4), "not allowed"),
-    (array_ext("float32", [3], b"\x00" * 8), "needs 12 bytes"),
-    (array_ext("float32", [-1], b""), "shape"),
-    (array_ext("float32", [True], b"\x00" * 4), "shape"),
-    (array_ext("float32", "3", b"\x00" * 12), "shape"),
-    (array_ext("float32", [3], "x" * 12), "not bytes"),
-    (msgpack.packb(msgpack.ExtType(ARRAY_EXT, b"\xc1")), "malformed"),
+    (ndarray_map("<c8", [2], b"\x00" * 16), "not allowed"),
+    (ndarray_map("|O", [1], b"\x00" * 8), "not allowed"),
+    (ndarray_map("|V8", [1], b"\x00" * 8), "not allowed"),
+    (ndarray_map("<U1", [1], b"\x00" * 4), "not allowed"),
+    (ndarray_map("float32", [1], b"\x00" * 4), "not allowed"),  # names are not dtype.str
+    (ndarray_map("<u2", [1], b"\x00" * 2), "not allowed"),
+    (ndarray_map(b"<f4", [1], b"\x00" * 4), "not allowed"),
+    (ndarray_map("<f4", [3], b"\x00" * 8), "needs 12 bytes"),  # a lying shape
+    (ndarray_map("<f4", [2**31, 2**31], b"\x00" * 16), "needs 18446744073709551616 bytes"),
+    (ndarray_map("|u1", [10**9, 10**9, 10**9], b""), "needs"),
+    (ndarray_map("<f4", [-1], b""), "shape"),
+    (ndarray_map("<f4", [True], b"\x00" * 4), "shape"),
+    (ndarray_map("<f4", "3", b"\x00" * 12), "shape"),
+    (ndarray_map("<f4", [1] * 33, b"\x00" * 4), "shape"),
+    (ndarray_map("<f4", [3], "x" * 12), "not bytes"),
+    (ndarray_map("<f4", [1], b"\x00" * 4, extra=1), "malformed array"),
+    (msgpack.packb({"x": {b"__ndarray__": 1, b"data": b"", b"dtype": "<f4", b"shape": [0]}}), "malformed array"),
+    (msgpack.packb({"x": {b"__ndarray__": True, b"data": b""}}), "malformed array"),
+    (msgpack.packb({"x": {b"__npgeneric__": True, b"data": 1, b"dtype": "|O"}}), "not allowed"),
+    (msgpack.packb({"x": {b"__npgeneric__": True, b"data": b"1", b"dtype": "<i8"}}), "not a number"),
+    (msgpack.packb({"x": {b"__npgeneric__": True, b"data": 300, b"dtype": "|u1"}}), "does not fit"),
+    (msgpack.packb(msgpack.ExtType(1, b"\x93")), "ext type 1"),
     (msgpack.packb(msgpack.ExtType(9, b"")), "ext type 9"),
+    (msgpack.packb({"t": msgpack.Timestamp(1, 0)}), "Timestamp"),
     (msgpack.packb({1: 2}), "map key"),
     (b"\xc1", "not a valid msgpack"),
     (b"\x92\x01", "not a valid msgpack"),
@@ -172,9 +206,10 @@ def test_pickle_payload_is_never_run(tmp_path: Path, server: PolicyServer):
         with pytest.raises(WireError):
             unpack(payload)
     with connect(server.url) as ws:
+        recv_metadata(ws)
         for payload in payloads:
             ws.send(payload)
-            assert "error" in unpack(ws.recv(timeout=5))
+            assert "not a valid msgpack message" in error_reply(ws)
     assert not marker.exists()
 
 
@@ -194,6 +229,107 @@ def test_valid_request_gets_its_reply(server: PolicyServer, handler: EchoHandler
     assert handler.calls == 2
 
 
+def test_every_connection_gets_the_metadata_first_and_healthz_answers():
+    metadata = {"frames_shape": [5, 64, 64, 3], "state_dim": 7, "action_shape": [12, 7], "control_hz": 20.0,
+                "mean": np.zeros(3, np.float32)}
+    with PolicyServer(EchoHandler(), metadata=metadata) as server:
+        for _ in range(2):
+            with connect(server.url) as ws:
+                got = recv_metadata(ws)
+                assert {k: v for k, v in got.items() if k != "mean"} == {k: v for k, v in metadata.items()
+                                                                         if k != "mean"}
+                np.testing.assert_array_equal(got["mean"], metadata["mean"])
+        with PolicyClient(server.url, timeout=5) as client:
+            assert client.metadata["action_shape"] == [12, 7]
+            reply = client.request(request())
+            assert set(reply) == {"actions", "echo", "seed", "server_timing"}
+            assert reply["server_timing"]["infer_ms"] >= 0
+        with socket.create_connection(("127.0.0.1", server.port), timeout=5) as s:
+            s.sendall(b"GET /healthz HTTP/1.1\r\nHost: localhost\r\n\r\n")
+            answer = s.recv(4096)
+        assert answer.startswith(b"HTTP/1.1 200 OK") and answer.endswith(b"OK\n"), answer
+    with pytest.raises(WireError, match="set"):
+        PolicyServer(EchoHandler(), metadata={"bad": {1, 2}})  # refused at construction, not per connection
+
+
+def test_the_client_refuses_a_server_that_sends_no_metadata():
+    import asyncio
+
+    from websockets.asyncio.server import serve
+
+    async def silent(ws):
+        await ws.wait_closed()
+
+    async def text(ws):
+        await ws.send("not ready")
+        await ws.wait_closed()
+
+    def run(handler, ready, stop, ports):
+        async def main():
+            async with serve(handler, "127.0.0.1", 0) as srv:
+                ports.append(srv.sockets[0].getsockname()[1])
+                ready.set()
+                while not stop.is_set():
+                    await asyncio.sleep(0.05)
+        asyncio.run(main())
+
+    for handler, error, match in ((silent, TimeoutError, "sent no metadata"), (text, PolicyError, "not ready")):
+        ready, stop, ports = threading.Event(), threading.Event(), []
+        thread = threading.Thread(target=run, args=(handler, ready, stop, ports))
+        thread.start()
+        try:
+            assert ready.wait(10)
+            with pytest.raises(error, match=match):
+                PolicyClient(f"ws://127.0.0.1:{ports[0]}", timeout=0.5)
+        finally:
+            stop.set()
+            thread.join(10)
+
+
+def test_huge_frames_close_only_their_connection(server: PolicyServer):
+    frames = np.zeros((MAX_MESSAGE_BYTES // (64 * 64 * 3) + 1, 64, 64, 3), np.uint8)  # just over the cap
+    with pytest.raises(WireError, match="exceeds the limit"):
+        pack({"frames": frames})
+    raw = msgpack.packb({"frames": {b"__ndarray__": True, b"data": frames.tobytes(), b"dtype": "|u1",
+                                    b"shape": list(frames.shape)}}, use_bin_type=True)
+    with connect(server.url, max_size=None) as ws:
+        recv_metadata(ws)
+        ws.send(raw)
+        with pytest.raises(ConnectionClosed) as info:
+            ws.recv(timeout=10)
+        assert info.value.rcvd.code == 1009  # websockets: message too big
+    with PolicyClient(server.url, timeout=5) as client:
+        assert client.request(request(7))["echo"] == "pick"
+
+
+def test_a_flooding_client_does_not_starve_another(handler: EchoHandler):
+    handler.delay = 0.02
+    flood_size = 100
+    with PolicyServer(handler) as server, connect(server.url) as flood, PolicyClient(server.url, timeout=10) as other:
+        recv_metadata(flood)
+        garbage = [b"\xc1", pickle.dumps([1]), ndarray_map("<f4", [10**6], b"")]
+        sent = threading.Event()
+
+        def send_all():
+            for i in range(flood_size):
+                flood.send(garbage[i % 3] if i % 2 else pack(request(1, f"flood {i}")))
+            sent.set()
+
+        sender = threading.Thread(target=send_all)
+        sender.start()
+        time.sleep(0.05)
+        start = time.perf_counter()
+        assert other.request(request(2, "polite"))["echo"] == "polite"
+        waited = time.perf_counter() - start
+        assert waited < flood_size * handler.delay / 2, f"waited {waited:.2f} s behind the flood"
+        replies = [flood.recv(timeout=10) for _ in range(flood_size)]
+        sender.join(10)
+        assert sent.is_set()
+    assert [isinstance(r, str) for r in replies] == [bool(i % 2) for i in range(flood_size)]
+    assert [unpack(r)["echo"] for r in replies[::2]] == [f"flood {i}" for i in range(0, flood_size, 2)]
+    assert handler.max_active == 1
+
+
 def test_large_message(server: PolicyServer):
     # 1.5 MiB: over websockets' default limit of 1 MiB.
     frames = np.random.default_rng(0).integers(0, 256, (8, 256, 256, 3), dtype=np.uint8)
@@ -202,13 +338,13 @@ def test_large_message(server: PolicyServer):
 
 
 def test_malformed_messages_get_error_replies_and_the_connection_keeps_serving(server: PolicyServer):
-    bad = [b"\xc1", b"", "a text frame", pack([1, 2]), pack("string"), array_ext("complex64", [1], b"\x00" * 8),
-           array_ext("float32", [2], b"\x00")]
+    bad = [b"\xc1", b"", "a text frame", pack([1, 2]), pack("string"), ndarray_map("<c8", [1], b"\x00" * 8),
+           ndarray_map("<f4", [2], b"\x00"), ndarray_map("|O", [1], pickle.dumps(object()))]
     with connect(server.url) as ws:
+        recv_metadata(ws)
         for message in bad:
             ws.send(message)
-            reply = unpack(ws.recv(timeout=5))
-            assert set(reply) == {"error"} and isinstance(reply["error"], str) and reply["error"], message
+            assert error_reply(ws).startswith("WireError: "), message
             ws.send(pack(request(2)))
             reply = unpack(ws.recv(timeout=5))
             assert reply["echo"] == "pick"
@@ -247,7 +383,7 @@ def test_concurrent_clients_get_their_own_replies_one_at_a_time():
                     value = 10 * c + i
                     req = request(value, f"client {c} request {i}", seed=value)
                     reply = client.request(req)
-                    assert reply["echo"] == req["instruction"] and reply["seed"] == value
+                    assert reply["echo"] == req["prompt"] and reply["seed"] == value
                     np.testing.assert_array_equal(reply["actions"], expected_actions(req["frames"], req["state"]))
                     counts[c] += 1
         except Exception as e:
@@ -329,11 +465,21 @@ def test_policy_handler_keys():
     del req["seed"]
     handle(req)
     assert policy.calls[-1][3] is None
-    with pytest.raises(ValueError, match=r"missing \['state'\].*frames, instruction, state and optionally seed"):
-        handle({"frames": req["frames"], "instruction": "x"})
+    alias = {"frames": req["frames"], "state": req["state"], "instruction": "open", "seed": np.int64(5)}
+    handle(alias)
+    assert policy.calls[-1][1] == "open" and policy.calls[-1][3] == 5 and type(policy.calls[-1][3]) is int
+    with pytest.raises(ValueError, match=r"missing \['state'\].*frames, state, prompt \(or instruction\)"):
+        handle({"frames": req["frames"], "prompt": "x"})
+    with pytest.raises(ValueError, match=r"missing \['prompt'\]"):
+        handle({"frames": req["frames"], "state": req["state"]})
     with pytest.raises(ValueError, match=r"unknown \['temperature'\]"):
         handle({**req, "temperature": 1.0})
-    assert len(policy.calls) == 2
+    with pytest.raises(ValueError, match="not both"):
+        handle({**req, "instruction": "y"})
+    for seed in (1.5, True, "3", [1]):
+        with pytest.raises(ValueError, match="seed must be an integer"):
+            handle({**req, "seed": seed})
+    assert len(policy.calls) == 3
 
 
 def test_policy_handler_through_the_server():
@@ -355,16 +501,24 @@ import numpy as np
 # A background job inherits SIGINT ignored; a terminal's Ctrl-C is what this test means.
 signal.signal(signal.SIGINT, signal.default_int_handler)
 
+from awam_dist.infer.sampler import SamplerConfig
+
 class Policy:
+    sampler = SamplerConfig()
+
     def act(self, frames, instruction, state, seed=None):
         return np.full((4, 2), len(instruction), np.float32)
 
-def load_policy(checkpoint, encoders=None, device="cpu", stats=None):
-    assert (checkpoint, encoders, device, stats) == ("ckpt", "enc", "cpu", "stats.json")
+    def metadata(self):
+        return {"frames_shape": [1, 2, 2, 3], "world_steps": self.sampler.world_steps}
+
+def load_policy(checkpoint, encoders=None, device="cpu", stats=None, dataset=None):
+    assert (checkpoint, encoders, device, stats, dataset) == ("ckpt", "enc", "cpu", "stats.json", "mw")
     return Policy()
 
 sys.modules["awam_dist.infer.policy"] = types.SimpleNamespace(load_policy=load_policy)
-sys.argv = ["serve_policy.py", "--checkpoint", "ckpt", "--encoders", "enc", "--stats", "stats.json", "--port", "0"]
+sys.argv = ["serve_policy.py", "--checkpoint", "ckpt", "--encoders", "enc", "--stats", "stats.json", "--port", "0",
+            "--dataset", "mw", "--world-steps", "3"]
 runpy.run_path(%r, run_name="__main__")
 """
 
@@ -381,6 +535,8 @@ def test_serve_policy_cli_serves_and_stops_cleanly(stop_signal: int):
         assert url, line + proc.stderr.read() if proc.poll() is not None else line
         with PolicyClient(url.group(0), timeout=5) as client:
             actions = client.act(np.zeros((1, 2, 2, 3), np.uint8), "abc", np.zeros(2))
+            # the policy's metadata, after --world-steps replaced the sampler default
+            assert client.metadata == {"frames_shape": [1, 2, 2, 3], "world_steps": 3}
         assert actions.shape == (4, 2) and (actions == 3).all()
         proc.send_signal(stop_signal)
         assert proc.wait(10) == 0, proc.stderr.read()

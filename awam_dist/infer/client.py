@@ -1,10 +1,16 @@
-"""The policy client: what a robot controller uses to ask a ``PolicyServer`` for action chunks.
+"""The policy client: what a robot controller uses to ask a policy server for action chunks.
 
     with PolicyClient("ws://127.0.0.1:8765") as policy:
+        print(policy.metadata["frames_shape"])            # what the server expects, sent on connect
         actions = policy.act(frames, instruction, state)  # uint8 [P, H, W, 3], str, float32 [d_s] -> float32 [T_A, d_A]
 
+It speaks openpi's websocket protocol (``awam_dist.infer.server``), so it also talks to openpi
+servers, and it is an openpi ``BasePolicy`` by duck typing (``infer(obs) -> dict``, ``reset()``):
+``openpi_client.action_chunk_broker.ActionChunkBroker(PolicyClient(url), action_horizon=4)``
+executes the first 4 actions of each chunk, one per ``infer``, before asking again.
+
 Synchronous (``websockets.sync``), one request in flight per client; needs only numpy,
-msgpack and websockets, so it runs in a simulator's own environment.
+msgpack and websockets (no torch), so it runs in a simulator's own environment.
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ _NO_PROXY: dict[str, Any] = {"proxy": None} if "proxy" in inspect.signature(conn
 
 
 class PolicyError(RuntimeError):
-    """The server answered a request with an error; ``server_message`` holds its text."""
+    """The server answered with an error (a text frame) or not in the protocol; ``server_message`` holds its text."""
 
     def __init__(self, server_message: str) -> None:
         super().__init__(f"policy server error: {server_message}")
@@ -34,12 +40,14 @@ class PolicyError(RuntimeError):
 class PolicyClient:
     """A connection to a policy server. ``timeout`` (seconds, None: wait forever) bounds connecting and each reply.
 
-    After a timeout or a lost connection the connection is dropped and the next request reconnects.
+    ``metadata`` is the map the server sent on connect. After a timeout or a lost connection the
+    connection is dropped and the next request reconnects (and reads the metadata again).
     """
 
     def __init__(self, url: str = DEFAULT_URL, timeout: float | None = 30.0) -> None:
         self.url = url
         self.timeout = timeout
+        self.metadata: dict = {}
         self._ws: ClientConnection | None = None
         self._stack = ExitStack()
         self._connect()
@@ -47,9 +55,28 @@ class PolicyClient:
     def _connect(self) -> ClientConnection:
         if self._ws is None:
             # Entered as a context manager: the form every websockets version supports without a deprecation warning.
-            self._ws = self._stack.enter_context(connect(self.url, open_timeout=self.timeout,
-                                                         max_size=MAX_MESSAGE_BYTES, compression=None, **_NO_PROXY))
+            ws = self._stack.enter_context(connect(self.url, open_timeout=self.timeout, max_size=MAX_MESSAGE_BYTES,
+                                                   compression=None, **_NO_PROXY))
+            try:
+                self.metadata = self._decode(ws.recv(timeout=self.timeout), "metadata")
+            except TimeoutError:
+                self.close()
+                raise TimeoutError(f"{self.url} sent no metadata within {self.timeout} s (not a policy server?)") \
+                    from None
+            except BaseException:
+                self.close()
+                raise
+            self._ws = ws
         return self._ws
+
+    @staticmethod
+    def _decode(frame: bytes | str, what: str) -> dict:
+        if isinstance(frame, str):
+            raise PolicyError(frame)
+        out = unpack(frame)
+        if not isinstance(out, dict):
+            raise PolicyError(f"the server sent {type(out).__name__} as its {what} instead of a map")
+        return out
 
     def request(self, message: dict) -> dict:
         """Send one request and wait for its reply; raises ``PolicyError`` when the reply is an error."""
@@ -65,14 +92,7 @@ class PolicyClient:
         except Exception:
             self.close()
             raise
-        if isinstance(reply, str):
-            raise PolicyError("the server sent a text frame instead of a msgpack message")
-        out = unpack(reply)
-        if not isinstance(out, dict):
-            raise PolicyError(f"the server replied with {type(out).__name__} instead of a map")
-        if "error" in out:
-            raise PolicyError(str(out["error"]))
-        return out
+        return self._decode(reply, "reply")
 
     def act(self, frames: np.ndarray, instruction: str, state: np.ndarray, seed: int | None = None) -> np.ndarray:
         """Ask for one action chunk: frames uint8 [P, H, W, 3], state float32 [d_s] -> actions float32 [T_A, d_A]."""
@@ -82,12 +102,23 @@ class PolicyClient:
         state = np.asarray(state, dtype=np.float32)
         if state.ndim != 1:
             raise ValueError(f"state must be a vector [d_s], got shape {list(state.shape)}")
-        reply = self.request({"frames": frames, "instruction": str(instruction), "state": state,
-                              "seed": None if seed is None else int(seed)})
+        message = {"frames": frames, "state": state, "prompt": str(instruction)}
+        if seed is not None:
+            message["seed"] = int(seed)
+        reply = self.request(message)
         actions = reply.get("actions")
         if not isinstance(actions, np.ndarray) or actions.ndim != 2:
             raise PolicyError(f"the reply holds no actions array [T_A, d_A]: keys {sorted(reply)}")
         return actions.astype(np.float32, copy=False)
+
+    # openpi's BasePolicy interface
+
+    def infer(self, obs: dict) -> dict:
+        """One observation map -> the reply map (openpi's ``BasePolicy.infer``)."""
+        return self.request(obs)
+
+    def reset(self) -> None:
+        """Nothing to reset: the server keeps no state between requests."""
 
     def close(self) -> None:
         self._ws = None

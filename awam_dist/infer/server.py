@@ -1,9 +1,22 @@
-"""The policy server: a websocket endpoint that answers msgpack requests with a synchronous handler.
+"""The policy server: openpi's websocket protocol in front of a synchronous handler.
 
-Robot controllers connect with ``PolicyClient`` and send one request per control step; each
-gets one reply on its own connection, in order. The handler (a PyTorch policy, not
-thread-safe) runs in one worker thread, so the requests of all connections are served one at
-a time, in arrival order, while the event loop keeps accepting connections and answering pings.
+The protocol is the one openpi's ``WebsocketPolicyServer`` speaks and openpi-client's
+``WebsocketClientPolicy`` expects, so robot harnesses written for openpi connect unmodified:
+
+1. on connect the server sends one binary frame: the metadata map describing the policy;
+2. each binary frame from the client is one observation map (encoding: ``awam_dist.infer.wire``),
+   answered by one binary frame, the reply map, which also holds ``server_timing: {infer_ms}``;
+3. a request that cannot be answered gets a **text** frame with the error message (openpi's
+   client raises it as ``RuntimeError``). Unlike openpi's server, which sends a traceback and
+   closes the connection, this one sends ``"ErrorType: message"`` and keeps the connection open;
+4. ``GET /healthz`` on the same port answers ``200 OK`` (load balancers, readiness probes).
+
+The handler (a PyTorch policy, not thread-safe) runs in one worker thread, so the requests of
+all connections are served one at a time, in arrival order, while the event loop keeps
+accepting connections and answering pings. A connection submits its next request only after
+its reply is sent, so a client flooding the server gets one turn per round like any other.
+Memory is bounded per connection by ``max_size`` (a larger frame closes that connection with
+websockets' "message too big" close code 1009) times ``MAX_QUEUE`` frames read ahead.
 
 The endpoint is unauthenticated and unencrypted: it binds to loopback by default; binding to
 another host (``0.0.0.0``, a LAN address) lets anyone who can reach that port drive the policy.
@@ -12,15 +25,16 @@ another host (``0.0.0.0``, a LAN address) lets anyone who can reach that port dr
 from __future__ import annotations
 
 import asyncio
+import http
 import logging
 import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from typing import Protocol, Self
+from typing import Any, Protocol, Self
 
 import numpy as np
-from websockets.asyncio.server import Server, ServerConnection, serve
+from websockets.asyncio.server import Request, Response, Server, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
 from awam_dist.infer.wire import MAX_MESSAGE_BYTES, WireError, pack, unpack
@@ -30,8 +44,9 @@ log = logging.getLogger(__name__)
 Handler = Callable[[dict], dict]
 # Errors that mean "bad request": answered without a traceback in the log.
 REQUEST_ERRORS = (WireError, ValueError, KeyError, TypeError)
-REQUIRED_KEYS = ("frames", "instruction", "state")
-OPTIONAL_KEYS = ("seed",)
+MAX_QUEUE = 4  # frames websockets reads ahead per connection
+HEALTH_PATH = "/healthz"
+REQUEST_KEYS = ("frames", "state", "prompt", "instruction", "seed")
 
 
 class Policy(Protocol):
@@ -39,16 +54,30 @@ class Policy(Protocol):
 
 
 def policy_handler(policy: Policy) -> Handler:
-    """The handler serving ``policy``: ``{frames, instruction, state[, seed]}`` -> ``{"actions": [T_A, d_A]}``."""
-    valid = ", ".join(REQUIRED_KEYS) + " and optionally " + ", ".join(OPTIONAL_KEYS)
+    """The handler serving ``policy``: ``{frames, state, prompt[, seed]}`` -> ``{"actions": [T_A, d_A]}``.
+
+    ``instruction`` is accepted as another name of ``prompt`` (openpi's key); unknown keys are
+    refused, so that a harness sending ``observation/image`` learns it at once instead of acting on
+    defaults.
+    """
+    valid = "frames, state, prompt (or instruction) and optionally seed"
 
     def handle(request: dict) -> dict:
-        missing = [k for k in REQUIRED_KEYS if k not in request]
-        unknown = sorted(str(k) for k in request if k not in REQUIRED_KEYS + OPTIONAL_KEYS)
+        unknown = sorted(str(k) for k in request if k not in REQUEST_KEYS)
+        if "prompt" in request and "instruction" in request:
+            raise ValueError("a request names its instruction once: prompt or instruction, not both")
+        missing = [k for k in ("frames", "state") if k not in request]
+        if "prompt" not in request and "instruction" not in request:
+            missing.append("prompt")
         if missing or unknown:
             problems = ([f"missing {missing}"] if missing else []) + ([f"unknown {unknown}"] if unknown else [])
             raise ValueError(f"bad request keys ({'; '.join(problems)}); a request holds {valid}")
-        return {"actions": policy.act(request["frames"], request["instruction"], request["state"], request.get("seed"))}
+        seed = request.get("seed")
+        if seed is not None and (isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer))):
+            raise ValueError(f"seed must be an integer or nil, got {type(seed).__name__}")
+        instruction = request["prompt"] if "prompt" in request else request["instruction"]
+        actions = policy.act(request["frames"], instruction, request["state"], None if seed is None else int(seed))
+        return {"actions": actions}
 
     return handle
 
@@ -57,20 +86,27 @@ def _error_text(e: BaseException) -> str:
     return f"{type(e).__name__}: {e}"
 
 
+def _health_check(connection: ServerConnection, request: Request) -> Response | None:
+    if request.path == HEALTH_PATH:
+        return connection.respond(http.HTTPStatus.OK, "OK\n")
+    return None  # go on with the websocket handshake
+
+
 class PolicyServer:
     """Serve ``handler`` over websockets on ``ws://host:port`` (``port=0``: a free port, see ``port`` after ``start``).
 
-    Bound to loopback by default; any other host exposes an unauthenticated endpoint.
-    A malformed message or a failing handler gets the reply ``{"error": message}``; the
-    connection and the server keep serving.
+    ``metadata`` (plain values and arrays) is the map every connection receives first. Bound to
+    loopback by default; any other host exposes an unauthenticated endpoint.
     """
 
     def __init__(self, handler: Handler, host: str = "127.0.0.1", port: int = 0,
-                 max_size: int = MAX_MESSAGE_BYTES) -> None:
+                 max_size: int = MAX_MESSAGE_BYTES, metadata: dict[str, Any] | None = None) -> None:
         self.handler = handler
         self.host = host
         self.port = port
         self.max_size = max_size
+        self.metadata = dict(metadata or {})
+        self._metadata_frame = pack(self.metadata)  # fails here, not on the first connection
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stopping: asyncio.Event | None = None
@@ -84,8 +120,8 @@ class PolicyServer:
 
     # Request handling (worker thread)
 
-    def _answer(self, data: bytes | str, peer: str) -> bytes:
-        """Unpack, run the handler, pack the reply; never raises."""
+    def _answer(self, data: bytes | str, peer: str) -> bytes | str:
+        """The reply frame: msgpack bytes, or the error text; never raises."""
         start = time.perf_counter()
         self._requests += 1
         number = self._requests
@@ -98,13 +134,14 @@ class PolicyServer:
             reply = self.handler(request)
             if not isinstance(reply, dict):
                 raise TypeError(f"handler returned {type(reply).__name__}, expected dict")
-            out = pack(reply)
+            timing = {"infer_ms": 1e3 * (time.perf_counter() - start)}
+            out = pack({**reply, "server_timing": reply.get("server_timing", timing)})
         except REQUEST_ERRORS as e:
             log.warning("request %d from %s refused: %s", number, peer, _error_text(e))
-            return pack({"error": _error_text(e)})
+            return _error_text(e)
         except Exception as e:
             log.exception("request %d from %s failed in the handler", number, peer)
-            return pack({"error": _error_text(e)})
+            return _error_text(e)
         log.debug("request %d from %s: %d bytes in, %d bytes out, %.1f ms",
                   number, peer, len(data), len(out), 1e3 * (time.perf_counter() - start))
         return out
@@ -116,6 +153,7 @@ class PolicyServer:
         log.debug("connection from %s", peer)
         loop = asyncio.get_running_loop()
         try:
+            await ws.send(self._metadata_frame)
             async for message in ws:
                 reply = await loop.run_in_executor(self._executor, self._answer, message, peer)
                 await ws.send(reply)
@@ -128,7 +166,7 @@ class PolicyServer:
         self._stopping = asyncio.Event()
         try:
             server: Server = await serve(self._connection, self.host, self.port, max_size=self.max_size,
-                                         compression=None)
+                                         max_queue=MAX_QUEUE, compression=None, process_request=_health_check)
         except Exception as e:
             failure.append(e)
             ready.set()
