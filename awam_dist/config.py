@@ -74,8 +74,8 @@ class StreamsConfig:
     afd: bool = True
     heat: bool = True
     heat_to_action: bool = False  # ablation: action tokens also attend to heat tokens
-    late_fusion: bool = False  # ablation: every Action block reads the last World layer
-    independent_pipeline: bool = False  # ablation: action reads a completed, detached World
+    late_fusion: bool = False  # ablation: only the last Action block reads the World (its last layer)
+    independent_pipeline: bool = False  # ablation: action reads a completed, detached World only
 
 
 @dataclass
@@ -194,6 +194,7 @@ class DataSourceConfig:
     kind: str = MISSING  # human | robot
     shards: list[str] = MISSING  # glob or {a..b} patterns of tar files
     weight: float = 1.0
+    has_affordance: bool = True  # false: robot clips without afd/heat labels (Stage II; the frozen World fills them)
 
 
 @dataclass
@@ -209,6 +210,7 @@ class DataConfig:
     max_bad_in_a_row: int = 20  # consecutive bad samples on one reader before the run stops
     shuffle_buffer: int = 64  # samples per source and reader
     affordance_optional: bool = False  # robot samples may lack afd/heat (Stage II)
+    human_subset: float = 1.0  # fraction of every human source's shards read (a fixed, nested subset; data/subset.py)
     validation: list[DataSourceConfig] = field(default_factory=list)  # held-out sources (log.val_every)
     targets: TargetConfig = field(default_factory=TargetConfig)  # affordance target construction (builders)
 
@@ -245,8 +247,42 @@ class ScheduleConfig:
     p_joint: Ramp = field(default_factory=lambda: Ramp(1.0, 1.0, 0))
     p_sync: Ramp = field(default_factory=lambda: Ramp(0.0, 0.0, 0))
     p_predicted_world: Ramp = field(default_factory=lambda: Ramp(0.0, 0.0, 0))
-    predicted_world_steps: int = 4  # Euler steps of a predicted World (no gradient)
+    predicted_world_steps: int = 0  # Euler steps of a predicted World; 0 = sampler.world_steps (as inference)
     stage2_predicted_fraction: float = 0.25
+
+
+TIMESTEPS = ("shared", "separate")
+
+
+@dataclass
+class SamplerConfig:
+    """Inference schedules (infer/sampler.py); training's predicted Worlds use the same World schedule.
+
+    ``timesteps: shared`` runs the joint phase on the World's grid (tau_A = tau_W at every step,
+    the synchronised timesteps the Stage I curriculum trains toward); ``separate`` gives the
+    Action its own ``action_steps``/``action_shift`` schedule beside the World's. The Action's own
+    shift also serves wherever no noisy World runs beside it: the independent pipeline's Action
+    phase and the refinement (``refine_steps`` from ``refine_strength`` down to 0).
+    """
+
+    world_steps: int = 35
+    world_shift: float = 5.0  # Wan2.2-TI2V-5B's sampling shift
+    timesteps: str = "shared"  # shared | separate
+    action_steps: int = 35  # separate schedule, independent pipeline
+    action_shift: float = 1.0  # separate schedule, independent pipeline, refinement
+    refine_strength: float = 0.25  # re-noise the chunk to this tau, then integrate to 0
+    refine_steps: int = 8  # 0: no refinement
+
+    def check(self) -> None:
+        """ValueError naming the field for values the types cannot rule out."""
+        if self.world_steps < 1 or self.action_steps < 1 or self.refine_steps < 0:
+            raise ValueError("world_steps and action_steps must be >= 1 and refine_steps >= 0")
+        if self.world_shift <= 0 or self.action_shift <= 0:
+            raise ValueError("world_shift and action_shift must be positive")
+        if not 0 < self.refine_strength <= 1:
+            raise ValueError("refine_strength must lie in (0, 1]")
+        if self.timesteps not in TIMESTEPS:
+            raise ValueError(f"timesteps is {self.timesteps!r}; valid values: {', '.join(TIMESTEPS)}")
 
 
 @dataclass
@@ -274,6 +310,7 @@ class Config:
     dist: DistConfig = field(default_factory=DistConfig)
     data: DataConfig = field(default_factory=DataConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)  # inference, and training's predicted Worlds
     log: LogConfig = field(default_factory=LogConfig)
 
 
@@ -387,6 +424,18 @@ def _validate(cfg: Config) -> None:
         _check_schedule(cfg.schedule)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    try:
+        cfg.sampler.check()
+    except ValueError as exc:
+        raise ConfigError(f"sampler: {exc}") from None
+    if cfg.schedule.predicted_world_steps > cfg.sampler.world_steps:
+        raise ConfigError("schedule.predicted_world_steps exceeds sampler.world_steps: a predicted World in "
+                          "training may take fewer steps than inference's (a cost trade-off), not more")
+    unlabelled = [s.name for s in cfg.data.sources if not s.has_affordance]
+    if unlabelled and cfg.schedule.stage == "stage2" and cfg.schedule.stage2_predicted_fraction == 0:
+        raise ConfigError(f"schedule.stage2_predicted_fraction is 0 (no predicted-World exposure) but data sources "
+                          f"{', '.join(unlabelled)} have has_affordance: false, whose afd/heat inputs would come "
+                          "from a predicted World; this ablation needs labelled robot data")
     if cfg.schedule.calibration_steps and not cfg.model.streams.afd:
         raise ConfigError("schedule.calibration_steps calibrates the afd codec, which this model does not have "
                           "(model.streams.afd is false); set it to 0")
@@ -414,8 +463,6 @@ def _validate(cfg: Config) -> None:
         )
     if m.streams.heat_to_action and not m.streams.heat:
         raise ConfigError("model.streams.heat_to_action needs model.streams.heat (there are no heat tokens to read)")
-    if m.streams.heat and not m.streams.afd:
-        raise ConfigError("model.streams.heat needs model.streams.afd (the heatmap renders the affordance field)")
     if m.action.enabled:
         if m.action.num_layers != m.world.num_layers and not m.streams.late_fusion:
             raise ConfigError(
@@ -435,8 +482,8 @@ def _check_schedule(cfg: ScheduleConfig) -> None:
     for name in ("calibration_steps", "world_warmup_steps"):
         if getattr(cfg, name) < 0:
             raise ValueError(f"schedule.{name} must be >= 0")
-    if cfg.predicted_world_steps < 1:
-        raise ValueError("schedule.predicted_world_steps must be at least 1")
+    if cfg.predicted_world_steps < 0:
+        raise ValueError("schedule.predicted_world_steps must be >= 0 (0: sampler.world_steps)")
     for name in ("p_joint", "p_sync", "p_predicted_world"):
         ramp = getattr(cfg, name)
         if not (0 <= ramp.start <= 1 and 0 <= ramp.end <= 1):
@@ -455,6 +502,11 @@ def _validate_sources(data: DataConfig) -> None:
             raise ConfigError(f"data.sources[{i}] ({source.name}): kind is {source.kind!r}; valid values: human, robot")
         if source.weight <= 0:
             raise ConfigError(f"data.sources[{i}] ({source.name}): weight must be positive")
+        if not source.has_affordance and not (source.kind == "robot" and data.affordance_optional):
+            raise ConfigError(f"data.sources[{i}] ({source.name}): has_affordance: false is for robot sources "
+                              "read with data.affordance_optional: true (Stage II)")
+    if not 0 < data.human_subset <= 1:
+        raise ConfigError("config key 'data.human_subset' must lie in (0, 1] (no human data: data.robot_fraction=1.0)")
     if data.num_workers < 0 or data.max_bad_in_a_row < 1 or data.shuffle_buffer < 1:
         raise ConfigError("data.num_workers must be >= 0, data.max_bad_in_a_row and data.shuffle_buffer >= 1")
     if data.source == "shards":

@@ -43,12 +43,13 @@ dist:
   activation_checkpointing: full
 schedule:
   calibration_steps: 500          # codec reconstruction only
-  world_warmup_steps: 5000        # the paper: 5,000 World-only updates for the 8-slot configuration
+  world_warmup_steps: 7000        # the paper: 7,000 for the full 11-slot World (5,000 for an 8-slot one)
   lambda_action: {start: 0.0, end: 1.0, steps: 2000}
-  p_joint: {start: 0.5, end: 0.9, steps: 15000}
+  p_joint: {start: 0.25, end: 0.9, steps: 15000}   # fixed-World conditioning emphasised early, then reduced
   p_sync: {start: 0.0, end: 0.5, steps: 15000}
   p_predicted_world: {start: 0.0, end: 1.0, steps: 15000}
-  predicted_world_steps: 10       # Euler steps of a predicted World (inference uses 35; see README)
+  # predicted Worlds are made as inference makes them (sampler: 35 steps at shift 5); fewer steps
+  # (schedule.predicted_world_steps: N) cut their cost at a distribution shift; see docs/ablations.md
 log:
   wandb: offline                  # log.wandb=online where the nodes reach the W&B server
   val_every: 250

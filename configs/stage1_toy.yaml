@@ -19,14 +19,13 @@ checkpoint:
   keep: 2
 dist:
   device: cpu
-schedule:  # paper: 5,000 warmup updates; here the phases are 10 / 30 / 120 updates
+schedule:  # paper: 500 / 7,000 / 22,500 updates; here the phases are 10 / 30 / 120 updates
   calibration_steps: 10
   world_warmup_steps: 30
   lambda_action: {start: 0.0, end: 1.0, steps: 30}
-  p_joint: {start: 0.5, end: 1.0, steps: 80}
+  p_joint: {start: 0.25, end: 0.9, steps: 80}
   p_sync: {start: 0.0, end: 0.5, steps: 80}
   p_predicted_world: {start: 0.0, end: 1.0, steps: 80}
-  predicted_world_steps: 2
 log:
   wandb: offline
   val_every: 10

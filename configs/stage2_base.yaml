@@ -29,7 +29,6 @@ dist:
   activation_checkpointing: full
 schedule:
   stage: stage2
-  predicted_world_steps: 10
   stage2_predicted_fraction: 0.25
 log:
   wandb: offline
@@ -39,6 +38,6 @@ log:
 data:
   source: shards
   robot_fraction: 1.0
-  affordance_optional: true
+  affordance_optional: true  # the benchmark files' sources set has_affordance: false where clips lack labels
   num_workers: 4
   shuffle_buffer: 1000

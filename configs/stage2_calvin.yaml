@@ -1,12 +1,12 @@
 # Stage II on CALVIN (ABC -> D): the shared Stage II settings (stage2_base.yaml) on the CALVIN
 # training episodes in LeRobot format (tools/build_lerobot.py; 7-D actions: relative end-effector
-# pose and gripper). Batch per GPU as in stage2_robocasa.yaml.
+# pose and gripper; no affordance labels, so has_affordance: false). Batch per GPU as in stage2_robocasa.yaml.
 defaults: [stage2_base.yaml]
 run:
   dir: /ckpt/awam/stage2_calvin
 data:
   sources:
-    - {name: calvin_abc, kind: robot, shards: ["/data/awam/calvin/robot/*.tar"]}
+    - {name: calvin_abc, kind: robot, shards: ["/data/awam/calvin/robot/*.tar"], has_affordance: false}
   validation:
     - {name: calvin_d_val, kind: robot, shards: ["/data/awam/calvin/val/robot/*.tar"]}
   stats: [/data/awam/calvin/stats.json]

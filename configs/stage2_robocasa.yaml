@@ -1,7 +1,7 @@
 # Stage II on RoboCasa (the paper: World frozen, Action Expert only, lr 1e-5, 10,000 updates) on 64 GPUs.
 # Robot clips come from the RoboCasa demonstrations in LeRobot format (tools/build_lerobot.py);
 # they carry no affordance labels, so their afd/heat inputs come from the frozen World's own
-# prediction (data.affordance_optional; see README "Stage II").
+# prediction (has_affordance: false with data.affordance_optional; see README "Stage II").
 #   accelerate launch --config_file configs/accelerate/8node_64gpu.yaml ... launch/stage2.py \
 #       --config configs/stage2_robocasa.yaml
 #
@@ -9,13 +9,13 @@
 # Stage I). The World is frozen and runs without autograd state, so a clip keeps only the Action
 # Expert's activations and the World K/V it reads (640 tokens x 3072 x 30 layers in bf16, 0.2 GiB);
 # memory_plan.py plans 4.4 GiB of state per GPU under HSDP. The cost is compute: the 25% of clips that
-# read a predicted World take predicted_world_steps World forwards each.
+# read a predicted World take sampler.world_steps (35) World forwards each, as inference makes them.
 defaults: [stage2_base.yaml]
 run:
   dir: /ckpt/awam/stage2_robocasa
 data:
   sources:
-    - {name: robocasa, kind: robot, shards: ["/data/awam/robocasa/robot/*.tar"]}
+    - {name: robocasa, kind: robot, shards: ["/data/awam/robocasa/robot/*.tar"], has_affordance: false}
   validation:
     - {name: robocasa_val, kind: robot, shards: ["/data/awam/robocasa/val/robot/*.tar"]}
   stats: [/data/awam/robocasa/stats.json]

@@ -21,7 +21,6 @@ dist:
   device: cpu
 schedule:
   stage: stage2
-  predicted_world_steps: 2
   stage2_predicted_fraction: 0.25
 log:
   wandb: offline

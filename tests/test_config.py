@@ -92,7 +92,12 @@ def test_stage_configs_load_and_layer_every_ablation(name):
         assert cfg.train.freeze == ["world", "codec"] and cfg.run.init_from and cfg.data.robot_fraction == 1.0
         if "toy" not in name:
             assert cfg.optim.lr == 1e-5 and cfg.train.steps == 10000
+    unlabelled = any(not s.has_affordance for s in cfg.data.sources)
     for ablation in sorted((CONFIGS / "ablations").glob("*.yaml")):
         if ("stage2" in ablation.name) == (cfg.schedule.stage == "stage2"):
+            if ablation.name == "no_predicted_world_stage2.yaml" and unlabelled:  # its labels come from predictions
+                with pytest.raises(ConfigError, match="needs labelled robot data"):
+                    load_config([CONFIGS / name, ablation])
+                continue
             load_config([CONFIGS / name, ablation])
 

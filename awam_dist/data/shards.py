@@ -846,9 +846,12 @@ class ShardSource:
     @classmethod
     def from_config(cls, cfg: Config, model, rank: int, world_size: int) -> ShardSource:
         """From ``data.sources``, ``data.stats``, ``data.num_workers``, ``data.max_bad_in_a_row``,
-        ``data.shuffle_buffer`` and ``data.affordance_optional``."""
+        ``data.shuffle_buffer``, ``data.affordance_optional`` and ``data.human_subset`` (data/subset.py)."""
+        from awam_dist.data.subset import with_human_subset  # it builds on SourceSpec
+
         data = cfg.data
-        return cls(cfg, model, rank, world_size, list(data.sources), stats=list(data.stats) or None,
+        sources = with_human_subset(data.sources, data.human_subset)
+        return cls(cfg, model, rank, world_size, sources, stats=list(data.stats) or None,
                    num_workers=data.num_workers, max_bad_in_a_row=data.max_bad_in_a_row,
                    buffer_size=data.shuffle_buffer, affordance_optional=data.affordance_optional)
 

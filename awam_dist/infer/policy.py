@@ -74,7 +74,7 @@ class Policy:
     def __init__(self, model: AffordanceWAM, cfg: Config, encoders: FrozenEncoders, stats: dict,
                  dataset: str | None = None, sampler: SamplerConfig | None = None):
         self.model, self.cfg, self.encoders = model.eval(), cfg, encoders
-        self.sampler = sampler or SamplerConfig()
+        self.sampler = sampler or cfg.sampler  # the run's schedules (its predicted Worlds were made with them)
         self.device = next(model.parameters()).device
         moments = Normalizer(stats, cfg.model).moments(dataset)
         self.action_scale = ActionScale(*moments["action"])

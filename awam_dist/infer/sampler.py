@@ -3,21 +3,29 @@
 1. **Joint generation.** The future RGB, afd and heat latents and the action chunk start from
    independent Gaussian noise. Each model evaluation is one joint forward: the World blocks
    expose their RGB+afd keys/values and the Action blocks read them in the same pass (Masked
-   Joint Self-Attention). The World and the Action follow their own Euler schedules
-   (``world_steps`` / ``action_steps`` steps from tau = 1 to 0, each with its own time shift);
-   when the counts differ, the expert with fewer steps is held at tau = 0 for the remaining
-   evaluations (its updates are then zero). The clean history is an input of every World
+   Joint Self-Attention). The World and the Action follow the Euler schedules of
+   :func:`joint_schedules`. By default (``timesteps: shared``) the Action follows the World's
+   grid, ``world_steps`` steps at ``world_shift``, so tau_A = tau_W at every step: the
+   synchronised timesteps that Stage I trains toward (``p_sync``), where the joint path saw
+   its training. ``timesteps: separate`` gives the Action its own ``action_steps`` at
+   ``action_shift``; when the counts differ, the expert with fewer steps is held at tau = 0
+   for the remaining evaluations (its updates are then zero). The World's trajectory does not
+   depend on the action (World tokens never attend to action tokens), so the completed World
+   is exactly :meth:`AffordanceWAM.predict_world` of the same noise and World schedule, the
+   function that makes training's predicted Worlds. The clean history is an input of every World
    forward, never a state of the integrator, so it is re-imposed after every World update by
    construction and comes back unchanged.
 2. **Refinement.** The completed predicted World is held fixed: its per-layer RGB+afd
    keys/values at tau = 0 are computed **once** (:func:`world_cache`) and reused by every
    refinement step, since the Action Expert never changes them. The chunk is re-noised to
    tau = ``refine_strength`` (0.25) with fresh noise and integrated to 0 in ``refine_steps``
-   (8) Action-only steps. ``cache=False`` recomputes the World every step (the reference the
-   tests compare against).
+   (8) Action-only steps at ``action_shift``; the first step is evaluated at ``refine_strength``
+   itself for every shift (:func:`flow.euler_schedule`), the time of the state it gets.
+   ``cache=False`` recomputes the World every step (the reference the tests compare against).
 3. **Independent pipeline** (ablation ``model.streams.independent_pipeline``): the World is
    completed alone first (World-only integration), then the action is generated from noise
-   and refined on the same cache.
+   (``action_steps`` at ``action_shift``: there is no World time to follow) and refined on
+   the same cache.
 
 Everything random comes from one ``torch.Generator``, so a seed gives the same actions. The
 model runs in the dtype of its parameters (BF16 on a GPU, fp32 on the CPU); latents and the
@@ -32,24 +40,9 @@ from dataclasses import dataclass
 
 import torch
 
+from awam_dist.config import TIMESTEPS, SamplerConfig
 from awam_dist.model import flow
 from awam_dist.model.awam import KV, AffordanceWAM
-
-
-@dataclass
-class SamplerConfig:
-    world_steps: int = 35
-    action_steps: int = 35
-    world_shift: float = 5.0  # Wan2.2-TI2V-5B's sampling shift
-    action_shift: float = 1.0
-    refine_strength: float = 0.25  # re-noise the chunk to this tau, then integrate to 0
-    refine_steps: int = 8  # 0: no refinement
-
-    def check(self) -> None:
-        if self.world_steps < 1 or self.action_steps < 1 or self.refine_steps < 0:
-            raise ValueError("world_steps and action_steps must be >= 1 and refine_steps >= 0")
-        if not 0 < self.refine_strength <= 1:
-            raise ValueError("refine_strength must lie in (0, 1]")
 
 
 def add_sampler_arguments(parser) -> None:
@@ -59,6 +52,8 @@ def add_sampler_arguments(parser) -> None:
         parser.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name))
     for name in ("world_shift", "action_shift", "refine_strength"):
         parser.add_argument(f"--{name.replace('_', '-')}", type=float, default=getattr(defaults, name))
+    parser.add_argument("--timesteps", choices=TIMESTEPS, default=defaults.timesteps,
+                        help="shared: the Action follows the World's grid (tau_A = tau_W); separate: its own schedule")
 
 
 def sampler_from_arguments(args) -> SamplerConfig:
@@ -92,6 +87,16 @@ def padded_schedule(steps: int, evaluations: int, shift: float, start: float = 1
     """``evaluations + 1`` times: the Euler schedule of ``steps`` steps, then held at 0."""
     taus = flow.euler_schedule(steps, shift, start, device=device)
     return torch.cat([taus, taus.new_zeros(evaluations - steps)])
+
+
+def joint_schedules(cfg: SamplerConfig, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(tau_W, tau_A) of the joint phase, equally long: shared grid, or each expert's own, padded with zeros."""
+    world = flow.euler_schedule(cfg.world_steps, cfg.world_shift, device=device)
+    if cfg.timesteps == "shared":
+        return world, world.clone()
+    evaluations = max(cfg.world_steps, cfg.action_steps)
+    return (padded_schedule(cfg.world_steps, evaluations, cfg.world_shift, device=device),
+            padded_schedule(cfg.action_steps, evaluations, cfg.action_shift, device=device))
 
 
 def world_cache(model: AffordanceWAM, world: dict, history, text, text_mask) -> KV:
@@ -160,10 +165,8 @@ def generate(model: AffordanceWAM, history: torch.Tensor, text: torch.Tensor, te
                                   state, text, text_mask, lambda: reads)
     else:
         reads = None
-        evaluations = max(cfg.world_steps, cfg.action_steps)
-        tau_w = padded_schedule(cfg.world_steps, evaluations, cfg.world_shift, device=device)
-        tau_a = padded_schedule(cfg.action_steps, evaluations, cfg.action_shift, device=device)
-        for i in range(evaluations):
+        tau_w, tau_a = joint_schedules(cfg, device)
+        for i in range(len(tau_w) - 1):
             out = model.velocities({k: v.to(dtype) for k, v in world.items()}, _tau(tau_w[i], b), history, text,
                                    text_mask, action=action.to(dtype), tau_a=_tau(tau_a[i], b), state=state)
             world = {k: v + (tau_w[i + 1] - tau_w[i]) * out[k].float() for k, v in world.items()}

@@ -19,6 +19,13 @@ def shift_tau(tau: torch.Tensor, shift: float) -> torch.Tensor:
     return shift * tau / (1 + (shift - 1) * tau)
 
 
+def unshift_tau(tau: torch.Tensor, shift: float) -> torch.Tensor:
+    """The inverse of :func:`shift_tau`: the uniform time that the shift maps to ``tau``."""
+    if shift == 1.0:
+        return tau
+    return tau / (shift - (shift - 1) * tau)
+
+
 def sample_tau(batch: int, shift: float = 1.0, generator: torch.Generator | None = None,
                device: torch.device | str | None = None) -> torch.Tensor:
     """tau ~ U(0, 1) per sample [batch] (fp32), then shifted."""
@@ -45,8 +52,15 @@ def flow_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 def euler_schedule(steps: int, shift: float = 1.0, start: float = 1.0, device=None) -> torch.Tensor:
-    """steps + 1 decreasing times from ``start`` to 0, uniform then shifted."""
-    return shift_tau(torch.linspace(start, 0.0, steps + 1, device=device), shift)
+    """steps + 1 decreasing times from ``start`` to 0: uniform in the unshifted time, then shifted.
+
+    The first time is ``start`` itself for every shift (the uniform grid starts at
+    ``unshift_tau(start)``), so a state noised to ``start`` is evaluated at ``start``.
+    """
+    begin = float(unshift_tau(torch.tensor(start, dtype=torch.float64), shift))
+    taus = shift_tau(torch.linspace(begin, 0.0, steps + 1, dtype=torch.float64), shift)
+    taus[0] = start  # exact, not start up to the round trip
+    return taus.to(device=device, dtype=torch.float32)
 
 
 def euler_integrate(velocity: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], y: torch.Tensor,

@@ -2,7 +2,9 @@
 
 The rule (DESIGN section 2), declared once in :func:`attends`:
 RGB and afd tokens attend to RGB and afd; heat tokens attend to RGB, afd and heat; action
-tokens attend to RGB, afd and action (plus heat with the ``heat_to_action`` ablation).
+tokens attend to RGB, afd and action (plus heat with the ``heat_to_action`` ablation). A
+stream the model lacks drops out of every set: without the afd stream (the "w/o Scalar
+Affordance" ablation) heat tokens attend to RGB and heat and action tokens to RGB and action.
 World tokens never attend to action tokens, so the World computes the same thing with or
 without the Action Expert.
 
@@ -22,21 +24,23 @@ import torch.nn.functional as F
 ORDER = ("rgb", "afd", "heat", "action")
 
 
-def attends(heat_to_action: bool = False) -> dict[str, set[str]]:
-    """For each query stream, the key streams it attends to."""
-    return {
+def attends(heat_to_action: bool = False, streams=ORDER) -> dict[str, set[str]]:
+    """For each query stream of ``streams`` (those the model has), the key streams it attends to."""
+    rules = {
         "rgb": {"rgb", "afd"},
         "afd": {"rgb", "afd"},
         "heat": {"rgb", "afd", "heat"},
         "action": {"rgb", "afd", "action"} | ({"heat"} if heat_to_action else set()),
     }
+    present = set(streams)
+    return {query: keys & present for query, keys in rules.items() if query in present}
 
 
 
 def joint_attention_mask(lengths: dict[str, int], heat_to_action: bool = False) -> torch.Tensor:
     """Dense boolean mask [L, L] (True = may attend) over streams concatenated in :data:`ORDER`."""
-    rules = attends(heat_to_action)
     streams = [s for s in ORDER if lengths.get(s, 0)]
+    rules = attends(heat_to_action, streams)
     owner = torch.cat([torch.full((lengths[s],), i) for i, s in enumerate(streams)])
     allowed = torch.tensor([[k in rules[q] for k in streams] for q in streams])
     return allowed[owner][:, owner]

@@ -4,8 +4,9 @@ Stage I runs three phases, counted in optimiser updates from the start of the ru
 
 1. ``calibration`` (``calibration_steps``): the Scalar Affordance codec alone learns to
    reconstruct the fields (L_rec); neither expert runs.
-2. ``world_warmup`` (``world_warmup_steps``; the paper: 5,000 for the 8-slot model): the
-   World objective only; robot micro-batches also run World-only.
+2. ``world_warmup`` (``world_warmup_steps``; the paper: 7,000 for the full 11-slot World of
+   5 RGB + 3 afd + 3 heat slots, 5,000 for an 8-slot one, set by the ablation layers that
+   remove a stream): the World objective only; robot micro-batches also run World-only.
 3. ``action``: robot micro-batches add the Action loss with weight ``loss.action x
    lambda_action``. Every ramp below counts from the start of this phase.
 
@@ -21,11 +22,14 @@ A :class:`Ramp` moves linearly from ``start`` to ``end`` over ``steps`` updates 
 - ``lambda_action``: the Action loss weight, 0 -> 1;
 - ``p_joint``: probability that a robot micro-batch takes the joint path (action denoised on
   the noisy World's features at tau_W) rather than the fixed-World path (the World completed,
-  at tau = 0, its features detached); it moves toward the joint path;
+  at tau = 0, its features detached); fixed-World conditioning is emphasised early
+  (``start`` below 0.5), then the ramp moves toward the joint path. With the independent
+  pipeline (``model.streams.independent_pipeline``) there is no joint path: every robot
+  micro-batch takes the fixed-World path and ``p_predicted_world`` alone shapes it;
 - ``p_sync``: probability of synchronised timesteps tau_A = tau_W (otherwise independent);
 - ``p_predicted_world``: within the fixed-World path, probability that the completed World is
-  the model's own prediction (``predicted_world_steps`` Euler steps of the World Expert,
-  without gradient) rather than the detached clean targets; 0 -> 1.
+  the model's own prediction rather than the detached clean targets; 0 -> 1. A predicted World
+  is made as inference makes it (:func:`predicted_world_schedule`).
 
 The draws are made **per micro-batch** from ``stable_seed(seed, step, micro)``: the paths run
 different modules (the fixed path calls the World twice, a predicted World several more
@@ -40,7 +44,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from awam_dist.config import Ramp, ScheduleConfig  # noqa: F401 (the curriculum's schema)
+from awam_dist.config import Ramp, SamplerConfig, ScheduleConfig  # noqa: F401 (the curriculum's schema)
 from awam_dist.data.sampler import ROBOT
 from awam_dist.seeding import stable_seed
 
@@ -105,6 +109,17 @@ def uniform(seed: int, step: int, micro: int, what: str) -> float:
     return stable_seed(seed, "curriculum", step, micro, what) / HASH_RANGE
 
 
+def predicted_world_schedule(cfg: ScheduleConfig, sampler: SamplerConfig) -> tuple[int, float]:
+    """(Euler steps, shift) of every predicted World in training (Stage I fixed path, Stage II).
+
+    Inference's World schedule (``sampler.world_steps`` at ``sampler.world_shift``), so the Worlds
+    that train refinement come from the distribution refinement sees. ``predicted_world_steps > 0``
+    takes fewer steps at the same shift: an explicit cost trade-off (each step is a World forward
+    per predicted sample) whose effect the policy benchmark measures.
+    """
+    return cfg.predicted_world_steps or sampler.world_steps, sampler.world_shift
+
+
 def predicted_count(fraction: float, global_micro: int, batch_size: int) -> int:
     """Samples of global micro-batch ``global_micro`` that read a predicted World (exact over the run)."""
     return (math.floor(fraction * (global_micro + 1) * batch_size + 1e-9)
@@ -112,8 +127,9 @@ def predicted_count(fraction: float, global_micro: int, batch_size: int) -> int:
 
 
 def micro_plan(cfg: ScheduleConfig, plan: StepPlan, seed: int, step: int, micro: int, kind: str,
-               batch_size: int, grad_accum: int, action_weight: float = 1.0) -> MicroPlan:
-    """The path of micro-batch ``micro`` of the update after ``step`` (``action_weight``: ``model.loss.action``)."""
+               batch_size: int, grad_accum: int, action_weight: float = 1.0, independent: bool = False) -> MicroPlan:
+    """The path of micro-batch ``micro`` of the update after ``step`` (``action_weight``: ``model.loss.action``;
+    ``independent``: ``model.streams.independent_pipeline``, every robot micro-batch on the fixed path)."""
     lam = action_weight * plan.lambda_action
     if plan.phase == CALIBRATION:
         return MicroPlan(CODEC_ONLY)
@@ -124,8 +140,10 @@ def micro_plan(cfg: ScheduleConfig, plan: StepPlan, seed: int, step: int, micro:
             cfg.stage2_predicted_fraction, step * grad_accum + micro, batch_size), lambda_action=lam)
     if kind != ROBOT or plan.phase == WORLD_WARMUP:
         return MicroPlan(WORLD_ONLY)
+    predicted = uniform(seed, step, micro, "predicted") < plan.p_predicted_world
+    if independent:  # no noisy World for the action to share a time with
+        return MicroPlan(FIXED, predicted=predicted, lambda_action=lam)
     sync = uniform(seed, step, micro, "sync") < plan.p_sync
     if uniform(seed, step, micro, "joint") < plan.p_joint:
         return MicroPlan(JOINT, sync_tau=sync, lambda_action=lam)
-    return MicroPlan(FIXED, sync_tau=sync, predicted=uniform(seed, step, micro, "predicted") < plan.p_predicted_world,
-                     lambda_action=lam)
+    return MicroPlan(FIXED, sync_tau=sync, predicted=predicted, lambda_action=lam)

@@ -91,19 +91,25 @@ def parts_pending(later: list[str]) -> frozenset[str]:
     return frozenset().union(*(PARTS_RUN[name] for name in later))
 
 
+def fills_affordance(cfg: Config) -> bool:
+    """Stage II makes afd/heat labels from a predicted World for every micro-batch: decided from the config
+    (a robot source with ``has_affordance: false``), never from a batch, so every rank runs the same modules."""
+    return any(s.kind == ROBOT and not s.has_affordance for s in cfg.data.sources)
+
+
 def loss_kwargs(plan: curriculum.MicroPlan, cfg: Config) -> dict:
     """The model objective and options for one micro-batch's path."""
-    steps = cfg.schedule.predicted_world_steps
+    steps, shift = curriculum.predicted_world_schedule(cfg.schedule, cfg.sampler)
+    predicted_world = {"predicted_world_steps": steps, "predicted_world_shift": shift}
     if plan.path == curriculum.CODEC_ONLY:
         return {"objective": "calibration"}
     if plan.path == curriculum.WORLD_ONLY:
         return {}
     if plan.path == curriculum.STAGE2:
-        return {"objective": "adaptation", "predicted_samples": plan.predicted_samples,
-                "predicted_world_steps": steps, "lambda_action": plan.lambda_action,
-                "fill_affordance": cfg.data.affordance_optional}
+        return {"objective": "adaptation", "predicted_samples": plan.predicted_samples, **predicted_world,
+                "lambda_action": plan.lambda_action, "fill_affordance": fills_affordance(cfg)}
     return {"action_path": plan.path, "sync_tau": plan.sync_tau, "lambda_action": plan.lambda_action,
-            "condition": "predicted" if plan.predicted else "clean", "predicted_world_steps": steps}
+            "condition": "predicted" if plan.predicted else "clean", **predicted_world}
 
 
 def micro_inputs(batch: dict, plan: curriculum.MicroPlan) -> tuple[dict, dict]:
@@ -118,7 +124,8 @@ def micro_inputs(batch: dict, plan: curriculum.MicroPlan) -> tuple[dict, dict]:
 def micro_flops(cfg: Config, plan: curriculum.MicroPlan, batch: dict, terms: dict) -> float:
     """Model FLOPs of one micro-batch on this rank (flops.py), with the predicted Worlds it made."""
     return micro_batch_flops(cfg.model, plan.name, batch["text"].shape[1], batch["rgb"].shape[0],
-                             int(terms.get("predicted_world_samples", 0)), cfg.schedule.predicted_world_steps,
+                             int(terms.get("predicted_world_samples", 0)),
+                             curriculum.predicted_world_schedule(cfg.schedule, cfg.sampler)[0],
                              world_trained="world" not in cfg.train.freeze)
 
 
@@ -245,7 +252,8 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
         plan = curriculum.step_plan(cfg.schedule, state.step)
         kinds = batch_kinds(cfg.run.seed, state.step, grad_accum, cfg.data.robot_fraction)
         plans = [curriculum.micro_plan(cfg.schedule, plan, cfg.run.seed, state.step, micro, kind, batch_size,
-                                       grad_accum, cfg.model.loss.action) for micro, kind in enumerate(kinds)]
+                                       grad_accum, cfg.model.loss.action, cfg.model.streams.independent_pipeline)
+                 for micro, kind in enumerate(kinds)]
         terms, data_s, flops, tokens = [], 0.0, 0.0, 0
         for micro, (kind, micro_plan) in enumerate(zip(kinds, plans)):
             fetch = time.perf_counter()

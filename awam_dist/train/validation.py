@@ -149,7 +149,8 @@ class Validator:
         kind = ROBOT if ROBOT in self.batches else HUMAN
         batch = {k: v[:1] for k, v in self.batches[kind].items()}
         noise = {k: v[:1] for k, v in self.noise[kind].items()}
-        world = module(batch, objective="predict", noise=noise, steps=cfg.log.preview_world_steps)
+        world = module(batch, objective="predict", noise=noise, steps=cfg.log.preview_world_steps,
+                       shift=cfg.sampler.world_shift)
         fields = world["fields"][0].cpu().numpy() if "fields" in world else None
         if not self.is_main:
             return {}
