@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from awam_dist.model.joint import dense_masked_attention, joint_attention_mask, joint_layer
-from awam_dist.model.wan import DiTBlock, grid_positions, rope_angles
+from awam_dist.model.wan import DiTBlock, TimeSegments, grid_positions, rope_angles
 from tests.conftest import random_model
 
 
@@ -103,7 +103,9 @@ def _layer_inputs(block: DiTBlock, tokens: int, positions, head_dim: int, genera
     dim = block.norm1.normalized_shape[0]
     return {
         "x": torch.randn(2, tokens, dim, generator=generator),
-        "e0": 0.3 * torch.randn(2, tokens, 6, dim, generator=generator),
+        # two time segments (the first token, the rest), as the experts have them
+        "time": TimeSegments(torch.zeros(2, 2, dim), 0.3 * torch.randn(2, 2, 6, dim, generator=generator),
+                             (1, tokens - 1)),
         "context": torch.randn(2, 5, text_dim, generator=generator),
         "text_mask": None,
         "rope": rope_angles(positions, head_dim, 10000.0),

@@ -9,7 +9,8 @@ import torch
 from awam_dist.config import load_config
 from awam_dist.model import AffordanceWAM, flow
 from awam_dist.model.action import frame_time
-from awam_dist.model.wan import rope_head_split
+from awam_dist.model.joint import action_attention, world_attention
+from awam_dist.model.wan import embed_time, merge_heads, rope_angles, rope_head_split
 from tests.conftest import CONFIGS, random_model, toy_config
 
 WAN_TI2V_5B_PARAMETERS = 4_999_787_712
@@ -291,3 +292,103 @@ def test_codec_learns_where_a_small_peak_is():
         decoded = codec.decode(codec.encode(val))
     errors = [e for i in range(4) for e in peak_errors(decoded[i].numpy(), val[i].numpy(), cfg.frames_per_slot)]
     assert np.mean(errors) < 4.0, errors  # an empty reconstruction is about 40 px off
+
+
+# ----------------------------------------------------------------------------- per-segment adaLN
+def _per_token_time(tau, clean, total, embedding, projection):
+    """The per-token time embedding as it was: e [B, L, C], e0 [B, L, 6, C] (first ``clean`` tokens at tau = 0)."""
+    e, e0 = embed_time(torch.stack([torch.zeros_like(tau), tau], dim=1), embedding, projection)
+    group = torch.ones(total, dtype=torch.long)
+    group[:clean] = 0
+    return e[:, group], e0[:, group]
+
+
+def _per_token_block(block, x, e0, context, mask, rope, visible=None, world_kv=None):
+    """Reference DiTBlock with per-token adaLN vectors (the implementation before per-segment modulation)."""
+    mod = (block.modulation.float().unsqueeze(0) + e0).unbind(2)  # 6 x [B, L, C]
+    dtype = block.self_attn.q.weight.dtype
+    q, k, v = block.self_attn((block.norm1(x.float()).float() * (1 + mod[1]) + mod[0]).to(dtype), rope=rope)
+    attn = world_attention(q, k, v, visible) if world_kv is None else action_attention(q, k, v, *world_kv)
+    x = x.float() + block.self_attn.o(merge_heads(attn)).float() * mod[2]
+    x = x + block.cross_attn(block.norm3(x).to(dtype), context, mask).float()
+    y = block.ffn((block.norm2(x).float() * (1 + mod[4]) + mod[3]).to(dtype))
+    return x.float() + y.float() * mod[5], (k, v)
+
+
+def _per_token_head(head, x, e):
+    shift, scale = (head.modulation.float().unsqueeze(0) + e.unsqueeze(2)).unbind(2)
+    return head.head((head.norm(x.float()).float() * (1 + scale) + shift).to(head.head.weight.dtype))
+
+
+def _reference_velocities(model, world, tau_w, history, text, text_mask, action, tau_a, state):
+    """World + Action forward with per-token time embeddings, from the model's own modules and positions."""
+    w, a = model.world, model.action
+    mask = None if text_mask is None else text_mask[:, None, None, :]
+    tokens = [w.patchify(w.patch_embedding, torch.cat([history, world["rgb"]], dim=2))]
+    for stream in w.streams[1:]:
+        embedded = w.patchify(w.stream_modules(stream)[0], world[stream])
+        tokens.append(embedded + getattr(w, f"{stream}_embedding").to(embedded.dtype))
+    x = torch.cat(tokens, dim=1).float()
+    e, e0 = _per_token_time(tau_w, w.history_tokens, w.num_tokens, w.time_embedding, w.time_projection)
+    context, rope, kv = w.text_embedding(text), rope_angles(w.positions(), w.head_dim, 10000.0), []
+    for block in w.blocks:
+        x, block_kv = _per_token_block(block, x, e0, context, mask, rope, visible=w.visible_tokens)
+        kv.append(block_kv)
+    out, start = {}, w.history_tokens
+    for stream in w.streams:
+        head, end = w.stream_modules(stream)[1], start + w.future_tokens
+        out[stream] = w.unpatchify(_per_token_head(head, x[:, start:end], e[:, start:end]),
+                                   head.head.out_features // 4)
+        start = end
+    xa = torch.cat([a.state_embedding(state)[:, None], a.action_embedding(action)], 1).float()
+    ea, ea0 = _per_token_time(tau_a, 1, xa.shape[1], a.time_embedding, a.time_projection)
+    context, rope = a.text_embedding(text), rope_angles(a.positions(), a.head_dim, 10000.0)
+    for block, reads in zip(a.blocks, model.action_reads(kv)):
+        xa, _ = _per_token_block(block, xa, ea0, context, mask, rope, world_kv=reads)
+    out["action"] = _per_token_head(a.head, xa[:, 1:], ea[:, 1:])
+    return out
+
+
+def test_per_segment_adaln_equals_per_token_reference(generator):
+    """Velocities equal the per-token implementation to 1e-6 (fp32; they are bitwise equal here), and every
+    parameter gradient to 1e-6 of its largest entry (measured: at most 4.2e-7, from the order of the sums)."""
+    model = random_model()
+    inputs = model.example_inputs(3, generator)
+    inputs["text_mask"][0, -5:] = False
+    results = []
+    for forward in (model.velocities, lambda **kw: _reference_velocities(model, **kw)):
+        model.zero_grad(set_to_none=True)
+        out = forward(**inputs)
+        sum((v * torch.linspace(-1, 1, v.numel()).view_as(v)).sum() for v in out.values()).backward()
+        results.append(({k: v.detach() for k, v in out.items()}, {n: p.grad.clone() for n, p in model.named_parameters()
+                                                                   if p.grad is not None}))
+    (out, grads), (ref_out, ref_grads) = results
+    for key in ref_out:
+        torch.testing.assert_close(out[key], ref_out[key], atol=1e-6, rtol=0)
+    assert grads.keys() == ref_grads.keys()
+    for name in ref_grads:
+        # the gradients of the time MLPs and tables sum over tokens in another order: within 1e-6 of their scale
+        scale = ref_grads[name].abs().max()
+        torch.testing.assert_close(grads[name], ref_grads[name], atol=1e-6 * float(scale), rtol=0, msg=name)
+
+
+def test_no_per_token_modulation_tensor(generator):
+    """No op of the forward makes a [B, L, 6, C] tensor (the per-token adaLN table)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    model = random_model()
+    inputs = model.example_inputs(2, generator)
+    shapes = []
+
+    class Shapes(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            out = func(*args, **(kwargs or {}))
+            shapes.extend(tuple(t.shape) for t in (out if isinstance(out, (list, tuple)) else [out])
+                          if isinstance(t, torch.Tensor))
+            return out
+
+    with Shapes():
+        model.velocities(**inputs)
+    tokens = (model.world.num_tokens, model.cfg.action.chunk + 1)
+    assert shapes and not [s for s in shapes if len(s) == 4 and s[1] in tokens and s[2] == 6]
+    assert (2, 2, 6, model.cfg.world.dim) in shapes  # the per-segment table

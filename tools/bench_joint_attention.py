@@ -25,7 +25,7 @@ from awam_dist.model.joint import (
     joint_layer,
     world_attention,
 )
-from awam_dist.model.wan import DiTBlock, grid_positions, rope_angles
+from awam_dist.model.wan import DiTBlock, TimeSegments, grid_positions, rope_angles
 
 LENGTHS = {"rgb": 400, "afd": 240, "heat": 240}
 ACTION_TOKENS = 13  # state + 12 action steps
@@ -33,7 +33,8 @@ HEADS, HEAD_DIM = 24, 128
 
 
 def layer_inputs(tokens, dim, positions, text_tokens=64):
-    return {"x": torch.randn(1, tokens, dim), "e0": 0.1 * torch.randn(1, tokens, 6, dim),
+    time = TimeSegments(torch.zeros(1, 2, dim), 0.1 * torch.randn(1, 2, 6, dim), (1, tokens - 1))
+    return {"x": torch.randn(1, tokens, dim), "time": time,
             "context": torch.randn(1, text_tokens, dim), "text_mask": None,
             "rope": rope_angles(positions, HEAD_DIM, 10000.0)}
 

@@ -27,9 +27,9 @@ from awam_dist.model.wan import (
     Head,
     InputLinear,
     TextEmbedding,
-    embed_time_per_token,
+    RopeTables,
+    embed_time_segments,
     init_wan_parameters,
-    rope_angles,
     time_embedding_layers,
 )
 
@@ -57,17 +57,18 @@ class ActionExpert(nn.Module):
             for _ in range(a.num_layers)
         )
         self.head = Head(a.dim, a.action_dim, w.eps)
+        self.rope = RopeTables(self.positions, self.head_dim, w.rope_theta)  # cos/sin [1 + T_A, D/2] per device
 
     def init_parameters(self, name: str, module: nn.Module) -> None:
         """Wan's scheme for one module's own parameters; the output head starts at zero."""
         init_wan_parameters(name, module, EMBEDDING_LINEARS, {"head.head"})
 
-    def positions(self, device) -> torch.Tensor:
-        """(t, h, w) RoPE positions [1 + T_A, 3] of [state, action steps]."""
-        frames = torch.arange(self.cfg.action.chunk + 1, dtype=torch.float32) + self.cfg.history_frames - 1
+    def positions(self, device=None) -> torch.Tensor:
+        """(t, h, w) RoPE positions [1 + T_A, 3] of [state, action steps], made on ``device``."""
+        frames = torch.arange(self.cfg.action.chunk + 1, dtype=torch.float32, device=device) + self.cfg.history_frames - 1
         t = frame_time(frames, self.cfg.frames_per_slot)
         hw = torch.full_like(t, RESERVED_SPATIAL_INDEX)
-        return torch.stack([t, hw, hw], dim=-1).to(device)
+        return torch.stack([t, hw, hw], dim=-1)
 
     def forward(self, action: torch.Tensor, tau_a: torch.Tensor, state: torch.Tensor,
                 world_kv: list[tuple[torch.Tensor, torch.Tensor]], text: torch.Tensor,
@@ -75,10 +76,11 @@ class ActionExpert(nn.Module):
         """Velocity of the noisy chunk. action [B, T_A, d_A]; tau_a [B]; state [B, d_s];
         world_kv: per block, the World keys/values this block reads ([B, H, L_read, D] each)."""
         x = torch.cat([self.state_embedding(state)[:, None], self.action_embedding(action)], 1).float()  # fp32 stream
-        e, e0 = embed_time_per_token(tau_a, 1, x.shape[1], self.time_embedding, self.time_projection)
+        # The state token is clean (tau = 0), the action steps are at tau_A: two segments.
+        time = embed_time_segments(tau_a, 1, x.shape[1], self.time_embedding, self.time_projection)
         context = self.text_embedding(text)
         mask = None if text_mask is None else text_mask[:, None, None, :]
-        rope = rope_angles(self.positions(x.device), self.head_dim, self.cfg.world.rope_theta)
+        rope = self.rope(x.device)
         for block, kv in zip(self.blocks, world_kv, strict=True):
-            x, _ = block(x, e0, context, mask, rope, world_kv=kv)
-        return self.head(x[:, 1:], e[:, 1:])
+            x, _ = block(x, time, context, mask, rope, world_kv=kv)
+        return self.head(x[:, 1:], time.e[:, -1])

@@ -73,12 +73,12 @@ def joint_layer(world_block, action_block, world: dict, action: dict, lengths: d
                 heat_to_action: bool = False, dense: bool = False):
     """One World block and one Action block side by side, for the dense-reference tests and benchmarks.
 
-    ``world``/``action`` hold each block's inputs: x, e0, context, text_mask, rope. With
+    ``world``/``action`` hold each block's inputs: x, time (wan.TimeSegments), context, text_mask, rope. With
     ``dense`` the two token sets are concatenated and attend in one masked SDPA; otherwise
     the model's decomposition runs. Returns the blocks' outputs (world x, action x).
     """
-    (wq, wk, wv), wmod = world_block.attention_inputs(world["x"], world["e0"], world["rope"])
-    (aq, ak, av), amod = action_block.attention_inputs(action["x"], action["e0"], action["rope"])
+    (wq, wk, wv), wmod = world_block.attention_inputs(world["x"], world["time"], world["rope"])
+    (aq, ak, av), amod = action_block.attention_inputs(action["x"], action["time"], action["rope"])
     n_world = wq.shape[2]
     if dense:
         mask = joint_attention_mask({**lengths, "action": aq.shape[2]}, heat_to_action).to(wq.device)

@@ -11,6 +11,8 @@ position scheme. Module and parameter names follow the official Wan2.2 key layou
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -53,15 +55,37 @@ def apply_rope(x: torch.Tensor, rope: tuple[torch.Tensor, torch.Tensor]) -> torc
     return rotated.flatten(-2).type_as(x)
 
 
-def grid_positions(slots: int, height: int, width: int, t_offset: float = 0.0) -> torch.Tensor:
-    """(t, h, w) positions [slots*height*width, 3] of a patch grid in (t, h, w) raster order."""
+def grid_positions(slots: int, height: int, width: int, t_offset: float = 0.0, device=None) -> torch.Tensor:
+    """(t, h, w) positions [slots*height*width, 3] of a patch grid in (t, h, w) raster order, made on ``device``."""
     t, h, w = torch.meshgrid(
-        torch.arange(slots, dtype=torch.float32) + t_offset,
-        torch.arange(height, dtype=torch.float32),
-        torch.arange(width, dtype=torch.float32),
+        torch.arange(slots, dtype=torch.float32, device=device) + t_offset,
+        torch.arange(height, dtype=torch.float32, device=device),
+        torch.arange(width, dtype=torch.float32, device=device),
         indexing="ij",
     )
     return torch.stack([t, h, w], dim=-1).reshape(-1, 3)
+
+
+class RopeTables:
+    """RoPE cos/sin tables of fixed token positions, built once per device on that device.
+
+    ``positions(device)`` makes the [L, 3] positions directly on the device (no host-to-device copy);
+    the tables are computed from them on first use and kept. They are a plain cache rather than
+    module buffers: they never enter a state dict, survive ``to_empty`` after a meta-device build
+    and ``model.to(bf16)`` (which would round buffers), and are made outside inference mode so a
+    table first built by inference can still be saved for a later backward.
+    """
+
+    def __init__(self, positions, head_dim: int, theta: float):
+        self.positions, self.head_dim, self.theta = positions, head_dim, theta
+        self.tables: dict[torch.device, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def __call__(self, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        device = torch.device(device)
+        if device not in self.tables:
+            with torch.inference_mode(False), torch.no_grad():
+                self.tables[device] = rope_angles(self.positions(device), self.head_dim, self.theta)
+        return self.tables[device]
 
 
 class LayerNormFP32(nn.LayerNorm):
@@ -81,13 +105,41 @@ class RMSNormFP32(nn.RMSNorm):
 
 
 def modulate(normed: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    """adaLN in fp32: normed * (1 + scale) + shift, cast to ``dtype``. All [B, L, C]."""
+    """adaLN in fp32: normed * (1 + scale) + shift, cast to ``dtype``. normed [B, L, C]; shift/scale broadcast."""
     return (normed.float() * (1 + scale) + shift).to(dtype)
 
 
 def gated_residual(x: torch.Tensor, y: torch.Tensor, gate: torch.Tensor) -> torch.Tensor:
-    """x + y * gate on the fp32 residual stream."""
-    return x.float() + y.float() * gate
+    """x + y * gate on the fp32 residual stream. ``y`` may stay bf16: the product is computed in fp32
+    (type promotion, exact upcast), and autograd then keeps the bf16 ``y``, not an fp32 copy."""
+    return x.float() + y * gate
+
+
+class TimeSegments(NamedTuple):
+    """adaLN inputs per sample and token segment: the sequence is G consecutive segments, each at one time.
+
+    The World has [history (tau = 0) | every future token (tau_W)], the Action Expert [state (tau = 0) |
+    action steps (tau_A)]. The modulation stays [B, G, ...] and is applied to token slices: no per-token
+    [B, L, 6, C] tensor is ever built.
+    """
+
+    e: torch.Tensor  # [B, G, C] fp32: the output heads' modulation input
+    e0: torch.Tensor  # [B, G, 6, C] fp32: the blocks' adaLN input
+    lengths: tuple[int, ...]  # tokens per segment (G entries, summing to L)
+
+
+def per_segment(fn, lengths: tuple[int, ...], x: torch.Tensor, *rest: torch.Tensor, vectors=(), **kwargs
+                ) -> torch.Tensor:
+    """``fn(x_g, *rest_g, *vectors_g, **kwargs)`` per segment g, concatenated over tokens.
+
+    x and ``rest`` [B, L, ...] are sliced along L; each of ``vectors`` [B, G, C] gives segment g its
+    [B, 1, C] row, broadcast over the segment's tokens.
+    """
+    if len(lengths) == 1:
+        return fn(x, *rest, *(v[:, :1] for v in vectors), **kwargs)
+    slices = [t.split(lengths, dim=1) for t in (x, *rest)]
+    return torch.cat([fn(*(s[g] for s in slices), *(v[:, g:g + 1] for v in vectors), **kwargs)
+                      for g in range(len(lengths))], dim=1)
 
 
 class InputLinear(nn.Linear):
@@ -123,16 +175,17 @@ def embed_time(tau: torch.Tensor, embedding: nn.Sequential, projection: nn.Seque
     return e, e0
 
 
-def embed_time_per_token(tau: torch.Tensor, clean_tokens: int, num_tokens: int, embedding: nn.Sequential,
-                         projection: nn.Sequential) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-token e [B, L, C] and e0 [B, L, 6, C]: the first ``clean_tokens`` at tau = 0, the rest at tau [B].
+def embed_time_segments(tau: torch.Tensor, clean_tokens: int, num_tokens: int, embedding: nn.Sequential,
+                        projection: nn.Sequential) -> TimeSegments:
+    """The first ``clean_tokens`` tokens at tau = 0, the other ``num_tokens - clean_tokens`` at tau [B].
 
     The embedding MLPs run on the two distinct values per sample, not on every token.
     """
-    e, e0 = embed_time(torch.stack([torch.zeros_like(tau), tau], dim=1), embedding, projection)
-    group = torch.ones(num_tokens, dtype=torch.long, device=tau.device)
-    group[:clean_tokens] = 0
-    return e[:, group], e0[:, group]
+    if clean_tokens == 0:
+        e, e0 = embed_time(tau[:, None], embedding, projection)
+        return TimeSegments(e, e0, (num_tokens,))
+    e, e0 = embed_time(torch.stack([torch.zeros_like(tau), tau], dim=1), embedding, projection)  # [B, 2, C], [B, 2, 6, C]
+    return TimeSegments(e, e0, (clean_tokens, num_tokens - clean_tokens))
 
 
 class TextEmbedding(nn.Sequential):
@@ -219,28 +272,33 @@ class DiTBlock(nn.Module):
         self.ffn = FeedForward(dim, ffn_dim)
         self.modulation = nn.Parameter(torch.randn(1, 6, dim) / dim**0.5)
 
-    def attention_inputs(self, x, e0, rope):
-        """Post-norm/RoPE q, k, v [B, H, L, D] and the six adaLN vectors. x [B, L, C] fp32; e0 [B, L, 6, C] fp32."""
-        mod = (self.modulation.float().unsqueeze(0) + e0).unbind(2)
-        dtype = self.self_attn.q.weight.dtype
-        q, k, v = self.self_attn(modulate(self.norm1(x.float()), mod[0], mod[1], dtype), rope=rope)
-        return (q, k, v), mod
+    def attention_inputs(self, x, time: TimeSegments, rope):
+        """Post-norm/RoPE q, k, v [B, H, L, D] and the adaLN state (six [B, G, C] fp32 vectors, segment lengths).
 
-    def finish(self, x, attn, mod, context, text_mask):
+        x [B, L, C] fp32; ``time`` the per-segment time embedding (its e0 [B, G, 6, C])."""
+        mod = (self.modulation.float().unsqueeze(0) + time.e0).unbind(2)  # 6 x [B, G, C]
+        dtype = self.self_attn.q.weight.dtype
+        normed = per_segment(modulate, time.lengths, self.norm1(x.float()), vectors=mod[:2], dtype=dtype)
+        q, k, v = self.self_attn(normed, rope=rope)
+        return (q, k, v), (mod, time.lengths)
+
+    def finish(self, x, attn, state, context, text_mask):
         """Everything after the self-attention core: o, gated residual, cross-attention, adaLN FFN."""
+        mod, lengths = state
         dtype = self.self_attn.q.weight.dtype
-        x = gated_residual(x, self.self_attn.o(merge_heads(attn)), mod[2])
+        x = per_segment(gated_residual, lengths, x, self.self_attn.o(merge_heads(attn)), vectors=mod[2:3])
         x = x + self.cross_attn(self.norm3(x).to(dtype), context, text_mask).float()
-        return gated_residual(x, self.ffn(modulate(self.norm2(x), mod[3], mod[4], dtype)), mod[5])
+        normed = per_segment(modulate, lengths, self.norm2(x), vectors=mod[3:5], dtype=dtype)
+        return per_segment(gated_residual, lengths, x, self.ffn(normed), vectors=mod[5:6])
 
-    def forward(self, x, e0, context, text_mask, rope, visible: int | None = None, world_kv=None):
+    def forward(self, x, time: TimeSegments, context, text_mask, rope, visible: int | None = None, world_kv=None):
         # x [B, L, C] fp32 residual stream; context [B, L_text, C]; rope: cos/sin [L, D/2]
-        (q, k, v), mod = self.attention_inputs(x, e0, rope)
+        (q, k, v), state = self.attention_inputs(x, time, rope)
         if world_kv is None:
             attn = world_attention(q, k, v, visible)
         else:
             attn = action_attention(q, k, v, *world_kv)
-        return self.finish(x, attn, mod, context, text_mask), (k, v)
+        return self.finish(x, attn, state, context, text_mask), (k, v)
 
 
 class Head(nn.Module):
@@ -253,9 +311,9 @@ class Head(nn.Module):
         self.modulation = nn.Parameter(torch.randn(1, 2, dim) / dim**0.5)
 
     def forward(self, x: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
-        # x [B, L, C]; e [B, L, C] fp32
-        shift, scale = (self.modulation.float().unsqueeze(0) + e.unsqueeze(2)).unbind(2)
-        return self.head(modulate(self.norm(x.float()), shift, scale, self.head.weight.dtype))
+        # x [B, L, C]; e [B, C] fp32: the time embedding of the segment x belongs to
+        shift, scale = (self.modulation.float() + e[:, None]).unbind(1)  # [B, C] each
+        return self.head(modulate(self.norm(x.float()), shift[:, None], scale[:, None], self.head.weight.dtype))
 
 
 def init_wan_parameters(name: str, module: nn.Module, normal_linears: set[str], zero_linears: set[str]) -> None:
@@ -296,6 +354,7 @@ __all__ = [
     "LayerNormFP32",
     "PatchEmbedding",
     "QKVProjection",
+    "RopeTables",
     "RMSNormFP32",
     "DiTBlock",
     "SelfAttention",
@@ -307,8 +366,10 @@ __all__ = [
     "modulate",
     "rope_angles",
     "sinusoidal_embedding",
+    "TimeSegments",
     "embed_time",
-    "embed_time_per_token",
+    "embed_time_segments",
+    "per_segment",
     "init_wan_parameters",
     "time_embedding_layers",
 ]

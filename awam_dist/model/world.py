@@ -29,10 +29,10 @@ from awam_dist.model.wan import (
     Head,
     PatchEmbedding,
     TextEmbedding,
-    embed_time_per_token,
+    RopeTables,
+    embed_time_segments,
     grid_positions,
     init_wan_parameters,
-    rope_angles,
     time_embedding_layers,
 )
 
@@ -74,6 +74,7 @@ class WorldExpert(nn.Module):
         # Tokens the Action Expert reads by default: RGB (history + future) and afd.
         self.visible_tokens = self.history_tokens + self.future_tokens * (1 + cfg.streams.afd)
         self.num_tokens = self.history_tokens + self.future_tokens * len(self.streams)
+        self.rope = RopeTables(self.positions, self.head_dim, w.rope_theta)  # cos/sin [num_tokens, D/2] per device
 
     def stream_modules(self, stream: str) -> tuple[PatchEmbedding, Head]:
         """(patch embedding, head) of a stream."""
@@ -89,12 +90,12 @@ class WorldExpert(nn.Module):
             for stream in self.streams[1:]:
                 nn.init.zeros_(getattr(module, f"{stream}_embedding"))
 
-    def positions(self, device) -> torch.Tensor:
-        """(t, h, w) RoPE positions [num_tokens, 3]: afd and heat reuse the RGB future slots'."""
+    def positions(self, device=None) -> torch.Tensor:
+        """(t, h, w) RoPE positions [num_tokens, 3], made on ``device``: afd and heat reuse the RGB future slots'."""
         slots = self.cfg.history_slots + self.cfg.future_slots
-        rgb = grid_positions(slots, *self.grid)
+        rgb = grid_positions(slots, *self.grid, device=device)
         future = rgb[self.history_tokens:]
-        return torch.cat([rgb] + [future] * (len(self.streams) - 1)).to(device)
+        return torch.cat([rgb] + [future] * (len(self.streams) - 1))
 
     def patchify(self, embedding: PatchEmbedding, latents: torch.Tensor) -> torch.Tensor:
         """[B, C, S, h, w] -> tokens [B, S*h/2*w/2, dim] in (slot, row, column) order."""
@@ -126,15 +127,15 @@ class WorldExpert(nn.Module):
             tokens.append(embedded + getattr(self, f"{stream}_embedding").to(embedded.dtype))
         x = torch.cat(tokens, dim=1).float()  # [B, L, dim], the fp32 residual stream
 
-        # History tokens are clean (tau = 0); every future token of every stream has tau_W.
-        e, e0 = embed_time_per_token(tau_w, self.history_tokens, self.num_tokens, self.time_embedding,
-                                     self.time_projection)  # [B, L, C], [B, L, 6, C]
+        # History tokens are clean (tau = 0); every future token of every stream has tau_W: two segments.
+        time = embed_time_segments(tau_w, self.history_tokens, self.num_tokens, self.time_embedding,
+                                   self.time_projection)  # e [B, 2, C], e0 [B, 2, 6, C]
         context = self.text_embedding(text)
         mask = None if text_mask is None else text_mask[:, None, None, :]
-        rope = rope_angles(self.positions(x.device), self.head_dim, self.cfg.world.rope_theta)
+        rope = self.rope(x.device)
         kv = []
         for block in self.blocks:
-            x, block_kv = block(x, e0, context, mask, rope, visible=self.visible_tokens)
+            x, block_kv = block(x, time, context, mask, rope, visible=self.visible_tokens)
             if keep_kv:
                 kv.append(block_kv)
         if not heads:
@@ -146,6 +147,6 @@ class WorldExpert(nn.Module):
             head = self.stream_modules(stream)[1]
             end = start + self.future_tokens
             channels = head.head.out_features // math.prod(self.patch)
-            out[stream] = self.unpatchify(head(x[:, start:end], e[:, start:end]), channels)
+            out[stream] = self.unpatchify(head(x[:, start:end], time.e[:, -1]), channels)  # future: tau_W
             start = end
         return out, kv
