@@ -353,3 +353,194 @@ def test_shard_source_batches_feed_the_model(tmp_path):
     assert only_human.batch(0, 0, HUMAN, torch.device("cpu"))["rgb"].shape[0] == 2
     with pytest.raises(DataSourceError, match="no data source has kind 'robot'"):
         only_human.batch(0, 0, ROBOT, torch.device("cpu"))
+
+
+# ------------------------------------------------------------------------------------------- shards from URLs
+
+@pytest.fixture
+def http_root(tmp_path):
+    """(directory, base URL) of an HTTP server on 127.0.0.1 serving ``tmp_path / 'www'``; it stops after the test
+    (and on its own after 10 minutes at the latest)."""
+    import functools
+    import threading
+    from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
+
+    class Quiet(SimpleHTTPRequestHandler):
+        def log_message(self, *args):
+            pass
+
+    root = tmp_path / "www"
+    root.mkdir()
+    server = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(Quiet, directory=str(root)))
+    server.daemon_threads = True
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    stop = threading.Timer(600, server.shutdown)
+    stop.daemon = True
+    stop.start()
+    try:
+        yield root, f"http://127.0.0.1:{server.server_address[1]}"
+    finally:
+        stop.cancel()
+        server.shutdown()
+        server.server_close()
+        thread.join(10)
+
+
+def url_source(local: dict, transport: str, base: str = "") -> dict:
+    """The source ``local`` (a glob over ``<dir>/<name>-NNNNNN.tar``) as URLs of ``transport`` with a {a..b} range."""
+    paths = sorted(Path(p) for p in __import__("glob").glob(local["shards"]))
+    first, last = paths[0].stem.rsplit("-", 1)[1], paths[-1].stem.rsplit("-", 1)[1]
+    name = paths[0].stem.rsplit("-", 1)[0]
+    if transport == "pipe":
+        pattern = f"pipe:cat {paths[0].parent}/{name}-{{{first}..{last}}}.tar"
+    else:
+        pattern = f"{base}/{paths[0].parent.name}/{name}-{{{first}..{last}}}.tar"
+    return {**local, "shards": pattern}
+
+
+@pytest.mark.parametrize("transport,workers", [("pipe", 0), ("http", 2)])
+def test_url_shards_read_and_resume_like_local_files(http_root, transport, workers):
+    www, base = http_root
+    local, _ = write_source(www, "r", ROBOT, 4, 3, seed=1)
+    remote = url_source(local, transport, base)
+    assert SampleStream([remote], 0, 1, 0, M).paths["r"][0] == (
+        f"pipe:cat {www}/r/r-000000.tar" if transport == "pipe" else f"{base}/r/r-000000.tar")
+    straight = SampleStream([remote], 1, 2, 3, M, num_workers=workers, buffer_size=4)
+    first = take(straight, 9)
+    state = json.loads(json.dumps(straight.state_dict()))
+    expected = take(straight, 12)
+    straight.close()
+    on_disk = SampleStream([local], 1, 2, 3, M, num_workers=workers, buffer_size=4)
+    assert keys(take(on_disk, 21)) == keys(first + expected)  # same split, shuffle and order as the local glob
+    on_disk.close()
+    resumed = SampleStream([remote], 1, 2, 3, M, num_workers=workers, buffer_size=4)
+    resumed.load_state_dict(state)
+    got = take(resumed, 12)
+    resumed.close()
+    assert keys(got) == keys(expected)
+    assert all(torch.equal(x["rgb"], y["rgb"]) and torch.equal(x["action"], y["action"]) for x, y in zip(got, expected))
+
+
+@pytest.mark.parametrize("transport", ["pipe", "http"])
+def test_bad_url_shards_are_counted(http_root, transport, caplog):
+    www, base = http_root
+    rng = np.random.default_rng(5)
+    with ShardWriter(www / "h" / "h-%06d.tar", max_samples=3) as writer:
+        for i in range(9):
+            sample = make_sample(rng, HUMAN)
+            if i == 1:
+                sample["heat"] = np.full((16, 3, 4, 4), np.nan, np.float32)
+            writer.write(f"h{i}", sample)
+    cut = writer.paths[2]
+    with tarfile.open(cut) as tar:
+        end = tar.getmember("h8.meta.json").offset  # at a member boundary: only the end marker tells
+    Path(cut).write_bytes(Path(cut).read_bytes()[:end])
+    # shard 3 does not exist: curl gets 404, cat exits 1
+    source = {"name": "h", "kind": HUMAN, "shards": (f"pipe:cat {www}/h/h-{{000000..000003}}.tar" if transport == "pipe"
+                                                     else f"{base}/h/h-{{000000..000003}}.tar")}
+    stream = SampleStream([source], 0, 1, 0, M, buffer_size=1)
+    with caplog.at_level(logging.WARNING, logger="awam_dist.data.shards"):
+        seen = []
+        while True:
+            sample = next(stream)
+            if sample["__epoch__"] > 0:
+                break
+            seen.append(sample["__key__"])
+    assert sorted(seen) == [f"h{i}" for i in (0, 2, 3, 4, 5, 6, 7)]
+    assert stream.bad_samples == 2 and stream.bad_shards == 1
+    messages = [r.getMessage() for r in caplog.records]
+    assert any("'h1'" in m and "heat.npy" in m and "NaN" in m for m in messages)
+    assert any("'h8'" in m and "end-of-archive" in m for m in messages)
+    assert any("unreadable shard" in m and "h-000003.tar" in m for m in messages)
+
+
+def test_fsspec_urls_glob_and_read(tmp_path):
+    fsspec = pytest.importorskip("fsspec")
+    local, written = write_source(tmp_path, "m", HUMAN, 3, 2, seed=4)
+    fs = fsspec.filesystem("memory")
+    for path in sorted(Path(tmp_path / "m").glob("*.tar")):
+        fs.pipe(f"/awam-test/m/{path.name}", path.read_bytes())
+    try:
+        stream = SampleStream([{**local, "shards": "memory://awam-test/m/*.tar"}], 0, 1, 0, M, buffer_size=1)
+        assert [Path(p).name for p in stream.paths["m"]] == ["m-000000.tar", "m-000001.tar", "m-000002.tar"]
+        assert all(p.startswith("memory://") for p in stream.paths["m"])
+        got = take(stream, 6)
+        assert sorted(keys(got)) == sorted(written)
+        assert keys(got) == keys(take(SampleStream([local], 0, 1, 0, M, buffer_size=1), 6))
+        with pytest.raises(DataSourceError, match="matches no file"):
+            SampleStream([{**local, "shards": "memory://awam-test/none/*.tar"}], 0, 1, 0, M)
+    finally:
+        fs.rm("/awam-test", recursive=True)
+
+
+@pytest.mark.slow
+def test_training_on_url_shards_resumes_exactly_on_two_ranks(http_root):
+    """Robot shards through ``pipe:cat``, human shards from the loopback HTTP server; 2 gloo ranks, 2 workers each."""
+    from tests.launch import final_params, launch, max_difference
+    from tests.test_engine import BASE, rows
+
+    www, base = http_root
+    human, _ = write_source(www, "human", HUMAN, shards=4, per_shard=6, seed=2)
+    rng = np.random.default_rng(1)
+    with ShardWriter(www / "robot" / "robot-%06d.tar", max_samples=6) as writer:
+        for i in range(24):
+            sample = make_sample(rng, ROBOT)
+            if i % 6 == 0:  # the first sample of every shard is bad
+                sample["rgb"][0, 0, 0, 0] = np.nan
+            writer.write(f"robot-{i:04d}", sample)
+    robot = url_source({"shards": str(www / "robot" / "*.tar")}, "pipe")["shards"]
+    human = url_source(human, "http", base)["shards"]
+    args = (*BASE, "train.steps=6", "checkpoint.every=3", "train.micro_batch_size=1", "data.shuffle_buffer=4",
+            "data.num_workers=2", "data.source=shards", "data.stats=[]",
+            f"data.sources=[{{name: robot, kind: robot, shards: ['{robot}']}}, "
+            f"{{name: human, kind: human, shards: ['{human}']}}]")
+    straight, resumed = www.parent / "straight", www.parent / "resumed"
+    launch(2, straight, *args)
+    launch(2, resumed, *args, "train.stop_at=3")
+    launch(2, resumed, *args)
+    assert max_difference(final_params(resumed), final_params(straight)) == 0.0
+    assert rows(resumed) == rows(straight)
+    assert rows(straight)[-1]["bad_samples"] >= 1 and all(r["loss"] is not None for r in rows(straight))
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_batches_collated_by_the_reader_stay_compact_until_the_device(tmp_path, workers):
+    robot, written = write_source(tmp_path, "r", ROBOT, 4, 3, seed=6)
+    stream = SampleStream([robot], 0, 1, 0, M, num_workers=workers, batch_size=3, buffer_size=2)
+    host = next(stream)
+    stream.close()
+    assert host["rgb"].dtype == torch.float16 and host["text"].dtype == torch.float16
+    assert host["afd"].dtype == torch.uint8 and host["heat"].dtype == torch.float32
+    assert host["action"].dtype == host["state"].dtype == torch.float32 and host["rgb"].shape[0] == 3
+
+    model = random_model()
+    source = ShardSource(CFG, model, 0, 1, [robot], num_workers=workers, buffer_size=2)
+    batch = source.batch(0, 0, ROBOT, torch.device("cpu"))
+    assert all(batch[k].dtype == torch.float32 for k in ("rgb", "afd", "heat", "text", "action", "state"))
+    assert source.wait_s > 0
+    # the same values as decoding each sample to float32 on the host (samples are recognised by their rgb)
+    for i in range(2):
+        match = [k for k, s in written.items() if torch.equal(torch.from_numpy(s["rgb"].astype(np.float32)),
+                                                              batch["rgb"][i])]
+        assert len(match) == 1
+        raw = written[match[0]]
+        assert torch.equal(batch["afd"][i], torch.from_numpy(raw["afd"].astype(np.float32) / 255.0))
+        n = raw["text"].shape[0]
+        assert torch.equal(batch["text"][i, :n], torch.from_numpy(raw["text"].astype(np.float32)))
+        assert not batch["text_mask"][i, n:].any() and batch["text_mask"][i, :n].all()
+
+    # a prefetched batch is not part of the saved position: a source resumed from it serves that batch first
+    source.prefetch(0, 1, ROBOT, torch.device("cpu"))
+    state = json.loads(json.dumps(source.state_dict()))
+    ahead = source.batch(0, 1, ROBOT, torch.device("cpu"))
+    with pytest.raises(RuntimeError, match="was prefetched"):
+        source.prefetch(1, 0, ROBOT, torch.device("cpu"))
+        source.batch(1, 1, ROBOT, torch.device("cpu"))
+    source.close()
+    resumed = ShardSource(CFG, model, 0, 1, [robot], num_workers=workers, buffer_size=2)
+    resumed.load_state_dict(state)
+    again = resumed.batch(0, 1, ROBOT, torch.device("cpu"))
+    resumed.close()
+    assert all(torch.equal(ahead[k], again[k]) for k in ("rgb", "afd", "heat", "text", "action", "state"))
+    assert resumed.cursor == 2

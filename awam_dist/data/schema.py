@@ -20,6 +20,8 @@ slots, ``F = future_slots``, ``T = F * frames_per_slot`` affordance fields)::
 
 Every array decodes to float32: uint8 affordance fields are divided by 255, float16 ones must
 already lie in [0, 1]; state and action may be float64 because raw robot logs often are.
+The training loader decodes ``compact`` instead (stored dtypes kept until the device, see
+data/batches.py).
 
 ``meta.json`` holds ``source`` ("human" | "robot", must equal the kind of the stream that
 reads it), ``dataset`` (non-empty; the key of the normalisation statistics), ``embodiment``,
@@ -146,8 +148,11 @@ def decode_meta(raw: bytes, cfg: ModelConfig, kind: str, shard: str, key: str) -
     return meta
 
 
-def decode_array(raw: bytes, spec: MemberSpec, shard: str, key: str) -> torch.Tensor:
-    """One ``.npy`` member as a float32 tensor, after every check of its spec."""
+def decode_array(raw: bytes, spec: MemberSpec, shard: str, key: str, compact: bool = False) -> torch.Tensor:
+    """One ``.npy`` member as a float32 tensor, after every check of its spec.
+
+    ``compact`` keeps latents, text and fields in their stored dtype (float16 / uint8 stay so; see
+    data/batches.py); state and action are float32 either way."""
     def bad(reason):
         return BadSample(reason, shard, key, spec.member)
 
@@ -170,22 +175,23 @@ def decode_array(raw: bytes, spec: MemberSpec, shard: str, key: str) -> torch.Te
             raise bad(f"length {length} outside [1, {spec.max_len}]")
     if array.dtype.kind == "f" and not np.isfinite(array).all():
         raise bad("holds NaN or inf")
-    if spec.name == "afd":
-        if array.dtype == np.uint8:
-            return torch.from_numpy(array.astype(np.float32) / 255.0)
-        if array.min() < 0 or array.max() > 1:
-            raise bad(f"values in [{float(array.min())}, {float(array.max())}], expected [0, 1]")
-    return torch.from_numpy(array.astype(np.float32))  # astype copies: the tensor owns its memory
+    if spec.name == "afd" and array.dtype != np.uint8 and (array.min() < 0 or array.max() > 1):
+        raise bad(f"values in [{float(array.min())}, {float(array.max())}], expected [0, 1]")
+    if compact and spec.dtypes != PROPRIO_DTYPES:
+        return torch.from_numpy(array.astype(array.dtype))  # as stored; astype copies, so the tensor owns it
+    if array.dtype == np.uint8:
+        return torch.from_numpy(array.astype(np.float32) / 255.0)
+    return torch.from_numpy(array.astype(np.float32))
 
 
 def validate(sample: dict, cfg: ModelConfig, kind: str, shard: str, key: str,
-             affordance_optional: bool = False) -> dict:
+             affordance_optional: bool = False, compact: bool = False) -> dict:
     """Decode and check one sample given as ``{member suffix: bytes}`` (e.g. ``{"rgb.npy": b"..."}``).
 
     Returns ``{"meta": dict, name: float32 tensor, ...}`` for the members of :func:`sample_spec`
     that are present; raises :class:`BadSample` naming member, shard and key on the first
     problem. Entries whose name starts with ``__`` (webdataset's ``__key__``, ``__url__``) are
-    bookkeeping and ignored.
+    bookkeeping and ignored. ``compact``: as :func:`decode_array`.
     """
     members = {name.lower(): raw for name, raw in sample.items() if not name.startswith("__")}
     for name in members:
@@ -198,7 +204,7 @@ def validate(sample: dict, cfg: ModelConfig, kind: str, shard: str, key: str,
     out = {"meta": decode_meta(members[META], cfg, kind, shard, key)}
     for spec in specs:
         if spec.member in members:
-            out[spec.name] = decode_array(members[spec.member], spec, shard, key)
+            out[spec.name] = decode_array(members[spec.member], spec, shard, key, compact)
         elif spec.required:
             raise BadSample("missing", shard, key, spec.member)
     return out

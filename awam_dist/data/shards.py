@@ -3,13 +3,15 @@
 **Format.** Samples follow :mod:`awam_dist.data.schema`; a shard is a plain (uncompressed)
 tar in webdataset's layout, ``<key>.<member>`` with a sample's members next to each other.
 :class:`ShardWriter` writes through webdataset's ``TarWriter`` with encoding off: this module
-encodes arrays itself with ``np.save(..., allow_pickle=False)`` and dicts as JSON. Reading
-uses :mod:`tarfile` directly (with webdataset's key/suffix split) rather than webdataset's
-pipeline: its error handlers get an exception, not the key and shard of the sample to skip,
-it takes a tar cut at a member boundary for a complete one, and its default decoders
-unpickle ``.pyd``/``.pickle`` members. Here the only decoders are numpy without pickle and
-json (:func:`schema.validate`), a shard without its end-of-archive marker counts as
-truncated, and a member's data is read only by the reader that owns its sample.
+encodes arrays itself with ``np.save(..., allow_pickle=False)`` and dicts as JSON. A shard is
+a local path or a URL (``pipe:``, ``http(s)://``, ``s3://``/``gs://`` through fsspec; see
+:mod:`awam_dist.data.urls`), opened by webdataset's ``gopen`` or fsspec and read once, front
+to back, as a stream by :mod:`tarfile` (with webdataset's key/suffix split) rather than
+webdataset's pipeline: its error handlers get an exception, not the key and shard of the
+sample to skip, it takes a tar cut at a member boundary for a complete one, and its default
+decoders unpickle ``.pyd``/``.pickle`` members. Here the only decoders are numpy without
+pickle and json (:func:`schema.validate`), a shard without its end-of-archive marker counts
+as truncated, and a member's data is kept only by the reader that owns its sample.
 
 **Statistics** (:func:`write_stats` / :func:`load_stats`): one JSON file beside a data set's
 shards, ``{"normalization": "mean_std", "datasets": {name: {"action": {"mean": [d_A],
@@ -36,7 +38,9 @@ source and slot): it is filled in read order and draw ``k`` takes entry
 delivery ``k`` picks the source from ``hash(seed, kind, slot, k)`` and cumulative weights,
 then validates that source's draws until one is good (so bad data does not shift the mix).
 All randomness is counter-based (sha256 of the parts), so a position is a few integers.
-Samples are decoded to float32 on the reading side (the worker, with workers).
+Samples are decoded on the reading side (the worker, with workers); for training
+(``batch_size`` set) they are decoded compactly and collated there into whole micro-batches
+that stay uint8/float16 until they reach the device (:mod:`awam_dist.data.batches`).
 
 **Bad data.** A sample that fails :func:`schema.validate` or lies in a truncated part of a
 shard is skipped, counted (``bad_samples``) and logged with shard and key; ``max_bad_in_a_row``
@@ -48,8 +52,8 @@ whole epoch without one readable sample, raises :class:`DataSourceError` naming 
 next ordinal in the shard, draw counter and the buffer as references ``[epoch, shard position,
 ordinal]`` (re-read from the shards on load), plus the mixing counter and bad counts. With
 workers (``torch.utils.data.DataLoader`` over an IterableDataset, in order, so delivery ``k``
-comes from worker ``k % W``) each worker sends its slot's state with every sample, so the
-saved state is exactly that of the samples delivered, not of those prefetched; a loader
+comes from worker ``k % W``) each worker sends its slot's state with every item (sample or
+batch), so the saved state is exactly that of the items delivered, not of those prefetched; a loader
 rebuilt at delivery ``k`` rotates its workers so that the first it serves is slot ``k % W``.
 A stream loaded from a state continues the exact sequence. ``restart(position)`` serves a
 different world size (or worker count): a fresh stream whose every hash also takes
@@ -59,7 +63,6 @@ world size, workers, rank); samples of the interrupted epoch may be seen again.
 
 from __future__ import annotations
 
-import glob
 import hashlib
 import io
 import json
@@ -67,11 +70,12 @@ import logging
 import os
 import random
 import tarfile
+import time
+from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import braceexpand
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
@@ -79,15 +83,18 @@ from webdataset import TarWriter
 from webdataset.tariterators import base_plus_ext
 
 from awam_dist.config import Config, ModelConfig
+from awam_dist.data.batches import DeviceCopy, collate, collate_host  # noqa: F401 (collate: for callers)
 from awam_dist.data.sampler import ROBOT
 from awam_dist.data.schema import KINDS, BadSample, validate
 from awam_dist.data.synthetic import sample_noise
+from awam_dist.data.urls import close_quietly, open_shard
+from awam_dist.data.urls import expand as expand_pattern
 from awam_dist.files import write_text_atomically
 from awam_dist.seeding import stable_seed
 
 log = logging.getLogger(__name__)
 
-STATE_VERSION = 1
+STATE_VERSION = 2  # 2: items may be batches (batch_size in the state)
 STATS_FORMAT = "mean_std"
 MIN_STD = 1e-6
 HASH_RANGE = 2.0 ** 63  # stable_seed returns 63-bit integers
@@ -306,28 +313,54 @@ def resolve_stats(stats) -> dict | None:
 
 # ----------------------------------------------------------------------------------------------------------- reading
 
-def _has_end_marker(f, offset: int) -> bool:
-    f.seek(offset)
-    tail = f.read(2 * tarfile.BLOCKSIZE)
-    return len(tail) == 2 * tarfile.BLOCKSIZE and not tail.strip(b"\0")
+class _Tail:
+    """A stream read through, counting its bytes and keeping the last ``KEEP`` of them (to check a tar's end)."""
+
+    KEEP = 64 * 1024
+
+    def __init__(self, stream):
+        self.stream, self.count, self.kept, self.chunks = stream, 0, 0, deque()
+
+    def read(self, size: int = -1) -> bytes:
+        data = self.stream.read(size)
+        if data:
+            self.count += len(data)
+            self.chunks.append(data)
+            self.kept += len(data)
+            while self.kept - len(self.chunks[0]) >= self.KEEP:
+                self.kept -= len(self.chunks.popleft())
+        return data
+
+    def has_end_marker(self, offset: int) -> bool:
+        """Whether the two zero blocks of a tar end-of-archive marker start at ``offset`` (reading on to them)."""
+        while self.count < offset + 2 * tarfile.BLOCKSIZE and self.read(offset + 2 * tarfile.BLOCKSIZE - self.count):
+            pass
+        data = b"".join(self.chunks)
+        first = self.count - len(data)
+        if offset < first:
+            raise RuntimeError(f"tar offset {offset} lies before the kept tail ({first}..{self.count})")
+        tail = data[offset - first: offset - first + 2 * tarfile.BLOCKSIZE]
+        return len(tail) == 2 * tarfile.BLOCKSIZE and not tail.strip(b"\0")
 
 
 def iter_shard(path: str, start: int = 0,
                keep: Callable[[int], bool] | None = None) -> Iterator[tuple[int, str | None, dict | None, str | None]]:
     """The sample groups of one shard in order, as ``(ordinal, key, members, error)``, from ordinal ``start`` on.
 
-    ``members`` maps a member suffix (``rgb.npy``) to its bytes; it is None, and no data is read, for a
-    group that ``keep(ordinal)`` rejects. ``error`` is set for a group the shard's truncation or
-    corruption cut off or made doubtful (the last group before the damage). Raises
-    :class:`ShardUnreadable` (on the first ``next``) when the file does not open as a tar archive.
+    ``path`` is a local path or a URL (:mod:`awam_dist.data.urls`); the shard is read once, front to
+    back, as a stream. ``members`` maps a member suffix (``rgb.npy``) to its bytes; it is None, and no
+    data is kept, for a group that ``keep(ordinal)`` rejects. ``error`` is set for a group the shard's
+    truncation or corruption cut off or made doubtful (the last group before the damage). Raises
+    :class:`ShardUnreadable` (on the first ``next``) when the shard does not open as a tar archive.
     """
     try:
-        f = open(path, "rb")
-    except OSError as exc:
-        raise ShardUnreadable(path, str(exc)) from None
-    with f:
+        stream = open_shard(path)
+    except Exception as exc:  # OSError, ValueError (no handler for the scheme), fsspec's own errors
+        raise ShardUnreadable(path, f"{type(exc).__name__}: {exc}") from None
+    try:
+        f = _Tail(stream)
         try:
-            tar = tarfile.open(fileobj=f, mode="r:")
+            tar = tarfile.open(fileobj=f, mode="r|")
         except (tarfile.TarError, OSError, EOFError) as exc:
             raise ShardUnreadable(path, f"not a tar archive ({exc})") from None
         ordinal, key, members, error, take = -1, None, None, None, False
@@ -351,7 +384,7 @@ def iter_shard(path: str, start: int = 0,
                         error = f"member '{suffix}' appears twice"
                     else:
                         members[suffix] = tar.extractfile(info).read()
-            if not _has_end_marker(f, tar.offset):
+            if not f.has_end_marker(tar.offset):
                 damage = "the shard ends without a tar end-of-archive marker (truncated)"
         except (tarfile.TarError, OSError, EOFError) as exc:
             damage = f"the shard is truncated or corrupt here ({type(exc).__name__}: {exc})"
@@ -363,6 +396,8 @@ def iter_shard(path: str, start: int = 0,
             if damage is not None:
                 error = damage
             yield ordinal, key, members if take else None, error if take else None
+    finally:
+        close_quietly(stream, path)
 
 
 def read_groups(path: str, ordinals: set[int]) -> dict[int, tuple[str | None, dict | None, str | None]]:
@@ -414,11 +449,11 @@ class SourceSpec:
         return cls(name, kind, tuple(str(s) for s in shards), weight)
 
     def expand(self) -> list[str]:
-        """The sorted shard files; :class:`DataSourceError` for a pattern that matches no file."""
+        """The sorted shards (paths or URLs, see :mod:`awam_dist.data.urls`); :class:`DataSourceError` for a
+        pattern that names none."""
         paths = set()
         for pattern in self.shards:
-            matched = [p for part in braceexpand.braceexpand(pattern) for p in glob.glob(part, recursive=True)]
-            matched = [p for p in matched if os.path.isfile(p)]
+            matched = expand_pattern(pattern)
             if not matched:
                 raise DataSourceError(f"data source '{self.name}': shard pattern {pattern} matches no file")
             paths.update(matched)
@@ -565,6 +600,7 @@ class _SlotPlan:
     buffer_size: int
     affordance_optional: bool
     where: str
+    batch_size: int | None = None
     state: dict = field(default_factory=dict)
 
 
@@ -603,7 +639,8 @@ class _SlotStream:
             try:
                 if raw.error is not None:
                     raise BadSample(raw.error, raw.shard, raw.key)
-                sample = validate(raw.members, plan.cfg, plan.kind, raw.shard, raw.key, plan.affordance_optional)
+                sample = validate(raw.members, plan.cfg, plan.kind, raw.shard, raw.key, plan.affordance_optional,
+                                  compact=plan.batch_size is not None)
             except BadSample as exc:
                 self.bad_samples += 1
                 self.bad_in_a_row += 1
@@ -619,6 +656,12 @@ class _SlotStream:
             sample.update(__key__=raw.key, __shard__=raw.shard, __source__=reader.spec.name, __epoch__=raw.ref[0])
             return sample
 
+    def item(self) -> dict:
+        """One sample, or with ``plan.batch_size`` that many collated (:func:`batches.collate_host`)."""
+        if self.plan.batch_size is None:
+            return self.next()
+        return collate_host([self.next() for _ in range(self.plan.batch_size)])
+
     def state_dict(self) -> dict:
         return {"draws": self.draws, "bad_samples": self.bad_samples, "bad_in_a_row": self.bad_in_a_row,
                 "bad_shards": self.bad_shards, "sources": {r.spec.name: r.state_dict() for r in self.readers}}
@@ -631,7 +674,7 @@ class _SlotStream:
 
 
 class _WorkerStreams(IterableDataset):
-    """DataLoader worker ``j`` of ``W`` runs slot ``(j + rotation) % W`` forever, sending its state with each sample."""
+    """DataLoader worker ``j`` of ``W`` runs slot ``(j + rotation) % W`` forever, sending its state with each item."""
 
     def __init__(self, plans: list[_SlotPlan], rotation: int):
         self.plans, self.rotation = plans, rotation
@@ -643,8 +686,8 @@ class _WorkerStreams(IterableDataset):
         worker = (info.id + self.rotation) % info.num_workers
         slot = _SlotStream(self.plans[worker])
         while True:
-            sample = slot.next()
-            yield worker, sample, slot.state_dict()
+            item = slot.item()
+            yield worker, item, slot.state_dict()
 
 
 class SampleStream:
@@ -655,11 +698,14 @@ class SampleStream:
     provenance ``__key__``, ``__shard__``, ``__source__`` and ``__epoch__``. ``stats``: None, a
     statistics file (or a list of them) or a loaded mapping; used for robot samples only.
     ``num_workers`` 0 reads in this process; more uses that many DataLoader worker processes.
+    ``batch_size``: None delivers samples; a number delivers batches of that many samples,
+    decoded compactly and collated by the reader (a worker), see :mod:`awam_dist.data.batches`.
+    ``pin_memory``: the DataLoader pins what its workers deliver (for a CUDA device).
     """
 
     def __init__(self, sources: Sequence, rank: int, world_size: int, seed: int, cfg: ModelConfig, stats=None,
                  max_bad_in_a_row: int = 20, *, num_workers: int = 0, buffer_size: int = 64,
-                 affordance_optional: bool = False):
+                 affordance_optional: bool = False, batch_size: int | None = None, pin_memory: bool = False):
         specs = [SourceSpec.parse(s) for s in sources]
         if not specs:
             raise ValueError("SampleStream needs at least one data source")
@@ -671,12 +717,12 @@ class SampleStream:
             raise ValueError(f"data source names must be unique, got {names}")
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} outside world size {world_size}")
-        if max_bad_in_a_row < 1 or num_workers < 0:
-            raise ValueError("max_bad_in_a_row must be at least 1 and num_workers at least 0")
+        if max_bad_in_a_row < 1 or num_workers < 0 or (batch_size is not None and batch_size < 1):
+            raise ValueError("max_bad_in_a_row and batch_size must be at least 1 and num_workers at least 0")
         self.kind = kinds.pop()
         self.specs, self.rank, self.world_size, self.seed, self.cfg = specs, rank, world_size, int(seed), cfg
         self.num_workers, self.buffer_size, self.max_bad_in_a_row = num_workers, buffer_size, max_bad_in_a_row
-        self.affordance_optional = affordance_optional
+        self.affordance_optional, self.batch_size, self.pin_memory = affordance_optional, batch_size, pin_memory
         self.paths = {s.name: s.expand() for s in specs}
         loaded = resolve_stats(stats)
         self.normalizer = Normalizer(loaded, cfg) if loaded is not None and self.kind == ROBOT else None
@@ -695,29 +741,30 @@ class SampleStream:
         where = f"rank {self.rank}/{self.world_size}" + (f" worker {worker}/{w}" if self.num_workers else "")
         return _SlotPlan(self.kind, self.cfg, self.specs, self.paths, self.rank * w + worker, self.world_size * w,
                          self.seed, self.origin, self.normalizer, self.max_bad_in_a_row, self.buffer_size,
-                         self.affordance_optional, where, self._slot_states[worker])
+                         self.affordance_optional, where, self.batch_size, self._slot_states[worker])
 
     def __iter__(self) -> SampleStream:
         return self
 
     def __next__(self) -> dict:
+        """The next sample (or batch, with ``batch_size``)."""
         if self.num_workers == 0:
             if self._local is None:
                 self._local = _SlotStream(self._plan(0))
-            sample = self._local.next()
+            item = self._local.item()
         else:
             if self._loader_iter is None:
                 plans = [self._plan(w) for w in range(self.num_workers)]
                 loader = DataLoader(_WorkerStreams(plans, self.delivered % self.num_workers), batch_size=None,
-                                    num_workers=self.num_workers, in_order=True)
+                                    num_workers=self.num_workers, in_order=True, pin_memory=self.pin_memory)
                 self._loader_iter = iter(loader)
-            worker, sample, state = next(self._loader_iter)
+            worker, item, state = next(self._loader_iter)
             if worker != self.delivered % self.num_workers:
-                raise RuntimeError(f"DataLoader delivered worker {worker}'s sample out of turn "
+                raise RuntimeError(f"DataLoader delivered worker {worker}'s item out of turn "
                                    f"(expected worker {self.delivered % self.num_workers})")
             self._slot_states[worker] = state
         self.delivered += 1
-        return sample
+        return item
 
     def _states(self) -> list[dict]:
         if self._local is not None:
@@ -735,12 +782,12 @@ class SampleStream:
 
     def state_dict(self) -> dict:
         return {"version": STATE_VERSION, "kind": self.kind, "rank": self.rank, "world_size": self.world_size,
-                "num_workers": self.num_workers, "seed": self.seed, "origin": self.origin,
-                "delivered": self.delivered, "sources": [s.name for s in self.specs], "slots": self._states()}
+                "num_workers": self.num_workers, "batch_size": self.batch_size, "seed": self.seed,
+                "origin": self.origin, "delivered": self.delivered, "sources": [s.name for s in self.specs], "slots": self._states()}
 
     def load_state_dict(self, state: dict) -> None:
         ours = self.state_dict()
-        for name in ("version", "kind", "rank", "world_size", "num_workers", "seed", "sources"):
+        for name in ("version", "kind", "rank", "world_size", "num_workers", "batch_size", "seed", "sources"):
             if state.get(name) != ours[name]:
                 raise ValueError(f"{self.kind} data state was saved with {name}={state.get(name)!r}, this stream has "
                                  f"{ours[name]!r}: an exact resume is impossible; use restart(position)")
@@ -799,69 +846,87 @@ def read_samples(sources: Sequence, kind: str, cfg: ModelConfig, count: int, sta
 
 # ------------------------------------------------------------------------------------------------- trainer source
 
-def collate(samples: list[dict], device) -> dict:
-    """Stack the tensors of the samples; pad 'text' to the longest and add 'text_mask' (False on padding).
-
-    A tensor that only some samples have (afd/heat with ``affordance_optional``) is left out of the batch."""
-    names = [k for k, v in samples[0].items() if isinstance(v, torch.Tensor) and all(k in s for s in samples)]
-    batch = {}
-    for name in names:
-        if name == "text":
-            longest = max(s["text"].shape[0] for s in samples)
-            text = torch.zeros(len(samples), longest, samples[0]["text"].shape[1])
-            mask = torch.zeros(len(samples), longest, dtype=torch.bool)
-            for i, s in enumerate(samples):
-                text[i, : s["text"].shape[0]] = s["text"]
-                mask[i, : s["text"].shape[0]] = True
-            batch["text"], batch["text_mask"] = text.to(device), mask.to(device)
-        else:
-            batch[name] = torch.stack([s[name] for s in samples]).to(device)
-    return batch
-
-
 class ShardSource:
     """Micro-batches from webdataset shards, with :class:`~awam_dist.data.synthetic.SyntheticSource`'s interface.
 
-    One :class:`SampleStream` per kind that ``sources`` names. ``batch`` draws
-    ``train.micro_batch_size`` samples of the kind from this rank's stream and adds the
-    per-sample 'noise' of :func:`sample_noise`, seeded by the global sample index exactly as
-    the synthetic source does. Robot batches carry 'action' and 'state', human batches neither.
+    One :class:`SampleStream` per kind that ``sources`` names, delivering whole micro-batches of
+    ``train.micro_batch_size`` samples collated by the reader (with workers, in the worker) in
+    their stored dtypes. ``batch`` moves the next one of the kind to the device as float32
+    (:mod:`awam_dist.data.batches`) and adds the per-sample 'noise' of :func:`sample_noise`,
+    seeded by the global sample index exactly as the synthetic source does. Robot batches carry
+    'action' and 'state', human batches neither.
+
+    ``prefetch(step, micro, kind, device)`` reads the micro-batch that will be asked for next and
+    starts its copy to the device (non-blocking), so that the ``batch`` call with the same
+    arguments finds it there; ``state_dict`` stays that of the batches handed out, so a
+    checkpoint taken with a batch in flight resumes with that batch. ``wait_s`` is the time spent
+    blocked on the loader (the stream's ``next``) only: neither the copy nor the noise draws.
+    ``pin_memory`` (default: when CUDA is available) pins the workers' batches.
     """
 
     def __init__(self, cfg: Config, model, rank: int, world_size: int, sources: Sequence, *, stats=None,
                  num_workers: int = 0, max_bad_in_a_row: int = 20, buffer_size: int = 64,
-                 affordance_optional: bool = False):
+                 affordance_optional: bool = False, pin_memory: bool | None = None):
         self.cfg, self.model, self.rank, self.world_size = cfg, model, rank, world_size
         self.batch_size = cfg.train.micro_batch_size
         self.cursor = 0  # micro-batches served
+        self.wait_s = 0.0
+        pin_memory = torch.cuda.is_available() if pin_memory is None else pin_memory
         specs = [SourceSpec.parse(s) for s in sources]
         stats = resolve_stats(stats)
         self.streams = {kind: SampleStream([s for s in specs if s.kind == kind], rank, world_size, cfg.run.seed,
                                            cfg.model, stats, max_bad_in_a_row, num_workers=num_workers,
-                                           buffer_size=buffer_size, affordance_optional=affordance_optional)
+                                           buffer_size=buffer_size, affordance_optional=affordance_optional,
+                                           batch_size=self.batch_size, pin_memory=pin_memory and num_workers > 0)
                         for kind in KINDS if any(s.kind == kind for s in specs)}
         if not self.streams:
             raise ValueError("ShardSource needs at least one data source")
+        self._ahead: tuple[tuple[int, int, str], DeviceCopy, dict] | None = None  # prefetched, with state before
 
     @classmethod
     def from_config(cls, cfg: Config, model, rank: int, world_size: int) -> ShardSource:
         """From ``data.sources``, ``data.stats``, ``data.num_workers``, ``data.max_bad_in_a_row``,
-        ``data.shuffle_buffer``, ``data.affordance_optional`` and ``data.human_subset`` (data/subset.py)."""
+        ``data.shuffle_buffer``, ``data.affordance_optional`` and ``data.human_subset`` (data/subset.py);
+        memory is pinned for a CUDA run."""
         from awam_dist.data.subset import with_human_subset  # it builds on SourceSpec
 
         data = cfg.data
         sources = with_human_subset(data.sources, data.human_subset)
         return cls(cfg, model, rank, world_size, sources, stats=list(data.stats) or None,
                    num_workers=data.num_workers, max_bad_in_a_row=data.max_bad_in_a_row,
-                   buffer_size=data.shuffle_buffer, affordance_optional=data.affordance_optional)
+                   buffer_size=data.shuffle_buffer, affordance_optional=data.affordance_optional,
+                   pin_memory=torch.cuda.is_available() and cfg.dist.device != "cpu")
 
-    def batch(self, step: int, micro: int, kind: str, device: torch.device) -> dict:
-        """This rank's micro-batch: collated samples plus 'text_mask' and the per-sample 'noise' draws."""
+    def _stream(self, kind: str) -> SampleStream:
         if kind not in self.streams:
             raise DataSourceError(f"a {kind} micro-batch was asked for but no data source has kind '{kind}' "
                                   f"(sources cover: {', '.join(self.streams)})")
-        stream = self.streams[kind]
-        batch = collate([next(stream) for _ in range(self.batch_size)], device)
+        return self.streams[kind]
+
+    def _read(self, kind: str, device) -> DeviceCopy:
+        stream = self._stream(kind)
+        start = time.perf_counter()
+        host = next(stream)
+        self.wait_s += time.perf_counter() - start
+        return DeviceCopy(host, device)
+
+    def prefetch(self, step: int, micro: int, kind: str, device: torch.device) -> None:
+        """Read the micro-batch ``batch(step, micro, kind, device)`` will return and start its copy (see above)."""
+        if self._ahead is None and kind in self.streams:
+            before = self.streams[kind].state_dict()
+            self._ahead = ((step, micro, kind), self._read(kind, device), before)
+
+    def batch(self, step: int, micro: int, kind: str, device: torch.device) -> dict:
+        """This rank's micro-batch: collated samples plus 'text_mask' and the per-sample 'noise' draws."""
+        if self._ahead is not None:
+            wanted, copy, _ = self._ahead
+            if wanted != (step, micro, kind):
+                raise RuntimeError(f"micro-batch (step, micro, kind) {wanted} was prefetched but "
+                                   f"{(step, micro, kind)} was asked for")
+            self._ahead = None
+        else:
+            copy = self._read(kind, device)
+        batch = copy.take()
         first = self.rank * self.batch_size
         batch["noise"] = sample_noise(self.model, self.cfg.run.seed, step, micro,
                                       range(first, first + self.batch_size), device)
@@ -870,25 +935,33 @@ class ShardSource:
 
     @property
     def bad_samples(self) -> int:
-        return sum(stream.bad_samples for stream in self.streams.values())
+        """Bad samples skipped in the batches handed out (cumulative over resumes)."""
+        return sum(int(slot.get("bad_samples", 0)) for stream in self.state_dict()["streams"].values()
+                   for slot in stream["slots"])
 
     def state_dict(self) -> dict:
-        return {"cursor": self.cursor, "rank": self.rank, "world_size": self.world_size,
-                "streams": {kind: stream.state_dict() for kind, stream in self.streams.items()}}
+        """The position after the batches handed out (a prefetched batch is not yet one of them)."""
+        streams = {kind: stream.state_dict() for kind, stream in self.streams.items()}
+        if self._ahead is not None:
+            streams[self._ahead[0][2]] = self._ahead[2]
+        return {"cursor": self.cursor, "rank": self.rank, "world_size": self.world_size, "streams": streams}
 
     def load_state_dict(self, state: dict) -> None:
         if sorted(state["streams"]) != sorted(self.streams):
             raise ValueError(f"data state has streams {sorted(state['streams'])}, this source {sorted(self.streams)}")
+        self._ahead = None
         self.cursor = int(state["cursor"])
         for kind, stream in self.streams.items():
             stream.load_state_dict(state["streams"][kind])
 
     def restart(self, step: int) -> None:
         """Position after ``step`` optimiser steps on a changed world size: every stream restarts salted by ``step``."""
+        self._ahead = None
         self.cursor = step * self.cfg.train.grad_accum
         for stream in self.streams.values():
             stream.restart(step)
 
     def close(self) -> None:
+        self._ahead = None
         for stream in self.streams.values():
             stream.close()

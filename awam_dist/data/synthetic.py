@@ -16,6 +16,8 @@ format, for the shard tests and the loader benchmark.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import torch
 
@@ -34,6 +36,7 @@ class SyntheticSource:
         self.rank, self.world_size = rank, world_size
         self.batch_size = cfg.train.micro_batch_size
         self.cursor = 0  # micro-batches served
+        self.wait_s = 0.0  # time spent making batches (this source is its own loader)
         g = torch.Generator().manual_seed(stable_seed(cfg.run.seed, "prototypes"))
         self.prototypes = [self._random_sample(g, robot=True) for _ in range(PROTOTYPES)]
 
@@ -63,13 +66,18 @@ class SyntheticSource:
             sample["afd"] = sample["afd"].clamp(0, 1)
         return sample
 
+    def prefetch(self, step: int, micro: int, kind: str, device: torch.device) -> None:
+        """Nothing to read ahead: a batch is computed when asked for."""
+
     def batch(self, step: int, micro: int, kind: str, device: torch.device) -> dict:
         """This rank's micro-batch: collated samples plus 'text_mask' and the per-sample 'noise' draws."""
+        start = time.perf_counter()
         first = self.rank * self.batch_size
         indices = range(first, first + self.batch_size)
         samples = [self.sample(step, micro, i, kind) for i in indices]
         batch = {k: torch.stack([s[k] for s in samples]).to(device) for k in samples[0]}
         batch["text_mask"] = torch.ones(batch["text"].shape[:2], dtype=torch.bool, device=device)
+        self.wait_s += time.perf_counter() - start
         batch["noise"] = sample_noise(self.model, self.cfg.run.seed, step, micro, indices, device)
         self.cursor += 1
         return batch

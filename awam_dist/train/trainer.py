@@ -91,6 +91,16 @@ def parts_pending(later: list[str]) -> frozenset[str]:
     return frozenset().union(*(PARTS_RUN[name] for name in later))
 
 
+def next_micro(cfg: Config, step: int, micro: int, kinds: list[str], end: int) -> tuple[int, int, str] | None:
+    """(step, micro, kind) of the micro-batch after ``micro`` of ``step`` (whose kinds are ``kinds``), None at the end:
+    what the data source prefetches while this one computes."""
+    if micro + 1 < len(kinds):
+        return step, micro + 1, kinds[micro + 1]
+    if step + 1 < end:
+        return step + 1, 0, batch_kinds(cfg.run.seed, step + 1, cfg.train.grad_accum, cfg.data.robot_fraction)[0]
+    return None
+
+
 def fills_affordance(cfg: Config) -> bool:
     """Stage II makes afd/heat labels from a predicted World for every micro-batch: decided from the config
     (a robot source with ``has_affordance: false``), never from a batch, so every rank runs the same modules."""
@@ -254,16 +264,19 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
         plans = [curriculum.micro_plan(cfg.schedule, plan, cfg.run.seed, state.step, micro, kind, batch_size,
                                        grad_accum, cfg.model.loss.action, cfg.model.streams.independent_pipeline)
                  for micro, kind in enumerate(kinds)]
-        terms, data_s, flops, tokens = [], 0.0, 0.0, 0
+        terms, flops, tokens = [], 0.0, 0
+        waited = source.wait_s  # data wait: time blocked on the loader only
         for micro, (kind, micro_plan) in enumerate(zip(kinds, plans)):
-            fetch = time.perf_counter()
             batch, noise = micro_inputs(source.batch(state.step, micro, kind, env.device), micro_plan)
-            data_s += time.perf_counter() - fetch
+            upcoming = next_micro(cfg, state.step, micro, kinds, end)
+            if upcoming is not None:  # its copy to the device overlaps this micro-batch's compute
+                source.prefetch(*upcoming, env.device)
             pending = parts_pending([p.path for p in plans[micro + 1:]])
             terms.append((kind, engine.micro_step(batch, 1 / grad_accum, pending, noise=noise,
                                                   **loss_kwargs(micro_plan, cfg))))
             flops += micro_flops(cfg, micro_plan, batch, terms[-1][1])
             tokens += batch_size * tokens_per_sample * (micro_plan.path != curriculum.CODEC_ONLY)
+        data_s = source.wait_s - waited
         logged = reduce_terms(terms, env, source.bad_samples)
         report = engine.optimizer_step(skip=not all(math.isfinite(logged[name]) for name in TERMS if name in logged))
         state.step += 1

@@ -1,0 +1,80 @@
+"""Micro-batches: collated where the samples are read, kept in their stored dtypes, made float32 on the device.
+
+:func:`collate_host` stacks the samples of one micro-batch (in the DataLoader worker that read
+them): latents and text stay float16 when stored so, affordance fields stay uint8, so a batch
+crosses the worker queue, pinned memory and the host-to-device copy at half or a quarter of
+its float32 size. Where the samples of one batch differ in dtype (a data set mixing uint8 and
+float16 fields) that entry is made float32 on the host. Text is padded to the longest in the
+batch, with ``text_mask`` (False on padding).
+
+:class:`DeviceCopy` issues the copy to the device at once (``non_blocking``; on CUDA on a side
+stream, so the next micro-batch moves while the current one computes) and :meth:`DeviceCopy.take`
+waits for it and converts on the device: uint8 fields to ``x / 255`` and every other floating
+entry to float32, which gives exactly the values of decoding to float32 on the host.
+"""
+
+from __future__ import annotations
+
+from contextlib import nullcontext
+
+import torch
+
+_copy_streams: dict = {}
+
+
+def as_float32(name: str, tensor: torch.Tensor) -> torch.Tensor:
+    """A stored entry as the model reads it: uint8 affordance fields / 255, floats as float32, masks unchanged."""
+    if tensor.dtype == torch.bool:
+        return tensor
+    if tensor.dtype == torch.uint8:
+        if name != "afd":
+            raise ValueError(f"'{name}' is uint8; only the affordance fields ('afd') may be stored so")
+        return tensor.float() / 255
+    return tensor.float()
+
+
+def collate_host(samples: list[dict]) -> dict[str, torch.Tensor]:
+    """Stack the tensors that every sample has (see the module docstring); other entries are left out."""
+    names = [k for k, v in samples[0].items() if isinstance(v, torch.Tensor) and all(k in s for s in samples)]
+    batch = {}
+    for name in names:
+        parts = [s[name] for s in samples]
+        if len({p.dtype for p in parts}) > 1:
+            parts = [as_float32(name, p) for p in parts]
+        if name == "text":
+            longest = max(p.shape[0] for p in parts)
+            text = parts[0].new_zeros(len(parts), longest, parts[0].shape[1])
+            mask = torch.zeros(len(parts), longest, dtype=torch.bool)
+            for i, p in enumerate(parts):
+                text[i, : p.shape[0]] = p
+                mask[i, : p.shape[0]] = True
+            batch["text"], batch["text_mask"] = text, mask
+        else:
+            batch[name] = torch.stack(parts)
+    return batch
+
+
+class DeviceCopy:
+    """A host batch on its way to ``device``: the copy starts now, :meth:`take` returns the float32 batch."""
+
+    def __init__(self, host: dict[str, torch.Tensor], device):
+        self.device = torch.device(device)
+        self.stream = None
+        if self.device.type == "cuda":
+            key = self.device.index if self.device.index is not None else torch.cuda.current_device()
+            self.stream = _copy_streams.setdefault(key, torch.cuda.Stream(self.device))
+        with torch.cuda.stream(self.stream) if self.stream is not None else nullcontext():
+            self.moved = {k: v.to(self.device, non_blocking=True) for k, v in host.items()}
+
+    def take(self) -> dict[str, torch.Tensor]:
+        if self.stream is not None:  # the compute stream waits for the copy; the memory stays valid for it
+            current = torch.cuda.current_stream(self.device)
+            current.wait_stream(self.stream)
+            for tensor in self.moved.values():
+                tensor.record_stream(current)
+        return {k: as_float32(k, v) for k, v in self.moved.items()}
+
+
+def collate(samples: list[dict], device) -> dict[str, torch.Tensor]:
+    """:func:`collate_host` then the float32 batch on ``device`` (for fixed sample sets such as validation)."""
+    return DeviceCopy(collate_host(samples), device).take()
