@@ -8,7 +8,9 @@ import copy
 import pytest
 import torch
 
-from awam_dist.model.joint import dense_masked_attention, joint_attention_mask, joint_layer
+from awam_dist.config import load_config
+from awam_dist.model import AffordanceWAM
+from awam_dist.model.joint import attends, dense_masked_attention, joint_attention_mask, joint_layer
 from awam_dist.model.wan import DiTBlock, TimeSegments, grid_positions, rope_angles
 from tests.conftest import random_model
 
@@ -114,7 +116,8 @@ def _layer_inputs(block: DiTBlock, tokens: int, positions, head_dim: int, genera
 
 @pytest.mark.parametrize("heat_to_action", [False, True])
 @pytest.mark.parametrize("with_heat", [True, False])
-def test_decomposition_equals_dense_reference(generator, heat_to_action, with_heat):
+@pytest.mark.parametrize("with_afd", [True, False])
+def test_decomposition_equals_dense_reference(generator, heat_to_action, with_heat, with_afd):
     """A World block and an Action block: decomposition vs one dense masked SDPA over all tokens."""
     torch.manual_seed(0)
     heads, head_dim, grid = 4, 16, (2, 3)
@@ -123,9 +126,9 @@ def test_decomposition_equals_dense_reference(generator, heat_to_action, with_he
     for p in list(world_block.parameters()) + list(action_block.parameters()):
         p.data.normal_(0, 0.2)
     per_slot = grid[0] * grid[1]
-    lengths = {"rgb": 5 * per_slot, "afd": 3 * per_slot, "heat": 3 * per_slot if with_heat else 0}
+    lengths = {"rgb": 5 * per_slot, "afd": 3 * per_slot * with_afd, "heat": 3 * per_slot * with_heat}
     rgb_pos = grid_positions(5, *grid)
-    world_pos = torch.cat([rgb_pos] + [rgb_pos[2 * per_slot:]] * (1 + with_heat))
+    world_pos = torch.cat([rgb_pos] + [rgb_pos[2 * per_slot:]] * (with_afd + with_heat))
     action_pos = torch.stack([torch.linspace(1.4, 4.4, 13), -torch.ones(13), -torch.ones(13)], -1)
     world = _layer_inputs(world_block, sum(lengths.values()), world_pos, head_dim, generator, 64)
     action = _layer_inputs(action_block, 13, action_pos, head_dim, generator, 32)
@@ -145,3 +148,72 @@ def test_dense_reference_is_a_real_mask():
     out = dense_masked_attention(q, k, v2, mask)
     assert torch.equal(out[:, :, :3], base[:, :, :3])
     assert not torch.equal(out[:, :, 3], base[:, :, 3])
+
+
+# ----------------------------------------------------------------------------- ablation rows
+
+NO_AFD = ("model.streams.afd=false", "model.streams.heat=true")
+
+
+def test_without_scalar_affordance_heat_reads_rgb_and_heat_and_action_reads_rgb(generator):
+    """The "w/o Scalar Affordance" row: heat without afd, the mask of joint.attends with afd absent."""
+    assert attends(streams=("rgb", "heat", "action")) == {"rgb": {"rgb"}, "heat": {"rgb", "heat"},
+                                                         "action": {"rgb", "action"}}
+    model = random_model(*NO_AFD)
+    assert model.world.streams == ["rgb", "heat"] and model.codec is None
+    w = model.world
+    inputs = model.example_inputs(2, generator)
+    _, kv = w(inputs["world"], inputs["tau_w"], inputs["history"], inputs["text"], None)
+    lengths = {"rgb": w.history_tokens + w.future_tokens, "heat": w.future_tokens,
+               "action": 1 + model.cfg.action.chunk}
+    mask = joint_attention_mask(lengths)
+    allowed = mask[-1, : w.num_tokens]
+    assert int(allowed.sum()) == w.history_tokens + w.future_tokens  # RGB only
+    for (k, v), (read_k, read_v) in zip(kv, model.action_reads(kv), strict=True):
+        assert torch.equal(read_k, k[:, :, allowed]) and torch.equal(read_v, v[:, :, allowed])
+    base = _run(model, inputs)
+    heat = _run(model, _perturbed(inputs, "world", "heat"))
+    assert _changed(heat["heat"], base["heat"]) > 1e-4
+    assert torch.equal(heat["rgb"], base["rgb"]) and torch.equal(heat["action"], base["action"])
+    rgb = _run(model, _perturbed(inputs, "world", "rgb"))
+    assert _changed(rgb["heat"], base["heat"]) > 1e-4 and _changed(rgb["action"], base["action"]) > 1e-4
+    terms = model.loss(model.example_batch(2, generator=generator), generator=generator)
+    assert {"loss_rgb", "loss_heat", "loss_action"} <= set(terms) and not {"loss_afd", "loss_rec"} & set(terms)
+
+
+def _trainable(model) -> int:
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+@pytest.mark.parametrize("size", ["toy", "paper"])
+def test_late_fusion_matches_the_full_model_in_parameters_and_tokens(size):
+    from tests.conftest import CONFIGS
+
+    path = CONFIGS / "model" / ("toy.yaml" if size == "toy" else "awam_5b.yaml")
+    with torch.device("meta"):
+        full = AffordanceWAM(load_config(path).model)
+        late = AffordanceWAM(load_config(path, ["model.streams.late_fusion=true"]).model)
+    print(f"{size}: trainable parameters full {_trainable(full):,}, late fusion {_trainable(late):,}")
+    assert abs(_trainable(late) - _trainable(full)) <= 0.01 * _trainable(full)
+    assert late.world.visible_tokens == full.world.visible_tokens  # the fusion reads the same 640 World tokens
+
+
+def test_late_fusion_communicates_only_through_the_final_fusion_block(generator):
+    model = random_model("model.streams.late_fusion=true")
+    inputs = model.example_inputs(2, generator)
+    _, kv = model.world(inputs["world"], inputs["tau_w"], inputs["history"], inputs["text"], None)
+    reads = model.action_reads(kv)
+    n = model.world.visible_tokens
+    assert reads[:-1] == [None] * (len(model.action.blocks) - 1)
+    assert torch.equal(reads[-1][0], kv[-1][0][:, :, :n]) and torch.equal(reads[-1][1], kv[-1][1][:, :, :n])
+    outputs = []
+    hooks = [block.register_forward_hook(lambda m, a, out: outputs.append(out[0].clone()))
+             for block in model.action.blocks]
+    base = _run(model, inputs)
+    before = list(outputs)
+    outputs.clear()
+    moved = _run(model, _perturbed(inputs, "world", "rgb"))
+    for hook in hooks:
+        hook.remove()
+    assert all(torch.equal(a, b) for a, b in zip(before[:-1], outputs[:-1]))  # no World before the fusion block
+    assert _changed(before[-1], outputs[-1]) > 1e-4 and _changed(moved["action"], base["action"]) > 1e-4

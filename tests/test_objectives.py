@@ -6,6 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from awam_dist.model import flow
 from tests.conftest import random_model
 
 
@@ -93,3 +94,69 @@ def test_adaptation_without_predicted_samples_matches_the_joint_action_loss_on_a
     stage2 = model(batch, objective="adaptation", noise=noise, lambda_action=1.0)
     joint = model(batch, noise=noise, action_path="joint", lambda_action=1.0)
     torch.testing.assert_close(stage2["loss_action"], joint["loss_action"], rtol=1e-5, atol=1e-6)
+
+
+def _record_predictions(model) -> list[tuple[int, float]]:
+    """(steps, shift) of every predict_world call from now on."""
+    calls, original = [], model.predict_world
+
+    def predict_world(history, text, text_mask, prior, steps=None, shift=None):
+        calls.append((steps, shift))
+        return original(history, text, text_mask, prior, steps, shift)
+
+    model.predict_world = predict_world
+    return calls
+
+
+def test_training_predicts_worlds_with_the_inference_world_schedule_by_default(generator):
+    from awam_dist.config import SamplerConfig
+
+    model = random_model()
+    batch = model.example_batch(2, generator=generator)
+    noise = model.draw_noise(2, torch.Generator().manual_seed(5))
+    calls = _record_predictions(model)
+    model(batch, noise=noise, action_path="fixed", condition="predicted")
+    model(batch, objective="adaptation", noise=noise, predicted_samples=1)
+    inference = SamplerConfig()
+    assert calls == [(inference.world_steps, inference.world_shift)] * 2 == [(35, 5.0)] * 2
+
+
+def test_the_independent_pipeline_in_stage2_reads_completed_worlds_only(generator):
+    model = random_model("model.streams.independent_pipeline=true")
+    model.requires_grad_(False)
+    batch = model.example_batch(4, generator=generator)
+    noise = model.draw_noise(4, torch.Generator().manual_seed(9))
+    assert bool((noise["tau_w"] > 0.05).all())
+    seen = []
+    hook = model.world.register_forward_hook(lambda m, args, out: seen.append(args[1].clone()))
+    model(batch, objective="adaptation", noise=noise, predicted_samples=1, predicted_world_steps=2)
+    hook.remove()
+    assert torch.equal(seen[-1], torch.zeros(4))  # the clean World and the predicted one, both at tau = 0
+    terms = model(batch, objective="adaptation", noise=noise, predicted_samples=0)
+    world = {"rgb": batch["rgb"][:, :, 2:], "afd": model.codec(batch["afd"])[0], "heat": batch["heat"]}
+    fixed = model.action_velocity_fixed_world(world, batch["rgb"][:, :, :2], batch["text"], batch["text_mask"],
+                                              flow.interpolate(batch["action"], noise["action"], noise["tau_a"]),
+                                              noise["tau_a"], batch["state"])
+    expected = flow.flow_loss(fixed, flow.velocity_target(batch["action"], noise["action"]))
+    torch.testing.assert_close(terms["loss_action"], expected, rtol=1e-5, atol=1e-6)
+
+
+def test_stage2_without_predicted_samples_on_labelled_data_predicts_no_world(generator):
+    from awam_dist.config import load_config
+    from awam_dist.train import schedule as S
+    from awam_dist.train.trainer import loss_kwargs
+    from tests.launch import REPO
+
+    cfg = load_config([REPO / "configs" / "stage2_toy.yaml", REPO / "configs" / "ablations" /
+                       "no_predicted_world_stage2.yaml"])
+    plan = S.micro_plan(cfg.schedule, S.step_plan(cfg.schedule, 0), 0, 0, 0, "robot", 2, 2)
+    assert plan.predicted_samples == 0
+    model = random_model()
+    model.requires_grad_(False)
+    batch = model.example_batch(2, generator=generator)
+    noise = model.draw_noise(2, torch.Generator().manual_seed(1))
+    calls = _record_predictions(model)
+    world_calls = []
+    model.world.register_forward_hook(lambda *_: world_calls.append(1))
+    terms = model(batch, noise=noise, **loss_kwargs(plan, cfg))
+    assert calls == [] and len(world_calls) == 1 and "predicted_world_s" not in terms  # one frozen-World read

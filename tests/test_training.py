@@ -106,8 +106,8 @@ STAGE1_ABLATIONS = sorted(p.name for p in ABLATIONS.glob("*.yaml") if "stage2" n
 
 def test_every_ablation_has_a_config():
     assert {p.stem for p in ABLATIONS.glob("*.yaml")} == {
-        "no_human_data", "no_affordance", "no_heat", "heat_to_action", "late_fusion", "independent_pipeline",
-        "no_predicted_world_stage2"}
+        "no_human_data", "no_affordance", "no_heat", "no_scalar_affordance", "heat_to_action", "late_fusion",
+        "independent_pipeline", "no_predicted_world_stage2"}
 
 
 @pytest.mark.slow
@@ -115,8 +115,9 @@ def test_every_ablation_has_a_config():
 def test_each_stage1_ablation_trains(name, tmp_path):
     from tests.launch import TOY
 
+    # the 8-slot layers set the paper's 5,000 warmup updates; here the Action phase starts at once
     launch(2, tmp_path, "train.steps=2", "checkpoint.every=2", "train.micro_batch_size=1",
-           config=(TOY, ABLATIONS / name))
+           "schedule.world_warmup_steps=0", config=(TOY, ABLATIONS / name))
     rows = metrics(tmp_path)
     assert len(rows) == 2 and all(r["loss"] is not None and r["loss"] == r["loss"] for r in rows)
     params = final_params(tmp_path)
@@ -125,8 +126,13 @@ def test_each_stage1_ablation_trains(name, tmp_path):
         assert not any(k in r for r in rows for k in ("loss_afd", "loss_heat", "loss_rec"))
     if name == "no_heat.yaml":
         assert not any("heat" in n for n in params) and "loss_afd" in rows[0] and "loss_heat" not in rows[0]
-    if name == "no_human_data.yaml":
-        assert all(set(r["kind"]) == {"robot"} for r in rows)
+    if name == "no_scalar_affordance.yaml":
+        assert not any(n.startswith("codec.") or "afd" in n for n in params) and any("heat" in n for n in params)
+        assert "loss_heat" in rows[0] and "loss_afd" not in rows[0] and "loss_action" in rows[0]
+    if name == "no_human_data.yaml":  # one robot micro-batch per update, as many robot clips as the 1:1 run
+        assert all(r["kind"] == ["robot"] for r in rows)
+    if name == "independent_pipeline.yaml":  # no joint path, even where p_joint is 1
+        assert all(p.startswith("fixed-") for r in rows for k, p in zip(r["kind"], r["path"]) if k == "robot")
 
 
 @pytest.mark.slow
@@ -135,3 +141,4 @@ def test_stage2_ablation_without_predicted_worlds_trains(stage1, tmp_path):
             str(ABLATIONS / "no_predicted_world_stage2.yaml"))
     rows = metrics(tmp_path)
     assert sum(r["predicted_samples"] for r in rows) == 0 and all("loss_action" in r for r in rows)
+    assert not any("predicted_world_s" in r for r in rows)  # labelled data: no World prediction at all
