@@ -42,3 +42,24 @@ def test_micro_batch_flops_count_each_pass():
     assert micro_batch_flops(cfg, "fixed-predicted", 8, 2, 2, 4) == 2 * (4 * world + 3 * action) + 2 * 4 * world
     assert micro_batch_flops(cfg, "stage2", 8, 4, 1, 4, world_trained=False) == 4 * (world + 3 * action) + 4 * world
     assert micro_batch_flops(cfg, "codec", 8, 2) == 0
+
+
+def test_late_fusion_flops_count_one_world_reading_block():
+    from awam_dist.model.awam import AffordanceWAM
+
+    cfg = load_config(CONFIGS / "model" / "awam_5b.yaml", ["model.world.num_layers=2", "model.action.num_layers=2",
+                                                           "model.streams.late_fusion=true"]).model
+    with torch.device("meta"):
+        model = AffordanceWAM(cfg)
+        batch = model.example_batch(2, robot=True)
+        noise = model.draw_noise(2)
+    counter = FlopCounterMode(display=False)
+    with counter:
+        model(batch, noise=noise, action_path="joint", lambda_action=1.0)
+    counted = {name: sum(ops.values()) for name, ops in counter.get_flop_counts().items()}
+    text = batch["text"].shape[1]
+    reading, alone = action_block_flops(cfg, text), action_block_flops(cfg, text, reads_world=False)
+    assert alone < reading
+    assert counted["AffordanceWAM.action.blocks.0"] == pytest.approx(2 * alone, rel=1e-3)
+    assert counted["AffordanceWAM.action.blocks.1"] == pytest.approx(2 * reading, rel=1e-3)
+    assert counted["AffordanceWAM.action"] == pytest.approx(2 * action_forward_flops(cfg, text), rel=0.05)

@@ -9,7 +9,7 @@ Counts the matrix multiplications (2 FLOPs per multiply-add) of one sample's for
   embedding); FFN 4 N d f.
 - Action block (width a, FFN g, A = chunk + 1 tokens): q/k/v into the joint space and the
   output back 8 A a d; attention over [V World keys, A action keys] 4 A (V + A) d (N + A with
-  ``heat_to_action``; late fusion changes which layer is read, not the cost); text
+  ``heat_to_action``; with late fusion only the last block reads World keys, the others 4 A A d); text
   cross-attention 4 A a^2 + 4 L a^2 + 4 A L a; FFN 4 A a g.
 - Each expert embeds the text (width D) once per call: 2 L (D w + w^2) for its width w.
 
@@ -48,10 +48,10 @@ def world_block_flops(cfg: ModelConfig, text_tokens: int) -> float:
                  + 4 * n * d * f)
 
 
-def action_block_flops(cfg: ModelConfig, text_tokens: int) -> float:
+def action_block_flops(cfg: ModelConfig, text_tokens: int, reads_world: bool = True) -> float:
     a, g, d, L = cfg.action.dim, cfg.action.ffn_dim, cfg.world.dim, text_tokens
     n, v = world_tokens(cfg)
-    keys = n if cfg.streams.heat_to_action else v
+    keys = 0 if not reads_world else n if cfg.streams.heat_to_action else v
     tokens = cfg.action.chunk + 1
     return float(8 * tokens * a * d + 4 * tokens * (keys + tokens) * d + 4 * tokens * a * a + 4 * L * a * a
                  + 4 * tokens * L * a + 4 * tokens * a * g)
@@ -70,7 +70,9 @@ def world_forward_flops(cfg: ModelConfig, text_tokens: int) -> float:
 def action_forward_flops(cfg: ModelConfig, text_tokens: int) -> float:
     if not cfg.action.enabled:
         return 0.0
-    return (cfg.action.num_layers * action_block_flops(cfg, text_tokens)
+    readers = 1 if cfg.streams.late_fusion else cfg.action.num_layers
+    return (readers * action_block_flops(cfg, text_tokens)
+            + (cfg.action.num_layers - readers) * action_block_flops(cfg, text_tokens, reads_world=False)
             + text_embedding_flops(cfg.world.text_dim, cfg.action.dim, text_tokens))
 
 
