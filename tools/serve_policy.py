@@ -1,11 +1,20 @@
-"""Serve a trained policy over websockets for robot controllers (RoboCasa, CALVIN, MetaWorld, a real robot).
+"""Serve a trained policy over openpi's websocket protocol for robot controllers and simulator harnesses.
 
-    python tools/serve_policy.py --checkpoint PATH [--host 127.0.0.1] [--port 8765] [--encoders DIR]
-        [--device cpu|cuda] [--stats FILE]
+    python tools/serve_policy.py --checkpoint BUNDLE_OR_CHECKPOINT [--host 127.0.0.1] [--port 8765]
+        [--dataset NAME] [--encoders DIR] [--device cpu|cuda] [--stats FILE] [--world-steps 35 ...]
 
-Controllers connect with ``awam_dist.infer.client.PolicyClient``. The endpoint is
-unauthenticated: keep the default loopback host, or reach a remote server through an SSH
-tunnel; ``--host 0.0.0.0`` lets anyone who can reach the port drive the policy. Ctrl-C or SIGTERM stops it.
+``--checkpoint`` is a policy bundle (``tools/export.py --bundle``: everything it needs is in
+it), a run or checkpoint directory, or an exported ``.safetensors`` file. Clients are openpi's
+``WebsocketClientPolicy`` or ``awam_dist.infer.client.PolicyClient`` (docs/serving.md); each
+connection first receives the policy's metadata (frame shape, state size, action shape, control
+rate, sampler settings, data set, model and step). ``GET /healthz`` on the same port answers
+200. ``--dataset`` picks the data set whose statistics (de-)normalise state and actions,
+needed when the statistics cover several. Sampler options given here replace the bundle's or
+the run's defaults.
+
+The endpoint is unauthenticated: keep the default loopback host, or reach a remote server
+through an SSH tunnel; ``--host 0.0.0.0`` lets anyone who can reach the port drive the policy.
+Ctrl-C or SIGTERM stops it.
 """
 
 from __future__ import annotations
@@ -14,22 +23,28 @@ import argparse
 import logging
 import signal
 import sys
+from dataclasses import fields, replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from awam_dist.infer.server import PolicyServer, policy_handler
+from awam_dist.infer.server import PolicyServer, policy_handler  # noqa: E402
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    from awam_dist.infer.sampler import SamplerConfig, add_sampler_arguments
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--checkpoint", required=True, help="checkpoint directory or exported model")
+    parser.add_argument("--checkpoint", required=True, help="policy bundle, run or checkpoint directory, or export")
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (loopback; any other is unauthenticated)")
     parser.add_argument("--port", type=int, default=8765, help="port to listen on (0: a free one)")
+    parser.add_argument("--dataset", default=None, help="data set whose statistics apply (default: the only one)")
     parser.add_argument("--encoders", default=None, help="directory of the frozen encoders")
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     parser.add_argument("--stats", default=None, help="normalisation statistics file")
     parser.add_argument("--verbose", action="store_true", help="log every request")
+    add_sampler_arguments(parser)
+    parser.set_defaults(**{f.name: None for f in fields(SamplerConfig)})  # not given: the bundle's or run's
     return parser.parse_args(argv)
 
 
@@ -46,8 +61,16 @@ def main(argv: list[str] | None = None) -> int:
     logging.getLogger("websockets").setLevel(logging.INFO if args.verbose else logging.WARNING)
     from awam_dist.infer.policy import load_policy
 
-    policy = load_policy(args.checkpoint, encoders=args.encoders, device=args.device, stats=args.stats)
-    server = PolicyServer(policy_handler(policy), host=args.host, port=args.port)
+    try:
+        policy = load_policy(args.checkpoint, encoders=args.encoders, device=args.device, stats=args.stats,
+                             dataset=args.dataset)
+        overrides = {f.name: getattr(args, f.name) for f in fields(policy.sampler) if getattr(args, f.name) is not None}
+        policy.sampler = replace(policy.sampler, **overrides)
+        policy.sampler.check()
+    except ValueError as exc:  # a bundle, statistics, checkpoint or sampler problem: named, without a traceback
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    server = PolicyServer(policy_handler(policy), host=args.host, port=args.port, metadata=policy.metadata())
     try:
         server.start()
         print(f"serving {args.checkpoint} on {server.url} (Ctrl-C stops)", flush=True)

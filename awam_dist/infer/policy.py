@@ -1,12 +1,15 @@
 """A trained policy on one device, without the training stack: observation frames + instruction + state -> actions.
 
-:func:`load_policy` reads the model from a DCP checkpoint (a checkpoint directory, or a run
-directory's newest complete one; read in one process, no process group) or from an exported
-``.safetensors`` file (tools/export.py), each with the resolved config saved beside it
-(``config.yaml`` in the checkpoint, ``FILE.yaml`` beside the export). It also needs the frozen
-encoders the training data was built with (``encoders/`` with ``vae/``, ``text_encoder/``,
-``tokenizer/``: ``log.encoders``, or found beside the config's data shards, or given) and the
-data set's normalisation statistics (``data.stats``, or given).
+:func:`load_policy` reads a policy bundle (``tools/export.py --bundle``, awam_dist/infer/bundle.py:
+weights, config, statistics, sampler defaults and frozen encoders in one directory, nothing
+read from the training machine), or, on the training machine, a DCP checkpoint (a checkpoint
+directory, or a run directory's newest complete one; read in one process, no process group) or
+an exported ``.safetensors`` file, each with the resolved config saved beside it
+(``config.yaml`` in the checkpoint, ``FILE.yaml`` beside the export). Those also need the
+frozen encoders the training data was built with (``encoders/`` with ``vae/``,
+``text_encoder/``, ``tokenizer/``: ``log.encoders``, or found beside the config's data shards,
+or given) and the data sets' normalisation statistics (``data.stats``, or given). Statistics
+covering several data sets need ``dataset`` (the name whose units the actions come out in).
 
 :meth:`Policy.act` encodes the ``history_frames`` observed frames with the video VAE (causal in
 time, so 5 frames give exactly the 2 history latent slots that the training clips' first 5
@@ -17,7 +20,9 @@ BF16 on a GPU and fp32 on the CPU.
 
 from __future__ import annotations
 
+import json
 import logging
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -26,8 +31,9 @@ from safetensors.torch import load_file
 
 from awam_dist.config import Config, load_config
 from awam_dist.data.encoders import FrozenEncoders, find_encoders
-from awam_dist.data.shards import Normalizer, SourceSpec, load_stats
-from awam_dist.distributed.checkpoint import CONFIG, consolidated_model_state, model_checkpoint
+from awam_dist.data.shards import Normalizer, SourceSpec, StatsError, iter_shard, load_stats
+from awam_dist.distributed.checkpoint import CONFIG, consolidated_model_state, model_checkpoint, read_meta
+from awam_dist.infer.bundle import Bundle, is_bundle
 from awam_dist.infer.sampler import ActionScale, Generation, SamplerConfig, generate
 from awam_dist.model.awam import AffordanceWAM
 
@@ -68,17 +74,70 @@ def encoders_of(cfg: Config) -> Path | None:
     return None
 
 
+def control_rates(cfg: Config) -> dict[str, float]:
+    """``{data set: frames per second}`` from the first sample of each robot source's shards that can be read."""
+    rates: dict[str, float] = {}
+    for entry in cfg.data.sources:
+        spec = SourceSpec.parse(entry)
+        if spec.kind != "robot":
+            continue
+        try:
+            shard = spec.expand()[0]
+            _, _, members, _ = next(iter_shard(shard))
+            meta = json.loads(members["meta.json"])
+            rates.setdefault(str(meta["dataset"]), float(meta["fps"]))
+        except Exception as exc:  # noqa: BLE001 - a rate is a description; its absence is reported as None
+            log.debug("no control rate from data source %s: %s", spec.name, exc)
+    return rates
+
+
 class Policy:
-    """A model with its encoders and statistics; :meth:`act` is one inference call for one observation."""
+    """A model with its encoders and statistics; :meth:`act` is one inference call for one observation.
+
+    ``info`` describes where the weights come from (source, step, ...) for :meth:`metadata`;
+    ``control_hz`` the data sets' frame rates (one action per frame).
+    """
 
     def __init__(self, model: AffordanceWAM, cfg: Config, encoders: FrozenEncoders, stats: dict,
-                 dataset: str | None = None, sampler: SamplerConfig | None = None):
+                 dataset: str | None = None, sampler: SamplerConfig | None = None, info: dict | None = None,
+                 control_hz: dict[str, float] | None = None):
         self.model, self.cfg, self.encoders = model.eval(), cfg, encoders
         self.sampler = sampler or cfg.sampler  # the run's schedules (its predicted Worlds were made with them)
         self.device = next(model.parameters()).device
-        moments = Normalizer(stats, cfg.model).moments(dataset)
+        self.datasets = sorted(stats)
+        if dataset is None and len(self.datasets) == 1:
+            dataset = self.datasets[0]
+        try:
+            moments = Normalizer(stats, cfg.model).moments(dataset)
+        except StatsError as exc:
+            raise StatsError(f"{exc}; choose the data set whose units the actions come out in with dataset= "
+                             "(serve_policy.py --dataset NAME)") from None
+        self.dataset = dataset
         self.action_scale = ActionScale(*moments["action"])
         self.state_mean, self.state_std = moments["state"]
+        self.info = dict(info or {})
+        self.control_hz = (control_hz or {}).get(dataset)
+
+    def metadata(self) -> dict:
+        """What a server sends each client on connect (openpi's metadata frame): shapes, rates, settings, origin."""
+        m = self.cfg.model
+        return {
+            "policy": "AffordanceWAM",
+            "frames_shape": [m.history_frames, m.image_height, m.image_width, 3],
+            "state_dim": m.action.state_dim,
+            "action_shape": [m.action.chunk, m.action.action_dim],
+            "control_hz": self.control_hz,
+            "request": {"frames": "uint8 [P, H, W, 3], the last P observed frames, oldest first",
+                        "state": "float32 [state_dim], in the data set's units",
+                        "prompt": "str, the instruction (alias: instruction)", "seed": "int, optional (default 0)"},
+            "reply": {"actions": "float32 action_shape, in the data set's units"},
+            "dataset": self.dataset,
+            "datasets": self.datasets,
+            "sampler": asdict(self.sampler),
+            "model": {**self.info, "parameters": sum(p.numel() for p in self.model.parameters()),
+                      "dtype": str(next(self.model.parameters()).dtype).removeprefix("torch."),
+                      "device": str(self.device)},
+        }
 
     def check(self, frames: np.ndarray, state: np.ndarray) -> None:
         m = self.cfg.model
@@ -111,12 +170,12 @@ class Policy:
 def load_policy(checkpoint: str | Path, encoders: str | Path | None = None, device: str = "cpu",
                 stats: str | Path | None = None, dataset: str | None = None,
                 sampler: SamplerConfig | None = None) -> Policy:
-    """A :class:`Policy` from a checkpoint (see the module docstring); ``device`` 'cpu' (fp32) or 'cuda' (BF16)."""
+    """A :class:`Policy` from a bundle or checkpoint (see the module docstring); ``device`` 'cpu' (fp32) or 'cuda'
+    (BF16). ``encoders``, ``stats`` and ``sampler`` replace what the bundle or the config names."""
+    if is_bundle(checkpoint):
+        return _bundle_policy(Bundle.open(checkpoint), encoders, device, stats, dataset, sampler)
     cfg, params = read_checkpoint(checkpoint)
-    model = AffordanceWAM(cfg.model)
-    model.load_state_dict(params)
-    dtype = torch.bfloat16 if torch.device(device).type == "cuda" else torch.float32
-    model.to(device=device, dtype=dtype)
+    model = _model(cfg, params, device)
     directory = Path(encoders) if encoders else encoders_of(cfg)
     if directory is None or not (directory / "tokenizer").is_dir():
         raise ValueError(f"no frozen encoders found for {checkpoint} (looked at {directory}); pass the encoders/ "
@@ -124,6 +183,31 @@ def load_policy(checkpoint: str | Path, encoders: str | Path | None = None, devi
     stats_files = [stats] if stats else list(cfg.data.stats)
     if not stats_files:
         raise ValueError("no normalisation statistics: the config has no data.stats; pass the stats.json file")
-    log.info("policy from %s on %s (%s), encoders %s", checkpoint, device, dtype, directory)
+    log.info("policy from %s on %s, encoders %s", checkpoint, device, directory)
+    info = {"source": str(checkpoint)}
+    if Path(checkpoint).suffix != ".safetensors":
+        info["step"] = read_meta(model_checkpoint(checkpoint)).get("step")
     return Policy(model, cfg, FrozenEncoders.load(directory, cfg.model, device), load_stats(stats_files), dataset,
-                  sampler)
+                  sampler, info, control_rates(cfg))
+
+
+def _model(cfg: Config, params: dict[str, torch.Tensor], device: str) -> AffordanceWAM:
+    model = AffordanceWAM(cfg.model)
+    model.load_state_dict(params)
+    dtype = torch.bfloat16 if torch.device(device).type == "cuda" else torch.float32
+    return model.to(device=device, dtype=dtype)
+
+
+def _bundle_policy(bundle: Bundle, encoders: str | Path | None, device: str, stats: str | Path | None,
+                   dataset: str | None, sampler: SamplerConfig | None) -> Policy:
+    """A policy from the bundle's files alone (encoders too large to copy: found under ``encoders``, checked)."""
+    cfg = bundle.cfg
+    model = _model(cfg, bundle.weights(), device)
+    paths = bundle.encoder_paths(encoders)
+    frozen = FrozenEncoders.from_pretrained(cfg.model, paths["vae"], paths["text_encoder"], paths["tokenizer"], device,
+                                            random=bundle.random_encoders)
+    source = bundle.manifest["source"]
+    info = {"bundle": str(bundle.root.resolve()), "source": source.get("checkpoint"), "step": source.get("step")}
+    log.info("policy from bundle %s (step %s) on %s", bundle.root, info["step"], device)
+    return Policy(model, cfg, frozen, load_stats(stats) if stats else bundle.stats(), dataset,
+                  sampler or bundle.sampler(), info, bundle.manifest["control_hz"])
