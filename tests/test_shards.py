@@ -515,10 +515,14 @@ def test_batches_collated_by_the_reader_stay_compact_until_the_device(tmp_path, 
     assert host["action"].dtype == host["state"].dtype == torch.float32 and host["rgb"].shape[0] == 3
 
     model = random_model()
-    source = ShardSource(CFG, model, 0, 1, [robot], num_workers=workers, buffer_size=2)
+    source = ShardSource(CFG, model, 0, 1, [robot], num_workers=workers, buffer_size=2, compact=True)
     batch = source.batch(0, 0, ROBOT, torch.device("cpu"))
     assert all(batch[k].dtype == torch.float32 for k in ("rgb", "afd", "heat", "text", "action", "state"))
     assert source.wait_s > 0
+    decoded_on_host = ShardSource(CFG, model, 0, 1, [robot], num_workers=workers, buffer_size=2, compact=False)
+    on_host = decoded_on_host.batch(0, 0, ROBOT, torch.device("cpu"))
+    assert all(torch.equal(batch[k], on_host[k]) for k in ("rgb", "afd", "heat", "text", "text_mask", "action", "state"))
+    decoded_on_host.close()
     # the same values as decoding each sample to float32 on the host (samples are recognised by their rgb)
     for i in range(2):
         match = [k for k, s in written.items() if torch.equal(torch.from_numpy(s["rgb"].astype(np.float32)),
@@ -538,7 +542,7 @@ def test_batches_collated_by_the_reader_stay_compact_until_the_device(tmp_path, 
         source.prefetch(1, 0, ROBOT, torch.device("cpu"))
         source.batch(1, 1, ROBOT, torch.device("cpu"))
     source.close()
-    resumed = ShardSource(CFG, model, 0, 1, [robot], num_workers=workers, buffer_size=2)
+    resumed = ShardSource(CFG, model, 0, 1, [robot], num_workers=workers, buffer_size=2, compact=True)
     resumed.load_state_dict(state)
     again = resumed.batch(0, 1, ROBOT, torch.device("cpu"))
     resumed.close()

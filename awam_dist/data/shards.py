@@ -39,8 +39,8 @@ delivery ``k`` picks the source from ``hash(seed, kind, slot, k)`` and cumulativ
 then validates that source's draws until one is good (so bad data does not shift the mix).
 All randomness is counter-based (sha256 of the parts), so a position is a few integers.
 Samples are decoded on the reading side (the worker, with workers); for training
-(``batch_size`` set) they are decoded compactly and collated there into whole micro-batches
-that stay uint8/float16 until they reach the device (:mod:`awam_dist.data.batches`).
+(``batch_size`` set) they are collated there into whole micro-batches, which for a GPU run
+stay uint8/float16 until they reach the device (:mod:`awam_dist.data.batches`).
 
 **Bad data.** A sample that fails :func:`schema.validate` or lies in a truncated part of a
 shard is skipped, counted (``bad_samples``) and logged with shard and key; ``max_bad_in_a_row``
@@ -601,6 +601,7 @@ class _SlotPlan:
     affordance_optional: bool
     where: str
     batch_size: int | None = None
+    compact: bool = False
     state: dict = field(default_factory=dict)
 
 
@@ -640,7 +641,7 @@ class _SlotStream:
                 if raw.error is not None:
                     raise BadSample(raw.error, raw.shard, raw.key)
                 sample = validate(raw.members, plan.cfg, plan.kind, raw.shard, raw.key, plan.affordance_optional,
-                                  compact=plan.batch_size is not None)
+                                  compact=plan.compact)
             except BadSample as exc:
                 self.bad_samples += 1
                 self.bad_in_a_row += 1
@@ -699,13 +700,15 @@ class SampleStream:
     statistics file (or a list of them) or a loaded mapping; used for robot samples only.
     ``num_workers`` 0 reads in this process; more uses that many DataLoader worker processes.
     ``batch_size``: None delivers samples; a number delivers batches of that many samples,
-    decoded compactly and collated by the reader (a worker), see :mod:`awam_dist.data.batches`.
+    collated by the reader (a worker) and, with ``compact``, kept in their stored dtypes (see
+    :mod:`awam_dist.data.batches`).
     ``pin_memory``: the DataLoader pins what its workers deliver (for a CUDA device).
     """
 
     def __init__(self, sources: Sequence, rank: int, world_size: int, seed: int, cfg: ModelConfig, stats=None,
                  max_bad_in_a_row: int = 20, *, num_workers: int = 0, buffer_size: int = 64,
-                 affordance_optional: bool = False, batch_size: int | None = None, pin_memory: bool = False):
+                 affordance_optional: bool = False, batch_size: int | None = None, pin_memory: bool = False,
+                 compact: bool = True):
         specs = [SourceSpec.parse(s) for s in sources]
         if not specs:
             raise ValueError("SampleStream needs at least one data source")
@@ -723,6 +726,7 @@ class SampleStream:
         self.specs, self.rank, self.world_size, self.seed, self.cfg = specs, rank, world_size, int(seed), cfg
         self.num_workers, self.buffer_size, self.max_bad_in_a_row = num_workers, buffer_size, max_bad_in_a_row
         self.affordance_optional, self.batch_size, self.pin_memory = affordance_optional, batch_size, pin_memory
+        self.compact = compact and batch_size is not None
         self.paths = {s.name: s.expand() for s in specs}
         loaded = resolve_stats(stats)
         self.normalizer = Normalizer(loaded, cfg) if loaded is not None and self.kind == ROBOT else None
@@ -741,7 +745,8 @@ class SampleStream:
         where = f"rank {self.rank}/{self.world_size}" + (f" worker {worker}/{w}" if self.num_workers else "")
         return _SlotPlan(self.kind, self.cfg, self.specs, self.paths, self.rank * w + worker, self.world_size * w,
                          self.seed, self.origin, self.normalizer, self.max_bad_in_a_row, self.buffer_size,
-                         self.affordance_optional, where, self.batch_size, self._slot_states[worker])
+                         self.affordance_optional, where, self.batch_size, self.compact,
+                         self._slot_states[worker])
 
     def __iter__(self) -> SampleStream:
         return self
@@ -861,23 +866,28 @@ class ShardSource:
     arguments finds it there; ``state_dict`` stays that of the batches handed out, so a
     checkpoint taken with a batch in flight resumes with that batch. ``wait_s`` is the time spent
     blocked on the loader (the stream's ``next``) only: neither the copy nor the noise draws.
-    ``pin_memory`` (default: when CUDA is available) pins the workers' batches.
+    ``pin_memory`` (default: when CUDA is available) pins the workers' batches; ``compact`` (the
+    same default) keeps them uint8/float16 until the device. A CPU run (``compact`` False) has the
+    readers decode to float32 instead: its device is the host, and the conversion is then the
+    workers' work, not the training process's.
     """
 
     def __init__(self, cfg: Config, model, rank: int, world_size: int, sources: Sequence, *, stats=None,
                  num_workers: int = 0, max_bad_in_a_row: int = 20, buffer_size: int = 64,
-                 affordance_optional: bool = False, pin_memory: bool | None = None):
+                 affordance_optional: bool = False, pin_memory: bool | None = None, compact: bool | None = None):
         self.cfg, self.model, self.rank, self.world_size = cfg, model, rank, world_size
         self.batch_size = cfg.train.micro_batch_size
         self.cursor = 0  # micro-batches served
         self.wait_s = 0.0
         pin_memory = torch.cuda.is_available() if pin_memory is None else pin_memory
+        compact = torch.cuda.is_available() if compact is None else compact
         specs = [SourceSpec.parse(s) for s in sources]
         stats = resolve_stats(stats)
         self.streams = {kind: SampleStream([s for s in specs if s.kind == kind], rank, world_size, cfg.run.seed,
                                            cfg.model, stats, max_bad_in_a_row, num_workers=num_workers,
                                            buffer_size=buffer_size, affordance_optional=affordance_optional,
-                                           batch_size=self.batch_size, pin_memory=pin_memory and num_workers > 0)
+                                           batch_size=self.batch_size, pin_memory=pin_memory and num_workers > 0,
+                                           compact=compact)
                         for kind in KINDS if any(s.kind == kind for s in specs)}
         if not self.streams:
             raise ValueError("ShardSource needs at least one data source")
@@ -891,11 +901,12 @@ class ShardSource:
         from awam_dist.data.subset import with_human_subset  # it builds on SourceSpec
 
         data = cfg.data
+        cuda = torch.cuda.is_available() and cfg.dist.device != "cpu"
         sources = with_human_subset(data.sources, data.human_subset)
         return cls(cfg, model, rank, world_size, sources, stats=list(data.stats) or None,
                    num_workers=data.num_workers, max_bad_in_a_row=data.max_bad_in_a_row,
                    buffer_size=data.shuffle_buffer, affordance_optional=data.affordance_optional,
-                   pin_memory=torch.cuda.is_available() and cfg.dist.device != "cpu")
+                   pin_memory=cuda, compact=cuda)
 
     def _stream(self, kind: str) -> SampleStream:
         if kind not in self.streams:
