@@ -126,8 +126,9 @@ def test_ablation_late_fusion_reads_the_last_world_layer(generator):
     model = random_model("model.streams.late_fusion=true", "model.action.num_layers=3")
     inputs = model.example_inputs(2, generator)
     _, kv = model.world(inputs["world"], inputs["tau_w"], inputs["history"], inputs["text"], None)
-    reads = model.action_reads(kv)
-    assert len(reads) == 3 and all(torch.equal(k, kv[-1][0][:, :, :k.shape[2]]) for k, _ in reads)
+    reads = model.action_reads(kv)  # one fusion point: the last Action block reads the last World layer
+    assert len(reads) == 3 and reads[:2] == [None, None]
+    assert torch.equal(reads[-1][0], kv[-1][0][:, :, :reads[-1][0].shape[2]])
     _trains(model, generator)
 
 
@@ -209,8 +210,50 @@ def test_action_rope_times_follow_the_future_frames():
     assert frame_time(torch.tensor(6.5), 4) == 2.0  # the centre of frames 5-8 is latent slot 2
     model = random_model()
     pos = model.action.positions("cpu")
-    assert pos.shape == (13, 3) and (pos[:, 1:] == -1).all() and (pos[:, 0].diff() > 0).all()
+    assert pos.shape == (13, 3) and (pos[:, 1:] == 0.5).all() and (pos[:, 0].diff() > 0).all()  # 2 x 2 grid centre
     assert pos[1, 0] == frame_time(torch.tensor(5.0), 4)
+
+
+def test_action_tokens_sit_where_no_image_region_is_favoured():
+    """At the grid centre the spatial offsets to the World patches are symmetric under both reflections of the
+    grid, so the RoPE score of an action query against a patch's content does not depend on which corner the patch
+    is in (the earlier (-1, -1) was the top-left patch's neighbour)."""
+    cfg = load_config(CONFIGS / "model" / "awam_5b.yaml", ["model.world.num_layers=1", "model.action.num_layers=1"])
+    with torch.device("meta"):
+        model = AffordanceWAM(cfg.model)
+    pos, grid = model.action.positions(), model.world.positions()[:80]  # one slot of the 8 x 10 patch grid
+    assert (pos[:, 1] == 3.5).all() and (pos[:, 2] == 4.5).all()
+    offsets = grid[:, 1:] - pos[0, 1:]  # [80, 2] (dh, dw)
+    as_set = {tuple(o) for o in offsets.tolist()}
+    assert as_set == {(-h, w) for h, w in as_set} == {(h, -w) for h, w in as_set}
+    assert not (offsets == 0).all(-1).any()  # no patch shares the action tokens' position
+
+
+def test_forward_copies_nothing_from_the_host():
+    """World and Action forward on the meta device: no op receives a CPU tensor (a host-to-device copy or a
+    host value read on a GPU), neither in training's forward nor under inference mode."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+    from torch.utils._pytree import tree_flatten
+
+    host_inputs = []
+
+    class HostTensors(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            host = [t for t in tree_flatten((args, kwargs))[0] if isinstance(t, torch.Tensor) and t.device.type == "cpu"]
+            if host:
+                host_inputs.append((str(func), [tuple(t.shape) for t in host]))
+            return func(*args, **(kwargs or {}))
+
+    with torch.device("meta"):
+        model = AffordanceWAM(toy_config().model)
+    inputs = model.example_inputs(2, device="meta")
+    for context in (torch.enable_grad, torch.inference_mode):
+        with context(), HostTensors():
+            out = model.velocities(**inputs)
+            model.action_velocity(model.world_features(inputs["world"], inputs["history"], inputs["text"]),
+                                  inputs["action"], inputs["tau_a"], inputs["state"], inputs["text"], None)
+        assert out["action"].is_meta
+    assert not host_inputs, host_inputs[:5]
 
 
 def test_full_size_builds_on_meta():

@@ -11,8 +11,13 @@ RoPE positions of action tokens: action step j shows future frame P + j; its tem
 coordinate is that frame's fractional latent-slot time t(f) = (f + (s - 1) / 2) / s for a
 VAE temporal stride s, so slot k's frames are centred on the World's slot index k (frames
 5-8 -> t = 1.625 .. 2.375 around slot 2). The state token sits at the last observed frame
-(P - 1). Both use the reserved spatial index (h, w) = (-1, -1), just outside the patch grid,
-so no action token shares a spatial position with a World patch.
+(P - 1). Spatially every action and state token sits at the centre of the World's patch grid,
+(h, w) = ((gh - 1) / 2, (gw - 1) / 2) = (3.5, 4.5) on the 8 x 10 grid: RoPE scores depend on
+relative positions only, and from the centre the patch offsets are symmetric under the grid's
+horizontal and vertical reflections, so no image region is favoured by construction (a corner
+index such as (-1, -1), the earlier choice, is the top-left patch's neighbour and biases
+action queries toward it). On an even grid the centre is fractional, so no action token
+shares the position of a World patch either.
 """
 
 from __future__ import annotations
@@ -32,9 +37,6 @@ from awam_dist.model.wan import (
     init_wan_parameters,
     time_embedding_layers,
 )
-
-RESERVED_SPATIAL_INDEX = -1.0
-
 
 def frame_time(frame: torch.Tensor, frames_per_slot: int) -> torch.Tensor:
     """Fractional latent-slot time of a video frame index."""
@@ -67,8 +69,9 @@ class ActionExpert(nn.Module):
         """(t, h, w) RoPE positions [1 + T_A, 3] of [state, action steps], made on ``device``."""
         frames = torch.arange(self.cfg.action.chunk + 1, dtype=torch.float32, device=device) + self.cfg.history_frames - 1
         t = frame_time(frames, self.cfg.frames_per_slot)
-        hw = torch.full_like(t, RESERVED_SPATIAL_INDEX)
-        return torch.stack([t, hw, hw], dim=-1)
+        h = torch.full_like(t, (self.cfg.latent_height // self.cfg.patch_size[1] - 1) / 2)  # the grid's centre
+        w = torch.full_like(t, (self.cfg.latent_width // self.cfg.patch_size[2] - 1) / 2)
+        return torch.stack([t, h, w], dim=-1)
 
     def forward(self, action: torch.Tensor, tau_a: torch.Tensor, state: torch.Tensor,
                 world_kv: list[tuple[torch.Tensor, torch.Tensor]], text: torch.Tensor,
