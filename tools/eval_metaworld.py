@@ -1,11 +1,18 @@
 """Closed-loop evaluation on MetaWorld through the policy client, beside the scripted experts on the same episodes.
 
     python tools/eval_metaworld.py --checkpoint runs/demo/stage2 --tasks reach-v3,button-press-v3 --episodes 5 \
-        --out eval.json [--server ws://127.0.0.1:8765] [--execute 4] [--max-frames 60] [--seed 1000]
+        --out eval.json [--execute 4] [--max-frames 60] [--seed 1000]
+    python tools/eval_metaworld.py --server ws://127.0.0.1:8765 --tasks reach-v3 --episodes 5 --out eval.json
 
-Without ``--server`` it starts a policy server on loopback in this process (the same server as
-``tools/serve_policy.py``) and talks to it through :class:`awam_dist.infer.client.PolicyClient`,
-so the harness is the one a RoboCasa, CALVIN or real-robot controller uses. Per task and
+Without ``--server`` it loads ``--checkpoint`` (a bundle, run or checkpoint directory, or an
+export) and starts a policy server on loopback in this process (the same server as
+``tools/serve_policy.py``); with ``--server URL`` it drives a policy that
+``tools/serve_policy.py`` (or any server speaking openpi's protocol and sending ``frames_shape``
+in its metadata) serves elsewhere, and needs no checkpoint: the frame size and the number of
+observed frames come from the server's metadata, and the sampler is the server's (sampler
+options here are refused). Either way it talks through
+:class:`awam_dist.infer.client.PolicyClient`, so the harness is the one a RoboCasa, CALVIN or
+real-robot controller uses. Per task and
 episode i, the placement and reset seed come from ``episode_seeds(--seed, task, i)`` (the
 default seed 1000 differs from the builders' 0, so these placements are not the training
 episodes'); the policy and MetaWorld's scripted expert run the same episodes.
@@ -28,7 +35,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import asdict
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +47,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from awam_dist.data.sources.metaworld import (RecordSettings, Recorder, episode_seeds, make_env,  # noqa: E402
                                               proprio, scripted_policy, task_spec)
 from awam_dist.infer.client import PolicyClient  # noqa: E402
-from awam_dist.infer.sampler import add_sampler_arguments, sampler_from_arguments  # noqa: E402
+from awam_dist.infer.sampler import SamplerConfig, add_sampler_arguments  # noqa: E402
 
 
 def metaworld_action(action7: np.ndarray) -> np.ndarray:
@@ -89,6 +96,16 @@ def rates(episodes: list[dict]) -> dict:
     return {"successes": wins, "episodes": len(episodes), "rate": wins / len(episodes) if episodes else None}
 
 
+def observation_settings(metadata: dict, url: str) -> tuple[int, RecordSettings]:
+    """(observed frames per query, camera settings) from the ``frames_shape`` [P, H, W, 3] a server announces."""
+    shape = metadata.get("frames_shape")
+    if not (isinstance(shape, list) and len(shape) == 4 and all(type(n) is int and n > 0 for n in shape)
+            and shape[3] == 3):
+        raise SystemExit(f"error: the policy server at {url} announces no frames_shape [P, H, W, 3] in its metadata "
+                         f"(got {shape!r}); is it tools/serve_policy.py?")
+    return shape[0], RecordSettings(height=shape[1], width=shape[2])
+
+
 def table(report: dict) -> str:
     lines = [f"{'task':<18} {'policy':>16} {'scripted expert':>16}"]
     for task, row in [*report["tasks"].items(), ("overall", report["overall"])]:
@@ -99,7 +116,7 @@ def table(report: dict) -> str:
 
 def parse(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--checkpoint", required=True, help="run directory, checkpoint directory or exported .safetensors")
+    p.add_argument("--checkpoint", help="bundle, run or checkpoint directory, or export (not with --server)")
     p.add_argument("--tasks", default="reach-v3", help="comma-separated MetaWorld v3 tasks")
     p.add_argument("--episodes", type=int, default=5, help="episodes per task")
     p.add_argument("--out", required=True, type=Path, help="JSON report")
@@ -110,7 +127,17 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--execute", type=int, default=4, help="actions of each chunk executed before asking again")
     p.add_argument("--max-frames", type=int, default=60, help="frames (of 4 simulator steps) per episode")
     add_sampler_arguments(p)
-    return p.parse_args(argv)
+    p.set_defaults(**{f.name: None for f in fields(SamplerConfig)})  # not given: the policy's own settings
+    args = p.parse_args(argv)
+    if (args.server is None) == (args.checkpoint is None):
+        p.error("give either --checkpoint (a policy served in this process) or --server URL")
+    if args.server and sampler_overrides(args):
+        p.error("sampler options apply where the policy runs: pass them to serve_policy.py, not with --server")
+    return args
+
+
+def sampler_overrides(args: argparse.Namespace) -> dict:
+    return {f.name: getattr(args, f.name) for f in fields(SamplerConfig) if getattr(args, f.name) is not None}
 
 
 def main(argv=None) -> dict:
@@ -120,34 +147,34 @@ def main(argv=None) -> dict:
         task_spec(task)
     server = None
     if args.server:
-        from awam_dist.infer.policy import checkpoint_config
-
-        url, cfg = args.server, checkpoint_config(args.checkpoint)
+        url = args.server
     else:
         from awam_dist.infer.policy import load_policy
         from awam_dist.infer.server import PolicyServer, policy_handler
 
-        policy = load_policy(args.checkpoint, args.encoders, args.device, sampler=sampler_from_arguments(args))
-        cfg = policy.cfg
-        server = PolicyServer(policy_handler(policy), port=0)
+        policy = load_policy(args.checkpoint, args.encoders, args.device)
+        policy.sampler = replace(policy.sampler, **sampler_overrides(args))
+        policy.sampler.check()
+        server = PolicyServer(policy_handler(policy), port=0, metadata=policy.metadata())
         server.start()
         url = f"ws://127.0.0.1:{server.port}"
-    m = cfg.model
-    settings = RecordSettings(height=m.image_height, width=m.image_width)
-    report = {"checkpoint": str(args.checkpoint), "seed": args.seed, "episodes_per_task": args.episodes,
-              "execute": args.execute, "max_frames": args.max_frames, "steps_per_frame": settings.steps_per_frame,
-              "camera": settings.robot_camera, "sampler": asdict(sampler_from_arguments(args)),
-              "tasks": {}, "episodes": []}
     start = time.perf_counter()
     try:
         with PolicyClient(url) as client:
+            history, settings = observation_settings(client.metadata, url)
+            report = {"checkpoint": args.checkpoint and str(args.checkpoint), "server": args.server,
+                      "policy": client.metadata.get("model"), "seed": args.seed, "episodes_per_task": args.episodes,
+                      "execute": args.execute, "max_frames": args.max_frames,
+                      "steps_per_frame": settings.steps_per_frame, "camera": settings.robot_camera,
+                      "frames": [history, settings.height, settings.width], "sampler": client.metadata.get("sampler"),
+                      "tasks": {}, "episodes": []}
             bar = tqdm(total=2 * len(tasks) * args.episodes, desc="episodes", unit="ep")
             for task in tasks:
                 rows = {"policy": [], "scripted": []}
                 for index in range(args.episodes):
                     for who, act in (("policy", lambda f, i, s, index=index: client.act(f, i, s, seed=index)),
                                      ("scripted", None)):
-                        episode = run_episode(task, index, args.seed, act, settings, m.history_frames,
+                        episode = run_episode(task, index, args.seed, act, settings, history,
                                               args.max_frames, args.execute)
                         rows[who].append(episode)
                         report["episodes"].append({"who": who, **episode})
