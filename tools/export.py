@@ -38,7 +38,6 @@ from pathlib import Path
 import torch
 from safetensors.torch import save_file
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from awam_dist.config import Config, load_config  # noqa: E402
 from awam_dist.distributed.checkpoint import (completeness_problem, consolidated_model_state,  # noqa: E402
@@ -59,6 +58,13 @@ def model_state(checkpoint: Path) -> dict[str, torch.Tensor]:
     return consolidated_model_state(checkpoint)
 
 
+def cast(state: dict[str, torch.Tensor], dtype: str) -> dict[str, torch.Tensor]:
+    """``state`` in ``dtype``, converted tensor by tensor so that the model is never held twice in two dtypes."""
+    for name in list(state):
+        state[name] = state.pop(name).to(DTYPES[dtype]).contiguous()
+    return state
+
+
 def checkpoint_config_file(checkpoint: Path) -> Path:
     config = checkpoint / "config.yaml"
     if not config.is_file():  # checkpoints written before configs were saved in them: the run's own
@@ -74,7 +80,7 @@ def export(checkpoint: Path, out: Path, dtype: str = "bf16") -> Path:
     if problem:
         raise SystemExit(f"error: {checkpoint} is not a complete checkpoint: {problem}")
     config = checkpoint_config_file(checkpoint)
-    state = {k: v.to(DTYPES[dtype]).contiguous() for k, v in model_state(checkpoint).items()}
+    state = cast(model_state(checkpoint), dtype)
     out.parent.mkdir(parents=True, exist_ok=True)
     save_file(state, str(out), metadata={"format": "pt", "source": str(checkpoint), "dtype": dtype})
     shutil.copyfile(config, out.with_suffix(".yaml"))
@@ -193,7 +199,7 @@ def export_bundle(checkpoint: Path, out: Path, dtype: str = "bf16", encoders: Pa
         raise SystemExit("error: no frozen encoders found beside the config's data; pass --encoders DIR")
     chosen = replace(cfg.sampler, **(sampler or {}))
     chosen.check()
-    state = {k: v.to(DTYPES[dtype]).contiguous() for k, v in model_state(checkpoint).items()}
+    state = cast(model_state(checkpoint), dtype)
     meta = read_meta(checkpoint)
     run_dir = run_directory(checkpoint)
     source = {"checkpoint": str(checkpoint.resolve()), "run_dir": str(run_dir.resolve()) if run_dir else None,
