@@ -435,3 +435,45 @@ def test_no_per_token_modulation_tensor(generator):
     tokens = (model.world.num_tokens, model.cfg.action.chunk + 1)
     assert shapes and not [s for s in shapes if len(s) == 4 and s[1] in tokens and s[2] == 6]
     assert (2, 2, 6, model.cfg.world.dim) in shapes  # the per-segment table
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_low_memory_norms_have_autograd_gradients(dtype):
+    """The norms that keep less for backward (wan.RMSNormFP32, wan.ada_layer_norm) give autograd's values and
+    gradients of the plain fp32 formulas."""
+    from awam_dist.model.wan import RMSNormFP32, ada_layer_norm, modulate, per_segment
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 7, 16, generator=g).to(dtype).requires_grad_()
+    norm = RMSNormFP32(16, eps=1e-6)
+    norm.weight.data = torch.randn(16, generator=g)
+    weight, up = norm.weight, torch.randn(2, 7, 16, generator=g)
+    ref = torch.nn.functional.rms_norm(x.float(), (16,), weight.float(), 1e-6).type_as(x)
+    got = norm(x)
+    tol = dict(atol=1e-5, rtol=1e-5) if dtype == torch.float32 else dict(atol=2e-2, rtol=2e-2)
+    torch.testing.assert_close(got, ref, atol=0, rtol=0)
+    for a, b in zip(torch.autograd.grad((got.float() * up).sum(), (x, weight)),
+                    torch.autograd.grad((ref.float() * up).sum(), (x, weight))):
+        torch.testing.assert_close(a, b, **tol)
+
+    xf = torch.randn(2, 7, 16, generator=g, requires_grad=True)
+    shift, scale = (torch.randn(2, 2, 16, generator=g, requires_grad=True) for _ in range(2))
+    got = ada_layer_norm(xf, shift, scale, (3, 4), 1e-6, dtype)
+    ref = per_segment(modulate, (3, 4), torch.nn.functional.layer_norm(xf, (16,), eps=1e-6), vectors=(shift, scale),
+                      dtype=dtype)
+    torch.testing.assert_close(got, ref, atol=0, rtol=0)
+    for a, b in zip(torch.autograd.grad((got.float() * up).sum(), (xf, shift, scale)),
+                    torch.autograd.grad((ref.float() * up).sum(), (xf, shift, scale))):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+def test_activation_bytes_on_meta_equal_the_cpu_run():
+    """tools/bench_activations.py counts on the meta device what a real CPU forward keeps for backward."""
+    from tools.bench_activations import activation_bytes
+
+    keys = ("saved_layer", "retained_layer", "retained_other")
+    meta, cpu = (activation_bytes(CONFIGS / "model" / "toy.yaml", device=d, batch_size=2) for d in ("meta", "cpu"))
+    for mode in meta:  # within 0.1%: the CPU's fused attention pads its logsumexp on some shapes (128 bytes here)
+        for key in keys:
+            assert meta[mode][key] == pytest.approx(cpu[mode][key], rel=1e-3), (mode, key)
+    assert meta["full"]["retained_layer"] < meta["selective"]["retained_layer"] < meta["off"]["retained_layer"]

@@ -97,11 +97,30 @@ class LayerNormFP32(nn.LayerNorm):
         return F.layer_norm(x.float(), self.normalized_shape, weight, bias, self.eps).type_as(x)
 
 
+class _RMSNormKeepingInput(torch.autograd.Function):
+    """F.rms_norm in fp32 whose backward keeps the (bf16) input and the [.., 1] fp32 row scale, not fp32 copies
+    of the input and of the normalised rows (48 MB less per full-width World block and clip)."""
+
+    @staticmethod
+    def forward(ctx, x, weight, eps):
+        xf = x.float()
+        ctx.save_for_backward(x, weight, torch.rsqrt(xf.square().mean(-1, keepdim=True) + eps))
+        return F.rms_norm(xf, (x.shape[-1],), weight.float(), eps).type_as(x)
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, weight, rstd = ctx.saved_tensors
+        g, xhat = grad.float(), x.float() * rstd  # [.., C] fp32
+        gw = g * weight.float()
+        dx = rstd * (gw - xhat * (gw * xhat).mean(-1, keepdim=True))
+        return dx.to(x.dtype), (g * xhat).flatten(0, -2).sum(0).to(weight.dtype), None
+
+
 class RMSNormFP32(nn.RMSNorm):
-    """RMSNorm evaluated in fp32 (Wan normalises q and k across all heads)."""
+    """RMSNorm evaluated in fp32 (Wan normalises q and k across all heads), result in the input's dtype."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.rms_norm(x.float(), self.normalized_shape, self.weight.float(), self.eps).type_as(x)
+        return _RMSNormKeepingInput.apply(x, self.weight, self.eps)
 
 
 def modulate(normed: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -113,6 +132,39 @@ def gated_residual(x: torch.Tensor, y: torch.Tensor, gate: torch.Tensor) -> torc
     """x + y * gate on the fp32 residual stream. ``y`` may stay bf16: the product is computed in fp32
     (type promotion, exact upcast), and autograd then keeps the bf16 ``y``, not an fp32 copy."""
     return x.float() + y * gate
+
+
+class _AdaLayerNorm(torch.autograd.Function):
+    """LayerNorm without affine (fp32), then per-segment adaLN ``normed * (1 + scale) + shift``, cast to ``dtype``.
+
+    The same values as ``per_segment(modulate, lengths, F.layer_norm(x.float(), ...), ...)``; its backward
+    keeps x and the row statistics and recomputes the normalised rows, instead of keeping an fp32 copy of
+    them (22 MB less per full-width World block and clip).
+    """
+
+    @staticmethod
+    def forward(ctx, x, shift, scale, lengths, eps, dtype):
+        normed, mean, rstd = torch.native_layer_norm(x.float(), (x.shape[-1],), None, None, eps)
+        ctx.save_for_backward(x, scale, mean, rstd)
+        ctx.lengths = lengths
+        return per_segment(modulate, lengths, normed, vectors=(shift, scale), dtype=dtype)
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, scale, mean, rstd = ctx.saved_tensors
+        normed, g = (x.float() - mean) * rstd, grad.float()  # [B, L, C] fp32
+        parts = list(zip(g.split(ctx.lengths, 1), normed.split(ctx.lengths, 1)))
+        d_shift = torch.cat([gs.sum(1, keepdim=True) for gs, _ in parts], 1)  # [B, G, C]
+        d_scale = torch.cat([(gs * ns).sum(1, keepdim=True) for gs, ns in parts], 1)
+        d_normed = per_segment(lambda gs, sc: gs * (1 + sc), ctx.lengths, g, vectors=(scale,))
+        dx = rstd * (d_normed - d_normed.mean(-1, keepdim=True) - normed * (d_normed * normed).mean(-1, keepdim=True))
+        return dx.to(x.dtype), d_shift, d_scale, None, None, None
+
+
+def ada_layer_norm(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor, lengths: tuple[int, ...], eps: float,
+                   dtype: torch.dtype) -> torch.Tensor:
+    """adaLN of the residual stream x [B, L, C]: fp32 LayerNorm, then each segment's shift/scale [B, G, C]."""
+    return _AdaLayerNorm.apply(x, shift, scale, tuple(lengths), eps, dtype)
 
 
 class TimeSegments(NamedTuple):
@@ -278,8 +330,7 @@ class DiTBlock(nn.Module):
         x [B, L, C] fp32; ``time`` the per-segment time embedding (its e0 [B, G, 6, C])."""
         mod = (self.modulation.float().unsqueeze(0) + time.e0).unbind(2)  # 6 x [B, G, C]
         dtype = self.self_attn.q.weight.dtype
-        normed = per_segment(modulate, time.lengths, self.norm1(x.float()), vectors=mod[:2], dtype=dtype)
-        q, k, v = self.self_attn(normed, rope=rope)
+        q, k, v = self.self_attn(ada_layer_norm(x, mod[0], mod[1], time.lengths, self.norm1.eps, dtype), rope=rope)
         return (q, k, v), (mod, time.lengths)
 
     def finish(self, x, attn, state, context, text_mask):
@@ -288,7 +339,7 @@ class DiTBlock(nn.Module):
         dtype = self.self_attn.q.weight.dtype
         x = per_segment(gated_residual, lengths, x, self.self_attn.o(merge_heads(attn)), vectors=mod[2:3])
         x = x + self.cross_attn(self.norm3(x).to(dtype), context, text_mask).float()
-        normed = per_segment(modulate, lengths, self.norm2(x), vectors=mod[3:5], dtype=dtype)
+        normed = ada_layer_norm(x, mod[3], mod[4], lengths, self.norm2.eps, dtype)
         return per_segment(gated_residual, lengths, x, self.ffn(normed), vectors=mod[5:6])
 
     def forward(self, x, time: TimeSegments, context, text_mask, rope, visible: int | None = None, world_kv=None):
@@ -367,6 +418,7 @@ __all__ = [
     "rope_angles",
     "sinusoidal_embedding",
     "TimeSegments",
+    "ada_layer_norm",
     "embed_time",
     "embed_time_segments",
     "per_segment",
