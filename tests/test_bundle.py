@@ -159,6 +159,15 @@ def test_the_data_set_is_chosen_by_name(tmp_path, parts):
     assert meta["model"]["step"] == 7 and meta["model"]["source"] == "ckpt"
 
 
+@pytest.mark.slow
+def test_serve_policy_names_the_data_sets_to_choose_from(tmp_path, parts):
+    out = write(tmp_path / "bundle", parts)
+    served = subprocess.run([sys.executable, str(REPO / "tools" / "serve_policy.py"), "--checkpoint", str(out),
+                             "--port", "0"], capture_output=True, text=True, timeout=300)
+    assert served.returncode == 2 and "lab_arm, sim_arm" in served.stderr and "--dataset" in served.stderr
+    assert "Traceback" not in served.stderr
+
+
 def _serve(bundle: Path, cwd: Path) -> tuple[subprocess.Popen, str]:
     proc = subprocess.Popen([sys.executable, str(REPO / "tools" / "serve_policy.py"), "--checkpoint", str(bundle),
                              "--port", "0"], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
