@@ -7,7 +7,7 @@ import pytest
 
 from awam_dist.config import ConfigError, load_config
 from awam_dist.data.sampler import HUMAN, ROBOT, batch_kinds
-from awam_dist.data.shards import ShardSource
+from awam_dist.data.shards import SampleStream, ShardSource
 from awam_dist.data.subset import subset_shards, with_human_subset
 from tests.conftest import TOY, random_model
 from tests.test_shards import write_source
@@ -34,18 +34,22 @@ def test_the_training_source_reads_only_the_subset_and_every_robot_shard(tmp_pat
     kept_human = specs["human"].expand()
     assert len(kept_human) == 4 and specs["robot"].expand() == sorted(str(p) for p in (tmp_path / "robot").glob("*"))
 
-    seen = {HUMAN: set(), ROBOT: set()}
-    for rank in range(2):  # what ShardSource.from_config (the trainer's data path) reads on each rank
+    for rank in range(2):  # the trainer's data path (ShardSource.from_config) opens the kept shards only
         cfg = load_config(TOY, ["train.micro_batch_size=2", "data.human_subset=0.4"])
         cfg.data.sources = [_source(human), _source(robot)]
         source = ShardSource.from_config(cfg, random_model(), rank, 2)
-        for kind in (HUMAN, ROBOT):
-            seen[kind].update(sample["__key__"] for sample in (next(source.streams[kind]) for _ in range(30)))
+        assert source.streams[HUMAN].paths == {"human": kept_human}
+        assert source.streams[ROBOT].paths == {"robot": specs["robot"].expand()}
+        assert source.batch(0, 0, HUMAN, "cpu")["rgb"].shape[0] == 2
         source.close()
+    seen = set()
+    for rank in range(2):  # and its samples are the kept shards' clips, all of them
+        stream = SampleStream([specs["human"]], rank, 2, 0, load_config(TOY).model)
+        seen.update(sample["__key__"] for sample in (next(stream) for _ in range(40)))
+        stream.close()
     kept_keys = set().union(*(_keys_of(p) for p in kept_human))
-    assert len(kept_keys) == 8 and seen[HUMAN] == kept_keys  # 40% of the human shards, all their clips, no other
-    assert seen[ROBOT] == set(robot_written)
-    assert kept_keys < set(human_written)
+    assert len(kept_keys) == 8 and seen == kept_keys and kept_keys < set(human_written)
+    assert len(robot_written) == 8
 
 
 def test_the_mix_and_the_updates_stay_those_of_the_full_run():
