@@ -262,7 +262,8 @@ def test_v30_reader(v30):
 
 def test_build_shards_read_back_and_rerun_skips(v21, tmp_path):
     out = tmp_path / "out"
-    argv = ["--root", str(v21), "--out", str(out), "--config", str(TOY), "--fps", "10", "--clips-per-episode", "2",
+    argv = ["--toy", "--root", str(v21), "--out", str(out), "--config", str(TOY), "--fps", "10",
+            "--clips-per-episode", "2",
             "--episodes-per-shard", "2"]
     report = build_main(argv)
     # 10 fps: 20, 17 and 11 frames; a clip needs 13 (frames before the episode repeat frame 0)
@@ -346,3 +347,87 @@ def test_malformed_datasets_give_clear_errors(v21, tmp_path):
     write_video(short / f"videos/chunk-000/{TOP}/episode_000000.mp4", make_frames(30, 0), V21_FPS)
     with pytest.raises(LeRobotFormatError, match="episode_000000.mp4 has no frame"):
         LeRobotDataset(short).episode(0)
+
+
+def test_build_without_toy_refuses_toy_data_and_says_what_to_pass(v21, tmp_path):
+    from awam_dist.data.build import UnsafeBuild
+
+    out = tmp_path / "out"
+    with pytest.raises(UnsafeBuild) as info:
+        build_main(["--root", str(v21), "--out", str(out)])  # the paper config, but no encoders
+    message = str(info.value)
+    assert "--vae DIR --text-encoder DIR" in message and "--toy" in message and "has toy shapes" not in message
+    with pytest.raises(UnsafeBuild) as info:
+        build_main(["--root", str(v21), "--out", str(out), "--config", str(TOY), "--vae", "v", "--text-encoder", "t"])
+    assert "toy shapes (64 x 64 frames" in str(info.value) and "--config configs/stage1_paper.yaml" in str(info.value)
+    assert not out.exists()
+
+
+def test_parts_give_the_files_of_one_build(v21, tmp_path):
+    args = ["--toy", "--root", str(v21), "--config", str(TOY), "--fps", "10", "--clips-per-episode", "2",
+            "--episodes-per-shard", "1"]
+    whole, parted = tmp_path / "whole", tmp_path / "parted"
+    report = build_main([*args, "--out", str(whole)])
+    first = build_main([*args, "--out", str(parted), "--part", "0/2"])
+    assert first == {"part": [0, 2], "units": 2, "pending": 1} and not (parted / "stats.json").exists()
+    assert build_main([*args, "--out", str(parted), "--part", "1/2"]) == report
+    files = sorted(p.relative_to(whole) for p in whole.rglob("*") if p.is_file() and "encoders" not in p.parts)
+    assert files == sorted(p.relative_to(parted) for p in parted.rglob("*") if p.is_file() and "encoders" not in p.parts)
+    assert [str(f) for f in files if f.suffix == ".tar"] == [f"robot/toyset-00000{i}.tar" for i in (0, 1)]
+    for f in files:  # same samples byte for byte, same statistics, same reports
+        assert (whole / f).read_bytes() == (parted / f).read_bytes(), f
+    with pytest.raises(SystemExit):
+        build_main([*args, "--out", str(parted), "--part", "2/2"])
+
+
+def write_image_dataset(root: Path) -> None:
+    """A v2.1 data set whose two cameras are image features (PNG bytes in the parquet), 2 episodes at 10 fps."""
+    import io
+
+    from PIL import Image
+
+    def png(frame: np.ndarray) -> bytes:
+        buffer = io.BytesIO()
+        Image.fromarray(frame).save(buffer, format="PNG")
+        return buffer.getvalue()
+
+    lengths, fps = (16, 14), 10
+    image = {"dtype": "image", "shape": [H, W, 3], "names": ["height", "width", "channel"]}
+    features = {**base_features(fps), TOP: image, WRIST: image}
+    info = {"codebase_version": "v2.1", "robot_type": "toy_arm", "total_episodes": 2, "total_frames": sum(lengths),
+            "total_tasks": 1, "total_videos": 0, "chunks_size": 1000, "fps": fps,
+            "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+            "video_path": None, "features": features}
+    (root / "meta").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    (root / "meta" / "tasks.jsonl").write_text(json.dumps({"task_index": 0, "task": TASKS[0]}) + "\n")
+    struct = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+    offset = 0
+    for e, n in enumerate(lengths):
+        table = frame_table(e, n, fps, offset, 0, lambda d: pa.list_(pa.float32(), d))
+        for camera in (TOP, WRIST):
+            cells = [{"bytes": png(f), "path": None} for f in make_frames(n, e, camera)]
+            table = table.append_column(camera, pa.array(cells, type=struct))
+        path = root / f"data/chunk-000/episode_{e:06d}.parquet"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(table, path)
+        offset += n
+
+
+def test_image_dataset_with_cameras_chosen_by_name(tmp_path):
+    root = tmp_path / "imageset"
+    write_image_dataset(root)
+    data = LeRobotDataset(root)
+    assert data.camera_keys == [TOP, WRIST] and data.video_keys == [] and data.camera_key("wrist") == WRIST
+    with pytest.raises(LeRobotFormatError, match="no camera 'side'.*observation.images.wrist"):
+        data.camera_key("side")
+    for camera in (TOP, WRIST):
+        raw = data.episode(1, camera.rsplit(".", 1)[1])
+        np.testing.assert_array_equal(raw.frames, make_frames(14, 1, camera))  # PNG is lossless
+    got = list(episodes(root, M, "wrist", fps=10))
+    assert [len(e.frames) for e in got] == [16, 14] and got[0].meta["camera"] == WRIST
+    np.testing.assert_array_equal(got[1].frames, resize_frames(make_frames(14, 1, WRIST), M.image_height,
+                                                               M.image_width))
+    report = build_main(["--toy", "--root", str(root), "--out", str(tmp_path / "out"), "--config", str(TOY),
+                         "--camera", "wrist", "--clips-per-episode", "1"])
+    assert report["samples"]["robot"] == 2

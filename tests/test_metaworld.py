@@ -28,7 +28,8 @@ from tools import build_metaworld  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 CFG = load_config(REPO / "configs" / "stage1_toy.yaml")
 M = CFG.model
-ARGS = ["--episodes", "1", "--tasks", "push-v3", "--clips-per-episode", "2", "--seed", "3"]
+ARGS = ["--episodes", "1", "--tasks", "push-v3", "--clips-per-episode", "2", "--seed", "3",
+        "--toy", "--val-episodes", "0"]  # --toy: tiny encoders and toy shapes (and its defaults, overridden here)
 
 warnings.filterwarnings("ignore", message="Constant.*too high")
 

@@ -36,13 +36,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from awam_dist.config import load_config  # noqa: E402
 from awam_dist.data.sampler import batch_kinds  # noqa: E402

@@ -1,9 +1,15 @@
 """Build robot shards from a LeRobot-format data set on a local path (v2.0, v2.1 or v3.0).
 
-    python tools/build_lerobot.py --root DIR --out DIR [--config configs/stage1_toy.yaml] [--camera KEY]
-        [--fps 10] [--clips-per-episode 3] [--episodes-per-shard 4] [--dataset NAME] [--embodiment NAME]
-        [--seed 0] [--fit stretch|crop] [--state-key observation.state] [--action-key action]
-        [--vae DIR --text-encoder DIR [--tokenizer DIR]] [--device cpu]
+    awam-build-lerobot --root DIR --out DIR --vae DIR --text-encoder DIR [--tokenizer DIR]
+        [--config configs/stage1_paper.yaml] [--camera NAME] [--fps 10] [--clips-per-episode 3]
+        [--episodes-per-shard 4] [--dataset NAME] [--embodiment NAME] [--fit stretch|crop]
+        [--state-key observation.state] [--action-key action] [--device cuda] [--part i/n]
+    awam-build-lerobot --toy --root DIR --out DIR      # toy shapes (configs/stage1_toy.yaml), tiny random encoders
+
+Without ``--toy`` the builder needs real encoders and a config with real shapes (default
+configs/stage1_paper.yaml) and stops with an error saying what to pass otherwise; ``--toy``
+switches the default config to configs/stage1_toy.yaml and allows tiny random encoders (seed
+``--seed``). ``--part i/n`` builds every n-th unit (data/build.py): n such runs give one build's files.
 
 Reads the episodes with :mod:`awam_dist.data.sources.lerobot` (camera, resizing, fps resampling,
 padding and instruction choices are described there), picks ``--clips-per-episode`` current
@@ -28,7 +34,8 @@ import sys
 from pathlib import Path
 
 from awam_dist.config import load_config
-from awam_dist.data.build import Unit, add_encoder_arguments, build, check_settings, frozen_encoders, shape_settings
+from awam_dist.data.build import (Unit, add_encoder_arguments, build, check_real_build, check_settings,
+                                  frozen_encoders, parse_part, shape_settings)
 from awam_dist.data.clips import ClipMaker, spread_currents
 from awam_dist.data.sources.lerobot import FITS, LeRobotDataset, episodes, frame_step, safe_name
 
@@ -39,9 +46,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--root", type=Path, required=True, help="LeRobot data set directory (holds meta/info.json)")
     parser.add_argument("--out", type=Path, required=True, help="output data set directory")
-    parser.add_argument("--config", type=Path, default=REPO / "configs" / "stage1_toy.yaml",
-                        help="run config whose model (frame size, dims) and data.targets the shards are built for")
-    parser.add_argument("--camera", help="video feature key or camera name (default: the first video feature)")
+    parser.add_argument("--toy", action="store_true", help="allow tiny random encoders and toy shapes (tests, demos)")
+    parser.add_argument("--config", type=Path, help="run config whose model (frame size, dims) and data.targets the "
+                        "shards are built for (default configs/stage1_paper.yaml; with --toy configs/stage1_toy.yaml)")
+    parser.add_argument("--camera", help="camera feature key or name, video or image (default: the first camera)")
     parser.add_argument("--fps", type=float, default=10.0, help="target frame rate (every round(src/fps)-th frame)")
     parser.add_argument("--clips-per-episode", type=int, default=3)
     parser.add_argument("--episodes-per-shard", type=int, default=4)
@@ -57,6 +65,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error("--clips-per-episode and --episodes-per-shard must be at least 1")
     if not args.fps > 0:
         parser.error("--fps must be positive")
+    if args.config is None:
+        args.config = REPO / "configs" / ("stage1_toy.yaml" if args.toy else "stage1_paper.yaml")
+    try:
+        args.part = parse_part(args.part)
+    except ValueError as exc:
+        parser.error(str(exc))
     return args
 
 
@@ -64,6 +78,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     cfg = load_config(args.config)
     model = cfg.model
+    check_real_build(args, model)
     data = LeRobotDataset(args.root)
     camera = data.camera_key(args.camera)
     dataset = args.dataset or data.root.resolve().name
@@ -90,7 +105,7 @@ def main(argv: list[str] | None = None) -> dict:
                                 fit=args.fit, state_key=args.state_key, action_key=args.action_key):
             yield episode, spread_currents(len(episode.frames), model, args.clips_per_episode)
 
-    report = build(out, units, unit_episodes, maker, desc=f"lerobot {dataset}")
+    report = build(out, units, unit_episodes, maker, desc=f"lerobot {dataset}", part=args.part)
     print(json.dumps(report), file=sys.stderr)
     return report
 

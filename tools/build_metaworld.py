@@ -1,8 +1,8 @@
 """Build the embedded MetaWorld data set: scripted-expert episodes rendered offline, encoded into shards.
 
-    .venv/bin/python tools/build_metaworld.py --toy         # data/toy, what configs/stage1_toy.yaml reads
-    .venv/bin/python tools/build_metaworld.py --out data/mw --episodes 20 --tasks reach-v3,push-v3,pick-place-v3
-    .venv/bin/python tools/build_metaworld.py --out data/mw --episodes 200 --tasks reach-v3,push-v3 \\
+    awam-build-metaworld --toy         # data/toy, what configs/stage1_toy.yaml reads
+    awam-build-metaworld --toy --out data/mw --episodes 20 --tasks reach-v3,push-v3,pick-place-v3
+    awam-build-metaworld --out data/mw --episodes 200 --tasks reach-v3,push-v3 [--part 0/4] \\
         --config configs/stage1_paper.yaml --vae /models/Wan2.2-TI2V-5B-Diffusers/vae \\
         --text-encoder /models/Wan2.2-TI2V-5B-Diffusers/text_encoder \\
         --tokenizer /models/Wan2.2-TI2V-5B-Diffusers/tokenizer --device cuda
@@ -13,9 +13,10 @@ episodes from ``--human-camera``), ``OUT/val/{robot,human}/`` (``--val-episodes`
 episodes per task), ``OUT/stats.json`` and ``OUT/report.json`` (clip counts,
 filter rejections, fields left empty); see awam_dist/data/build.py for the layout and
 awam_dist/data/sources/metaworld.py for what an episode records. Shapes come from the
-config's model (``--config``, default the toy run), the affordance-target settings from its
-``data.targets``. Without ``--vae``/``--text-encoder`` tiny random encoders are made and
-saved in ``OUT/encoders``. Rerunning the same command skips finished shards; the output
+config's model (``--config``, default configs/stage1_paper.yaml, with ``--toy`` the toy run), the
+affordance-target settings from its ``data.targets``. Without ``--toy`` real encoders
+(``--vae``/``--text-encoder``) and real shapes are required; with it, tiny random encoders are
+made and saved in ``OUT/encoders``. ``--part i/n`` builds every n-th unit (awam_dist/data/build.py). Rerunning the same command skips finished shards; the output
 depends only on the arguments (``--device`` aside).
 """
 
@@ -28,11 +29,10 @@ import warnings
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from awam_dist.config import load_config  # noqa: E402
-from awam_dist.data.build import (Unit, add_encoder_arguments, build, check_settings, frozen_encoders,  # noqa: E402
-                                  shape_settings)
+from awam_dist.data.build import (Unit, add_encoder_arguments, build, check_real_build, check_settings,  # noqa: E402
+                                  frozen_encoders, parse_part, shape_settings)
 from awam_dist.data.clips import ClipMaker, spread_currents  # noqa: E402
 from awam_dist.data.sources.metaworld import DEFAULT_TASKS, RecordSettings, record_episode, task_spec  # noqa: E402
 
@@ -50,8 +50,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--val-episodes", type=int, default=0, help="held-out episodes per task, written under OUT/val/")
     p.add_argument("--tasks", default=",".join(DEFAULT_TASKS), help="comma-separated MetaWorld v3 tasks")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--config", type=Path, default=REPO / "configs" / "stage1_toy.yaml",
-                   help="run config whose model fixes the shapes and whose data.targets the fields")
+    p.add_argument("--config", type=Path, help="run config whose model fixes the shapes and whose data.targets the "
+                   "fields (default configs/stage1_paper.yaml; with --toy configs/stage1_toy.yaml)")
     p.add_argument("--frames", type=int, default=25, help="frames recorded per episode")
     p.add_argument("--steps-per-frame", type=int, default=4, help="simulator steps (80 Hz) per frame")
     p.add_argument("--clips-per-episode", type=int, default=3)
@@ -68,6 +68,12 @@ def parse(argv=None) -> argparse.Namespace:
         task_spec(task)  # unknown task: an error that lists the known ones
     if args.episodes < 1 or args.episodes_per_shard < 1:
         p.error("--episodes and --episodes-per-shard must be at least 1")
+    if args.config is None:
+        args.config = REPO / "configs" / ("stage1_toy.yaml" if args.toy else "stage1_paper.yaml")
+    try:
+        args.part = parse_part(args.part)
+    except ValueError as exc:
+        p.error(str(exc))
     return args
 
 
@@ -85,6 +91,7 @@ def settings_of(args: argparse.Namespace, cfg) -> dict:
 def main(argv=None) -> dict:
     args = parse(argv)
     cfg = load_config(args.config)
+    check_real_build(args, cfg.model)
     check_settings(args.out, settings_of(args, cfg))
     record = RecordSettings(height=cfg.model.image_height, width=cfg.model.image_width, frames=args.frames,
                             steps_per_frame=args.steps_per_frame, robot_camera=args.robot_camera,
@@ -109,7 +116,11 @@ def main(argv=None) -> dict:
 
     with warnings.catch_warnings():  # MetaWorld's policies warn on every episode that they clip to [-1, 1]
         warnings.filterwarnings("ignore", message="Constant.*too high")
-        report = build(args.out, units, episodes, maker, desc="metaworld")
+        report = build(args.out, units, episodes, maker, desc="metaworld", part=args.part)
+    if "pending" in report:
+        print(f"{args.out}: part {args.part[0]}/{args.part[1]} done ({report['units']} units); {report['pending']} "
+              "units of other parts pending (the last part, or a run without --part, writes stats.json)")
+        return report
     print(f"{args.out}: {report['samples']['robot']} robot and {report['samples']['human']} human clips from "
           f"{report['episodes']} episodes; filters {report['filters']}")
     return report

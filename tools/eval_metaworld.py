@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 from dataclasses import fields, replace
 from pathlib import Path
@@ -42,7 +41,6 @@ import numpy as np
 from tqdm import tqdm
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from awam_dist.data.sources.metaworld import (RecordSettings, Recorder, episode_seeds, make_env,  # noqa: E402
                                               proprio, scripted_policy, task_spec)

@@ -31,7 +31,6 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from awam_dist.data.sampler import ROBOT  # noqa: E402
 from awam_dist.data.shards import collate, read_samples  # noqa: E402

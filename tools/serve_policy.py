@@ -24,9 +24,7 @@ import logging
 import signal
 import sys
 from dataclasses import fields, replace
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from awam_dist.infer.server import PolicyServer, policy_handler  # noqa: E402
 

@@ -16,6 +16,17 @@ its samples depend only on the builder's settings and the unit, so a killed buil
 the same command skips finished units and produces the same files as an uninterrupted one.
 Shards are written under a temporary name and renamed when complete (:class:`ShardWriter`),
 the unit report after both, so an interrupted unit is simply redone.
+
+**Parts.** ``--part i/n`` builds only units ``i, i + n, i + 2n, ...`` of the unit list, so n
+machines (or GPUs) sharing OUT (or whose OUT directories are copied together afterwards) make
+exactly the files of one build: a unit's samples depend only on the settings and the unit, and
+``build.json`` leaves the part out. ``stats.json`` and ``report.json`` need every unit: the part
+that finishes last writes them, and a final run without ``--part`` (which skips every finished
+unit) writes them after a copy-together.
+
+**Safe by default.** Builders refuse tiny random encoders and the toy model's shapes unless
+``--toy`` is given (:func:`check_real_build`): shards of a user's data set must fit the run that
+will read them, and a paper-size run rejects 64 x 64 toy shards.
 """
 
 from __future__ import annotations
@@ -23,6 +34,8 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import os
+import shutil
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,8 +86,50 @@ def check_settings(out: Path, settings: dict) -> None:
     write_text_atomically(path, json.dumps(settings, indent=1))
 
 
+class UnsafeBuild(SystemExit):
+    """A build without ``--toy`` that would make toy data (tiny random encoders or toy shapes)."""
+
+
+def toy_shapes(cfg: ModelConfig) -> bool:
+    """Whether the model has the toy configuration's frame size and latent layout (configs/model/toy.yaml)."""
+    return (cfg.image_height, cfg.image_width) == (64, 64) or cfg.latent_channels != 48 or cfg.world.text_dim != 4096
+
+
+def check_real_build(args, cfg: ModelConfig) -> None:
+    """Without ``args.toy``, refuse tiny random encoders and toy shapes with an error that says what to pass."""
+    if getattr(args, "toy", False):
+        return
+    problems = []
+    if not (args.vae and args.text_encoder):
+        problems.append("no frozen encoders were given (pass --vae DIR --text-encoder DIR [--tokenizer DIR]: a "
+                        "local diffusers AutoencoderKLWan and a transformers UMT5EncoderModel, e.g. "
+                        "Wan2.2-TI2V-5B-Diffusers/vae and .../text_encoder)")
+    if toy_shapes(cfg):
+        problems.append(f"the model config has toy shapes ({cfg.image_height} x {cfg.image_width} frames, "
+                        f"{cfg.latent_channels} latent channels, text width {cfg.world.text_dim}; pass --config "
+                        "configs/stage1_paper.yaml or the run config that will train on these shards)")
+    if problems:
+        raise UnsafeBuild("refusing to build toy data without --toy: " + "; ".join(problems)
+                          + ". Add --toy for tiny random encoders and toy shapes (tests, demos).")
+
+
+def parse_part(text: str | None) -> tuple[int, int] | None:
+    """``"i/n"`` -> (i, n) with 0 <= i < n; None stays None."""
+    if text is None:
+        return None
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise ValueError(f"--part must look like i/n (e.g. 0/4), got {text!r}") from None
+    if not 0 <= i < n:
+        raise ValueError(f"--part {text}: need 0 <= i < n")
+    return i, n
+
+
 def add_encoder_arguments(parser) -> None:
-    """The command-line options every builder takes for the frozen encoders (see :func:`frozen_encoders`)."""
+    """The command-line options every builder takes for the frozen encoders (see :func:`frozen_encoders`) and
+    ``--part i/n`` (see the module docstring)."""
+    parser.add_argument("--part", help="build only part i of n (i/n, 0-based): units i, i+n, ... (see data/build.py)")
     parser.add_argument("--vae", help="local diffusers AutoencoderKLWan directory (default: tiny random encoders)")
     parser.add_argument("--text-encoder", help="local transformers UMT5EncoderModel directory (with --vae)")
     parser.add_argument("--tokenizer", help="local tokenizer directory (default: --text-encoder)")
@@ -103,23 +158,30 @@ def frozen_encoders(out: Path, cfg: ModelConfig, seed: int, vae: str | None = No
     if (saved / "tokenizer").is_dir():
         return FrozenEncoders.load(saved, cfg, device)
     encoders = FrozenEncoders.tiny(cfg, seed)
-    tmp = out / "encoders.tmp"
+    tmp = out / f"encoders.tmp-{os.getpid()}"  # parts of one build may start at once: the same encoders
     encoders.save(tmp)
-    tmp.rename(saved)
+    try:
+        tmp.rename(saved)
+    except OSError:  # another part saved them first
+        shutil.rmtree(tmp)
+        return FrozenEncoders.load(saved, cfg, device)
     return encoders
 
 
 def build(out: str | Path, units: list[Unit], episodes: Callable[[Unit], Iterable[tuple[Episode, list[int]]]],
-          maker: ClipMaker, desc: str = "building") -> dict:
-    """Make every unfinished unit's shards, then the statistics and the report; returns the report.
+          maker: ClipMaker, desc: str = "building", part: tuple[int, int] | None = None) -> dict:
+    """Make every unfinished unit's shards (of ``part`` (i, n) only, if given), then, once every unit is
+    finished, the statistics and the report; returns the report (or, for a part whose build is not
+    finished yet, ``{"part": [i, n], "units": ..., "pending": units left to other parts}``).
 
     ``episodes(unit)`` yields ``(episode, current frames)`` pairs; their clips go into the unit's
     ``robot/`` or ``human/`` shard by the episode's kind.
     """
     out = Path(out)
     (out / "reports").mkdir(parents=True, exist_ok=True)
-    todo = [u for u in units if not (out / "reports" / f"{u.name}.json").exists()]
-    bar = tqdm(total=len(units), initial=len(units) - len(todo), desc=desc, unit="unit")
+    mine = units if part is None else units[part[0]::part[1]]
+    todo = [u for u in mine if not (out / "reports" / f"{u.name}.json").exists()]
+    bar = tqdm(total=len(mine), initial=len(mine) - len(todo), desc=desc, unit="unit")
     for unit in todo:
         before_counts, before_invalid = maker.counts.as_dict(), maker.invalid_fields
         writers = {kind: ShardWriter(unit.directory(out, kind) / f"{unit.prefix}-%06d.tar", max_samples=10 ** 9,
@@ -141,6 +203,9 @@ def build(out: str | Path, units: list[Unit], episodes: Callable[[Unit], Iterabl
         bar.update(1)
         bar.set_postfix(robot=report["samples"][ROBOT], human=report["samples"][HUMAN])
     bar.close()
+    pending = [u.name for u in units if not (out / "reports" / f"{u.name}.json").exists()]
+    if pending:
+        return {"part": list(part), "units": len(mine), "pending": len(pending)}
     write_stats(out / "stats.json", robot_stats(sorted((out / ROBOT).glob("*.tar"))))
     return write_report(out, units)
 

@@ -19,16 +19,20 @@ Two layouts are read:
   ``meta/tasks.parquet`` (the task string is the pandas index column, ``task`` or
   ``__index_level_0__``, beside ``task_index``).
 
-Other versions (v1.x, unknown ones) and image-only data sets (dtype ``image``, frames stored in
-the parquet) raise :class:`LeRobotFormatError` naming the version or the feature. Only JSON,
-parquet (pyarrow, no pandas objects rebuilt) and mp4 (PyAV) are read; nothing is unpickled.
+Cameras are features of dtype ``video`` (mp4 files as above) or ``image`` (frames stored in the
+parquet column as Hugging Face ``Image`` structs ``{bytes, path}``: encoded PNG/JPEG bytes, or a
+path relative to the data set root when the bytes are null); a data set may have several, of
+either kind. Other versions (v1.x, unknown ones) raise :class:`LeRobotFormatError` naming the
+version. Only JSON, parquet (pyarrow, no pandas objects rebuilt), mp4 (PyAV) and images (Pillow)
+are read; nothing is unpickled.
 
 **Choices** made when turning a LeRobot episode into an Episode (:func:`episodes`):
 
 - camera: the ``camera`` argument (a full feature key or the part after
-  ``observation.images.``), default the first video feature in ``info.json`` order;
-- frames: decoded with PyAV to RGB, each video frame matched to a parquet row by time (the
-  nearest frame within 0.4 / fps of the row's timestamp, else an error naming the video), and
+  ``observation.images.``), default the first camera feature (video or image) in ``info.json`` order;
+- frames: an image feature's frame is its row's image; a video is decoded with PyAV to RGB, each
+  video frame matched to a parquet row by time (the
+  nearest frame within 0.4 / fps of the row's timestamp, else an error naming the video); both are
   resized to the model's ``image_height x image_width`` with ``torch.nn.functional.interpolate``
   (bilinear, ``antialias=True``, rounded to uint8). ``fit="stretch"`` (default) resizes the
   whole frame, changing the aspect ratio if it differs; ``fit="crop"`` first cuts the
@@ -53,6 +57,7 @@ parquet (pyarrow, no pandas objects rebuilt) and mp4 (PyAV) are read; nothing is
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import math
@@ -69,6 +74,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import torch
 import torch.nn.functional as F
+from PIL import Image
 
 from awam_dist.config import ModelConfig
 from awam_dist.data.clips import Episode
@@ -315,6 +321,8 @@ class LeRobotDataset:
         self.fps = float(info["fps"])
         self.features: dict[str, dict] = info["features"]
         self.video_keys = [k for k, spec in self.features.items() if spec["dtype"] == "video"]
+        self.image_keys = [k for k, spec in self.features.items() if spec["dtype"] == "image"]
+        self.camera_keys = [k for k in self.features if k in self.video_keys or k in self.image_keys]
         self.robot_type = info.get("robot_type") if isinstance(info.get("robot_type"), str) else None
         self._records: dict[int, EpisodeRecord] | None = None
         self._tasks: dict[int, str] | None = None
@@ -326,18 +334,15 @@ class LeRobotDataset:
     # ------------------------------------------------------------------------------------------ metadata
 
     def camera_key(self, camera: str | None = None) -> str:
-        """The video feature for ``camera`` (a full key or the name after ``observation.images.``)."""
-        if not self.video_keys:
-            images = [k for k, spec in self.features.items() if spec["dtype"] == "image"]
-            extra = f" (image features {', '.join(images)} are stored in the parquet; not supported)" if images else ""
-            raise LeRobotFormatError(f"{self.root / INFO}: no feature has dtype 'video'{extra}")
+        """The camera feature (video or image) for ``camera`` (a full key or the name after ``observation.images.``)."""
+        if not self.camera_keys:
+            raise LeRobotFormatError(f"{self.root / INFO}: no feature has dtype 'video' or 'image' (no camera)")
         if camera is None:
-            return self.video_keys[0]
+            return self.camera_keys[0]
         for key in (camera, IMAGE_PREFIX + camera):
-            if key in self.video_keys:
+            if key in self.camera_keys:
                 return key
-        raise LeRobotFormatError(f"{self.root}: no video feature '{camera}' (video features: "
-                                 f"{', '.join(self.video_keys)})")
+        raise LeRobotFormatError(f"{self.root}: no camera '{camera}' (camera features: {', '.join(self.camera_keys)})")
 
     def records(self) -> dict[int, EpisodeRecord]:
         """Episode index -> what the episode metadata says (sorted by index)."""
@@ -507,7 +512,13 @@ class LeRobotDataset:
 
     def frames(self, episode: int, camera: str | None = None, rows: np.ndarray | None = None,
                size: tuple[int, int] | None = None, fit: str = "stretch", table: pa.Table | None = None) -> np.ndarray:
-        """uint8 ``[len(rows), h, w, 3]`` video frames of the episode's ``rows`` (all by default)."""
+        """uint8 ``[len(rows), h, w, 3]`` frames of the episode's ``rows`` (all by default) from ``camera``."""
+        key = self.camera_key(camera)
+        if key in self.image_keys:
+            if table is None or key not in table.column_names:
+                table = self.table(episode, [key])
+            rows = np.arange(table.num_rows) if rows is None else np.asarray(rows, dtype=np.int64)
+            return self.images(table, key, rows, episode, size, fit)
         table = table if table is not None else self.table(episode, [])
         times = self.timestamps(table, episode)
         rows = np.arange(len(times)) if rows is None else np.asarray(rows, dtype=np.int64)
@@ -515,6 +526,34 @@ class LeRobotDataset:
         if not video.is_file():
             raise LeRobotFormatError(f"episode {episode}: its video {video} does not exist")
         return decode_at(video, start + times[rows], self.fps, start, end, size, fit)
+
+    def images(self, table: pa.Table, key: str, rows: np.ndarray, episode: int, size: tuple[int, int] | None,
+               fit: str) -> np.ndarray:
+        """The image column ``key`` at ``rows``, decoded with Pillow to RGB (and resized to ``size``)."""
+        source = self.data_path(episode)
+        if key not in table.column_names:
+            raise LeRobotFormatError(f"{source}: no column '{key}' for image feature '{key}'")
+        frames = []
+        for i, value in zip(rows.tolist(), table.column(key).take(pa.array(rows)).to_pylist()):
+            data = value.get("bytes") if isinstance(value, dict) else None
+            path = value.get("path") if isinstance(value, dict) else None
+            if data is None and path:
+                file = self.root / path
+                if not file.is_file():
+                    raise LeRobotFormatError(f"{source}: row {i} of '{key}' names image {file}, which does not exist")
+                data = file.read_bytes()
+            if data is None:
+                raise LeRobotFormatError(f"{source}: row {i} of '{key}' holds no image ({{bytes, path}} struct "
+                                         f"expected, got {type(value).__name__})")
+            try:
+                with Image.open(io.BytesIO(data)) as image:
+                    frames.append(np.asarray(image.convert("RGB")))
+            except (OSError, ValueError) as exc:
+                raise LeRobotFormatError(f"{source}: row {i} of '{key}' is not a readable image ({exc})") from None
+        if len({f.shape for f in frames}) > 1:
+            raise LeRobotFormatError(f"{source}: the images of '{key}' differ in size")
+        frames = np.stack(frames)
+        return frames if size is None else resize_frames(frames, *size, fit)
 
     def task_of(self, episode: int, table: pa.Table | None = None) -> tuple[str, list[str]]:
         """The episode's instruction and every task it has (see the module docstring)."""
@@ -541,7 +580,9 @@ class LeRobotDataset:
         """Every ``step``-th row of one episode from row 0: frames, raw state and action, task."""
         if step < 1:
             raise ValueError(f"step must be at least 1, got {step}")
-        table = self.table(episode, [state_key, action_key])
+        key = self.camera_key(camera)
+        image = [key] if key in self.image_keys else []
+        table = self.table(episode, [state_key, action_key, *image])
         source = self.data_path(episode)
         rows = np.arange(0, table.num_rows, step)
         states = _matrix(table, state_key, source)[rows]
