@@ -40,7 +40,11 @@ dist:
   mesh: hsdp
   param_dtype: bf16
   reduce_dtype: fp32
-  activation_checkpointing: full
+  # tools/memory_plan.py --config configs/stage1_paper.yaml --world-size 64 (GiB per GPU, 4 clips, 30 layers):
+  # peak off 32.5 (activations 20.2), selective 23.3 (11.0), full 15.5 (3.2) of 80: off fits with room and
+  # saves full checkpointing's extra forward (about a quarter of the step); selective if a longer text or
+  # batch runs short of memory
+  activation_checkpointing: "off"  # quoted: YAML reads a bare off as false
 schedule:
   calibration_steps: 500          # codec reconstruction only
   world_warmup_steps: 7000        # the paper: 7,000 for the full 11-slot World (5,000 for an 8-slot one)

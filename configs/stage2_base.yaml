@@ -26,7 +26,9 @@ dist:
   mesh: hsdp
   param_dtype: bf16
   reduce_dtype: fp32
-  activation_checkpointing: full
+  # tools/memory_plan.py --config configs/stage2_robocasa.yaml --world-size 64 (GiB per GPU, 8 clips): peak
+  # off 5.3, selective 5.8, full 5.6 of 80; the frozen World keeps nothing, so checkpointing saves no memory here
+  activation_checkpointing: "off"  # quoted: YAML reads a bare off as false
 schedule:
   stage: stage2
   stage2_predicted_fraction: 0.25

@@ -120,7 +120,7 @@ def cpu_attention_on_meta(device: str):
         F.scaled_dot_product_attention = real
 
 
-def measure(model: AffordanceWAM, batch: dict, noise: dict) -> dict:
+def measure(model: AffordanceWAM, batch: dict, noise: dict, objective: str = "flow") -> dict:
     """Saved and retained bytes of one ``model.loss`` forward (joint path); see the module docstring.
 
     Each storage is attributed to the region that made it: 'layer' (inside a World or an Action
@@ -149,7 +149,10 @@ def measure(model: AffordanceWAM, batch: dict, noise: dict) -> dict:
         hooks += [block.register_forward_pre_hook(enter), block.register_forward_hook(leave)]
     try:
         with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t), retained:
-            terms = model.loss(batch, noise=noise, action_path="joint")
+            if objective == "flow":
+                terms = model.loss(batch, noise=noise, action_path="joint")
+            else:  # Stage II: the frozen World runs without autograd state, the Action Expert trains
+                terms = model(batch, objective="adaptation", noise=noise)
     finally:
         for h in hooks:
             h.remove()
@@ -168,14 +171,22 @@ def measure(model: AffordanceWAM, batch: dict, noise: dict) -> dict:
 
 
 def activation_bytes(config: Path | str = FULL, overrides: list[str] = (), layers: int | None = 1,
-                     batch_size: int = 1, modes=MODES, device: str = "meta") -> dict[str, dict]:
-    """``measure`` per activation-checkpointing mode (a fresh model for each: checkpointing is applied in place)."""
+                     batch_size: int = 1, modes=MODES, device: str = "meta", frozen_world: bool = False
+                     ) -> dict[str, dict]:
+    """``measure`` per activation-checkpointing mode (a fresh model for each: checkpointing is applied in place).
+
+    ``frozen_world``: Stage II (World and codec frozen, the adaptation objective) instead of Stage I's joint loss.
+    """
     out = {}
     for mode in modes:
         model = build(config, overrides, layers, device)
+        if frozen_world:
+            for part in (model.world, model.codec):
+                if part is not None:
+                    part.requires_grad_(False)
         apply_activation_checkpointing(model, mode)
         with cpu_attention_on_meta(device):
-            out[mode] = measure(model, *clip(model, batch_size, device))
+            out[mode] = measure(model, *clip(model, batch_size, device), "adaptation" if frozen_world else "flow")
     return out
 
 

@@ -103,7 +103,6 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from awam_dist.config import load_config  # noqa: E402
 from awam_dist.data.sampler import HUMAN, ROBOT  # noqa: E402
@@ -167,8 +166,10 @@ def held_parts(kinds: list[str]) -> list[set[str]]:
     return held
 
 
-def plan(units: list[Unit], shard: int, frozen: list[str], kinds: list[str]) -> dict[str, int]:
-    """Per-GPU bytes under the accounting model of the module docstring, for one step of micro-batch ``kinds``."""
+def plan(units: list[Unit], shard: int, frozen: list[str], kinds: list[str], frozen_width: int = FP32
+         ) -> dict[str, int]:
+    """Per-GPU bytes under the accounting model of the module docstring, for one step of micro-batch ``kinds``;
+    ``frozen_width`` bytes per element of a frozen parameter's shard (``dist.frozen_dtype``: bf16 2, fp32 4)."""
     params = grads = adamw = 0
     grads_of, unsharded_of = {}, {}  # per part: sharded fp32 grads / unsharded fp32 grads of its trainable params
     fwd, bwd = [], []  # per unit: bytes gathered in forward / needed during its backward
@@ -176,8 +177,8 @@ def plan(units: list[Unit], shard: int, frozen: list[str], kinds: list[str]) -> 
         width = FP32 if unit.in_fp32 else BF16
         gathered = sum(shard * shard_numel(p.shape, shard) for _, p in unit.params)  # padded full size
         trainable = [(n, p) for n, p in unit.params if not is_frozen(n, frozen)]
-        for _, p in unit.params:
-            params += FP32 * shard_numel(p.shape, shard)
+        for n, p in unit.params:
+            params += (frozen_width if is_frozen(n, frozen) else FP32) * shard_numel(p.shape, shard)
         for _, p in trainable:
             grads += FP32 * shard_numel(p.shape, shard)
             adamw += 2 * FP32 * shard_numel(p.shape, shard)
@@ -208,9 +209,10 @@ def plan(units: list[Unit], shard: int, frozen: list[str], kinds: list[str]) -> 
             "gather_bwd": gather_bwd, "peak": peak, "accum": accum, "peak_defer": peak_defer}
 
 
-def worst_order(units: list[Unit], shard: int, frozen: list[str], kinds: list[str]) -> dict[str, int]:
+def worst_order(units: list[Unit], shard: int, frozen: list[str], kinds: list[str], frozen_width: int = FP32
+                ) -> dict[str, int]:
     """``plan`` for the ordering of ``kinds`` with the highest defer peak (the sampler shuffles them per step)."""
-    plans = [plan(units, shard, frozen, list(order)) for order in sorted(set(itertools.permutations(kinds)))]
+    plans = [plan(units, shard, frozen, list(order), frozen_width) for order in sorted(set(itertools.permutations(kinds)))]
     return max(plans, key=lambda p: (p["peak_defer"], p["accum"]))
 
 
@@ -390,9 +392,81 @@ def planned_table() -> None:
           "shards still resident.")
 
 
+# ------------------------------------------------------------------------------------ one config, all AC modes
+def activations_for(configs: list[str], overrides: list[str], cfg, frozen_world: bool) -> dict[str, int]:
+    """Activation bytes of the step's largest micro-batch (a robot one) per AC mode, from tools/bench_activations.py:
+    measured on the meta device at 1 and 2 joint layers and ``train.micro_batch_size`` clips, then
+    scaled linearly to the configured layer count (per-layer bytes = the 2-layer minus the 1-layer count)."""
+    from tools.bench_activations import activation_bytes
+
+    layers = max(cfg.model.world.num_layers, cfg.model.action.num_layers if cfg.model.action.enabled else 0)
+    batch = cfg.train.micro_batch_size
+    one, two = (activation_bytes(configs, overrides, n, batch, frozen_world=frozen_world) for n in (1, 2))
+    total = lambda r: r["retained_layer"] + r["retained_other"]  # noqa: E731
+    return {mode: total(one[mode]) + (layers - 1) * (total(two[mode]) - total(one[mode])) for mode in one}
+
+
+def stage2_rows(model: AffordanceWAM, units: list[Unit], shard: int) -> list[list[str]]:
+    """Checkpoint size and per-GPU parameter bytes of Stage II (World and codec frozen), before and after."""
+    total = sum(p.numel() for p in model.parameters())
+    action = sum(p.numel() for p in model.action.parameters())
+    frozen = [(n, p) for u in units for n, p in u.params if is_frozen(n, STAGE2_FROZEN)]
+    frozen_shard = sum(shard_numel(p.shape, shard) for _, p in frozen)
+    return [
+        ["checkpoint before: every parameter fp32 + Action AdamW (2 x fp32)", gib(FP32 * total + 2 * FP32 * action)],
+        ["checkpoint after: Action Expert fp32 + its AdamW; the frozen World is referenced",
+         gib(FP32 * action + 2 * FP32 * action)],
+        ["per GPU: frozen World + codec shards in fp32 (dist.frozen_dtype=fp32)", gib(FP32 * frozen_shard)],
+        ["per GPU: the same in bf16 (dist.frozen_dtype=bf16, no fp32 master)", gib(BF16 * frozen_shard)],
+        ["per GPU saving of bf16 frozen weights", gib((FP32 - BF16) * frozen_shard)],
+    ]
+
+
+def config_plan(configs: list[str], world_size: int, overrides: list[str], gpu_mem_gib: float,
+                gpus_per_node: int) -> None:
+    """Per-GPU bytes of one config on ``world_size`` GPUs: state, all-gather working set and activations per AC mode."""
+    from awam_dist.data.sampler import batch_kinds
+
+    model, cfg = meta_model([Path(c) if Path(c).exists() else REPO / c for c in configs], overrides)
+    units = planned_units(model)
+    shard = (cfg.dist.shard_size or gpus_per_node) if cfg.dist.mesh == "hsdp" else world_size
+    frozen = list(cfg.train.freeze)
+    frozen_width = {"bf16": BF16, "fp32": FP32}[getattr(cfg.dist, "frozen_dtype", "bf16")]
+    kinds = batch_kinds(cfg.run.seed, 0, cfg.train.grad_accum, cfg.data.robot_fraction)
+    state = worst_order(units, shard, frozen, list(kinds), frozen_width)
+    frozen_world = "world" in frozen
+    acts = activations_for(configs, overrides, cfg, frozen_world)
+    budget = 0.9 * gpu_mem_gib * GiB
+    print(f"{' + '.join(configs)}{' ' + ' '.join(overrides) if overrides else ''}: {world_size} GPUs, mesh "
+          f"{cfg.dist.mesh} (shard group {shard}), micro-batch {cfg.train.micro_batch_size} clips, "
+          f"{'+'.join(kinds)} per step, {'Stage II (frozen ' + ', '.join(frozen) + ')' if frozen else 'Stage I'}, "
+          f"frozen weights {'bf16' if frozen_width == BF16 else 'fp32'}")
+    base = [gib(state[k]) for k in ("params", "grads", "adamw")] + [gib(max(state["gather_fwd"], state["gather_bwd"]))]
+    rows, fitting = [], []
+    for mode in ("off", "selective", "full"):
+        peak = state["peak"] + acts[mode]
+        fits = peak <= budget
+        fitting += [mode] * fits
+        rows.append([mode, *base, gib(acts[mode]), gib(peak), "yes" if fits else "no"])
+    print_table(f"GiB per GPU (rank 0); fits = peak <= 90% of --gpu-mem {gpu_mem_gib:g} GiB (the rest: allocator, "
+                "NCCL buffers, fragmentation, not counted)",
+                ["AC mode", "params", "grads", "optimizer", "all-gather", "activations", "peak", "fits"], rows)
+    print("activations: the largest micro-batch (robot, joint path; Stage II: the adaptation objective) as "
+          "tools/bench_activations.py measures it, scaled to the layer count and micro-batch")
+    choice = fitting[0] if fitting else None  # off recomputes nothing, selective recomputes elementwise work only
+    print(f"activation checkpointing that fits with the least recompute: {choice or 'none fits'}"
+          f" (configured: {cfg.dist.activation_checkpointing})")
+    if model.action is not None:
+        print_table("Stage II at this size (World and codec frozen): GiB", ["row", "GiB"], stage2_rows(model, units, shard))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", default=str(TOY.relative_to(REPO)), help="toy training config")
+    parser.add_argument("--config", action="append", help="training config (repeat to layer files); without "
+                        "--world-size: the toy config to measure (default configs/stage1_toy.yaml)")
+    parser.add_argument("--world-size", type=int, help="plan --config on this many GPUs: per-GPU bytes per AC mode")
+    parser.add_argument("--gpu-mem", type=float, default=80.0, help="GiB per GPU for the fit (default 80)")
+    parser.add_argument("--gpus-per-node", type=int, default=8, help="HSDP shard group when dist.shard_size is 0")
     parser.add_argument("--world-sizes", default="1,2,4", help="comma-separated rank counts to measure")
     parser.add_argument("--skip-measure", action="store_true", help="print only the planned table")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
@@ -400,8 +474,15 @@ def main() -> None:
     parser.add_argument("overrides", nargs="*", help="dotted.key=value overrides of the toy config")
     args = parser.parse_args()
     if args.worker:
+        args.config = args.config[-1]
         worker(args)  # does not return
     start = time.perf_counter()
+    if args.world_size:
+        config_plan(args.config or [str(TOY.relative_to(REPO))], args.world_size, args.overrides, args.gpu_mem,
+                    args.gpus_per_node)
+        print(f"\ntotal {time.perf_counter() - start:.1f} s")
+        return
+    args.config = (args.config or [str(TOY.relative_to(REPO))])[-1]
     if not args.skip_measure:
         try:
             measured_table(args.config, [int(n) for n in args.world_sizes.split(",")], args.overrides)
