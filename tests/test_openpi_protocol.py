@@ -57,8 +57,8 @@ def test_arrays_and_scalars_pack_to_openpis_bytes():
     assert pack(np.float32(1.5)) == b"\x83" + bin8(b"__npgeneric__") + b"\xc3" + bin8(b"data") \
         + b"\xcb" + struct.pack(">d", 1.5) + bin8(b"dtype") + fixstr("<f4")
     assert pack(np.float64(0.1)) == b"\xcb" + struct.pack(">d", 0.1)  # a Python float to msgpack
-    assert pack({"prompt": "go", "seed": None, "t": (1, 2)}) == (b"\x83" + fixstr("prompt") + fixstr("go")
-                                                                 + fixstr("seed") + b"\xc0" + fixstr("t") + b"\x92\x01\x02")
+    plain = b"\x83" + fixstr("prompt") + fixstr("go") + fixstr("seed") + b"\xc0" + fixstr("t") + b"\x92\x01\x02"
+    assert pack({"prompt": "go", "seed": None, "t": (1, 2)}) == plain
 
 
 def test_openpis_bytes_unpack_to_the_arrays():
