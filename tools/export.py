@@ -38,13 +38,12 @@ from pathlib import Path
 import torch
 from safetensors.torch import save_file
 
-
-from awam_dist.config import Config, load_config  # noqa: E402
-from awam_dist.distributed.checkpoint import (completeness_problem, consolidated_model_state,  # noqa: E402
+from awam_dist.config import Config, load_config
+from awam_dist.distributed.checkpoint import (completeness_problem, consolidated_model_state,
                                               model_checkpoint, read_meta)
-from awam_dist.distributed.parallelize import DTYPES  # noqa: E402
-from awam_dist.infer import bundle as bundles  # noqa: E402
-from awam_dist.infer.sampler import SamplerConfig, add_sampler_arguments  # noqa: E402
+from awam_dist.distributed.parallelize import DTYPES
+from awam_dist.infer import bundle as bundles
+from awam_dist.infer.sampler import SamplerConfig, add_sampler_arguments
 
 SIZE_UNITS = {"": 1, "b": 1, "kb": 10**3, "mb": 10**6, "gb": 10**9, "tb": 10**12,
               "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40}

@@ -25,8 +25,7 @@ import signal
 import sys
 from dataclasses import fields, replace
 
-
-from awam_dist.infer.server import PolicyServer, policy_handler  # noqa: E402
+from awam_dist.infer.server import PolicyServer, policy_handler
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
