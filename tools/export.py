@@ -174,7 +174,7 @@ def export_bundle(checkpoint: Path, out: Path, dtype: str = "bf16", encoders: Pa
                   max_shard_bytes: int = bundles.DEFAULT_MAX_SHARD_BYTES,
                   copy_encoders_below: int = bundles.DEFAULT_COPY_ENCODERS_BELOW) -> Path:
     """A policy bundle at ``out`` from ``checkpoint`` (a checkpoint or run directory); ``sampler`` overrides fields."""
-    from awam_dist.data.shards import DataSourceError, load_stats
+    from awam_dist.data.shards import load_stats
     from awam_dist.infer.policy import control_rates, encoders_of
 
     if out.exists() and (not out.is_dir() or any(out.iterdir())):  # before reading a model of many GB
@@ -190,10 +190,7 @@ def export_bundle(checkpoint: Path, out: Path, dtype: str = "bf16", encoders: Pa
         raise SystemExit("error: the config has no data.stats; pass the statistics file with --stats")
     table = load_stats(stats_files)
     if encoders is None:
-        try:
-            encoders = encoders_of(cfg)
-        except (ValueError, DataSourceError) as exc:  # the config's shards are not on this machine
-            raise SystemExit(f"error: cannot find the frozen encoders ({exc}); pass --encoders DIR") from None
+        encoders = encoders_of(cfg)
     if encoders is None:
         raise SystemExit("error: no frozen encoders found beside the config's data; pass --encoders DIR")
     chosen = replace(cfg.sampler, **(sampler or {}))

@@ -31,7 +31,7 @@ from safetensors.torch import load_file
 
 from awam_dist.config import Config, load_config
 from awam_dist.data.encoders import FrozenEncoders, find_encoders
-from awam_dist.data.shards import Normalizer, SourceSpec, StatsError, iter_shard, load_stats
+from awam_dist.data.shards import DataSourceError, Normalizer, SourceSpec, StatsError, iter_shard, load_stats
 from awam_dist.distributed.checkpoint import CONFIG, consolidated_model_state, model_checkpoint, read_meta
 from awam_dist.infer.bundle import Bundle, is_bundle
 from awam_dist.infer.sampler import ActionScale, Generation, SamplerConfig, generate
@@ -67,7 +67,11 @@ def encoders_of(cfg: Config) -> Path | None:
     if cfg.log.encoders:
         return Path(cfg.log.encoders)
     for entry in [*cfg.data.validation, *cfg.data.sources]:
-        for shard in SourceSpec.parse(entry).expand()[:1]:
+        try:
+            shards = SourceSpec.parse(entry).expand()[:1]
+        except DataSourceError:  # this machine lacks that source's shards
+            continue
+        for shard in shards:
             found = find_encoders(Path(shard).parent)
             if found is not None:
                 return found
