@@ -161,6 +161,7 @@ class DistConfig:
     device: str = "auto"  # auto (cuda if available) | cpu | cuda
     param_dtype: str = "bf16"  # FSDP2 compute dtype of the blocks: bf16 | fp32
     reduce_dtype: str = "fp32"  # gradient reduction dtype: fp32 | bf16
+    frozen_dtype: str = "bf16"  # FSDP2: storage of train.freeze modules (no fp32 master for weights that never change)
     activation_checkpointing: str = "off"  # off | full | selective
     compile: bool = False  # per-block torch.compile (CUDA only)
     reshard_after_forward: bool = True  # free gathered parameters after each block's forward
@@ -323,6 +324,7 @@ CHOICES = {
     "dist.device": ("auto", "cpu", "cuda"),
     "dist.param_dtype": ("bf16", "fp32"),
     "dist.reduce_dtype": ("fp32", "bf16"),
+    "dist.frozen_dtype": ("bf16", "fp32"),
     "dist.activation_checkpointing": ("off", "full", "selective"),
     "data.source": ("synthetic", "shards"),
     "log.wandb": ("offline", "online", "disabled"),

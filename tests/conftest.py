@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -52,3 +53,16 @@ def toy_run(toy_data, tmp_path_factory) -> Path:
 @pytest.fixture
 def generator():
     return torch.Generator().manual_seed(1234)
+
+
+@pytest.fixture(scope="session")
+def deepspeed(tmp_path_factory) -> tuple[str, ...]:
+    """Overrides for the DeepSpeed backend, with every parameter partitioned (the toy model's tensors are all
+    below zero3.json's persistence threshold, which would keep them gathered) and small buckets."""
+    pytest.importorskip("deepspeed")  # an optional dependency of the package
+    ds = json.loads((CONFIGS / "deepspeed" / "zero3.json").read_text())
+    ds["zero_optimization"].update(stage3_param_persistence_threshold=0, reduce_bucket_size=10000,
+                                   stage3_prefetch_bucket_size=10000)
+    path = tmp_path_factory.mktemp("deepspeed") / "zero3_toy.json"
+    path.write_text(json.dumps(ds))
+    return "dist.backend=deepspeed", f"dist.deepspeed_config={path}"

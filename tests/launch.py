@@ -16,6 +16,7 @@ from awam_dist.distributed.checkpoint import consolidated_model_state
 
 REPO = Path(__file__).resolve().parents[1]
 STAGE1 = REPO / "launch" / "stage1.py"
+STAGE2 = REPO / "launch" / "stage2.py"
 TOY = REPO / "tests" / "configs" / "plain_toy.yaml"  # the toy model without a curriculum
 STAGE1_TOY = REPO / "configs" / "stage1_toy.yaml"  # the user-facing toy run (data/toy, every phase)
 # Steps that all tests share: short, deterministic, fp32 compute so that parity is tight.
@@ -23,15 +24,15 @@ FAST = ("train.micro_batch_size=1", "optim.warmup_steps=0", "dist.param_dtype=fp
 
 
 def launch(nproc: int, run_dir: Path, *overrides: str, config: Path | tuple[Path, ...] = TOY, env: dict | None = None,
-           launcher: tuple[str, ...] | None = None, timeout: float | None = None, check: bool = True
-           ) -> subprocess.CompletedProcess:
-    """Run launch/stage1.py on ``nproc`` CPU ranks (torchrun --standalone unless ``launcher`` is given)."""
+           launcher: tuple[str, ...] | None = None, timeout: float | None = None, check: bool = True,
+           script: Path = STAGE1) -> subprocess.CompletedProcess:
+    """Run launch/stage1.py (or ``script``) on ``nproc`` CPU ranks (torchrun --standalone unless ``launcher``)."""
     launcher = launcher or (sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}")
     # Synthetic data unless a test asks for shards: its samples are a function of the global sample
     # index, so runs at different world sizes see the same data and can be compared parameter by parameter.
     # No W&B unless a test asks for it (it starts a service process per run).
     configs = [a for c in (config if isinstance(config, tuple) else (config,)) for a in ("--config", str(c))]
-    cmd = [*launcher, str(STAGE1), *configs, f"run.dir={run_dir}", "dist.device=cpu", "data.source=synthetic",
+    cmd = [*launcher, str(script), *configs, f"run.dir={run_dir}", "dist.device=cpu", "data.source=synthetic",
            "log.wandb=disabled", *overrides]
     full_env = {**os.environ, "OMP_NUM_THREADS": "1", **(env or {})}
     timeout = timeout or 200 + 100 * nproc  # ranks share 2 cores in CI

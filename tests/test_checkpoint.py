@@ -102,3 +102,32 @@ def test_weight_decay_skips_norms_biases_modulation_and_embeddings():
     grouped = {id(p) for g in groups for p in g["params"]}
     assert grouped == {id(p) for p in model.parameters() if p.requires_grad}
     assert [g["weight_decay"] for g in groups] == [0.1, 0.0]
+
+
+@pytest.mark.parametrize("implementation", ["foreach", "for_loop"])
+def test_eager_optimizer_state_equals_lazy_state_at_a_late_first_gradient(implementation):
+    """A parameter first trained at step 3 (the Action Expert after warmup) updates exactly as with AdamW's lazy
+    state: step count, bias correction and weight decay as if its state were created at that gradient."""
+    import torch
+
+    from awam_dist.distributed.optim import build_optimizer
+
+    cfg = OptimConfig(lr=1e-2, weight_decay=0.1, implementation=implementation)
+    torch.manual_seed(0)
+    early, late = torch.nn.Linear(4, 4), torch.nn.Linear(4, 4)
+    model = torch.nn.Sequential(early, late)
+    lazy_model = __import__("copy").deepcopy(model)
+    eager = build_optimizer(model, cfg, torch.device("cpu"))
+    assert all(float(eager.state[p]["step"]) == 0 for p in model.parameters())
+    groups = parameter_groups(lazy_model, cfg.weight_decay)
+    lazy = torch.optim.AdamW(groups, lr=cfg.lr, eps=cfg.eps, **({"foreach": implementation == "foreach"}))
+    for step in range(6):
+        for m, opt in ((model, eager), (lazy_model, lazy)):
+            x = torch.randn(8, 4, generator=torch.Generator().manual_seed(step))
+            out = m[0](x) if step < 3 else m(x)  # the second layer has no gradient in steps 0-2
+            out.square().mean().backward()
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+    for a, b in zip(model.parameters(), lazy_model.parameters()):
+        assert torch.equal(a, b)
+    assert [float(eager.state[p]["step"]) for p in late.parameters()] == [3.0, 3.0]

@@ -7,7 +7,6 @@ the Action Expert after a human micro-batch), and the skipping of non-finite ste
 
 from __future__ import annotations
 
-import json
 import math
 import shutil
 from pathlib import Path
@@ -21,25 +20,13 @@ from awam_dist.distributed.checkpoint import completeness_problem, read_meta  # 
 from awam_dist.distributed.deepspeed import consolidated_model_state_deepspeed  # noqa: E402
 from awam_dist.model import AffordanceWAM  # noqa: E402
 from tests.conftest import random_model, toy_config  # noqa: E402
-from tests.launch import FAST, REPO, computed, final_params, launch, max_difference, metrics  # noqa: E402
+from tests.launch import FAST, computed, final_params, launch, max_difference, metrics  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
 # Step 4 (index 3) starts with a human micro-batch: the resumed run's first backward skips the Action Expert.
 SHORT = ("train.micro_batch_size=1", "train.steps=6", "checkpoint.every=3", "optim.schedule=cosine",
          "optim.warmup_steps=1")
-
-
-@pytest.fixture(scope="module")
-def deepspeed(tmp_path_factory) -> tuple[str, ...]:
-    """Overrides for the DeepSpeed backend, with every parameter partitioned (the toy model's tensors are all
-    below zero3.json's persistence threshold, which would keep them gathered) and small buckets."""
-    ds = json.loads((REPO / "configs" / "deepspeed" / "zero3.json").read_text())
-    ds["zero_optimization"].update(stage3_param_persistence_threshold=0, reduce_bucket_size=10000,
-                                   stage3_prefetch_bucket_size=10000)
-    path = tmp_path_factory.mktemp("deepspeed") / "zero3_toy.json"
-    path.write_text(json.dumps(ds))
-    return "dist.backend=deepspeed", f"dist.deepspeed_config={path}"
 
 
 def checkpoint(run_dir: Path, step: int | None = None) -> Path:

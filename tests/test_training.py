@@ -9,7 +9,7 @@ import sys
 import pytest
 import torch
 
-from tests.launch import REPO, computed, final_params, launch, max_difference, metrics
+from tests.launch import REPO, final_params, launch, max_difference, metrics
 
 STAGE2 = REPO / "launch" / "stage2.py"
 STAGE2_TOY = REPO / "configs" / "stage2_toy.yaml"
@@ -49,14 +49,6 @@ def test_stage1_metrics_show_the_curriculum(stage1):
     assert all(r["predicted_world_s"] > 0 for r in predicted)
     assert all(r["mfu"] is None and r["mem_peak_bytes"] > 0 and 0 <= r["data_wait_frac"] < 1 for r in rows)
     assert all(r["tokens_per_s"] > 0 for r in rows[2:]) and rows[0]["tokens_per_s"] == 0  # codec-only steps
-
-
-@pytest.mark.slow
-def test_stage1_curriculum_resumes_exactly(stage1, tmp_path):
-    launch(2, tmp_path, *CURRICULUM, "train.stop_at=5")  # stops inside the Action phase's ramps
-    launch(2, tmp_path, *CURRICULUM)
-    assert max_difference(final_params(tmp_path), final_params(stage1)) == 0.0
-    assert computed(metrics(tmp_path)) == computed(metrics(stage1))
 
 
 def _stage2(run, *overrides, check=True):

@@ -11,12 +11,19 @@ takes the highest step whose files all match ``complete.json`` (``latest`` is fo
 and tools); a truncated or half-written one is skipped with a warning. DCP reshards model and optimiser state to any
 world size; per-rank entries are loaded only when the world size is unchanged.
 
+A run that freezes modules it took from ``run.init_from`` (Stage II: the World and the codec)
+stores only its trainable parameters and optimiser state, plus ``init.json``: the resolved
+init checkpoint or file and its fingerprint (:func:`fingerprint`). Resuming reads the frozen
+weights from there and refuses, naming the difference, when the file moved or changed;
+:func:`consolidated_model_state` puts the whole model back together the same way.
+
 Checkpoints are trusted artefacts of this project (DCP's metadata is pickled); share
 models as exported safetensors (tools/export.py).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -46,6 +53,7 @@ log = logging.getLogger(__name__)
 COMPLETE = "complete.json"
 LATEST = "latest"
 CONFIG = "config.yaml"
+INIT = "init.json"  # where a checkpoint without its frozen modules finds them
 _OPTIM_OPTIONS = StateDictOptions(flatten_optimizer_state_dict=True)
 
 
@@ -58,16 +66,21 @@ def rank_key(rank: int) -> str:
 
 
 class ModelState(Stateful):
-    """The model's parameters under their module names (sharded DTensors under FSDP2)."""
+    """The model's parameters under their module names (sharded DTensors under FSDP2); with ``trainable_only``
+    the frozen ones are left out (they come from the run's init, see the module docstring)."""
 
-    def __init__(self, model: torch.nn.Module):
-        self.model = model
+    def __init__(self, model: torch.nn.Module, trainable_only: bool = False):
+        self.model, self.trainable_only = model, trainable_only
 
     def state_dict(self):
-        return get_model_state_dict(self.model)
+        state = get_model_state_dict(self.model)
+        if self.trainable_only:
+            trainable = {name for name, p in self.model.named_parameters() if p.requires_grad}
+            state = {name: value for name, value in state.items() if name in trainable}
+        return state
 
     def load_state_dict(self, state_dict) -> None:
-        set_model_state_dict(self.model, state_dict)
+        set_model_state_dict(self.model, state_dict, options=StateDictOptions(strict=not self.trainable_only))
 
 
 class OptimizerState(Stateful):
@@ -110,6 +123,88 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state(state["cuda"])
 
 
+_BLOCK, _BLOCKS = 1 << 16, 64  # fingerprints read 64 blocks of 64 KiB per file (whole files up to 4 MiB)
+
+
+def fingerprint(path: str | Path) -> dict:
+    """Sizes and a sampled SHA-256 of a checkpoint directory's files or of one file.
+
+    Each file contributes its name, size and 64 evenly spaced 64 KiB blocks (all of it when
+    smaller than 4 MiB), so it costs at most 4 MiB of reading per file at any model size; any
+    retraining, re-export or truncation changes it.
+    """
+    path = Path(path)
+    files = sorted(f for f in path.rglob("*") if f.is_file()) if path.is_dir() else [path]
+    digest, sizes = hashlib.sha256(), {}
+    for f in files:
+        name = str(f.relative_to(path)) if path.is_dir() else f.name
+        size = f.stat().st_size
+        sizes[name] = size
+        digest.update(f"{name}\0{size}\0".encode())
+        with f.open("rb") as stream:
+            if size <= _BLOCK * _BLOCKS:
+                digest.update(stream.read())
+            else:
+                for i in range(_BLOCKS):
+                    stream.seek((size - _BLOCK) * i // (_BLOCKS - 1))
+                    digest.update(stream.read(_BLOCK))
+    return {"bytes": sum(sizes.values()), "files": len(sizes), "sha256_sampled": digest.hexdigest()}
+
+
+def init_source(init_from: str | Path) -> Path:
+    """The concrete source of ``run.init_from``: a run directory's newest complete checkpoint, a checkpoint
+    directory, or an exported .safetensors file (ValueError naming the path otherwise)."""
+    source = Path(init_from)
+    if source.suffix == ".safetensors":
+        if not source.is_file():
+            raise ValueError(f"{source} does not exist")
+        return source.resolve()
+    return model_checkpoint(source).resolve()
+
+
+def init_reference(source: Path) -> dict:
+    """What ``init.json`` records of the init a checkpoint leaves its frozen modules to."""
+    return {"path": str(source), "fingerprint": fingerprint(source)}
+
+
+def read_init_reference(checkpoint: Path) -> dict | None:
+    """A checkpoint's ``init.json`` (None when it holds every parameter itself)."""
+    file = Path(checkpoint) / INIT
+    return json.loads(file.read_text()) if file.is_file() else None
+
+
+def verified_init(checkpoint: Path) -> Path | None:
+    """The init that ``checkpoint`` takes its frozen modules from, checked against its fingerprint."""
+    reference = read_init_reference(checkpoint)
+    if reference is None:
+        return None
+    source = Path(reference["path"])
+    where = f"checkpoint {checkpoint} stores only its trainable parameters; its frozen ones come from {source}"
+    if not source.exists():
+        raise FileNotFoundError(f"{where}, which no longer exists (was it moved? put it back at that path)")
+    found = fingerprint(source)
+    if found != reference["fingerprint"]:
+        raise ValueError(f"{where}, which has changed since (recorded {reference['fingerprint']}, found {found}); "
+                         f"restore the original or start a new run.dir from it")
+    return source
+
+
+def agreed(compute: Callable[[], object], rank: int) -> object:
+    """``compute()`` on rank 0, its result (or its error, raised as RuntimeError) on every rank."""
+    outcome: list = [None]
+    if rank == 0:
+        try:
+            outcome = [("ok", compute())]
+        except Exception as exc:  # told to every rank, so that none waits for rank 0
+            outcome = [("error", f"{type(exc).__name__}: {exc}")]
+    if dist.is_initialized() and dist.get_world_size() > 1:
+        dist.broadcast_object_list(outcome, src=0)
+    status, value = outcome[0]
+    if status == "error":
+        raise RuntimeError(value)
+    return value
+
+
 def completeness_problem(path: Path) -> str | None:
     """Why ``path`` is not a complete checkpoint, or None if it is."""
     marker = path / COMPLETE
@@ -147,6 +242,7 @@ class Checkpointer:
         self.root = Path(run_dir) / "checkpoints"
         self.cfg, self.rank, self.world_size = cfg, rank, world_size
         self.config_yaml = config_yaml  # the run's resolved config, saved into every checkpoint
+        self.init_reference: dict | None = None  # written as init.json when the model state leaves out frozen modules
         self.pending = None  # (future, step, tmp, final) of an async save in flight
         # Async saves talk over their own gloo group so that they never interleave with training collectives.
         self.async_group = dist.new_group(backend="gloo") if cfg.async_save else None
@@ -192,6 +288,8 @@ class Checkpointer:
     def _publish(self, step: int, tmp: Path, final: Path) -> None:
         if self.config_yaml is not None:
             (tmp / CONFIG).write_text(self.config_yaml)
+        if self.init_reference is not None:
+            (tmp / INIT).write_text(json.dumps(self.init_reference, indent=1))
         files = {str(p.relative_to(tmp)): p.stat().st_size for p in sorted(tmp.rglob("*")) if p.is_file()}
         expected = dcp_files(tmp)
         if not expected <= files.keys():  # another rank's files not visible here: not a shared file system?
@@ -230,20 +328,17 @@ class Checkpointer:
         """
         if resume not in ("auto", "never") and os.environ.get("TORCHELASTIC_RESTART_COUNT", "0") != "0":
             resume = "auto"
-        choice: list = [None]
-        if self.rank == 0:
-            try:
-                found = self.find(resume)
-                if found is not None and resume != "auto":
-                    self._adopt(found)
-                choice = [("found", None if found is None else str(found))]
-            except Exception as exc:  # told to every rank, so that none waits for rank 0
-                choice = [("error", f"{type(exc).__name__}: {exc}")]
-        if dist.is_initialized() and dist.get_world_size() > 1:
-            dist.broadcast_object_list(choice, src=0)
-        outcome, value = choice[0]
-        if outcome == "error":
-            raise RuntimeError(f"cannot resume: {value}")
+
+        def choose() -> str | None:
+            found = self.find(resume)
+            if found is not None and resume != "auto":
+                self._adopt(found)
+            return None if found is None else str(found)
+
+        try:
+            value = agreed(choose, self.rank)
+        except RuntimeError as exc:
+            raise RuntimeError(f"cannot resume: {exc}") from None
         return None if value is None else Path(value)
 
     def _adopt(self, path: Path) -> None:
@@ -307,7 +402,9 @@ def model_checkpoint(path: str | Path) -> Path:
 def consolidated_model_state(path: str | Path) -> dict[str, torch.Tensor]:
     """The full model parameters of a DCP checkpoint, by module name, read in one process (no process group).
 
-    Used by tools/export.py and the tests; it allocates the whole model once, on the CPU.
+    A checkpoint that leaves its frozen modules to its init (``init.json``) gets them from there,
+    checked against the recorded fingerprint. Used by tools/export.py, the policy loader and the
+    tests; it allocates the whole model once, on the CPU.
     """
     reader = dcp.FileSystemReader(str(path))
     metadata = reader.read_metadata().state_dict_metadata
@@ -318,4 +415,17 @@ def consolidated_model_state(path: str | Path) -> dict[str, torch.Tensor]:
     with warnings.catch_warnings():  # DCP warns that it loads in one process: that is the intent here
         warnings.filterwarnings("ignore", message="torch.distributed is disabled")
         dcp.load(state, storage_reader=reader)
-    return {key.removeprefix("model."): tensor for key, tensor in state.items()}
+    own = {key.removeprefix("model."): tensor for key, tensor in state.items()}
+    source = verified_init(Path(path))
+    if source is None:
+        return own
+    if source.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        full = load_file(str(source))
+    else:
+        full = consolidated_model_state(source)
+    unknown = sorted(own.keys() - full.keys())
+    if unknown:
+        raise ValueError(f"{path} holds parameters {unknown[:5]} that its init {source} does not")
+    return {**full, **own}

@@ -9,8 +9,9 @@
 - Config: the JSON (``dist.deepspeed_config``) holds DeepSpeed's own settings. Filled in from
   ours, and so absent or "auto" there: train_micro_batch_size_per_gpu, gradient_accumulation_steps,
   train_batch_size, gradient_clipping (train.*), bf16.enabled (dist.param_dtype),
-  communication_data_type (dist.reduce_dtype), zero_optimization.stage (3) and the optimizer
-  section (torch AdamW from optim.*, fused on CUDA); a scheduler section and fp16 are refused.
+  communication_data_type (dist.reduce_dtype) and zero_optimization.stage (3). The optimiser
+  is ours (:class:`PartAdamW`, torch's AdamW from optim.*, fused on CUDA), handed to DeepSpeed;
+  an optimizer or scheduler section and fp16 are refused.
   configs/deepspeed/zero3.json is sized for awam_5b on 64 GPUs: overlapped 5e7-element
   reduce and prefetch buckets, tensors under 1e5 elements (norms, biases, modulation) kept
   gathered, fp32 gradient accumulation.
@@ -24,7 +25,14 @@
   DeepSpeed 0.19.8 ZeRO-3 copies a gradient partition on a step's first backward and adds
   afterwards, so a parameter idle in the first micro-batch (the Action Expert after a human
   one) would add onto the previous step's gradient: the partitions are zeroed after every
-  step. A parameter idle for a whole step gets a zero-gradient AdamW update (FSDP2: none).
+  step.
+- Idle parts: ZeRO-3 keeps a group's parameters as one flat fp32 partition with one AdamW
+  state and hands it a (zero) gradient every step. The parameter groups are split by model
+  part (world, action, codec) and :class:`PartAdamW` leaves the groups of parts that ran in no
+  micro-batch of the step untouched, as torch's AdamW leaves a parameter without a gradient
+  under FSDP2: no step count, no moment decay, no weight decay, and the state is created at
+  the part's first gradient (the Action Expert after codec calibration and World-only warmup
+  gets the bias correction of its own first step).
 - Non-finite gradients: ZeRO-3 skips the update (and the LR step) itself, in bf16 and fp32;
   ``was_step_applied()`` reports it. A skip the trainer asks for (non-finite loss) discards
   the gradients and reports a nan norm (not computed).
@@ -54,7 +62,7 @@ import torch.distributed as dist
 from deepspeed.utils import safe_get_local_fp32_param, safe_set_local_fp32_param
 from deepspeed.utils.zero_to_fp32 import get_fp32_state_dict_from_zero_checkpoint
 
-from awam_dist.config import Config, ConfigError, OptimConfig
+from awam_dist.config import Config, ConfigError
 from awam_dist.distributed.checkpoint import read_meta
 from awam_dist.distributed.engine import StepReport, freeze
 from awam_dist.distributed.env import DistEnv
@@ -82,11 +90,31 @@ def _fill(section: dict, key: str, value, source: str, where: str = "") -> None:
     section[key] = value
 
 
-def _adamw(cfg: OptimConfig, device: torch.device) -> dict:
-    """The optimizer section: torch's AdamW (as distributed/optim.py builds it for FSDP2)."""
-    return {"type": "AdamW", "params": {"lr": cfg.lr, "betas": list(cfg.betas), "eps": cfg.eps,
-                                        "weight_decay": cfg.weight_decay, "torch_adam": True,
-                                        **implementation_flags(cfg, device)}}
+class PartAdamW(torch.optim.AdamW):
+    """torch's AdamW that skips the parameter groups of the model parts in ``idle`` (see the module docstring)."""
+
+    idle: frozenset[str] = frozenset()
+
+    @torch.no_grad()
+    def step(self, closure=None):
+        hidden = [(p, p.grad) for group in self.param_groups if group.get("part") in self.idle for p in group["params"]]
+        for p, _ in hidden:
+            p.grad = None  # AdamW leaves a parameter without a gradient as it is
+        try:
+            return super().step(closure)
+        finally:
+            for p, grad in hidden:
+                p.grad = grad
+
+
+def part_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
+    """distributed/optim.py's decay / no-decay groups, each split by model part (the top-level module name)."""
+    part_of = {id(p): name.split(".")[0] for name, p in model.named_parameters()}
+    groups = []
+    for group in parameter_groups(model, weight_decay):
+        for part in dict.fromkeys(part_of[id(p)] for p in group["params"]):
+            groups.append({**group, "params": [p for p in group["params"] if part_of[id(p)] == part], "part": part})
+    return groups
 
 
 def deepspeed_config(cfg: Config, world_size: int, device: torch.device) -> dict:
@@ -116,7 +144,7 @@ def deepspeed_config(cfg: Config, world_size: int, device: torch.device) -> dict
 
     t = cfg.train
     zero["stage"] = 3
-    ds["optimizer"] = _adamw(cfg.optim, device)
+    ds["zero_allow_untested_optimizer"] = True  # PartAdamW is torch's AdamW (DeepSpeed checks the exact type)
     _fill(ds, "train_micro_batch_size_per_gpu", t.micro_batch_size, "train.micro_batch_size")
     _fill(ds, "gradient_accumulation_steps", t.grad_accum, "train.grad_accum")
     _fill(ds, "train_batch_size", t.micro_batch_size * t.grad_accum * world_size,
@@ -188,11 +216,15 @@ class DeepSpeedEngine:
         params = dict(model.named_parameters())
         self.real = {id(twin): params[name] for name, twin in self.twin.named_parameters()}
         groups = [{**group, "params": [self.real[id(p)] for p in group["params"]]}
-                  for group in parameter_groups(self.twin, cfg.optim.weight_decay)]
+                  for group in part_groups(self.twin, cfg.optim.weight_decay)]
         if not groups:
             raise ValueError("the model has no trainable parameters")
+        self.optimizer = PartAdamW(groups, lr=cfg.optim.lr, betas=tuple(cfg.optim.betas), eps=cfg.optim.eps,
+                                   **implementation_flags(cfg.optim, env.device))
+        self.parts = frozenset(group["part"] for group in groups)
+        self.ran: set[str] = set()  # the parts that ran in this step's micro-batches so far
         self.model, *_ = deepspeed.initialize(
-            model=model, model_parameters=groups, config=ds_config, dist_init_required=False,
+            model=model, optimizer=self.optimizer, config=ds_config, dist_init_required=False,
             lr_scheduler=lambda opt: build_schedule(opt, cfg.optim, cfg.train.steps))
         self.module = model
         if env.is_main:
@@ -211,7 +243,8 @@ class DeepSpeedEngine:
                  len(report.loaded), report.layout, path, report.initialised)
 
     def micro_step(self, batch: dict, scale: float, pending: frozenset[str] = frozenset(),
-                   **loss_kwargs) -> dict[str, torch.Tensor]:
+                   runs: frozenset[str] = frozenset({"world", "action", "codec"}), **loss_kwargs) -> dict[str, torch.Tensor]:
+        self.ran |= runs
         # ZeRO-3 reduce-scatters every micro-batch's gradients; only the step's last one (nothing pending) is
         # DeepSpeed's accumulation boundary.
         self.model.set_gradient_accumulation_boundary(not pending)
@@ -226,15 +259,17 @@ class DeepSpeedEngine:
             self.model.optimizer.zero_grad(set_to_none=True)
             report = StepReport(math.nan, True, lr)
         else:
+            self.optimizer.idle = self.parts - self.ran
             self.model.step()
             report = StepReport(float(self.model.get_global_grad_norm()), not self.model.was_step_applied(), lr)
         if report.skipped:  # the LR is a function of the step, skipped or not (DeepSpeed only counts updates)
             self.model.lr_scheduler.step()
         self.model.optimizer.grad_partitions_flat_buffer.zero_()  # see the module docstring
+        self.ran = set()
         return report
 
-    def checkpoint_states(self) -> dict:
-        return {}  # model, optimiser and LR schedule live in DeepSpeed's own files
+    def checkpoint_states(self, trainable_only: bool = False) -> dict:
+        return {}  # model, optimiser and LR schedule live in DeepSpeed's own files (run.init_from is FSDP2-only)
 
     def native_save(self, directory: Path) -> None:
         self.model.save_checkpoint(str(Path(directory) / SUBDIR), tag=TAG, save_latest=True)

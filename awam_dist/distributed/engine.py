@@ -4,7 +4,7 @@ The trainer talks to an engine (the ``Engine`` protocol) through these calls:
 
 - ``micro_step(batch, scale, pending, **loss_kwargs)``: forward (the model's loss) and
   backward of one micro-batch; ``pending`` names the parts of the model ('world', 'action',
-  'codec') that run again in a later micro-batch of the same step;
+  'codec') that run again in a later micro-batch of the same step, ``runs`` those this one trains;
 - ``optimizer_step(skip)``: global gradient norm across shards, clipping, AdamW and the LR
   schedule, or, when the loss or the norm is not finite (or ``skip``), no update at all;
 - ``checkpoint_states()`` / ``native_save`` / ``native_load``: what the checkpoint holds;
@@ -38,9 +38,10 @@ import torch.distributed.checkpoint as dcp
 from safetensors import safe_open
 
 from awam_dist.config import Config, ConfigError
-from awam_dist.distributed.checkpoint import ModelState, OptimizerState, model_checkpoint
+from awam_dist.distributed.checkpoint import ModelState, OptimizerState, model_checkpoint, verified_init
 from awam_dist.distributed.env import DistEnv
-from awam_dist.distributed.parallelize import copy_into_shard, fsdp_units, load_pretrained, materialise, parallelize
+from awam_dist.distributed.parallelize import (DTYPES, copy_into_shard, fsdp_units, load_pretrained, materialise,
+                                               parallelize)
 from awam_dist.model.awam import AffordanceWAM
 from awam_dist.distributed.optim import build_optimizer, build_schedule
 
@@ -67,11 +68,12 @@ class Engine(Protocol):
     def load_model_weights(self, path: str) -> None: ...
 
     def micro_step(self, batch: dict, scale: float, pending: frozenset[str] = frozenset(),
+                   runs: frozenset[str] = frozenset({"world", "action", "codec"}),
                    **loss_kwargs) -> dict[str, torch.Tensor]: ...
 
     def optimizer_step(self, skip: bool = False) -> StepReport: ...
 
-    def checkpoint_states(self) -> dict: ...
+    def checkpoint_states(self, trainable_only: bool = False) -> dict: ...
 
 
 def freeze(model: torch.nn.Module, prefixes: list[str]) -> None:
@@ -103,12 +105,16 @@ class FSDP2Engine:
         self.cfg, self.env = cfg, env
         with torch.device("meta"):
             model = AffordanceWAM(cfg.model)
+        freeze(model, cfg.train.freeze)
+        frozen_dtype = DTYPES[cfg.dist.frozen_dtype]
+        for p in model.parameters():  # before sharding: FSDP2 keeps each shard in its parameter's dtype
+            if not p.requires_grad:
+                p.data = p.data.to(frozen_dtype)
         parallelize(model, env, cfg.dist)
         if initialise:
             materialise(model, env.device, cfg.run.seed)
         else:
             model.to_empty(device=env.device)
-        freeze(model, cfg.train.freeze)
         self.units = fsdp_units(model)
         for unit, _ in self.units:
             # Gather each unit once now: FSDP2 fails in a backward that first meets a unit which has never been
@@ -123,20 +129,24 @@ class FSDP2Engine:
     def load_pretrained(self, path: str) -> None:
         load_pretrained(self.module, path)
 
-    def load_model_weights(self, path: str) -> None:
+    def load_model_weights(self, path: str | Path) -> None:
         """Every model parameter from a checkpoint, a run directory or an exported .safetensors (``run.init_from``).
 
         A run directory means its newest complete checkpoint. The optimiser and schedules stay
-        fresh. DCP reshards a checkpoint of any world size; a safetensors file (tools/export.py)
+        fresh. DCP reshards a checkpoint of any world size (one that stores only its trainable
+        parameters gets the rest from its own init first); a safetensors file (tools/export.py)
         is read one tensor at a time into this rank's shards.
         """
         source = Path(path)
         if source.suffix != ".safetensors":
             try:
                 source = model_checkpoint(source)
-            except ValueError as exc:
+                base = verified_init(source)
+            except (ValueError, FileNotFoundError) as exc:
                 raise ConfigError(f"run.init_from: {exc}") from None
-            dcp.load({"model": ModelState(self.model)}, checkpoint_id=str(source))
+            if base is not None:
+                self.load_model_weights(base)
+            dcp.load({"model": ModelState(self.model, trainable_only=base is not None)}, checkpoint_id=str(source))
         elif source.is_file():
             params = dict(self.model.named_parameters())
             with safe_open(str(source), framework="pt") as f:
@@ -152,7 +162,9 @@ class FSDP2Engine:
         log.info("model weights from %s (optimiser fresh)", source)
 
     def micro_step(self, batch: dict, scale: float, pending: frozenset[str] = frozenset(),
+                   runs: frozenset[str] = frozenset({"world", "action", "codec"}),
                    **loss_kwargs) -> dict[str, torch.Tensor]:
+        # ``runs`` (the parts this micro-batch trains) is not needed here: a part that did not run has no gradient
         for unit, part in self.units:
             if self.cfg.dist.defer_reduce_scatter:
                 unit.set_requires_gradient_sync(part not in pending, recurse=False)
@@ -179,8 +191,9 @@ class FSDP2Engine:
         self.optimizer.zero_grad(set_to_none=True)
         return StepReport(grad_norm, False, lr)
 
-    def checkpoint_states(self) -> dict:
-        return {"model": ModelState(self.model), "optim": OptimizerState(self.model, self.optimizer),
+    def checkpoint_states(self, trainable_only: bool = False) -> dict:
+        """What a checkpoint holds; ``trainable_only`` leaves the frozen modules to the run's init."""
+        return {"model": ModelState(self.model, trainable_only), "optim": OptimizerState(self.model, self.optimizer),
                 "lr_schedule": self.schedule}
 
 

@@ -4,6 +4,13 @@ Parameter groups: no weight decay for norms, biases, adaLN tables and learned em
 (every parameter with fewer than two dimensions, and the per-stream embeddings), decay for
 every weight matrix and convolution kernel. The implementation is fused on CUDA and foreach
 elsewhere unless ``optim.implementation`` says otherwise; both work on FSDP2's DTensor shards.
+
+Optimiser state exists for every trainable parameter from the start (:func:`initialise_state`),
+exactly as AdamW would create it lazily at the parameter's first gradient: step 0, zero
+moments. AdamW skips a parameter without a gradient, so nothing changes until then, but a
+checkpoint written before some parameters trained (codec calibration, World-only warmup)
+holds their state, and loading it needs no invented state (DCP's loader would otherwise run
+a zero-gradient step that sets every step count to 1 and breaks the bias correction).
 """
 
 from __future__ import annotations
@@ -12,6 +19,7 @@ import math
 
 import torch
 from torch import nn
+from torch.optim.optimizer import _get_scalar_dtype
 
 from awam_dist.config import OptimConfig
 
@@ -46,8 +54,30 @@ def build_optimizer(model: nn.Module, cfg: OptimConfig, device: torch.device) ->
     groups = parameter_groups(model, cfg.weight_decay)
     if not groups:
         raise ValueError("the model has no trainable parameters")
-    return torch.optim.AdamW(groups, lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps,
-                             **implementation_flags(cfg, device))
+    optimizer = torch.optim.AdamW(groups, lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps,
+                                  **implementation_flags(cfg, device))
+    initialise_state(optimizer)
+    return optimizer
+
+
+@torch.no_grad()
+def initialise_state(optimizer: torch.optim.AdamW) -> None:
+    """Give every parameter without state the state AdamW creates at its first gradient (torch's
+    ``Adam._init_group``): ``step`` 0 (on the parameter's device when fused or capturable, else a CPU
+    scalar) and zero ``exp_avg``/``exp_avg_sq`` (``max_exp_avg_sq`` with amsgrad) shaped like the
+    parameter (DTensor shards stay shards)."""
+    for group in optimizer.param_groups:
+        on_device = group["fused"] or group["capturable"]
+        for p in group["params"]:
+            state = optimizer.state[p]
+            if state:
+                continue
+            step_dtype = _get_scalar_dtype(is_fused=group["fused"])
+            state["step"] = (torch.zeros((), dtype=step_dtype, device=p.device) if on_device
+                             else torch.tensor(0.0, dtype=step_dtype))
+            moments = ("exp_avg", "exp_avg_sq", "max_exp_avg_sq") if group["amsgrad"] else ("exp_avg", "exp_avg_sq")
+            for name in moments:
+                state[name] = torch.zeros_like(p, memory_format=torch.preserve_format)
 
 
 def lr_factor(step: int, cfg: OptimConfig, total_steps: int) -> float:

@@ -37,10 +37,15 @@ from awam_dist.distributed.checkpoint import (
     CONFIG,
     Checkpointer,
     ObjectState,
+    agreed,
+    init_reference,
+    init_source,
     rank_key,
+    read_init_reference,
     read_meta,
     rng_state,
     set_rng_state,
+    verified_init,
 )
 from awam_dist.distributed.engine import build_engine
 from awam_dist.distributed.env import DistEnv
@@ -188,6 +193,40 @@ def check_resumed_config(cfg: Config, checkpoint: Path, env: DistEnv) -> None:
                         "continues exactly)", key, checkpoint.name, before, now)
 
 
+def initial_weights(cfg: Config, resume: Path | None, env: DistEnv) -> tuple[Path | None, bool]:
+    """(where the model's initial weights come from, whether checkpoints store only the trainable parameters).
+
+    A fresh run with ``run.init_from`` reads that source (a run directory means its newest
+    complete checkpoint, fixed now); if it also freezes modules, its checkpoints leave them to
+    that source. A resumed run takes the source its checkpoint recorded, checked against its
+    fingerprint, whatever ``run.init_from`` says now.
+    """
+    if resume is None:
+        if not cfg.run.init_from:
+            return None, False
+        try:
+            source = Path(agreed(lambda: str(init_source(cfg.run.init_from)), env.rank))
+        except RuntimeError as exc:
+            raise ConfigError(f"run.init_from: {exc}") from None
+        return source, bool(cfg.train.freeze)
+
+    def recorded() -> str | None:
+        path = verified_init(resume)
+        return None if path is None else str(path)
+
+    found = agreed(recorded, env.rank)
+    if found is None:
+        return None, False
+    try:
+        named = str(init_source(cfg.run.init_from)) if cfg.run.init_from else found
+    except ValueError:
+        named = None
+    if named != found and env.is_main:
+        log.warning("run.init_from now names %s; the resumed run keeps the frozen modules of %s, which its "
+                    "checkpoints were trained on", cfg.run.init_from, found)
+    return Path(found), True
+
+
 def train(cfg: Config, env: DistEnv) -> TrainerState:
     run_dir, resolved = Path(cfg.run.dir), to_yaml(cfg)
     if env.is_main:
@@ -197,8 +236,11 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
     resume = checkpointer.resolve(cfg.run.resume)
     if resume is not None:
         check_resumed_config(cfg, resume, env)
+    init, trainable_only = initial_weights(cfg, resume, env)
+    if trainable_only and env.is_main:
+        checkpointer.init_reference = read_init_reference(resume) if resume is not None else init_reference(init)
     # a resumed run (or one initialised from another run) gets every value from the checkpoint
-    engine = build_engine(cfg, env, initialise=resume is None and not cfg.run.init_from)
+    engine = build_engine(cfg, env, initialise=resume is None and init is None)
     if cfg.data.source == "shards":
         source = ShardSource.from_config(cfg, engine.module, env.rank, env.world_size)
     else:
@@ -225,11 +267,13 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
         if loaded["schedule"] != schedule_json and env.is_main:
             log.warning("the checkpoint's curriculum was %s; this run's is %s", loaded["schedule"], schedule_json)
 
-    states = {**engine.checkpoint_states(), "trainer": ObjectState(lambda: asdict(state), state.load),
+    states = {**engine.checkpoint_states(trainable_only), "trainer": ObjectState(lambda: asdict(state), state.load),
               "curriculum": ObjectState(lambda: {"schedule": schedule_json}, set_curriculum),
               rank_key(env.rank): ObjectState(rank_state, set_rank_state)}
 
     if resume is not None:
+        if init is not None:  # the frozen modules the checkpoint leaves out
+            engine.load_model_weights(init)
         saved_world = read_meta(resume)["world_size"]
         to_load = dict(states)
         if saved_world != env.world_size:
@@ -243,8 +287,8 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
                             env.world_size, state.step)
         if env.is_main:
             log.info("resumed from %s at step %d", resume, state.step)
-    elif cfg.run.init_from:
-        engine.load_model_weights(cfg.run.init_from)
+    elif init is not None:
+        engine.load_model_weights(init)
     elif cfg.run.wan_weights:
         engine.load_pretrained(cfg.run.wan_weights)
 
@@ -272,8 +316,8 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
             if upcoming is not None:  # its copy to the device overlaps this micro-batch's compute
                 source.prefetch(*upcoming, env.device)
             pending = parts_pending([p.path for p in plans[micro + 1:]])
-            terms.append((kind, engine.micro_step(batch, 1 / grad_accum, pending, noise=noise,
-                                                  **loss_kwargs(micro_plan, cfg))))
+            terms.append((kind, engine.micro_step(batch, 1 / grad_accum, pending, PARTS_RUN[micro_plan.path],
+                                                  noise=noise, **loss_kwargs(micro_plan, cfg))))
             flops += micro_flops(cfg, micro_plan, batch, terms[-1][1])
             tokens += batch_size * tokens_per_sample * (micro_plan.path != curriculum.CODEC_ONLY)
         data_s = source.wait_s - waited
