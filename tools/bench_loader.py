@@ -23,16 +23,16 @@ Loader and main process share this machine's cores, so absolute numbers depend o
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import os
 import statistics
 import subprocess
 import sys
-import tarfile
 import tempfile
 import time
 from pathlib import Path
+
+from tools.ranks import export_revision
 
 REPO = Path(__file__).resolve().parents[1]
 BEFORE = "d666969"  # the last revision with the per-sample loader (the parent of cab56f1)
@@ -110,15 +110,6 @@ def run_child(spec: dict, root: Path) -> dict:
     if proc.returncode != 0:
         raise RuntimeError(f"benchmark child failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
-
-
-def export_revision(revision: str, into: Path) -> Path:
-    """The awam_dist package and configs of ``revision`` under ``into`` (git archive, no checkout)."""
-    archive = subprocess.run(["git", "archive", "--format=tar", revision, "awam_dist", "configs"], cwd=REPO,
-                             check=True, capture_output=True).stdout
-    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
-        tar.extractall(into, filter="data")
-    return into
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -55,3 +55,7 @@ def plot_metrics() -> int:
 
 def bench_loader() -> int:
     return _run("bench_loader")
+
+
+def bench_startup() -> int:
+    return _run("bench_startup")

@@ -68,7 +68,7 @@ from awam_dist.distributed.engine import StepReport, freeze
 from awam_dist.distributed.env import DistEnv
 from awam_dist.distributed.parallelize import DTYPES, blocks
 from awam_dist.model.awam import AffordanceWAM
-from awam_dist.model.weights import load_wan_weights
+from awam_dist.model.weights import StoredTensor, load_wan_weights
 from awam_dist.distributed.optim import build_schedule, implementation_flags, parameter_groups
 
 log = logging.getLogger(__name__)
@@ -172,13 +172,23 @@ def build_partitioned_model(cfg: Config, ds_config: dict, dtype: torch.dtype, de
     return model
 
 
-def _local_slice(param: torch.Tensor, full: torch.Tensor) -> torch.Tensor:
-    """This rank's ZeRO-3 partition of a full-size tensor (flattened, zero-padded like DeepSpeed's partitions)."""
+def _local_slice(param: torch.Tensor, full: torch.Tensor | StoredTensor) -> torch.Tensor:
+    """This rank's ZeRO-3 partition of a full-size tensor (flattened, zero-padded like DeepSpeed's partitions).
+
+    A tensor still in its file is read only over the rows that hold this rank's flat range.
+    """
     part = param.ds_tensor.numel()
-    rank = dist.get_rank(group=param.ds_process_group)
-    flat = full.detach().reshape(-1)
-    flat = torch.nn.functional.pad(flat, (0, part * dist.get_world_size(group=param.ds_process_group) - flat.numel()))
-    return flat[rank * part:(rank + 1) * part]
+    start = dist.get_rank(group=param.ds_process_group) * part
+    if isinstance(full, StoredTensor):
+        numel = math.prod(full.shape)
+        row = numel // full.shape[0] if full.shape and full.shape[0] else max(numel, 1)
+        first, last = min(start, numel) // row, -(-min(start + part, numel) // row)
+        flat = full.rows(first, last).reshape(-1) if full.shape else full.read().reshape(-1)
+        start -= first * row
+    else:
+        flat = full.detach().reshape(-1)
+    flat = flat[start:start + part]
+    return torch.nn.functional.pad(flat, (0, part - flat.numel()))
 
 
 @torch.no_grad()
@@ -196,14 +206,14 @@ def copy_into_partition(param: torch.Tensor, full: torch.Tensor) -> None:
     else:
         if tuple(full.shape) != tuple(param.ds_shape):
             raise ValueError(f"shape {tuple(full.shape)} does not fit parameter of shape {tuple(param.ds_shape)}")
-        master = _local_slice(param, full.to(param.ds_tensor.device, torch.float32))
+        master = _local_slice(param, full).to(param.ds_tensor.device, torch.float32)
         param.ds_tensor.copy_(master)
     if param.requires_grad:
         safe_set_local_fp32_param(param, master.float())
 
 
 class DeepSpeedEngine:
-    def __init__(self, cfg: Config, env: DistEnv):
+    def __init__(self, cfg: Config, env: DistEnv, pretrained: str | None = None):
         self.cfg, self.env = cfg, env
         os.environ.setdefault("LOCAL_RANK", str(env.local_rank))  # zero.Init reads it; absent without a launcher
         deepspeed.init_distributed(dist_backend=env.backend)  # joins the process group env.setup created
@@ -229,6 +239,8 @@ class DeepSpeedEngine:
         self.module = model
         if env.is_main:
             log.info("DeepSpeed ZeRO-3 on %d rank(s), %s compute", env.world_size, cfg.dist.param_dtype)
+        if pretrained:
+            self.load_pretrained(pretrained)
 
     def load_pretrained(self, path: str) -> None:
         if any(getattr(p, "ds_secondary_tensor", None) is not None for p in self.module.parameters()):
@@ -238,9 +250,10 @@ class DeepSpeedEngine:
         def copy(twin: torch.Tensor, full: torch.Tensor) -> None:
             copy_into_partition(self.real[id(twin)], self.real.get(id(full), full))
 
-        report = load_wan_weights(self.twin, path, copy=copy)
-        log.info("loaded %d Wan2.2 tensors (%s layout) from %s into the ZeRO-3 partitions; initialised: %s",
-                 len(report.loaded), report.layout, path, report.initialised)
+        self.load_report = load_wan_weights(self.twin, path, copy=copy)
+        log.info("loaded %d Wan2.2 tensors (%s layout) from %s into the ZeRO-3 partitions, %.1f MiB read by this "
+                 "rank; initialised: %s", len(self.load_report.loaded), self.load_report.layout, path,
+                 self.load_report.bytes_read / 2**20, self.load_report.initialised)
 
     def micro_step(self, batch: dict, scale: float, pending: frozenset[str] = frozenset(),
                    runs: frozenset[str] = frozenset({"world", "action", "codec"}), **loss_kwargs) -> dict[str, torch.Tensor]:

@@ -8,11 +8,12 @@ The trainer talks to an engine (the ``Engine`` protocol) through these calls:
 - ``optimizer_step(skip)``: global gradient norm across shards, clipping, AdamW and the LR
   schedule, or, when the loss or the norm is not finite (or ``skip``), no update at all;
 - ``checkpoint_states()`` / ``native_save`` / ``native_load``: what the checkpoint holds;
-- ``load_pretrained(path)``: Wan2.2 weights streamed into the shards of a fresh run;
 - ``module``: the AffordanceWAM (for shapes and inference-style calls).
 
 The model is built on the meta device, parallelised (parallelize.py), then materialised
-shard by shard; no rank ever holds a full copy.
+shard by shard; no rank ever holds a full copy. A fresh run from Wan2.2 weights allocates the
+World's shards without initialising them and each rank reads only its own rows of every
+tensor from the safetensors files (model/weights.py's StoredTensor).
 
 Gradient reduction over micro-batches: by default every micro-batch reduce-scatters its
 gradients, so accumulated gradients stay sharded (deferring the reduce-scatter makes FSDP2
@@ -43,6 +44,7 @@ from awam_dist.distributed.env import DistEnv
 from awam_dist.distributed.parallelize import (DTYPES, copy_into_shard, fsdp_units, load_pretrained, materialise,
                                                parallelize)
 from awam_dist.model.awam import AffordanceWAM
+from awam_dist.model.weights import backbone_names
 from awam_dist.distributed.optim import build_optimizer, build_schedule
 
 log = logging.getLogger(__name__)
@@ -62,8 +64,6 @@ class Engine(Protocol):
     module: AffordanceWAM  # the model itself, for shapes and calls other than the loss
     native_save: Callable[[Path], None] | None  # a backend's own checkpoint files, beside the DCP entries
     native_load: Callable[[Path], None] | None
-
-    def load_pretrained(self, path: str) -> None: ...
 
     def load_model_weights(self, path: str) -> None: ...
 
@@ -100,8 +100,10 @@ class FSDP2Engine:
     native_save = None  # everything lives in DCP
     native_load = None
 
-    def __init__(self, cfg: Config, env: DistEnv, initialise: bool = True):
-        """``initialise=False`` (a resumed run) allocates the shards without computing initial values."""
+    def __init__(self, cfg: Config, env: DistEnv, initialise: bool = True, pretrained: str | None = None):
+        """``initialise=False`` (a resumed run) allocates the shards without computing initial values;
+        ``pretrained`` (``run.wan_weights`` of a fresh run) fills the World from Wan2.2 weights instead of
+        initialising it, each rank reading only its own rows."""
         self.cfg, self.env = cfg, env
         with torch.device("meta"):
             model = AffordanceWAM(cfg.model)
@@ -112,7 +114,9 @@ class FSDP2Engine:
                 p.data = p.data.to(frozen_dtype)
         parallelize(model, env, cfg.dist)
         if initialise:
-            materialise(model, env.device, cfg.run.seed)
+            materialise(model, env.device, cfg.run.seed, skip=backbone_names(model) if pretrained else set())
+            if pretrained:
+                self.load_report = load_pretrained(model, pretrained)
         else:
             model.to_empty(device=env.device)
         self.units = fsdp_units(model)
@@ -125,9 +129,6 @@ class FSDP2Engine:
         self.params = [p for p in model.parameters() if p.requires_grad]
         self.optimizer = build_optimizer(model, cfg.optim, env.device)
         self.schedule = build_schedule(self.optimizer, cfg.optim, cfg.train.steps)
-
-    def load_pretrained(self, path: str) -> None:
-        load_pretrained(self.module, path)
 
     def load_model_weights(self, path: str | Path) -> None:
         """Every model parameter from a checkpoint, a run directory or an exported .safetensors (``run.init_from``).
@@ -197,10 +198,11 @@ class FSDP2Engine:
                 "lr_schedule": self.schedule}
 
 
-def build_engine(cfg: Config, env: DistEnv, initialise: bool = True) -> Engine:
-    """The backend ``dist.backend`` names; ``initialise=False`` when a checkpoint will fill every value."""
+def build_engine(cfg: Config, env: DistEnv, initialise: bool = True, pretrained: str | None = None) -> Engine:
+    """The backend ``dist.backend`` names; ``initialise=False`` when a checkpoint will fill every value, ``pretrained``
+    the Wan2.2 weights of a fresh run's World."""
     if cfg.dist.backend == "deepspeed":
         from awam_dist.distributed.deepspeed import DeepSpeedEngine  # imported only when used: deepspeed is heavy
 
-        return DeepSpeedEngine(cfg, env)  # initialises block by block in any case
-    return FSDP2Engine(cfg, env, initialise)
+        return DeepSpeedEngine(cfg, env, pretrained)  # initialises block by block in any case
+    return FSDP2Engine(cfg, env, initialise, pretrained)

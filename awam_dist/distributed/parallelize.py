@@ -26,12 +26,13 @@ from torch import nn
 from torch.distributed._composable import checkpoint as composable_checkpoint
 from torch.distributed.fsdp import FSDPModule, MixedPrecisionPolicy, fully_shard, register_fsdp_forward_method
 from torch.distributed.tensor import DTensor, distribute_tensor
+from torch.distributed.tensor._utils import compute_local_shape_and_global_offset
 from torch.utils.checkpoint import CheckpointPolicy, create_selective_checkpoint_contexts
 
 from awam_dist.config import ConfigError, DistConfig
 from awam_dist.distributed.env import DistEnv
 from awam_dist.model.awam import AffordanceWAM
-from awam_dist.model.weights import load_wan_weights
+from awam_dist.model.weights import StoredTensor, load_wan_weights
 
 log = logging.getLogger(__name__)
 # FSDP2 warns whenever a unit returns a view; the model never modifies a unit's output in place.
@@ -140,9 +141,20 @@ def parallelize(model: AffordanceWAM, env: DistEnv, cfg: DistConfig) -> Affordan
     return model
 
 
-def copy_into_shard(param: torch.Tensor, full: torch.Tensor) -> None:
-    """Copy a full-size tensor into a parameter, keeping only this rank's shard if it is a DTensor."""
+def copy_into_shard(param: torch.Tensor, full: torch.Tensor | StoredTensor) -> None:
+    """Copy a full-size tensor into a parameter, keeping only this rank's shard if it is a DTensor.
+
+    A tensor still in its file (:class:`StoredTensor`) is read only where this rank's shard lies:
+    FSDP2 shards dimension 0, so that is a range of rows.
+    """
     with torch.no_grad():
+        if isinstance(full, StoredTensor):
+            rows = _local_rows(param, full.shape)
+            if rows is None:
+                full = full.read()
+            else:
+                param.to_local().copy_(full.rows(*rows).to(param.dtype))
+                return
         if isinstance(param, DTensor):
             if isinstance(full, DTensor):  # already laid out the same way (e.g. another parameter of the model)
                 param.to_local().copy_(full.to_local())
@@ -154,6 +166,17 @@ def copy_into_shard(param: torch.Tensor, full: torch.Tensor) -> None:
             param.copy_(full)
 
 
+def _local_rows(param: torch.Tensor, shape: tuple[int, ...]) -> tuple[int, int] | None:
+    """The rows [start, stop) of a full tensor of ``shape`` that make this rank's shard of ``param``, or None when
+    the shard is not a block of whole rows (or ``param`` is not sharded)."""
+    if not isinstance(param, DTensor) or not shape or tuple(param.shape) != tuple(shape):
+        return None
+    local_shape, offset = compute_local_shape_and_global_offset(shape, param.device_mesh, param.placements)
+    if tuple(local_shape[1:]) != tuple(shape[1:]) or any(offset[1:]):
+        return None
+    return offset[0], offset[0] + local_shape[0]
+
+
 def _stand_in(module: nn.Module) -> nn.Module:
     """A shallow copy of ``module`` as its own class (not FSDP2's subclass); it shares the children."""
     cls = next(c for c in type(module).__mro__ if not issubclass(c, FSDPModule))
@@ -162,17 +185,19 @@ def _stand_in(module: nn.Module) -> nn.Module:
     return stand_in
 
 
-def materialise(model: AffordanceWAM, device: torch.device, seed: int) -> None:
+def materialise(model: AffordanceWAM, device: torch.device, seed: int, skip: set[str] = frozenset()) -> None:
     """Allocate the (sharded) parameters on ``device`` and initialise them, one module at a time.
 
     Each module's own parameters are initialised full-size on the CPU in a stand-in copy of the
     module (seeded by the module's name, see ``AffordanceWAM.init_weights``), then each rank keeps
     its shard. The largest temporary is one parameter (176 MB for a full-size FFN matrix).
+    Modules whose parameters are all in ``skip`` (those pretrained weights will fill) are only
+    allocated.
     """
     model.to_empty(device=device)
     for name, module in model.named_modules():
         own = dict(module.named_parameters(recurse=False))
-        if not own:
+        if not own or all(f"{name}.{k}" in skip for k in own):
             continue
         stand_in = _stand_in(module)
         stand_in._parameters = {k: nn.Parameter(torch.empty(p.shape, dtype=torch.float32), requires_grad=False)
@@ -185,8 +210,10 @@ def materialise(model: AffordanceWAM, device: torch.device, seed: int) -> None:
         raise RuntimeError(f"materialise does not know how to initialise buffers {buffers}")
 
 
-def load_pretrained(model: AffordanceWAM, path: str) -> None:
-    """Stream Wan2.2 weights into the (sharded) World, one tensor at a time."""
+def load_pretrained(model: AffordanceWAM, path: str):
+    """Stream Wan2.2 weights into the (sharded) World, one tensor at a time, each rank reading its own rows;
+    returns the LoadReport."""
     report = load_wan_weights(model, path, copy=copy_into_shard)
-    log.info("loaded %d Wan2.2 tensors (%s layout) from %s; initialised: %s", len(report.loaded), report.layout,
-             path, report.initialised)
+    log.info("loaded %d Wan2.2 tensors (%s layout) from %s, %.1f MiB read by this rank; initialised: %s",
+             len(report.loaded), report.layout, path, report.bytes_read / 2**20, report.initialised)
+    return report

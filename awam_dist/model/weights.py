@@ -8,12 +8,13 @@ Accepted layouts (safetensors only; pickled ``.pth``/``.bin`` checkpoints are re
 - the diffusers layout (a ``WanTransformer3DModel`` directory, or a pipeline directory
   with a ``transformer/`` folder), keys such as ``blocks.0.attn1.to_q.weight``, renamed here.
 
-Either may be one file or shards with a ``*.safetensors.index.json``. Tensors are read one
-at a time (``safe_open``) and handed to ``copy`` so that a sharded model can take only its
-own slice. Checkpoint keys with no place in the model are reported by name; backbone
-parameters the checkpoint lacks, and checkpoint keys that should have had a place (an extra
-block, say), are errors (unless ``strict=False``); image-conditioning keys of other Wan
-checkpoints are only reported. A shape mismatch is an error naming the key.
+Either may be one file or shards with a ``*.safetensors.index.json``. Tensors are handed to
+``copy`` one at a time as :class:`StoredTensor` (``safe_open``'s lazy slice), so a sharded
+model reads only its own rows of each tensor from the file (``LoadReport.bytes_read``
+counts what was read) and no rank reads the whole checkpoint. Checkpoint keys with no place
+in the model are reported by name; backbone parameters the checkpoint lacks, and checkpoint
+keys that should have had a place (an extra block, say), are errors (unless ``strict=False``);
+image-conditioning keys of other Wan checkpoints are only reported. A shape mismatch is an error naming the key.
 
 New streams are initialised from the pretrained RGB path: the heat stream's patch
 embedding and head are copies of Wan's (its latents are Wan VAE latents of rendered
@@ -81,6 +82,32 @@ class LoadReport:
     unmapped: list[str] = field(default_factory=list)  # checkpoint keys with no place in the model
     missing: list[str] = field(default_factory=list)  # backbone parameters the checkpoint lacks
     initialised: dict[str, str] = field(default_factory=dict)  # new stream parameter -> how
+    bytes_read: int = 0  # tensor bytes read from the files (a sharded model reads only its own rows)
+
+
+class StoredTensor:
+    """A tensor in a safetensors file, read when asked: whole, or a range of its rows (first dimension)."""
+
+    def __init__(self, handle, key: str, report: LoadReport):
+        self._slice, self._report = handle.get_slice(key), report
+        self.shape = tuple(self._slice.get_shape())
+
+    def rows(self, start: int, stop: int) -> torch.Tensor:
+        tensor = self._slice[start:stop]
+        self._report.bytes_read += tensor.numel() * tensor.element_size()
+        return tensor
+
+    def read(self) -> torch.Tensor:
+        if not self.shape:  # a 0-d tensor has no rows
+            tensor = self._slice[...]
+            self._report.bytes_read += tensor.element_size()
+            return tensor
+        return self.rows(0, self.shape[0])
+
+
+def as_tensor(source: torch.Tensor | StoredTensor) -> torch.Tensor:
+    """``source`` itself, or a stored tensor read whole."""
+    return source.read() if isinstance(source, StoredTensor) else source
 
 
 def resolve_files(path: str | Path) -> list[Path]:
@@ -157,6 +184,13 @@ def _iter_tensors(files: list[Path], layout: str) -> Iterator[tuple[str, str | N
                 yield key, official_name(key, layout), f.get_tensor(key)
 
 
+def _iter_stored(files: list[Path], layout: str, report: LoadReport) -> Iterator[tuple[str, str | None, StoredTensor]]:
+    for file in files:
+        with safe_open(str(file), framework="pt", device="cpu") as f:
+            for key in f.keys():
+                yield key, official_name(key, layout), StoredTensor(f, key, report)
+
+
 def _check_shapes(files: list[Path], layout: str, params: dict, backbone: set, prefix: str) -> None:
     """Compare every checkpoint shape with the model's before anything is copied (headers only)."""
     wrong = []
@@ -173,14 +207,24 @@ def _check_shapes(files: list[Path], layout: str, params: dict, backbone: set, p
                               + "; ".join(wrong[:10]))
 
 
-def plain_copy(param: torch.Tensor, tensor: torch.Tensor) -> None:
-    param.copy_(tensor.to(param.dtype))
+def plain_copy(param: torch.Tensor, source: torch.Tensor | StoredTensor) -> None:
+    param.copy_(as_tensor(source).to(param.dtype))
+
+
+def backbone_names(model: nn.Module) -> set[str]:
+    """The parameters a strict Wan2.2 load fills from the checkpoint (every World parameter but the new streams')."""
+    world = getattr(model, "world", model)
+    prefix = "world." if world is not model else ""
+    return {prefix + n for n, _ in world.named_parameters() if not n.startswith(("afd_", "heat_"))}
 
 
 @torch.no_grad()
 def load_wan_weights(model: nn.Module, path: str | Path, strict: bool = True,
-                     copy: Callable[[torch.Tensor, torch.Tensor], None] = plain_copy) -> LoadReport:
-    """Load Wan2.2 weights into ``model.world`` (an AffordanceWAM) or ``model`` (a WorldExpert)."""
+                     copy: Callable[[torch.Tensor, torch.Tensor | StoredTensor], None] = plain_copy) -> LoadReport:
+    """Load Wan2.2 weights into ``model.world`` (an AffordanceWAM) or ``model`` (a WorldExpert).
+
+    ``copy(param, source)`` writes ``source`` (a :class:`StoredTensor` from the checkpoint, or a
+    tensor of the model for the streams initialised from the RGB path) into ``param``."""
     world = getattr(model, "world", model)
     prefix = "world." if world is not model else ""
     params = dict(world.named_parameters())
@@ -188,11 +232,11 @@ def load_wan_weights(model: nn.Module, path: str | Path, strict: bool = True,
     files = resolve_files(path)
     report = LoadReport(layout=checkpoint_layout(files), files=[str(f) for f in files])
     _check_shapes(files, report.layout, params, backbone, prefix)
-    for key, name, tensor in _iter_tensors(files, report.layout):
+    for key, name, stored in _iter_stored(files, report.layout, report):
         if name is None or name not in backbone:
             report.unmapped.append(key)
             continue
-        copy(params[name], tensor)
+        copy(params[name], stored)
         report.loaded.append(prefix + name)
     loaded = set(report.loaded)
     report.missing = sorted(prefix + n for n in backbone if prefix + n not in loaded)

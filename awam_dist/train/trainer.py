@@ -240,7 +240,8 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
     if trainable_only and env.is_main:
         checkpointer.init_reference = read_init_reference(resume) if resume is not None else init_reference(init)
     # a resumed run (or one initialised from another run) gets every value from the checkpoint
-    engine = build_engine(cfg, env, initialise=resume is None and init is None)
+    fresh = resume is None and init is None
+    engine = build_engine(cfg, env, initialise=fresh, pretrained=cfg.run.wan_weights if fresh else None)
     if cfg.data.source == "shards":
         source = ShardSource.from_config(cfg, engine.module, env.rank, env.world_size)
     else:
@@ -289,8 +290,6 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
             log.info("resumed from %s at step %d", resume, state.step)
     elif init is not None:
         engine.load_model_weights(init)
-    elif cfg.run.wan_weights:
-        engine.load_pretrained(cfg.run.wan_weights)
 
     metrics = MetricsWriter(run_dir, env.is_main, state.step, cfg.train.steps, cfg.log.wandb, cfg.log.wandb_project,
                             config=asdict(cfg))
