@@ -12,6 +12,12 @@ with 16 text tokens, and times, in the same process and alternating, the median 
 - ``refine recomputed``: the same refinement recomputing the World every step;
 - ``whole call``: :func:`awam_dist.infer.sampler.generate` (joint generation + cached refinement).
 
+``--flops`` (also printed first by every run) counts the FLOPs of one inference chunk with
+``torch.utils.flop_counter.FlopCounterMode`` on the meta device (shapes only, seconds): the toy
+model and one World + one Action layer at full width, 35 + 35 + 8 steps, with the text
+embeddings and text keys/values computed once per chunk (``after``) and per evaluation
+(``before``: ``generate(reuse_text=False)``), both in the same invocation.
+
 On the CPU the full-width case has 1 World and 1 Action layer and the whole call runs 4 + 4
 joint steps (35 + 35 would take minutes here); the toy case and the GPU run use the paper's 35
 + 35 + 8. The GPU run prints the whole call against the 1.2 s budget (one 12-step chunk at 10 FPS).
@@ -25,6 +31,7 @@ import time
 from pathlib import Path
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from awam_dist.config import load_config
 from awam_dist.infer.sampler import SamplerConfig, generate, refine
@@ -75,11 +82,43 @@ def case(name: str, model: AffordanceWAM, sampler: SamplerConfig, repeats: int, 
     return out
 
 
+def chunk_flops(config: str, overrides: list[str], text_tokens: int, sampler: SamplerConfig) -> dict[str, int]:
+    """FLOPs of one inference chunk (batch 1) on the meta device: {'before': text per evaluation, 'after': once}."""
+    with torch.device("meta"):
+        model = AffordanceWAM(load_config(REPO / config, overrides).model)
+    model = model.to(torch.bfloat16).eval()
+    x = model.example_batch(1, text_tokens=text_tokens, device="meta")
+    history = x["rgb"][:, :, : model.cfg.history_slots]
+    out = {}
+    for name, reuse in (("before", False), ("after", True)):
+        with FlopCounterMode(display=False) as counter:
+            generate(model, history, x["text"], None, x["state"], sampler, torch.Generator(), reuse_text=reuse)
+        out[name] = counter.get_total_flops()
+    return out
+
+
+def print_flops() -> None:
+    paper = SamplerConfig()
+    steps = f"{paper.world_steps} + {paper.action_steps} + {paper.refine_steps} steps"
+    print(f"FLOPs per inference chunk (batch 1, {steps}; FlopCounterMode on the meta device):")
+    one_layer = ["model.world.num_layers=1", "model.action.num_layers=1"]
+    for name, config, overrides, tokens in (("toy", "configs/model/toy.yaml", [], 16),
+                                            ("full width, 1 + 1 layers", "configs/model/awam_5b.yaml", one_layer, 16),
+                                            ("full width, 1 + 1 layers", "configs/model/awam_5b.yaml", one_layer, 512)):
+        f = chunk_flops(config, overrides, tokens, paper)
+        print(f"  {name}, {tokens} text tokens: before {f['before'] / 1e9:,.2f} GFLOP, after {f['after'] / 1e9:,.2f} "
+              f"GFLOP ({100 * (1 - f['after'] / f['before']):.2f}% less)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--gpu", action="store_true")
+    parser.add_argument("--flops", action="store_true", help="only the FLOPs per chunk (meta device, no timings)")
     args = parser.parse_args()
+    print_flops()
+    if args.flops:
+        return
     paper = SamplerConfig()
     if args.gpu:
         if not torch.cuda.is_available():

@@ -126,8 +126,10 @@ def apply_fsdp(model: AffordanceWAM, env: DistEnv, cfg: DistConfig) -> None:
     fully_shard(model, mesh=mesh, mp_policy=compute, reshard_after_forward=cfg.reshard_after_forward)
     # Entry points besides forward (= the objectives). Each reshards the root's own parameters when it returns, so
     # a method that uses them after calling one of these must itself be one (pytorch's register_fsdp_forward_method).
-    for method in ("velocities", "world_features", "world_reads", "predict_world"):
+    for method in ("velocities", "world_features", "world_reads", "predict_world", "encode_text"):
         register_fsdp_forward_method(model, method)
+    for block in blocks(model):  # the text keys/values that inference and predicted Worlds compute once
+        register_fsdp_forward_method(block, "text_kv")
     if model.codec is not None:
         register_fsdp_forward_method(model.codec, "decode")
 

@@ -13,15 +13,17 @@ covering several data sets need ``dataset`` (the name whose units the actions co
 
 :meth:`Policy.act` encodes the ``history_frames`` observed frames with the video VAE (causal in
 time, so 5 frames give exactly the 2 history latent slots that the training clips' first 5
-frames gave), the instruction with the text encoder, normalises the state, runs
+frames gave), the instruction with the text encoder (once per instruction string: its features and the
+model's text keys/values are kept for later calls), normalises the state, runs
 :func:`awam_dist.infer.sampler.generate` and returns the de-normalised chunk. The model runs in
-BF16 on a GPU and fp32 on the CPU.
+BF16 on a GPU and fp32 on the CPU, and so do the frozen encoders.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+from collections import OrderedDict
 from dataclasses import asdict
 from pathlib import Path
 
@@ -30,14 +32,15 @@ import torch
 from safetensors.torch import load_file
 
 from awam_dist.config import Config, load_config
-from awam_dist.data.encoders import FrozenEncoders, find_encoders
+from awam_dist.data.encoders import RANDOM_MARK, FrozenEncoders, find_encoders
 from awam_dist.data.shards import DataSourceError, Normalizer, SourceSpec, StatsError, iter_shard, load_stats
 from awam_dist.distributed.checkpoint import CONFIG, consolidated_model_state, model_checkpoint, read_meta
 from awam_dist.infer.bundle import Bundle, is_bundle
-from awam_dist.infer.sampler import ActionScale, Generation, SamplerConfig, generate
+from awam_dist.infer.sampler import ActionScale, Generation, SamplerConfig, TextCache, generate
 from awam_dist.model.awam import AffordanceWAM
 
 log = logging.getLogger(__name__)
+TEXTS_KEPT = 8  # instructions whose features and text keys/values a policy keeps
 
 
 def checkpoint_config(path: str | Path) -> Config:
@@ -121,6 +124,21 @@ class Policy:
         self.state_mean, self.state_std = moments["state"]
         self.info = dict(info or {})
         self.control_hz = (control_hz or {}).get(dataset)
+        # The instruction's umT5 features on the device in the model's dtype, one tensor per string (the same
+        # object every call, so the sampler's TextCache finds its text keys/values by identity).
+        self.texts: OrderedDict[str, torch.Tensor] = OrderedDict()
+        self.text_cache = TextCache(size=TEXTS_KEPT)
+
+    def instruction(self, instruction: str) -> torch.Tensor:
+        """[1, L, text_dim] features of ``instruction``: encoded by the text encoder once, then reused."""
+        if instruction in self.texts:
+            self.texts.move_to_end(instruction)
+        else:
+            features = torch.from_numpy(self.encoders.encode_text(instruction).astype(np.float32))[None]
+            self.texts[instruction] = features.to(self.device, next(self.model.parameters()).dtype)
+            while len(self.texts) > TEXTS_KEPT:
+                self.texts.popitem(last=False)
+        return self.texts[instruction]
 
     def metadata(self) -> dict:
         """What a server sends each client on connect (openpi's metadata frame): shapes, rates, settings, origin."""
@@ -153,17 +171,18 @@ class Policy:
         if not isinstance(state, np.ndarray) or state.shape != (m.action.state_dim,) or not np.isfinite(state).all():
             raise ValueError(f"state must be a finite float array of shape [{m.action.state_dim}]")
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def generate(self, frames: np.ndarray, instruction: str, state: np.ndarray, seed: int | None = None) -> Generation:
         """The whole :class:`Generation` (predicted World too) for one observation."""
         self.check(frames, state)
         if not isinstance(instruction, str) or not instruction:
             raise ValueError("instruction must be a non-empty string")
         history = torch.from_numpy(self.encoders.encode_video(frames[None]).astype(np.float32)).to(self.device)
-        text = torch.from_numpy(self.encoders.encode_text(instruction).astype(np.float32))[None].to(self.device)
+        text = self.instruction(instruction)
         normalised = (torch.as_tensor(state, dtype=torch.float32) - self.state_mean) / self.state_std
         generator = torch.Generator(self.device).manual_seed(int(seed) if seed is not None else 0)
-        return generate(self.model, history, text, None, normalised[None].to(self.device), self.sampler, generator)
+        return generate(self.model, history, text, None, normalised[None].to(self.device), self.sampler, generator,
+                        text_cache=self.text_cache)
 
     def act(self, frames: np.ndarray, instruction: str, state: np.ndarray, seed: int | None = None) -> np.ndarray:
         """The de-normalised action chunk float32 [T_A, d_A] for frames uint8 [P, H, W, 3] and state [d_s]."""
@@ -191,8 +210,15 @@ def load_policy(checkpoint: str | Path, encoders: str | Path | None = None, devi
     info = {"source": str(checkpoint)}
     if Path(checkpoint).suffix != ".safetensors":
         info["step"] = read_meta(model_checkpoint(checkpoint)).get("step")
-    return Policy(model, cfg, FrozenEncoders.load(directory, cfg.model, device), load_stats(stats_files), dataset,
-                  sampler, info, control_rates(cfg))
+    frozen = FrozenEncoders.from_pretrained(cfg.model, directory / "vae", directory / "text_encoder",
+                                            directory / "tokenizer", device, encoder_dtype(device),
+                                            random=(directory / RANDOM_MARK).exists())
+    return Policy(model, cfg, frozen, load_stats(stats_files), dataset, sampler, info, control_rates(cfg))
+
+
+def encoder_dtype(device: str | torch.device) -> torch.dtype:
+    """The frozen encoders' dtype: BF16 on a GPU (as the model), fp32 on the CPU."""
+    return torch.bfloat16 if torch.device(device).type == "cuda" else torch.float32
 
 
 def _model(cfg: Config, params: dict[str, torch.Tensor], device: str) -> AffordanceWAM:
@@ -209,7 +235,7 @@ def _bundle_policy(bundle: Bundle, encoders: str | Path | None, device: str, sta
     model = _model(cfg, bundle.weights(), device)
     paths = bundle.encoder_paths(encoders)
     frozen = FrozenEncoders.from_pretrained(cfg.model, paths["vae"], paths["text_encoder"], paths["tokenizer"], device,
-                                            random=bundle.random_encoders)
+                                            encoder_dtype(device), random=bundle.random_encoders)
     source = bundle.manifest["source"]
     info = {"bundle": str(bundle.root.resolve()), "source": source.get("checkpoint"), "step": source.get("step")}
     log.info("policy from bundle %s (step %s) on %s", bundle.root, info["step"], device)

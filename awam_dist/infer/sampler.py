@@ -27,6 +27,13 @@
    (``action_steps`` at ``action_shift``: there is no World time to follow) and refined on
    the same cache.
 
+**Text.** The text embeddings of both experts and the cross-attention keys/values of every block
+depend on the instruction alone: :meth:`AffordanceWAM.encode_text` computes them once per chunk and
+every joint, World-only and refinement step reuses them (``reuse_text=False`` recomputes them per
+evaluation, the reference; the results are identical). A :class:`TextCache` passed as ``text_cache``
+keeps them across chunks for the same instruction (the policy keeps one). Everything runs under
+``torch.inference_mode``.
+
 Everything random comes from one ``torch.Generator``, so a seed gives the same actions. The
 model runs in the dtype of its parameters (BF16 on a GPU, fp32 on the CPU); latents and the
 integrator state stay fp32. Actions come out normalised; :class:`ActionScale` maps them back
@@ -35,6 +42,7 @@ to the data set's units.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -42,7 +50,7 @@ import torch
 
 from awam_dist.config import TIMESTEPS, SamplerConfig
 from awam_dist.model import flow
-from awam_dist.model.awam import KV, AffordanceWAM
+from awam_dist.model.awam import KV, AffordanceWAM, EncodedText
 
 
 def add_sampler_arguments(parser) -> None:
@@ -81,6 +89,56 @@ class ActionScale:
 
     def __call__(self, action: torch.Tensor) -> torch.Tensor:
         return action.float() * self.std.to(action.device) + self.mean.to(action.device)
+
+
+def _version(tensor: torch.Tensor | None) -> int | None:
+    """A tensor's in-place version counter (None for an inference tensor, which has none, and for None)."""
+    return None if tensor is None or tensor.is_inference() else tensor._version
+
+
+class TextCache:
+    """The :class:`EncodedText` of the last few instructions, so chunks for the same instruction skip the text work.
+
+    An entry is found by the text tensor's identity (the same tensor object, unmodified: its ``_version``;
+    the policy hands the same tensor for the same instruction string; an inference tensor has no version
+    counter and is taken as unmodified), else by content (equal shape,
+    dtype, device and values: one comparison, read once per chunk). Entries belong to one model and to
+    its current weights: any in-place change of a parameter (an optimiser step, a load) bumps its
+    version and the entry is not used. ``size`` entries at most, least recently used dropped first.
+    """
+
+    def __init__(self, size: int = 4):
+        self.size, self.entries = size, OrderedDict()
+        self.hits = self.misses = 0
+
+    @staticmethod
+    def _weights(model: AffordanceWAM) -> tuple:
+        return id(model), sum(p._version for p in model.parameters())
+
+    @staticmethod
+    def _same(a: torch.Tensor | None, b: torch.Tensor | None) -> bool:
+        if a is None or b is None:
+            return a is b
+        return a.shape == b.shape and a.dtype == b.dtype and a.device == b.device and bool(torch.equal(a, b))
+
+    def get(self, model: AffordanceWAM, text: torch.Tensor, text_mask: torch.Tensor | None) -> EncodedText:
+        weights = self._weights(model)
+        identity = (id(text), _version(text), id(text_mask), _version(text_mask))
+        for key, (ident, held_text, held_mask, held_weights, encoded) in self.entries.items():
+            if held_weights != weights:
+                continue
+            if (ident == identity and held_text is text) or (self._same(held_text, text)
+                                                              and self._same(held_mask, text_mask)):
+                self.entries.move_to_end(key)
+                self.hits += 1
+                return encoded
+        self.misses += 1
+        encoded = model.encode_text(text, text_mask)
+        key = object()
+        self.entries[key] = (identity, text, text_mask, weights, encoded)
+        while len(self.entries) > self.size:
+            self.entries.popitem(last=False)
+        return encoded
 
 
 def padded_schedule(steps: int, evaluations: int, shift: float, start: float = 1.0, device=None) -> torch.Tensor:
@@ -142,11 +200,15 @@ def refine(model: AffordanceWAM, world: dict, history, text, text_mask, state, a
                             (lambda: reads) if cache else (lambda: world_cache(model, world, history, text, text_mask)))
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def generate(model: AffordanceWAM, history: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor | None,
-             state: torch.Tensor, cfg: SamplerConfig, generator: torch.Generator, cache: bool = True) -> Generation:
+             state: torch.Tensor, cfg: SamplerConfig, generator: torch.Generator, cache: bool = True,
+             reuse_text: bool = True, text_cache: TextCache | None = None) -> Generation:
     """The paper's inference for a batch: history [B, C, history_slots, h, w] clean latents, text [B, L, text_dim]
-    with text_mask [B, L] (or None), state [B, d_s] normalised. ``generator`` lives on the model's device."""
+    with text_mask [B, L] (or None), state [B, d_s] normalised. ``generator`` lives on the model's device.
+
+    ``reuse_text`` computes the text embeddings and every block's text keys/values once for the chunk
+    (else per evaluation); ``text_cache`` keeps them across calls (see the module docstring)."""
     cfg.check()
     if model.action is None:
         raise ValueError("this model has no Action Expert (model.action.enabled is false)")
@@ -156,7 +218,10 @@ def generate(model: AffordanceWAM, history: torch.Tensor, text: torch.Tensor, te
     world = {name: torch.randn(b, *shapes[name], generator=generator, device=device) for name in streams}
     action = torch.randn(b, *shapes["action"], generator=generator, device=device)
     given = history
-    history, text, state = history.to(dtype), text.to(dtype), state.to(dtype)
+    history, state = history.to(dtype), state.to(dtype)
+    text = text.to(dtype)  # the same tensor when already in the model's dtype (its identity finds the cache entry)
+    if reuse_text:
+        text = model.encode_text(text, text_mask) if text_cache is None else text_cache.get(model, text, text_mask)
 
     if model.cfg.streams.independent_pipeline:
         world = model.predict_world(history, text, text_mask, world, cfg.world_steps, cfg.world_shift)

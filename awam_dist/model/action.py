@@ -31,10 +31,13 @@ from awam_dist.model.wan import (
     DiTBlock,
     Head,
     InputLinear,
+    TextCondition,
     TextEmbedding,
     RopeTables,
     embed_time_segments,
+    encode_text,
     init_wan_parameters,
+    text_inputs,
     time_embedding_layers,
 )
 
@@ -73,17 +76,21 @@ class ActionExpert(nn.Module):
         w = torch.full_like(t, (self.cfg.latent_width // self.cfg.patch_size[2] - 1) / 2)
         return torch.stack([t, h, w], dim=-1)
 
+    def encode_text(self, text: torch.Tensor, text_mask: torch.Tensor | None) -> TextCondition:
+        """The text embedding and every block's cross-attention K/V, once for all evaluations on this text."""
+        return encode_text(self.text_embedding, self.blocks, text, text_mask)
+
     def forward(self, action: torch.Tensor, tau_a: torch.Tensor, state: torch.Tensor,
                 world_kv: list[tuple[torch.Tensor, torch.Tensor]], text: torch.Tensor,
                 text_mask: torch.Tensor | None) -> torch.Tensor:
         """Velocity of the noisy chunk. action [B, T_A, d_A]; tau_a [B]; state [B, d_s];
-        world_kv: per block, the World keys/values this block reads ([B, H, L_read, D] each)."""
+        world_kv: per block, the World keys/values this block reads ([B, H, L_read, D] each); text [B, L, text_dim]
+        or its precomputed :meth:`encode_text` (which holds the mask)."""
         x = torch.cat([self.state_embedding(state)[:, None], self.action_embedding(action)], 1).float()  # fp32 stream
         # The state token is clean (tau = 0), the action steps are at tau_A: two segments.
         time = embed_time_segments(tau_a, 1, x.shape[1], self.time_embedding, self.time_projection)
-        context = self.text_embedding(text)
-        mask = None if text_mask is None else text_mask[:, None, None, :]
+        context, mask, text_kv = text_inputs(self.text_embedding, text, text_mask)
         rope = self.rope(x.device)
-        for block, kv in zip(self.blocks, world_kv, strict=True):
-            x, _ = block(x, time, context, mask, rope, world_kv=kv)
+        for block, kv, block_text in zip(self.blocks, world_kv, text_kv or [None] * len(self.blocks), strict=True):
+            x, _ = block(x, time, context, mask, rope, world_kv=kv, text_kv=block_text)
         return self.head(x[:, 1:], time.e[:, -1])

@@ -34,6 +34,7 @@ a noisy World).
 from __future__ import annotations
 
 import time
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -44,9 +45,24 @@ from awam_dist.shapes import sample_shapes
 from awam_dist.model import flow
 from awam_dist.model.action import ActionExpert
 from awam_dist.model.codec import AffordanceCodec
+from awam_dist.model.wan import TextCondition
 from awam_dist.model.world import WorldExpert
 
 KV = list[tuple[torch.Tensor, torch.Tensor]]
+
+
+class EncodedText(NamedTuple):
+    """Text features as both experts read them (:meth:`AffordanceWAM.encode_text`): each expert's text embedding
+    and every block's cross-attention keys/values, computed once and passed wherever ``text`` goes (the
+    mask travels with it). Inference computes it once per instruction; it holds no autograd state."""
+
+    world: TextCondition
+    action: TextCondition | None
+
+
+def split_text(text) -> tuple:
+    """(World text, Action text): the two parts of an :class:`EncodedText`, or raw features twice."""
+    return (text.world, text.action) if isinstance(text, EncodedText) else (text, text)
 
 
 class AffordanceWAM(nn.Module):
@@ -90,18 +106,28 @@ class AffordanceWAM(nn.Module):
             reads = [None if kv is None else (kv[0].detach(), kv[1].detach()) for kv in reads]
         return reads
 
+    @torch.no_grad()
+    def encode_text(self, text: torch.Tensor, text_mask: torch.Tensor | None = None, action: bool = True
+                    ) -> EncodedText:
+        """Text features [B, L, text_dim] (and mask [B, L]) as every block reads them, for reuse by every evaluation
+        on the same text: :class:`EncodedText` (the Action Expert's part only with ``action`` and an Action Expert)."""
+        return EncodedText(self.world.encode_text(text, text_mask),
+                           self.action.encode_text(text, text_mask) if action and self.action is not None else None)
+
     def velocities(self, world, tau_w, history, text, text_mask=None, action=None, tau_a=None, state=None):
         """Velocities of the noisy World streams (future slots) and, given ``action``, of the chunk.
 
         ``text_mask`` [B, L] marks valid text tokens (each row needs at least one); None = all valid.
+        ``text`` may be an :class:`EncodedText` of the same features (the same result, without recomputing them).
         """
-        out, kv = self.world(world, tau_w, history, text, text_mask, keep_kv=action is not None)
+        world_text, action_text = split_text(text)
+        out, kv = self.world(world, tau_w, history, world_text, text_mask, keep_kv=action is not None)
         if action is not None:
             if self.action is None:
                 raise ValueError("this model has no Action Expert (model.action.enabled is false)")
             if tau_a is None or state is None:
                 raise ValueError("the joint forward needs tau_a and state together with action")
-            out["action"] = self.action(action, tau_a, state, self.action_reads(kv), text, text_mask)
+            out["action"] = self.action(action, tau_a, state, self.action_reads(kv), action_text, text_mask)
         return out
 
     def world_features(self, world, history, text, text_mask=None, detach: bool = True) -> KV:
@@ -116,12 +142,12 @@ class AffordanceWAM(nn.Module):
     def world_reads(self, world, tau_w, history, text, text_mask=None, detach: bool = True) -> KV:
         """What the Action blocks read from a World forward at per-sample times ``tau_w`` (no heads)."""
         with torch.set_grad_enabled(torch.is_grad_enabled() and not detach):
-            _, kv = self.world(world, tau_w, history, text, text_mask, heads=False)
+            _, kv = self.world(world, tau_w, history, split_text(text)[0], text_mask, heads=False)
         return self.action_reads(kv, detach=detach)
 
     def action_velocity(self, reads: KV, action, tau_a, state, text, text_mask=None) -> torch.Tensor:
         """Action velocity from World keys/values already selected by :meth:`action_reads`."""
-        return self.action(action, tau_a, state, reads, text, text_mask)
+        return self.action(action, tau_a, state, reads, split_text(text)[1], text_mask)
 
     def action_velocity_fixed_world(self, world, history, text, text_mask, action, tau_a, state,
                                     detach: bool = True) -> torch.Tensor:
@@ -135,13 +161,18 @@ class AffordanceWAM(nn.Module):
 
         prior: {stream: [B, ...] Gaussian noise} for every World stream; ``steps`` Euler steps of the
         World Expert (World-only, heads on) with the time ``shift``, by default inference's World
-        schedule; no gradient.
+        schedule; no gradient. The text embedding and the blocks' text keys/values are computed once for all
+        steps (``text`` may already be an :class:`EncodedText`).
         """
         streams = self.world.streams
         state = {name: prior[name].float() for name in streams}
         taus = flow.euler_schedule(steps, shift, device=history.device)
+        world_text = split_text(text)[0]
+        if not isinstance(world_text, TextCondition):
+            world_text = self.world.encode_text(world_text, text_mask)
         for tau, tau_next in zip(taus[:-1], taus[1:]):
-            velocity, _ = self.world(state, tau.expand(history.shape[0]), history, text, text_mask, keep_kv=False)
+            velocity, _ = self.world(state, tau.expand(history.shape[0]), history, world_text, text_mask,
+                                     keep_kv=False)
             state = {name: state[name] + (tau_next - tau) * velocity[name].float() for name in streams}
         return state
 

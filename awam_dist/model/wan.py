@@ -240,6 +240,32 @@ def embed_time_segments(tau: torch.Tensor, clean_tokens: int, num_tokens: int, e
     return TimeSegments(e, e0, (clean_tokens, num_tokens - clean_tokens))
 
 
+class TextCondition(NamedTuple):
+    """The text as one expert's blocks read it, computed once (:func:`encode_text`) and reusable by every
+    evaluation on the same text: the embedded features, the attention mask and every block's
+    cross-attention keys/values. Built without autograd state: for inference and predicted Worlds."""
+
+    context: torch.Tensor  # [B, L_text, C] the expert's text embedding
+    mask: torch.Tensor | None  # [B, 1, 1, L_text] bool, None = all valid
+    kv: tuple[tuple[torch.Tensor, torch.Tensor], ...]  # per block: (k, v) [B, H, L_text, D]
+
+
+def encode_text(text_embedding: nn.Module, blocks, text: torch.Tensor, text_mask: torch.Tensor | None
+                ) -> TextCondition:
+    """:class:`TextCondition` of umT5 features ``text`` [B, L, text_dim] for an expert's embedding and blocks."""
+    context = text_embedding(text)
+    mask = None if text_mask is None else text_mask[:, None, None, :]
+    return TextCondition(context, mask, tuple(block.text_kv(context) for block in blocks))
+
+
+def text_inputs(text_embedding: nn.Module, text, text_mask) -> tuple[torch.Tensor, torch.Tensor | None, tuple]:
+    """(context, mask, per-block text K/V or Nones) of raw features (embedded now, K/V computed in each block)
+    or of a :class:`TextCondition` (everything precomputed)."""
+    if isinstance(text, TextCondition):
+        return text.context, text.mask, text.kv
+    return text_embedding(text), None if text_mask is None else text_mask[:, None, None, :], None
+
+
 class TextEmbedding(nn.Sequential):
     """umT5 features -> model width: Linear, GELU(tanh), Linear (official ``text_embedding.{0,2}``)."""
 
@@ -278,14 +304,24 @@ def merge_heads(x: torch.Tensor) -> torch.Tensor:
 
 
 class CrossAttention(QKVProjection):
-    """Attention from tokens to text features; keys masked by ``text_mask`` ([B, 1, 1, L_text] bool or None)."""
+    """Attention from tokens to text features; keys masked by ``text_mask`` ([B, 1, 1, L_text] bool or None).
+
+    Its keys/values depend on the text alone: :meth:`text_kv` computes them, and ``forward`` takes them
+    precomputed (``kv``) so inference computes them once per instruction, not once per evaluation
+    (the same ops on the same inputs: results are bitwise those of computing them here)."""
 
     def __init__(self, dim: int, num_heads: int, eps: float):
         super().__init__(dim, dim, num_heads, eps)
         self.o = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor, context: torch.Tensor, text_mask: torch.Tensor | None = None):
-        q, k, v = super().forward(x, context)
+    def text_kv(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(k, v) [B, H, L_text, D] of the embedded text ``context`` [B, L_text, C]."""
+        return self.heads(self.norm_k(self.k(context))), self.heads(self.v(context))
+
+    def forward(self, x: torch.Tensor, context: torch.Tensor | None, text_mask: torch.Tensor | None = None,
+                kv: tuple[torch.Tensor, torch.Tensor] | None = None):
+        q = self.heads(self.norm_q(self.q(x)))
+        k, v = self.text_kv(context) if kv is None else kv
         return self.o(merge_heads(F.scaled_dot_product_attention(q, k, v, attn_mask=text_mask)))
 
 
@@ -333,23 +369,29 @@ class DiTBlock(nn.Module):
         q, k, v = self.self_attn(ada_layer_norm(x, mod[0], mod[1], time.lengths, self.norm1.eps, dtype), rope=rope)
         return (q, k, v), (mod, time.lengths)
 
-    def finish(self, x, attn, state, context, text_mask):
-        """Everything after the self-attention core: o, gated residual, cross-attention, adaLN FFN."""
+    def text_kv(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """This block's cross-attention keys/values of the embedded text (a forward method of the FSDP2 unit)."""
+        return self.cross_attn.text_kv(context)
+
+    def finish(self, x, attn, state, context, text_mask, text_kv=None):
+        """Everything after the self-attention core: o, gated residual, cross-attention, adaLN FFN.
+        ``text_kv``: this block's :meth:`text_kv`, precomputed (then ``context`` is not read)."""
         mod, lengths = state
         dtype = self.self_attn.q.weight.dtype
         x = per_segment(gated_residual, lengths, x, self.self_attn.o(merge_heads(attn)), vectors=mod[2:3])
-        x = x + self.cross_attn(self.norm3(x).to(dtype), context, text_mask).float()
+        x = x + self.cross_attn(self.norm3(x).to(dtype), context, text_mask, text_kv).float()
         normed = ada_layer_norm(x, mod[3], mod[4], lengths, self.norm2.eps, dtype)
         return per_segment(gated_residual, lengths, x, self.ffn(normed), vectors=mod[5:6])
 
-    def forward(self, x, time: TimeSegments, context, text_mask, rope, visible: int | None = None, world_kv=None):
-        # x [B, L, C] fp32 residual stream; context [B, L_text, C]; rope: cos/sin [L, D/2]
+    def forward(self, x, time: TimeSegments, context, text_mask, rope, visible: int | None = None, world_kv=None,
+                text_kv=None):
+        # x [B, L, C] fp32 residual stream; context [B, L_text, C]; rope: cos/sin [L, D/2]; text_kv: see finish
         (q, k, v), state = self.attention_inputs(x, time, rope)
         if world_kv is None:
             attn = world_attention(q, k, v, visible)
         else:
             attn = action_attention(q, k, v, *world_kv)
-        return self.finish(x, attn, state, context, text_mask), (k, v)
+        return self.finish(x, attn, state, context, text_mask, text_kv), (k, v)
 
 
 class Head(nn.Module):
@@ -409,7 +451,10 @@ __all__ = [
     "RMSNormFP32",
     "DiTBlock",
     "SelfAttention",
+    "TextCondition",
     "TextEmbedding",
+    "encode_text",
+    "text_inputs",
     "apply_rope",
     "gated_residual",
     "grid_positions",

@@ -28,11 +28,14 @@ from awam_dist.model.wan import (
     DiTBlock,
     Head,
     PatchEmbedding,
+    TextCondition,
     TextEmbedding,
     RopeTables,
     embed_time_segments,
+    encode_text,
     grid_positions,
     init_wan_parameters,
+    text_inputs,
     time_embedding_layers,
 )
 
@@ -97,6 +100,10 @@ class WorldExpert(nn.Module):
         future = rgb[self.history_tokens:]
         return torch.cat([rgb] + [future] * (len(self.streams) - 1))
 
+    def encode_text(self, text: torch.Tensor, text_mask: torch.Tensor | None) -> TextCondition:
+        """The text embedding and every block's cross-attention K/V, once for all evaluations on this text."""
+        return encode_text(self.text_embedding, self.blocks, text, text_mask)
+
     def patchify(self, embedding: PatchEmbedding, latents: torch.Tensor) -> torch.Tensor:
         """[B, C, S, h, w] -> tokens [B, S*h/2*w/2, dim] in (slot, row, column) order."""
         return embedding(latents).flatten(2).transpose(1, 2)
@@ -114,8 +121,8 @@ class WorldExpert(nn.Module):
         """World velocities (one entry per stream, future slots only) and per-block (k, v).
 
         world: {'rgb': [B, C, F, h, w], 'afd': [B, C_afd, F, h, w], 'heat': [B, C, F, h, w]} noisy latents;
-        tau_w [B]; history [B, C, history_slots, h, w] clean; text [B, L, text_dim]; text_mask
-        [B, L] bool or None (all valid). ``heads=False`` skips the output heads; ``keep_kv=False``
+        tau_w [B]; history [B, C, history_slots, h, w] clean; text [B, L, text_dim] (or its
+        precomputed :meth:`encode_text`, which then also holds the mask); text_mask [B, L] bool or None (all valid). ``heads=False`` skips the output heads; ``keep_kv=False``
         returns no keys/values (so activation checkpointing can free them in World-only passes).
         """
         missing = [s for s in self.streams if s not in world]
@@ -130,12 +137,12 @@ class WorldExpert(nn.Module):
         # History tokens are clean (tau = 0); every future token of every stream has tau_W: two segments.
         time = embed_time_segments(tau_w, self.history_tokens, self.num_tokens, self.time_embedding,
                                    self.time_projection)  # e [B, 2, C], e0 [B, 2, 6, C]
-        context = self.text_embedding(text)
-        mask = None if text_mask is None else text_mask[:, None, None, :]
+        context, mask, text_kv = text_inputs(self.text_embedding, text, text_mask)
+        text_kv = text_kv or [None] * len(self.blocks)
         rope = self.rope(x.device)
         kv = []
-        for block in self.blocks:
-            x, block_kv = block(x, time, context, mask, rope, visible=self.visible_tokens)
+        for block, block_text in zip(self.blocks, text_kv, strict=True):
+            x, block_kv = block(x, time, context, mask, rope, visible=self.visible_tokens, text_kv=block_text)
             if keep_kv:
                 kv.append(block_kv)
         if not heads:
