@@ -6,7 +6,11 @@ schedule, the trainer's counters, and one ``rank_<r>`` entry per rank with its d
 position and RNG states), the run's resolved ``config.yaml``, and ``complete.json`` (step,
 world size, and the size of every file), written last. A save goes to ``.tmp-step_<N>``, is renamed into place
 once every rank has written, and only then is ``checkpoints/latest`` rewritten (by
-os.replace), so an interrupted save never replaces a usable checkpoint. ``run.resume=auto``
+os.replace), so an interrupted save never replaces a usable checkpoint. An async save
+(``checkpoint.async_save``) first stages the state into CPU memory in a background thread
+(on GPU through reused pinned buffers with non-blocking copies, DCP's ``DefaultStager``) and
+then writes it in another; the trainer only waits for the staging, and only before the next
+optimiser update changes the parameters (:meth:`Checkpointer.wait_staged`). ``run.resume=auto``
 takes the highest step whose files all match ``complete.json`` (``latest`` is for people
 and tools); a truncated or half-written one is skipped with a warning. DCP reshards model and optimiser state to any
 world size; per-rank entries are loaded only when the world size is unchanged.
@@ -43,6 +47,8 @@ from torch.distributed.checkpoint.state_dict import (
     set_model_state_dict,
     set_optimizer_state_dict,
 )
+from torch.distributed.checkpoint.staging import DefaultStager, StagingOptions
+from torch.distributed.checkpoint.state_dict_saver import AsyncSaveResponse
 from torch.distributed.checkpoint.stateful import Stateful
 
 from awam_dist.config import CheckpointConfig
@@ -244,8 +250,13 @@ class Checkpointer:
         self.config_yaml = config_yaml  # the run's resolved config, saved into every checkpoint
         self.init_reference: dict | None = None  # written as init.json when the model state leaves out frozen modules
         self.pending = None  # (future, step, tmp, final) of an async save in flight
+        self.staging = None  # the future of its copy into CPU memory
         # Async saves talk over their own gloo group so that they never interleave with training collectives.
         self.async_group = dist.new_group(backend="gloo") if cfg.async_save else None
+        on_gpu = torch.cuda.is_available()
+        self.stager = DefaultStager(StagingOptions(use_pinned_memory=on_gpu, use_shared_memory=False,
+                                                   use_async_staging=True, use_non_blocking_copy=on_gpu)
+                                    ) if cfg.async_save else None
 
     # ------------------------------------------------------------------------------------ saving
     def save(self, step: int, states: dict[str, Stateful], native_save: Callable[[Path], None] | None = None) -> None:
@@ -260,7 +271,12 @@ class Checkpointer:
         if native_save is not None:
             native_save(tmp)
         if self.cfg.async_save and native_save is None:
-            future = dcp.async_save(states, checkpoint_id=str(tmp), process_group=self.async_group)
+            response = dcp.async_save(states, checkpoint_id=str(tmp), process_group=self.async_group,
+                                      async_stager=self.stager)
+            if isinstance(response, AsyncSaveResponse):
+                self.staging, future = response.staging_completion, response.upload_completion
+            else:
+                future = response
             self.pending = (future, step, tmp, final)
             return
         dcp.save(states, checkpoint_id=str(tmp))
@@ -274,8 +290,15 @@ class Checkpointer:
         if self.pending is not None and self.pending[0].done():
             self.wait()
 
+    def wait_staged(self) -> None:
+        """Block until an async save in flight holds its own copy of the state (before the state changes)."""
+        if self.staging is not None:
+            self.staging.result()
+            self.staging = None
+
     def wait(self) -> None:
         """Block until an async save in flight is written and published."""
+        self.wait_staged()
         if self.pending is None:
             return
         future, step, tmp, final = self.pending
@@ -284,6 +307,13 @@ class Checkpointer:
         if self.rank == 0:
             self._publish(step, tmp, final)
             log.info("async save of step %d published", step)
+
+    def close(self) -> None:
+        """Finish an async save in flight and release the staging buffers."""
+        self.wait()
+        if self.stager is not None:
+            self.stager.close()
+            self.stager = None
 
     def _publish(self, step: int, tmp: Path, final: Path) -> None:
         if self.config_yaml is not None:

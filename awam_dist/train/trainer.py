@@ -321,6 +321,7 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
             tokens += batch_size * tokens_per_sample * (micro_plan.path != curriculum.CODEC_ONLY)
         data_s = source.wait_s - waited
         logged = reduce_terms(terms, env, source.bad_samples)
+        checkpointer.wait_staged()  # an async save copies the parameters before they change
         report = engine.optimizer_step(skip=not all(math.isfinite(logged[name]) for name in TERMS if name in logged))
         state.step += 1
         state.skipped_steps += report.skipped
@@ -350,7 +351,7 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
         if state.step % cfg.checkpoint.every == 0 or state.step == end:
             checkpointer.save(state.step, states, engine.native_save)
         checkpointer.poll()
-    checkpointer.wait()
+    checkpointer.close()
     source.close()  # DataLoader workers end before the process group does
     metrics.close()
     return state
