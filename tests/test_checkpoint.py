@@ -131,3 +131,37 @@ def test_eager_optimizer_state_equals_lazy_state_at_a_late_first_gradient(implem
     for a, b in zip(model.parameters(), lazy_model.parameters()):
         assert torch.equal(a, b)
     assert [float(eager.state[p]["step"]) for p in late.parameters()] == [3.0, 3.0]
+
+
+def test_a_checkpoint_without_state_for_untrained_parameters_still_loads(tmp_path):
+    """Checkpoints written before optimiser state was created eagerly lack the entries of parameters that had not
+    trained yet (the Action Expert during warmup): they load, and those parameters start with fresh state."""
+    import warnings
+
+    import torch
+    import torch.distributed.checkpoint as dcp
+
+    from awam_dist.distributed.checkpoint import OptimizerState
+    from awam_dist.distributed.optim import build_optimizer
+
+    warnings.filterwarnings("ignore", message="torch.distributed is disabled")
+    cfg = OptimConfig(lr=1e-2, implementation="for_loop")
+    torch.manual_seed(0)
+    old = torch.nn.Sequential(torch.nn.Linear(3, 3), torch.nn.Linear(3, 3))
+    lazy = torch.optim.AdamW(parameter_groups(old, cfg.weight_decay), lr=cfg.lr, foreach=False)
+    for _ in range(2):  # only the first layer trains, as the World before the Action phase
+        old[0](torch.randn(4, 3)).sum().backward()
+        lazy.step()
+        lazy.zero_grad()
+    dcp.save({"optim": OptimizerState(old, lazy)}, checkpoint_id=str(tmp_path))
+    (tmp_path / COMPLETE).write_text(json.dumps({"step": 2, "world_size": 1, "files": {}}))
+
+    new = torch.nn.Sequential(torch.nn.Linear(3, 3), torch.nn.Linear(3, 3))
+    new.load_state_dict(old.state_dict())
+    eager = build_optimizer(new, cfg, torch.device("cpu"))
+    Checkpointer(tmp_path, CheckpointConfig(), 0, 1).load(tmp_path, {"optim": OptimizerState(new, eager)})
+    for p_old, p_new in zip(old[0].parameters(), new[0].parameters()):
+        assert float(eager.state[p_new]["step"]) == 2 and torch.equal(eager.state[p_new]["exp_avg"],
+                                                                         lazy.state[p_old]["exp_avg"])
+    for p in new[1].parameters():
+        assert float(eager.state[p]["step"]) == 0 and not eager.state[p]["exp_avg"].any()

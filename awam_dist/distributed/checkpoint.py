@@ -90,16 +90,43 @@ class ModelState(Stateful):
 
 
 class OptimizerState(Stateful):
-    """AdamW moments and step counts keyed by parameter name, so they reshard like the model."""
+    """AdamW moments and step counts keyed by parameter name, so they reshard like the model.
+
+    Checkpoints written before every parameter had optimiser state (by this project before it
+    created the state eagerly, distributed/optim.py) lack the whole entry of each parameter that
+    had not trained yet: :meth:`expect` names what a checkpoint holds, and such a parameter keeps
+    its fresh state (step 0, zero moments), which is what it had.
+    """
 
     def __init__(self, model: torch.nn.Module, optimizer: torch.optim.Optimizer):
         self.model, self.optimizer = model, optimizer
+        self.absent: set[str] = set()  # keys of untrained parameters' state that the checkpoint to load lacks
 
     def state_dict(self):
-        return get_optimizer_state_dict(self.model, self.optimizer, options=_OPTIM_OPTIONS)
+        state = get_optimizer_state_dict(self.model, self.optimizer, options=_OPTIM_OPTIONS)
+        return {k: v for k, v in state.items() if k not in self.absent}
 
     def load_state_dict(self, state_dict) -> None:
+        if self.absent:
+            fresh = get_optimizer_state_dict(self.model, self.optimizer, options=_OPTIM_OPTIONS)
+            state_dict = {**{k: fresh[k] for k in self.absent}, **state_dict}
+            self.absent = set()
         set_optimizer_state_dict(self.model, self.optimizer, state_dict, options=_OPTIM_OPTIONS)
+
+    def expect(self, stored: set[str], prefix: str) -> None:
+        """Accept a checkpoint (keys ``stored``, this state under ``prefix``) that lacks whole parameters' state."""
+        ours = {k for k in get_optimizer_state_dict(self.model, self.optimizer, options=_OPTIM_OPTIONS)}
+        missing = {k for k in ours if prefix + k not in stored}
+        params = {k.removeprefix("state.").rsplit(".", 1)[0] for k in missing if k.startswith("state.")}
+        partial = [k for k in missing if not k.startswith("state.")]
+        partial += [p for p in params if any(prefix + k in stored for k in ours if k.startswith(f"state.{p}."))]
+        if partial:
+            raise RuntimeError(f"the checkpoint lacks optimiser entries {sorted(partial)[:5]}: it is not a checkpoint "
+                               f"of this model and optimiser")
+        if params:
+            log.warning("the checkpoint has no optimiser state for %d parameters that had not trained yet (a "
+                        "checkpoint from before eager optimiser state); they start with fresh state", len(params))
+        self.absent = missing
 
 
 class ObjectState(Stateful):
@@ -409,6 +436,10 @@ class Checkpointer:
         meta = read_meta(path)
         if native_load is not None:
             native_load(path)
+        stored = set(dcp.FileSystemReader(str(path)).read_metadata().state_dict_metadata)
+        for name, state in states.items():
+            if isinstance(state, OptimizerState):
+                state.expect(stored, f"{name}.")
         dcp.load(states, checkpoint_id=str(path))
         return meta
 
