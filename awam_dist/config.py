@@ -151,6 +151,8 @@ class CheckpointConfig:
     every: int = 500  # optimiser steps between saves (the last step is always saved)
     keep: int = 3  # complete checkpoints kept; older ones are deleted
     async_save: bool = False  # FSDP2 only: write in the background while training goes on
+    best_metric: str = ""  # metrics.jsonl key that picks checkpoints/best (e.g. val_loss_action); "" = none
+    best_mode: str = "min"  # min | max: which value of best_metric is best
 
 
 @dataclass
@@ -213,6 +215,7 @@ class DataConfig:
     affordance_optional: bool = False  # robot samples may lack afd/heat (Stage II)
     human_subset: float = 1.0  # fraction of every human source's shards read (a fixed, nested subset; data/subset.py)
     validation: list[DataSourceConfig] = field(default_factory=list)  # held-out sources (log.val_every)
+    holdout: float = 0.0  # fraction of every training source's shards held out for validation (data/subset.py)
     targets: TargetConfig = field(default_factory=TargetConfig)  # affordance target construction (builders)
 
 
@@ -327,6 +330,7 @@ CHOICES = {
     "dist.frozen_dtype": ("bf16", "fp32"),
     "dist.activation_checkpointing": ("off", "full", "selective"),
     "data.source": ("synthetic", "shards"),
+    "checkpoint.best_mode": ("min", "max"),
     "log.wandb": ("offline", "online", "disabled"),
 }
 
@@ -420,8 +424,11 @@ def _validate(cfg: Config) -> None:
     if not 0.0 <= cfg.data.robot_fraction <= 1.0:
         raise ConfigError("config key 'data.robot_fraction' must lie in [0, 1]")
     _validate_sources(cfg.data)
-    if (cfg.log.val_every or cfg.log.preview_every) and not cfg.data.validation:
-        raise ConfigError("log.val_every / log.preview_every need held-out data in data.validation")
+    validates = bool(cfg.data.validation) or (cfg.data.holdout > 0 and cfg.data.source == "shards")
+    if (cfg.log.val_every or cfg.log.preview_every) and not validates:
+        raise ConfigError("log.val_every / log.preview_every need held-out data: data.validation or data.holdout")
+    if not 0 <= cfg.data.holdout < 1:
+        raise ConfigError("config key 'data.holdout' must lie in [0, 1)")
     try:
         _check_schedule(cfg.schedule)
     except ValueError as exc:

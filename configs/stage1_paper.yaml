@@ -33,6 +33,7 @@ optim:
   min_lr_ratio: 0.1
 checkpoint:
   every: 500
+  best_metric: val_loss_action  # checkpoints/best: lowest held-out action loss (validated at every save)
   keep: 3
   async_save: true
 dist:
@@ -69,6 +70,7 @@ data:
   sources:  # built by tools/build_lerobot.py / tools/build_metaworld.py with the real encoders
     - {name: human_video, kind: human, shards: ["/data/awam/human/*.tar"]}
     - {name: robot_pretrain, kind: robot, shards: ["/data/awam/robot/*.tar"]}
+  holdout: 0.01  # and 1% of every training source's shards, never trained on (stratified by source)
   validation:
     - {name: human_video_val, kind: human, shards: ["/data/awam/val/human/*.tar"]}
     - {name: robot_pretrain_val, kind: robot, shards: ["/data/awam/val/robot/*.tar"]}

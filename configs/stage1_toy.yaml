@@ -16,6 +16,7 @@ optim:
   min_lr_ratio: 0.1
 checkpoint:
   every: 40
+  best_metric: val_loss_action  # checkpoints/best: lowest held-out action loss (validated at every save)
   keep: 2
 dist:
   device: cpu

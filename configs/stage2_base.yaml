@@ -19,6 +19,7 @@ optim:
   min_lr_ratio: 0.1
 checkpoint:
   every: 500
+  best_metric: val_loss_action  # checkpoints/best: lowest held-out action loss (validated at every save)
   keep: 3
   async_save: true
 dist:

@@ -16,6 +16,7 @@ optim:
   warmup_steps: 0
 checkpoint:
   every: 60
+  best_metric: val_loss_action  # checkpoints/best: lowest held-out action loss (validated at every save)
   keep: 2
 dist:
   device: cpu

@@ -165,3 +165,44 @@ def test_a_checkpoint_without_state_for_untrained_parameters_still_loads(tmp_pat
                                                                          lazy.state[p_old]["exp_avg"])
     for p in new[1].parameters():
         assert float(eager.state[p]["step"]) == 0 and not eager.state[p]["exp_avg"].any()
+
+
+def scored_checkpoint(root, step, value, metric="val_loss_action"):
+    path = fake_checkpoint(root, step)
+    meta = json.loads((path / COMPLETE).read_text())
+    (path / COMPLETE).write_text(json.dumps({**meta, "score": {metric: value}}))
+    return path
+
+
+def test_best_names_the_best_scored_checkpoint_and_survives_pruning(tmp_path):
+    from awam_dist.distributed.checkpoint import BEST, model_checkpoint
+
+    cfg = CheckpointConfig(keep=2, best_metric="val_loss_action", best_mode="min")
+    checkpointer = Checkpointer(tmp_path, cfg, 0, 1)
+    for step, value in ((2, 0.9), (4, 0.5), (6, 0.7), (8, 0.8)):
+        scored_checkpoint(tmp_path, step, value)
+        checkpointer._update_best()
+        checkpointer._prune()
+    root = tmp_path / "checkpoints"
+    assert sorted(p.name for p in root.glob("step_*")) == ["step_00000004", "step_00000006", "step_00000008"]
+    best = json.loads((root / BEST).read_text())
+    assert best == {"checkpoint": "step_00000004", "metric": "val_loss_action", "value": 0.5, "mode": "min"}
+    assert model_checkpoint(root / BEST) == root / "step_00000004"  # what run.init_from, export and policies take
+    # Branching back to step 6 moves step 8 aside; branching to step 4 (the best) keeps it best.
+    checkpointer._adopt(root / "step_00000006")
+    assert checkpointer.best() == root / "step_00000004" and (root / "abandoned" / "step_00000008").is_dir()
+    scored_checkpoint(tmp_path, 10, 0.4)
+    checkpointer._update_best()
+    assert checkpointer.best() == root / "step_00000010"
+    checkpointer._adopt(root / "step_00000004")  # step 10, the best, moves aside: best is recomputed
+    assert checkpointer.best() == root / "step_00000004"
+
+
+def test_best_mode_max_and_unscored_checkpoints(tmp_path):
+    cfg = CheckpointConfig(keep=5, best_metric="val_acc", best_mode="max")
+    checkpointer = Checkpointer(tmp_path, cfg, 0, 1)
+    fake_checkpoint(tmp_path, 1)  # no score: never best
+    scored_checkpoint(tmp_path, 2, 0.1, "val_acc")
+    scored_checkpoint(tmp_path, 3, 0.3, "val_acc")
+    checkpointer._update_best()
+    assert checkpointer.best() == tmp_path / "checkpoints" / "step_00000003"

@@ -896,13 +896,13 @@ class ShardSource:
     @classmethod
     def from_config(cls, cfg: Config, model, rank: int, world_size: int) -> ShardSource:
         """From ``data.sources``, ``data.stats``, ``data.num_workers``, ``data.max_bad_in_a_row``,
-        ``data.shuffle_buffer``, ``data.affordance_optional`` and ``data.human_subset`` (data/subset.py);
-        memory is pinned for a CUDA run."""
-        from awam_dist.data.subset import with_human_subset  # it builds on SourceSpec
+        ``data.shuffle_buffer``, ``data.affordance_optional``, ``data.holdout`` and ``data.human_subset``
+        (data/subset.py: the held-out shards never train); memory is pinned for a CUDA run."""
+        from awam_dist.data.subset import holdout_split, with_human_subset  # it builds on SourceSpec
 
         data = cfg.data
         cuda = torch.cuda.is_available() and cfg.dist.device != "cpu"
-        sources = with_human_subset(data.sources, data.human_subset)
+        sources = with_human_subset(holdout_split(data.sources, data.holdout)[0], data.human_subset)
         return cls(cfg, model, rank, world_size, sources, stats=list(data.stats) or None,
                    num_workers=data.num_workers, max_bad_in_a_row=data.max_bad_in_a_row,
                    buffer_size=data.shuffle_buffer, affordance_optional=data.affordance_optional,

@@ -58,6 +58,7 @@ log = logging.getLogger(__name__)
 
 COMPLETE = "complete.json"
 LATEST = "latest"
+BEST = "best"  # the checkpoint with the best checkpoint.best_metric, as JSON
 CONFIG = "config.yaml"
 INIT = "init.json"  # where a checkpoint without its frozen modules finds them
 _OPTIM_OPTIONS = StateDictOptions(flatten_optimizer_state_dict=True)
@@ -286,9 +287,10 @@ class Checkpointer:
                                     ) if cfg.async_save else None
 
     # ------------------------------------------------------------------------------------ saving
-    def save(self, step: int, states: dict[str, Stateful], native_save: Callable[[Path], None] | None = None) -> None:
+    def save(self, step: int, states: dict[str, Stateful], native_save: Callable[[Path], None] | None = None,
+             score: float | None = None) -> None:
         """Write checkpoint ``step``. ``native_save(dir)`` lets a backend with its own format (DeepSpeed) write
-        beside the DCP entries."""
+        beside the DCP entries; ``score`` is its value of ``checkpoint.best_metric`` (see :meth:`_update_best`)."""
         self.wait()
         final, tmp = self.root / step_name(step), self.root / f".tmp-{step_name(step)}"
         if self.rank == 0:
@@ -304,12 +306,12 @@ class Checkpointer:
                 self.staging, future = response.staging_completion, response.upload_completion
             else:
                 future = response
-            self.pending = (future, step, tmp, final)
+            self.pending = (future, step, tmp, final, score)
             return
         dcp.save(states, checkpoint_id=str(tmp))
         dist.barrier()
         if self.rank == 0:
-            self._publish(step, tmp, final)
+            self._publish(step, tmp, final, score)
         dist.barrier()
 
     def poll(self) -> None:
@@ -328,11 +330,11 @@ class Checkpointer:
         self.wait_staged()
         if self.pending is None:
             return
-        future, step, tmp, final = self.pending
+        future, step, tmp, final, score = self.pending
         self.pending = None
         future.result()  # the coordinator's future resolves after every rank has written
         if self.rank == 0:
-            self._publish(step, tmp, final)
+            self._publish(step, tmp, final, score)
             log.info("async save of step %d published", step)
 
     def close(self) -> None:
@@ -342,7 +344,7 @@ class Checkpointer:
             self.stager.close()
             self.stager = None
 
-    def _publish(self, step: int, tmp: Path, final: Path) -> None:
+    def _publish(self, step: int, tmp: Path, final: Path, score: float | None = None) -> None:
         if self.config_yaml is not None:
             (tmp / CONFIG).write_text(self.config_yaml)
         if self.init_reference is not None:
@@ -352,19 +354,48 @@ class Checkpointer:
         if not expected <= files.keys():  # another rank's files not visible here: not a shared file system?
             raise RuntimeError(f"checkpoint {tmp} lacks {sorted(expected - files.keys())} that its metadata names; "
                                f"run.dir must be on a file system that every rank shares")
-        write_text_atomically(tmp / COMPLETE, json.dumps({"step": step, "world_size": self.world_size, "files": files},
-                                                     indent=1))
+        meta = {"step": step, "world_size": self.world_size, "files": files}
+        if score is not None and self.cfg.best_metric:
+            meta["score"] = {self.cfg.best_metric: score}
+        write_text_atomically(tmp / COMPLETE, json.dumps(meta, indent=1))
         if final.exists():  # the same step saved again after a resume
             shutil.rmtree(final)
         os.replace(tmp, final)
         write_text_atomically(self.root / LATEST, final.name + "\n")
+        self._update_best()
         self._prune()
         log.info("saved checkpoint %s", final)
 
+    def _update_best(self) -> None:
+        """Point ``checkpoints/best`` at the complete checkpoint with the best recorded ``checkpoint.best_metric``.
+
+        Each checkpoint's score lives in its own complete.json, so ``best`` is a function of the checkpoints
+        on disk: rewritten atomically after every save and after a branch (which moves newer ones away);
+        the best checkpoint is never pruned.
+        """
+        metric = self.cfg.best_metric
+        if not metric:
+            return
+        scored = [(read_meta(p)["score"][metric], p) for p in self._steps()
+                  if completeness_problem(p) is None and metric in read_meta(p).get("score", {})]
+        scored = [(value, p) for value, p in scored if value is not None and value == value]  # not NaN
+        if not scored:
+            (self.root / BEST).unlink(missing_ok=True)
+            return
+        pick = min if self.cfg.best_mode == "min" else max
+        value, path = pick(scored, key=lambda item: item[0])
+        write_text_atomically(self.root / BEST, json.dumps({"checkpoint": path.name, "metric": metric,
+                                                            "value": value, "mode": self.cfg.best_mode}) + "\n")
+
+    def best(self) -> Path | None:
+        """The checkpoint ``checkpoints/best`` names, if any."""
+        file = self.root / BEST
+        return self.root / json.loads(file.read_text())["checkpoint"] if file.is_file() else None
+
     def _prune(self) -> None:
-        complete = [p for p in self._steps() if completeness_problem(p) is None]
-        keep = set(complete[-self.cfg.keep:])
-        oldest_kept = min(keep) if keep else None
+        recent = [p for p in self._steps() if completeness_problem(p) is None][-self.cfg.keep:]
+        keep = set(recent) | {p for p in (self.best(),) if p is not None}
+        oldest_kept = min(recent) if recent else None
         for p in self._steps():
             if p not in keep and (oldest_kept is None or p < oldest_kept):
                 shutil.rmtree(p, ignore_errors=True)
@@ -411,6 +442,7 @@ class Checkpointer:
             log.warning("resuming from %s: the newer checkpoints %s moved to %s", path.name,
                         [p.name for p in newer], abandoned)
         write_text_atomically(self.root / LATEST, path.name + "\n")
+        self._update_best()
 
     def find(self, resume: str) -> Path | None:
         """'auto' (the newest complete checkpoint, if any), 'never', or a checkpoint path."""
@@ -445,8 +477,12 @@ class Checkpointer:
 
 
 def model_checkpoint(path: str | Path) -> Path:
-    """A checkpoint directory, or a run directory's newest complete checkpoint; ValueError naming the path."""
+    """A checkpoint directory, a run directory's newest complete checkpoint, or the one that a run's
+    ``checkpoints/best`` or ``checkpoints/latest`` names; ValueError naming the path."""
     source = Path(path)
+    if source.is_file() and source.name in (BEST, LATEST) and source.parent.name == "checkpoints":
+        text = source.read_text().strip()
+        source = source.parent / (json.loads(text)["checkpoint"] if source.name == BEST else text)
     if (source / "checkpoints").is_dir():
         complete = [c for c in sorted((source / "checkpoints").glob("step_*")) if not completeness_problem(c)]
         if not complete:

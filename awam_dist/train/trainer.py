@@ -52,7 +52,7 @@ from awam_dist.distributed.env import DistEnv
 from awam_dist.train import schedule as curriculum
 from awam_dist.train.flops import device_peak_flops, micro_batch_flops, world_tokens
 from awam_dist.train.metrics import MetricsWriter, peak_memory_bytes
-from awam_dist.train.validation import Validator
+from awam_dist.train.validation import Validator, validation_sources
 
 log = logging.getLogger(__name__)
 
@@ -294,7 +294,11 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
     metrics = MetricsWriter(run_dir, env.is_main, state.step, cfg.train.steps, cfg.log.wandb, cfg.log.wandb_project,
                             config=asdict(cfg))
     validator = (Validator(cfg, engine.module, env.device, run_dir, env.is_main)
-                 if cfg.data.validation and (cfg.log.val_every or cfg.log.preview_every) else None)
+                 if validation_sources(cfg) and (cfg.log.val_every or cfg.log.preview_every) else None)
+    best = cfg.checkpoint.best_metric  # each checkpoint's value of it picks checkpoints/best
+    if best.startswith("val_") and validator is None and env.is_main:
+        log.warning("checkpoint.best_metric=%s, but this run validates nothing (log.val_every, data.validation, "
+                    "data.holdout): no checkpoints/best", best)
     grad_accum, batch_size = cfg.train.grad_accum, cfg.train.micro_batch_size
     tokens_per_sample = world_tokens(cfg.model)[0]
     peak = device_peak_flops(env.device)
@@ -339,8 +343,10 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
         if plan.phase == curriculum.ADAPTATION:
             row["predicted_samples"] = sum(p.predicted_samples for p in plans) * ranks
             row["adaptation_samples"] = grad_accum * batch_size * ranks
+        save = state.step % cfg.checkpoint.every == 0 or state.step == end
         if validator is not None:  # every rank evaluates (the SPMD rule); rank 0 writes
-            if cfg.log.val_every and (state.step % cfg.log.val_every == 0 or state.step == 1):
+            validate = cfg.log.val_every and (state.step % cfg.log.val_every == 0 or state.step == 1)
+            if validate or (save and best.startswith("val_")):  # a checkpoint's validation score too
                 row.update(validator.losses(engine.module))
             if cfg.log.preview_every and (state.step % cfg.log.preview_every == 0 or state.step == end):
                 row.update(validator.preview(engine.module, state.step))
@@ -348,8 +354,8 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
         if state.skipped_in_row >= cfg.train.max_skipped_in_row:
             raise TooManySkippedSteps(f"{state.skipped_in_row} steps in a row had a non-finite loss or gradient "
                                       f"(last at step {state.step}); see {metrics.path}")
-        if state.step % cfg.checkpoint.every == 0 or state.step == end:
-            checkpointer.save(state.step, states, engine.native_save)
+        if save:
+            checkpointer.save(state.step, states, engine.native_save, score=row.get(best))
         checkpointer.poll()
     checkpointer.close()
     source.close()  # DataLoader workers end before the process group does

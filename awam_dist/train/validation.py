@@ -1,7 +1,8 @@
 """Held-out evaluation during training: validation flow losses and previews of a predicted World.
 
 **Validation losses** (every ``log.val_every`` steps): the first ``log.val_samples`` good
-clips of each kind in ``data.validation`` (sorted shard order, the same on every rank) with
+clips of each kind in ``data.validation`` and the holdout of the training sources
+(``data.holdout``; sorted shard order, the same on every rank) with
 fixed per-sample noise and flow times, evaluated without gradient by the joint objective
 (``lambda_action`` 1): ``val_loss_rgb``, ``val_loss_afd``, ``val_loss_heat``, ``val_loss_rec``
 and, on robot clips, ``val_loss_action``. Fixed data and noise make the numbers comparable
@@ -31,6 +32,7 @@ from awam_dist.config import Config, ModelConfig
 from awam_dist.data.encoders import VideoDecoder, find_vae
 from awam_dist.data.sampler import HUMAN, ROBOT
 from awam_dist.data.shards import SourceSpec, collate, read_samples, resolve_stats
+from awam_dist.data.subset import holdout_split
 from awam_dist.data.synthetic import sample_noise
 from awam_dist.data.targets import jet
 
@@ -105,18 +107,25 @@ def world_rows(cfg: ModelConfig, decoder, frames: np.ndarray | None, target: dic
     return rows
 
 
+def validation_sources(cfg: Config) -> list[SourceSpec]:
+    """``data.validation`` and the stratified holdout of the training sources (``data.holdout``, data/subset.py)."""
+    held = holdout_split(cfg.data.sources, cfg.data.holdout)[1] if cfg.data.source == "shards" else []
+    return [SourceSpec.parse(s) for s in cfg.data.validation] + held
+
+
 class Validator:
-    """Fixed validation batches of ``data.validation``; computes validation losses and writes previews."""
+    """Fixed validation batches of :func:`validation_sources`; computes validation losses and writes previews."""
 
     def __init__(self, cfg: Config, model, device: torch.device, run_dir: Path, is_main: bool):
         self.cfg, self.device, self.is_main = cfg, device, is_main
         self.out = Path(run_dir) / "previews"
         stats = resolve_stats(list(cfg.data.stats) or None)
+        sources = validation_sources(cfg)
         self.batches, self.noise, self.first = {}, {}, {}
         for index, kind in enumerate((HUMAN, ROBOT)):
-            if not any(SourceSpec.parse(s).kind == kind for s in cfg.data.validation):
+            if not any(s.kind == kind for s in sources):
                 continue
-            samples = read_samples(list(cfg.data.validation), kind, cfg.model, cfg.log.val_samples, stats,
+            samples = read_samples(sources, kind, cfg.model, cfg.log.val_samples, stats,
                                    cfg.data.affordance_optional, extra=("frames.npy",))
             if not samples:
                 raise ValueError(f"data.validation has no readable {kind} sample")
@@ -125,7 +134,7 @@ class Validator:
             self.noise[kind] = sample_noise(model, cfg.run.seed, VAL_STEP, index, range(len(samples)), device)
         self.decoder = None
         vae = Path(cfg.log.encoders) if cfg.log.encoders else find_vae(
-            Path(SourceSpec.parse(cfg.data.validation[0]).expand()[0]).parent)
+            Path(sources[0].expand()[0]).parent)
         if cfg.log.preview_every and is_main:
             if vae is None:
                 log.warning("no saved VAE found for the previews (log.encoders); they show the afd fields only")
