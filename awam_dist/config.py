@@ -129,7 +129,7 @@ class TrainConfig:
     grad_accum: int = 2  # micro-batches per optimiser step (1 human + 1 robot by default)
     grad_clip: float = 1.0  # global gradient-norm clip; 0 disables clipping (the norm is still logged)
     max_skipped_in_row: int = 5  # consecutive non-finite steps before the run stops
-    freeze: list[str] = field(default_factory=list)  # module names without gradients (Stage II: [world, codec])
+    freeze: list[str] = field(default_factory=list)  # top-level modules kept fixed (Stage II: [world]); _resolve_freeze
 
 
 @dataclass
@@ -424,6 +424,7 @@ def _validate(cfg: Config) -> None:
     if not 0.0 <= cfg.data.robot_fraction <= 1.0:
         raise ConfigError("config key 'data.robot_fraction' must lie in [0, 1]")
     _validate_sources(cfg.data)
+    _resolve_freeze(cfg)
     validates = bool(cfg.data.validation) or (cfg.data.holdout > 0 and cfg.data.source == "shards")
     if (cfg.log.val_every or cfg.log.preview_every) and not validates:
         raise ConfigError("log.val_every / log.preview_every need held-out data: data.validation or data.holdout")
@@ -503,6 +504,29 @@ def _check_schedule(cfg: ScheduleConfig) -> None:
             raise ValueError(f"schedule.{name}.steps and .delay must be >= 0")
     if not 0 <= cfg.stage2_predicted_fraction <= 1:
         raise ValueError("schedule.stage2_predicted_fraction must lie in [0, 1]")
+
+
+def _resolve_freeze(cfg: Config) -> None:
+    """``train.freeze`` names top-level modules of the model this config builds: ``world``, ``action`` (with
+    model.action.enabled) and ``codec`` (with model.streams.afd). Any other name, or one of a module the
+    config switches off, fails here, at load, before a process starts. ``world`` means the World with its
+    afd codec (the codec encodes the World's afd targets and decodes its predictions, so a frozen World
+    needs a frozen codec): it adds ``codec`` where the model has one. Stage II's ``[world]`` thus holds over
+    the full model and over configs/ablations/no_affordance.yaml (no codec) alike."""
+    modules = {"world": True, "action": cfg.model.action.enabled, "codec": cfg.model.streams.afd}
+    switches = {"action": "model.action.enabled", "codec": "model.streams.afd"}
+    for name in cfg.train.freeze:
+        if name not in modules:
+            raise ConfigError(f"train.freeze names '{name}', which is not a module of the model; top-level modules: "
+                              f"{', '.join(n for n, present in modules.items() if present)}")
+        if not modules[name]:
+            hint = " ('world' covers the codec where there is one: write [world])" if name == "codec" else ""
+            raise ConfigError(f"train.freeze names '{name}', but {switches[name]} is false, so the model has no "
+                              f"{name}{hint}")
+    freeze = list(dict.fromkeys(cfg.train.freeze))
+    if "world" in freeze and modules["codec"] and "codec" not in freeze:
+        freeze.append("codec")
+    cfg.train.freeze = freeze
 
 
 def _validate_sources(data: DataConfig) -> None:

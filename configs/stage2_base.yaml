@@ -10,7 +10,7 @@ train:
   micro_batch_size: 8
   grad_accum: 1
   grad_clip: 1.0
-  freeze: [world, codec]
+  freeze: [world]  # the World with its afd codec (awam_dist/config.py _resolve_freeze)
 optim:
   lr: 1.0e-5
   weight_decay: 0.01

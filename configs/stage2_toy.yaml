@@ -10,7 +10,7 @@ train:
   steps: 120
   micro_batch_size: 2
   grad_accum: 2
-  freeze: [world, codec]
+  freeze: [world]  # the World with its afd codec (awam_dist/config.py _resolve_freeze)
 optim:
   lr: 1.0e-3  # the paper's 1e-5 is for the 5B model after 10,000 Stage I updates
   warmup_steps: 0

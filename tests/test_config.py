@@ -86,11 +86,12 @@ STAGE_CONFIGS = sorted(p.name for p in CONFIGS.glob("stage*.yaml") if p.name != 
 def test_stage_configs_load_and_layer_every_ablation(name):
     cfg = load_config(CONFIGS / name)
     assert cfg.schedule.stage == name[:6]
-    if "paper" in name or name.startswith("stage2_") and "toy" not in name:
+    small = "toy" in name or "small" in name  # CPU-scale configs (toy, the policy benchmark's small)
+    if "paper" in name or name.startswith("stage2_") and not small:
         assert cfg.model.world.dim == 3072 and cfg.dist.mesh == "hsdp" and cfg.dist.param_dtype == "bf16"
     if cfg.schedule.stage == "stage2":
         assert cfg.train.freeze == ["world", "codec"] and cfg.run.init_from and cfg.data.robot_fraction == 1.0
-        if "toy" not in name:
+        if not small:
             assert cfg.optim.lr == 1e-5 and cfg.train.steps == 10000
     unlabelled = any(not s.has_affordance for s in cfg.data.sources)
     for ablation in sorted((CONFIGS / "ablations").glob("*.yaml")):

@@ -17,9 +17,11 @@ episode i, the placement and reset seed come from ``episode_seeds(--seed, task, 
 default seed 1000 differs from the builders' 0, so these placements are not the training
 episodes'); the policy and MetaWorld's scripted expert run the same episodes.
 
-Control follows the data set's recording (awam_dist/data/sources/metaworld.py): one action
-per frame, held for ``steps_per_frame`` (4) simulator steps (20 FPS); the robot camera
-renders each frame at the model's image size; the policy sees the last ``history_frames``
+Control follows the data set's recording (awam_dist/data/sources/metaworld.py), as its
+builder recorded it in ``build.json`` (``--data DIR``; default: the directory of the checkpoint
+config's ``data.stats``, found upward; without one, the recorder's defaults, with a warning):
+one action per frame, held for ``steps_per_frame`` simulator steps (default 4, 20 FPS); the
+data set's ``robot_camera`` renders each frame at the model's image size; the policy sees the last ``history_frames``
 frames (frame 0 repeated before the start, as the training clips do) and the proprio state.
 Receding horizon: of each 12-step chunk the first ``--execute`` actions run, then the policy
 is asked again. The 7-D action maps back to MetaWorld's ``(dx, dy, dz, grip)`` (dimensions 0,
@@ -104,6 +106,29 @@ def observation_settings(metadata: dict, url: str) -> tuple[int, RecordSettings]
     return shape[0], RecordSettings(height=shape[1], width=shape[2])
 
 
+def find_build(start: str | Path) -> Path | None:
+    """The ``build.json`` a builder wrote at a data set's root: searched from ``start`` upward."""
+    for directory in [Path(start), *Path(start).parents]:
+        if (directory / "build.json").is_file():
+            return directory / "build.json"
+    return None
+
+
+def recorded_settings(settings: RecordSettings, build: Path | None) -> RecordSettings:
+    """``settings`` with the steps per frame and the robot camera the data set was recorded with."""
+    if build is None:
+        print("warning: no build.json of the training data set found (give --data): steps per frame and camera "
+              f"are the recorder's defaults ({settings.steps_per_frame}, {settings.robot_camera})")
+        return settings
+    recorded = json.loads(Path(build).read_text())
+    image = recorded.get("model", {}).get("image")
+    if image and list(image) != [settings.height, settings.width]:
+        raise SystemExit(f"error: {build} records {image[0]} x {image[1]} frames, the policy takes "
+                         f"{settings.height} x {settings.width}")
+    return replace(settings, steps_per_frame=int(recorded.get("steps_per_frame", settings.steps_per_frame)),
+                   robot_camera=str(recorded.get("robot_camera", settings.robot_camera)))
+
+
 def table(report: dict) -> str:
     lines = [f"{'task':<18} {'policy':>16} {'scripted expert':>16}"]
     for task, row in [*report["tasks"].items(), ("overall", report["overall"])]:
@@ -120,6 +145,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--out", required=True, type=Path, help="JSON report")
     p.add_argument("--seed", type=int, default=1000, help="placement and reset seeds of the episodes")
     p.add_argument("--server", help="an already running policy server's URL (default: start one here)")
+    p.add_argument("--data", type=Path, help="the training data set (its build.json fixes steps per frame and camera; "
+                   "default: found from the checkpoint's data.stats)")
     p.add_argument("--encoders", help="the frozen encoders the training data was built with (default: found)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--execute", type=int, default=4, help="actions of each chunk executed before asking again")
@@ -144,6 +171,9 @@ def main(argv=None) -> dict:
     for task in tasks:
         task_spec(task)
     server = None
+    build = find_build(args.data) if args.data else None
+    if args.data and build is None:
+        raise SystemExit(f"error: no build.json in {args.data} or above")
     if args.server:
         url = args.server
     else:
@@ -153,6 +183,8 @@ def main(argv=None) -> dict:
         policy = load_policy(args.checkpoint, args.encoders, args.device)
         policy.sampler = replace(policy.sampler, **sampler_overrides(args))
         policy.sampler.check()
+        if build is None and policy.cfg.data.stats:
+            build = find_build(Path(policy.cfg.data.stats[0]).parent)
         server = PolicyServer(policy_handler(policy), port=0, metadata=policy.metadata())
         server.start()
         url = f"ws://127.0.0.1:{server.port}"
@@ -160,7 +192,9 @@ def main(argv=None) -> dict:
     try:
         with PolicyClient(url) as client:
             history, settings = observation_settings(client.metadata, url)
+            settings = recorded_settings(settings, build)
             report = {"checkpoint": args.checkpoint and str(args.checkpoint), "server": args.server,
+                      "build": build and str(build),
                       "policy": client.metadata.get("model"), "seed": args.seed, "episodes_per_task": args.episodes,
                       "execute": args.execute, "max_frames": args.max_frames,
                       "steps_per_frame": settings.steps_per_frame, "camera": settings.robot_camera,

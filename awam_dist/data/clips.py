@@ -15,7 +15,14 @@ taken at frames ``c .. c + 11`` (the action at frame n moves the scene to frame 
 Per clip: the afd fields of the 12 future frames come from
 :func:`targets.build_fields` (annotation times are episode frame indices), the two clip
 filters run on the whole clip (rejections are counted in ``ClipMaker.counts`` and the clip
-is dropped), ``afd.npy`` stores the fields as uint8, and ``heat.npy`` is the VAE encoding of
+is dropped), except that a **robot** clip whose future frames all lack a field (reason
+``affordance_empty``: e.g. the gripper hides the button during a press) is kept for its
+actions: its fields are empty with ``afd_valid`` all false, exactly as the absent frames of a
+partly occluded clip already are (the targets' "no visible support" under occlusion: an
+empty field, heat = the RGB frame since R(I, 0) == I), it counts as accepted and in
+``ClipMaker.affordance_absent`` (and its 12 frames in ``invalid_fields``); a human clip
+without any field carries nothing to learn and is still dropped. ``afd.npy`` stores the
+fields as uint8, and ``heat.npy`` is the VAE encoding of
 [history RGB frames; R(I_t, F_t) of the future frames] with only the future latent slots
 kept (DESIGN section 4). An episode without annotations gives clips without afd/heat
 (Stage II robot data) and only the camera-shake filter applies. ``meta.json`` adds to the
@@ -36,8 +43,8 @@ from awam_dist.config import ModelConfig
 from awam_dist.data.encoders import FrozenEncoders
 from awam_dist.data.sampler import HUMAN, ROBOT
 from awam_dist.data.schema import clip_frames
-from awam_dist.data.targets import (FilterCounts, FrameAnnotation, TargetConfig, apply_filters, build_fields,
-                                    camera_shake_filter, render_heatmap)
+from awam_dist.data.targets import (ACCEPTED, NO_AFFORDANCE, FilterCounts, FilterResult, FrameAnnotation,
+                                    TargetConfig, apply_filters, build_fields, camera_shake_filter, render_heatmap)
 
 
 @dataclass
@@ -102,6 +109,7 @@ class ClipMaker:
         self.keep_frames = encoders.random if keep_frames is None else keep_frames
         self.counts = FilterCounts()
         self.invalid_fields = 0  # future frames left without a field (long gaps, occlusion)
+        self.affordance_absent = 0  # robot clips kept although no future frame has a field
 
     def samples(self, episode: Episode, currents: list[int]) -> list[tuple[str, dict]]:
         cfg, frames = self.cfg, episode.frames
@@ -119,7 +127,11 @@ class ClipMaker:
             if episode.annotations is not None:
                 fields = build_fields(episode.annotations, window[P:], cfg.image_height, cfg.image_width,
                                       self.targets)
-                if not apply_filters(clip, fields.fields, fields.valid, self.targets, self.counts).accepted:
+                result = apply_filters(clip, fields.fields, fields.valid, self.targets)
+                if result.reason == NO_AFFORDANCE and episode.kind == ROBOT:
+                    result = FilterResult(True, result.value, ACCEPTED)  # kept for its actions, afd absent
+                    self.affordance_absent += 1
+                if not self.counts.record(result):
                     continue
                 entry["fields"], entry["valid"] = fields.fields, fields.valid
                 heat_video = np.concatenate([clip[:P], render_heatmap(clip[P:], fields.fields,
