@@ -181,8 +181,9 @@ def test_toy_config_trains_on_the_embedded_metaworld_data(toy_data, tmp_path):
     rows = metrics(tmp_path)
     assert [r["step"] for r in rows] == [1, 2, 3]
     assert all(np.isfinite(r["loss"]) and r["bad_samples"] == 0 for r in rows)
-    assert [("val_loss_rgb" in r, "val_loss_action" in r) for r in rows] == [(True, True), (True, True),
-                                                                             (False, False)]  # step 1, then every 2
+    # step 1, then every 2, and at the checkpoint (step 3), which checkpoints/best scores by val_loss_action
+    assert [("val_loss_rgb" in r, "val_loss_action" in r) for r in rows] == [(True, True)] * 3
+    assert json.loads((tmp_path / "checkpoints" / "best").read_text())["checkpoint"] == "step_00000003"
     preview = tmp_path / "previews" / "step_00000003.png"
     assert rows[2]["preview"] == str(preview) and preview.stat().st_size > 0
     assert len(rows[2]["afd_peak_error_px"]) == CFG.model.future_slots

@@ -35,7 +35,7 @@ from pathlib import Path
 
 from awam_dist.config import load_config
 from awam_dist.data.build import (Unit, add_encoder_arguments, build, check_real_build, check_settings,
-                                  frozen_encoders, parse_part, shape_settings)
+                                  finish_encoder_arguments, frozen_encoders, shape_settings)
 from awam_dist.data.clips import ClipMaker, spread_currents
 from awam_dist.data.sources.lerobot import FITS, LeRobotDataset, episodes, frame_step, safe_name
 
@@ -65,12 +65,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error("--clips-per-episode and --episodes-per-shard must be at least 1")
     if not args.fps > 0:
         parser.error("--fps must be positive")
-    if args.config is None:
-        args.config = REPO / "configs" / ("stage1_toy.yaml" if args.toy else "stage1_paper.yaml")
-    try:
-        args.part = parse_part(args.part)
-    except ValueError as exc:
-        parser.error(str(exc))
+    finish_encoder_arguments(parser, args, REPO / "configs")
     return args
 
 

@@ -32,7 +32,7 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 from awam_dist.config import load_config  # noqa: E402
 from awam_dist.data.build import (Unit, add_encoder_arguments, build, check_real_build, check_settings,  # noqa: E402
-                                  frozen_encoders, parse_part, shape_settings)
+                                  finish_encoder_arguments, frozen_encoders, shape_settings)
 from awam_dist.data.clips import ClipMaker, spread_currents  # noqa: E402
 from awam_dist.data.sources.metaworld import DEFAULT_TASKS, RecordSettings, record_episode, task_spec  # noqa: E402
 
@@ -68,12 +68,7 @@ def parse(argv=None) -> argparse.Namespace:
         task_spec(task)  # unknown task: an error that lists the known ones
     if args.episodes < 1 or args.episodes_per_shard < 1:
         p.error("--episodes and --episodes-per-shard must be at least 1")
-    if args.config is None:
-        args.config = REPO / "configs" / ("stage1_toy.yaml" if args.toy else "stage1_paper.yaml")
-    try:
-        args.part = parse_part(args.part)
-    except ValueError as exc:
-        p.error(str(exc))
+    finish_encoder_arguments(p, args, REPO / "configs")
     return args
 
 

@@ -136,6 +136,17 @@ def add_encoder_arguments(parser) -> None:
     parser.add_argument("--device", default="cpu", help="where the encoders run")
 
 
+def finish_encoder_arguments(parser, args, configs: Path) -> None:
+    """After parsing: ``--config`` defaults to ``configs``' stage1_paper.yaml (stage1_toy.yaml with ``--toy``), and
+    ``--part`` becomes (i, n) or a usage error."""
+    if args.config is None:
+        args.config = Path(configs) / ("stage1_toy.yaml" if args.toy else "stage1_paper.yaml")
+    try:
+        args.part = parse_part(args.part)
+    except ValueError as exc:
+        parser.error(str(exc))
+
+
 def shape_settings(cfg) -> dict:
     """What of a run config (``Config``) the built samples depend on: the model's shapes and the target settings."""
     m = cfg.model
