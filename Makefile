@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 PIP := $(VENV)/bin/pip
 export MUJOCO_GL := osmesa
 
-.PHONY: setup osmesa data demo test clean
+.PHONY: setup osmesa data demo test clean bench-policy
 
 # MetaWorld renders offline through OSMesa (Debian package libosmesa6).
 osmesa:
@@ -37,6 +37,13 @@ demo: setup data
 	$(LAUNCH) launch/stage1.py --config configs/stage1_toy.yaml run.dir=$(DEMO)/stage1
 	$(LAUNCH) launch/stage2.py --config configs/stage2_toy.yaml run.dir=$(DEMO)/stage2 run.init_from=$(DEMO)/stage1
 	$(PY) tools/plot_metrics.py $(DEMO)/stage1 $(DEMO)/stage2 --out $(DEMO)/curves.png
+
+# The policy benchmark (issue 13; about an hour on 2 cores): MetaWorld data set, Stage I + II of the CPU-scale
+# model (configs/stage*_small.yaml) and of its no_affordance ablation, open- and closed-loop evaluation beside
+# baselines; BENCH_OUT/report.json, BENCH_OUT/bench.png and a table. Rerunning resumes (rm -rf BENCH_OUT to redo).
+BENCH_OUT ?= runs/bench-policy
+bench-policy: setup
+	$(PY) tools/bench_policy.py --out $(BENCH_OUT)
 
 test: setup
 	$(PY) -m pytest -q

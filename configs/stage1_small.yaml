@@ -1,0 +1,43 @@
+# Stage I of the policy benchmark's CPU-scale model (configs/model/small.yaml) on the MetaWorld data set
+# that `make bench-policy` builds (tools/bench_policy.py; it passes its own data layer for BENCH_OUT and
+# the step counts it budgets; the data paths here are for a data set built at data/small).
+#   tools/bench_policy.py --out runs/bench-policy
+defaults: [model/small.yaml]
+run:
+  dir: runs/stage1_small
+train:
+  steps: 400
+  micro_batch_size: 4
+  grad_accum: 2
+optim:
+  lr: 1.0e-3
+  warmup_steps: 30
+  schedule: cosine
+  min_lr_ratio: 0.05
+checkpoint:
+  every: 100
+  keep: 2
+dist:
+  device: cpu
+schedule:  # phases scaled to the run: calibration, World-only warmup, then Action with the curriculum ramps
+  calibration_steps: 20
+  world_warmup_steps: 60
+  lambda_action: {start: 0.0, end: 1.0, steps: 40}
+  p_joint: {start: 0.25, end: 0.9, steps: 250}
+  p_sync: {start: 0.0, end: 0.5, steps: 250}
+  p_predicted_world: {start: 0.0, end: 0.5, steps: 250}
+  predicted_world_steps: 6  # a predicted World in training: 6 Euler steps (inference: 35), a cost trade-off
+log:
+  wandb: disabled
+  val_every: 100
+  val_samples: 8
+  preview_every: 0
+data:
+  source: shards
+  sources:
+    - {name: metaworld_robot, kind: robot, shards: ["data/small/robot/*.tar"]}
+    - {name: metaworld_human, kind: human, shards: ["data/small/human/*.tar"]}
+  validation:
+    - {name: metaworld_robot_val, kind: robot, shards: ["data/small/val/robot/*.tar"]}
+    - {name: metaworld_human_val, kind: human, shards: ["data/small/val/human/*.tar"]}
+  stats: [data/small/stats.json]

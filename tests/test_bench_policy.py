@@ -1,0 +1,112 @@
+"""The policy benchmark's pieces (tools/bench_policy.py): parallel builds, baselines, report, table, plot.
+
+The whole pipeline at its tiny preset (data, both variants through Stage I + II, open- and closed-loop
+evaluation) takes about 1.5 minutes on 2 cores; it runs here only with AWAM_BENCH_E2E=1:
+    AWAM_BENCH_E2E=1 .venv/bin/python -m pytest -q tests/test_bench_policy.py -k end_to_end
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from awam_dist.config import load_config
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tools"))
+import bench_policy as bp  # noqa: E402
+
+
+# ------------------------------------------------------------------ (d) parallel builds, one thread each
+
+def test_the_benchmark_builds_in_parts_with_one_thread_each(tmp_path):
+    args = bp.parse(["--out", str(tmp_path), "--jobs", "3"])
+    commands = bp.build_commands(args)
+    assert [c[c.index("--part") + 1] for c, _, _ in commands] == ["0/3", "1/3", "2/3"]
+    for cmd, env, log in commands:
+        assert env["OMP_NUM_THREADS"] == env["MKL_NUM_THREADS"] == "1" and "--toy" in cmd
+        assert cmd[cmd.index("--out") + 1] == str(tmp_path / "data")
+    assert bp.units_total(args) == 4 * (args.episodes // 2 + 1)  # 2 episodes a shard, 1 held-out unit per task
+
+
+# ------------------------------------------------------------------ the benchmark's pieces
+
+def _clips(n: int, tasks: list[str], rng) -> list[dict]:
+    out = []
+    for i in range(n):
+        task = tasks[i % len(tasks)]
+        state = torch.tensor(rng.normal(size=7), dtype=torch.float32)
+        action = (state[:3].sum() + tasks.index(task)) * torch.ones(12, 7)
+        fields = torch.zeros(12, 16, 16)
+        fields[:, 3 + 2 * tasks.index(task), 5] = 1.0
+        out.append({"meta": {"task": task, "afd_valid": [True] * 11 + [False]}, "state": state, "action": action,
+                    "afd": fields})
+    return out
+
+
+def test_baselines_and_peak_errors():
+    rng = np.random.default_rng(0)
+    tasks = ["reach-v3", "push-v3"]
+    clips = _clips(40, tasks, rng)
+    ridge = bp.Ridge(clips, tasks, lam=1e-6)
+    assert bp.mse(ridge.predict(clips), bp.actions(clips)) < 1e-6  # the target is linear in (state, task)
+    assert np.allclose(ridge.predict_state(clips[0]["state"].numpy(), "reach-v3"), bp.actions(clips[:1])[0], atol=1e-4)
+    means = bp.task_means(clips, tasks)
+    assert means["push-v3"].shape == (12, 7)
+    assert bp.mse(np.stack([means[bp.task_of(c)] for c in clips]), bp.actions(clips)) > 0.5
+    fields = bp.mean_fields(clips, tasks)
+    assert bp.peak_error(fields["push-v3"], clips[1]["afd"].numpy(), clips[1]["meta"]["afd_valid"]) == [0.0] * 11
+    shifted = np.roll(clips[1]["afd"].numpy(), 4, axis=2)  # 4 px to the right
+    assert bp.peak_error(shifted, clips[1]["afd"].numpy(), [True] * 12) == [4.0] * 12
+
+
+def test_report_table_and_plot(tmp_path):
+    tasks = ["reach-v3", "push-v3"]
+    cl_tasks = {t: {"policy": {"rate": 0.5, "successes": 1, "episodes": 2},
+                    "scripted": {"rate": 1.0, "successes": 2, "episodes": 2}} for t in tasks}
+    overall = {"policy": {"rate": 0.5, "successes": 2, "episodes": 4},
+               "scripted": {"rate": 1.0, "successes": 4, "episodes": 4}}
+    cl = {v: {"tasks": cl_tasks, "overall": overall, "sampler": {}} for v in bp.VARIANTS}
+    cl["ridge"] = {"tasks": {t: {"rate": 0.25} for t in tasks}, "overall": {"rate": 0.25}}
+    ol = {"full": {"train": 0.2, "val": 0.3, "afd_peak_error_px": 2.0}, "no_affordance": {"train": 0.25, "val": 0.35},
+          "ridge": {"train": 0.3, "val": 0.4}, "task_mean": {"train": 0.5, "val": 0.5, "afd_peak_error_px": 3.0},
+          "zero": {"train": 1.0, "val": 1.0}}
+    args = argparse.Namespace(tasks=tasks, preset="tiny", episodes=1, val_episodes=1, eval_episodes=2, eval_seed=1000,
+                              execute=4, max_frames=60, seed=0, overrides=[])
+    report = bp.make_report(args, ol, cl, 12.0)
+    for key, names in {"full": ["val_mse", "afd_peak_error_px", "success", "tasks"],
+                       "no_affordance": ["val_mse", "success", "tasks"], "ridge": ["val_mse", "success"],
+                       "task_mean": ["val_mse", "afd_peak_error_px"], "scripted": ["success"]}.items():
+        assert set(names) <= set(report[key]), key
+    assert report["task_list"] == tasks and report["seconds"] == 12.0 and report["full"]["tasks"]["push-v3"] == 0.5
+    text = bp.table(report)
+    assert "no_affordance" in text and "0.300" in text and "scripted" in text
+    bp.plot(report, tmp_path / "bench.png")
+    assert (tmp_path / "bench.png").stat().st_size > 1000
+
+
+def test_training_commands_give_both_variants_the_same_budget(tmp_path):
+    args = bp.parse(["--out", str(tmp_path), "--stage1-steps", "7", "--stage2-steps", "5"])
+    full, ablated = bp.train_commands(args, "full"), bp.train_commands(args, "no_affordance")
+    assert str(bp.ABLATION) in ablated[0] and str(bp.ABLATION) in ablated[1] and str(bp.ABLATION) not in full[0]
+    for cmds in (full, ablated):
+        assert bp.steps_of(cmds[0]) == 7 and bp.steps_of(cmds[1]) == 5
+        assert any(a.startswith("run.init_from=") and a.endswith("stage1") for a in cmds[1])
+    layers = [c for i, c in enumerate(ablated[1]) if ablated[1][i - 1] == "--config"]
+    assert load_config(layers).train.freeze == ["world"]
+
+
+@pytest.mark.skipif(os.environ.get("AWAM_BENCH_E2E") != "1", reason="about 1.5 minutes: AWAM_BENCH_E2E=1 runs it")
+def test_end_to_end_tiny(tmp_path):
+    report = bp.main(["--out", str(tmp_path), "--preset", "tiny"])
+    saved = json.loads((tmp_path / "report.json").read_text())
+    assert saved["task_list"] == ["reach-v3", "button-press-v3"] and (tmp_path / "bench.png").is_file()
+    assert report["full"]["val_mse"] >= 0 and 0 <= saved["scripted"]["success"] <= 1
+    assert (tmp_path / "full" / "stage2" / "metrics.jsonl").is_file()

@@ -1,0 +1,588 @@
+"""The policy benchmark (`make bench-policy`): build a MetaWorld data set, train the CPU-scale model and its
+no_affordance ablation through Stage I and Stage II, and compare them with simple baselines, open and closed loop.
+
+    python tools/bench_policy.py --out runs/bench-policy            # the benchmark (about an hour on 2 cores)
+    python tools/bench_policy.py --out /tmp/bp --preset tiny        # the same pipeline in about a minute (tests)
+    python tools/bench_policy.py --out runs/bench-policy --only eval --world-steps 10 --action-steps 10
+
+Every stage reuses the project's tools and resumes where it stopped (rerun the same command):
+
+1. **Data** (``OUT/data``): tools/build_metaworld.py with tiny random encoders (``--toy``) at the shapes
+   of configs/stage1_small.yaml, ``--episodes`` training and ``--val-episodes`` held-out episodes per
+   task of ``--tasks``, robot clips from one camera and action-free "human" clips from another. The
+   build runs as ``--jobs`` processes ``--part i/n`` with one thread each (``OMP_NUM_THREADS=1``: each
+   builder's numpy/torch would otherwise start a thread per core and the parts oversubscribe the
+   machine); finished shards are skipped, and a last pass without ``--part`` writes stats.json.
+2. **Training** (``OUT/full/{stage1,stage2}``, ``OUT/no_affordance/{stage1,stage2}``): launch/stage1.py
+   then launch/stage2.py with configs/stage{1,2}_small.yaml, the ablation with
+   configs/ablations/no_affordance.yaml layered on both, the same steps and batch (the same budget);
+   ``OUT/data.yaml`` is the layer that points the configs at ``OUT/data``. The two variants train at
+   the same time, one single-process run each with ``--jobs // 2`` threads. A finished run is not redone.
+3. **Evaluation**: open loop on the training clips (the first ``--open-loop-clips``) and on every
+   held-out clip, the paper's sampler (35 + 35 + 8 steps unless ``--world-steps/--action-steps/
+   --refine-steps`` say fewer; the defaults come from the config's ``sampler``) from a fixed seed:
+   action MSE in normalised units beside three baselines fitted on the training clips only (zeros, the
+   per-task mean chunk, ridge regression of the chunk on [state, one-hot task, 1] with
+   ``RIDGE_LAMBDA``), and the afd peak error of the predicted World (pixels between the argmax of the
+   predicted and the target field, over held-out robot clips' frames with a field) beside the per-task
+   mean training field. Closed loop: tools/eval_metaworld.py per trained variant (the two in
+   parallel), ``--eval-episodes`` per task from ``--eval-seed`` (1000: placements and reset seeds
+   disjoint from the builder's seed 0), beside MetaWorld's scripted expert on the same episodes (from
+   the same report) and the ridge policy (its chunk executed as the model's: ``--execute`` actions,
+   then asked again).
+
+Writes ``OUT/report.json`` (the keys of issue 13; MSE on normalised actions of held-out clips, rates in
+[0, 1]), ``OUT/bench.png`` (success per task and policy, beside the MSE and afd panels) and prints one
+table. One training seed (``--seed``); its spread is not measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+
+REPO = Path(__file__).resolve().parents[1]
+PY = sys.executable
+TASKS = ("reach-v3", "push-v3", "drawer-open-v3", "button-press-v3")
+VARIANTS = ("full", "no_affordance")
+RIDGE_LAMBDA = 1.0  # fixed, not tuned on evaluation data
+STAGE1, STAGE2 = REPO / "configs" / "stage1_small.yaml", REPO / "configs" / "stage2_small.yaml"
+ABLATION = REPO / "configs" / "ablations" / "no_affordance.yaml"
+
+# settings of a whole run; the command line overrides each
+PRESETS = {
+    "bench": {"episodes": 20, "val_episodes": 2, "clips_per_episode": 5, "stage1_steps": None, "stage2_steps": None,
+              "open_loop_clips": 48, "eval_episodes": 6, "jobs": 2},
+    # the same pipeline at a toy size, for tests: minutes become seconds, numbers mean nothing
+    "tiny": {"episodes": 1, "val_episodes": 1, "clips_per_episode": 2, "stage1_steps": 3, "stage2_steps": 2,
+             "open_loop_clips": 2, "eval_episodes": 1, "jobs": 2, "tasks": "reach-v3,button-press-v3",
+             "world_steps": 2, "action_steps": 2, "refine_steps": 1, "max_frames": 4,
+             "overrides": ["schedule.calibration_steps=1", "schedule.world_warmup_steps=1", "log.val_every=0",
+                           "model.world.num_layers=1", "model.action.num_layers=1", "checkpoint.every=2"]},
+}
+
+
+def parse(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--out", type=Path, default=REPO / "runs" / "bench-policy")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="bench")
+    p.add_argument("--only", choices=("data", "train", "eval"), help="run one stage (the earlier ones must be done)")
+    p.add_argument("--tasks", help=f"comma-separated MetaWorld v3 tasks (default {','.join(TASKS)})")
+    p.add_argument("--episodes", type=int, help="training episodes per task")
+    p.add_argument("--val-episodes", type=int, help="held-out episodes per task")
+    p.add_argument("--clips-per-episode", type=int)
+    p.add_argument("--stage1-steps", type=int, help="Stage I updates (default: configs/stage1_small.yaml)")
+    p.add_argument("--stage2-steps", type=int, help="Stage II updates (default: configs/stage2_small.yaml)")
+    p.add_argument("--seed", type=int, default=0, help="training seed (run.seed)")
+    p.add_argument("--open-loop-clips", type=int, help="training clips scored open loop (held-out: all)")
+    p.add_argument("--eval-episodes", type=int, help="closed-loop episodes per task")
+    p.add_argument("--eval-seed", type=int, default=1000, help="closed-loop placements (the builder uses 0)")
+    p.add_argument("--execute", type=int, default=4, help="actions of each chunk executed before asking again")
+    p.add_argument("--max-frames", type=int, help="frames per closed-loop episode (default 60)")
+    p.add_argument("--world-steps", type=int, help="fewer sampler steps than the paper's 35 (documented option)")
+    p.add_argument("--action-steps", type=int)
+    p.add_argument("--refine-steps", type=int)
+    p.add_argument("--jobs", type=int, help="processes at a time (default 2: the cores of this machine)")
+    p.add_argument("overrides", nargs="*", help="dotted.key=value overrides for both stages and variants")
+    args = p.parse_args(argv)
+    preset = PRESETS[args.preset]
+    for key, value in preset.items():
+        if key != "overrides" and getattr(args, key, None) is None:
+            setattr(args, key, value)
+    args.tasks = [t for t in (args.tasks or ",".join(TASKS)).split(",") if t]
+    args.max_frames = args.max_frames or 60
+    args.overrides = list(preset.get("overrides", [])) + list(args.overrides)
+    args.out = args.out.resolve()
+    return args
+
+
+def child_env(threads: int) -> dict:
+    """The environment of a worker process limited to ``threads`` threads (OpenMP, MKL, OpenBLAS, torch)."""
+    n = str(max(1, threads))
+    return {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "osmesa"), "OMP_NUM_THREADS": n,
+            "MKL_NUM_THREADS": n, "OPENBLAS_NUM_THREADS": n, "PYTHONPATH": str(REPO)}
+
+
+def run_all(jobs: list[tuple[list[str], dict, Path]], progress=None, poll: float = 2.0) -> None:
+    """Run the commands at once (each with its env, output to its log); ``progress()`` is polled meanwhile."""
+    procs = []
+    for cmd, env, log in jobs:
+        log.parent.mkdir(parents=True, exist_ok=True)
+        procs.append((subprocess.Popen(cmd, env=env, cwd=REPO, stdout=log.open("a"), stderr=subprocess.STDOUT),
+                      cmd, log))
+    try:
+        while any(proc.poll() is None for proc, _, _ in procs):
+            if progress:
+                progress()
+            time.sleep(poll)
+        if progress:
+            progress()
+    finally:
+        for proc, _, _ in procs:
+            if proc.poll() is None:
+                proc.terminate()
+    for proc, cmd, log in procs:
+        if proc.returncode:
+            tail = log.read_text(errors="replace")[-3000:]
+            raise SystemExit(f"failed ({proc.returncode}): {' '.join(map(str, cmd))}\n--- {log} (end) ---\n{tail}")
+
+
+# ----------------------------------------------------------------------------------------------------- data
+
+def build_args(args: argparse.Namespace) -> list[str]:
+    return [str(REPO / "tools" / "build_metaworld.py"), "--toy", "--out", str(args.out / "data"),
+            "--config", str(STAGE1), "--episodes", str(args.episodes), "--val-episodes", str(args.val_episodes),
+            "--tasks", ",".join(args.tasks), "--clips-per-episode", str(args.clips_per_episode),
+            "--episodes-per-shard", "2"]
+
+
+def build_commands(args: argparse.Namespace) -> list[tuple[list[str], dict, Path]]:
+    """One builder per part (``--part i/n``, n = ``--jobs``), each single-threaded."""
+    n = max(1, args.jobs)
+    return [([PY, *build_args(args), "--part", f"{i}/{n}"], child_env(1), args.out / "logs" / f"build-{i}.log")
+            for i in range(n)]
+
+
+def units_total(args: argparse.Namespace) -> int:
+    per_task = (args.episodes + 1) // 2 + (1 if args.val_episodes else 0)
+    return per_task * len(args.tasks)
+
+
+def build_data(args: argparse.Namespace) -> dict:
+    from tqdm import tqdm
+
+    data = args.out / "data"
+    if not (data / "stats.json").is_file() or not (data / "report.json").is_file():
+        bar = tqdm(total=units_total(args), desc="data (units)", unit="unit")
+        def progress():
+            bar.n = len(list((data / "reports").glob("*.json"))) if (data / "reports").is_dir() else 0
+            bar.refresh()
+        run_all(build_commands(args), progress)
+        bar.close()
+        if not (data / "stats.json").is_file():  # a finishing pass: every unit is done, it writes the totals
+            run_all([([PY, *build_args(args)], child_env(args.jobs), args.out / "logs" / "build.log")])
+    report = json.loads((data / "report.json").read_text())
+    print(f"data: {report['samples']} clips from {report['episodes']} episodes, filters {report['filters']}")
+    return report
+
+
+def data_layers(args: argparse.Namespace) -> dict[str, Path]:
+    """Config layers pointing Stage I (robot + human) and Stage II (robot) at OUT/data."""
+    data = args.out / "data"
+    robot = {"name": "metaworld_robot", "kind": "robot", "shards": [str(data / "robot" / "*.tar")]}
+    human = {"name": "metaworld_human", "kind": "human", "shards": [str(data / "human" / "*.tar")]}
+    val_robot = {"name": "metaworld_robot_val", "kind": "robot", "shards": [str(data / "val" / "robot" / "*.tar")]}
+    val_human = {"name": "metaworld_human_val", "kind": "human", "shards": [str(data / "val" / "human" / "*.tar")]}
+    layers = {"stage1": {"data": {"sources": [robot, human], "validation": [val_robot, val_human],
+                                  "stats": [str(data / "stats.json")]}},
+              "stage2": {"data": {"sources": [robot], "validation": [val_robot], "stats": [str(data / "stats.json")]}}}
+    paths = {}
+    for stage, layer in layers.items():
+        paths[stage] = args.out / f"data_{stage}.yaml"
+        paths[stage].parent.mkdir(parents=True, exist_ok=True)
+        paths[stage].write_text(json.dumps(layer, indent=1))  # JSON is YAML
+    return paths
+
+
+# ----------------------------------------------------------------------------------------------------- training
+
+def train_commands(args: argparse.Namespace, variant: str) -> list[list[str]]:
+    """Stage I then Stage II of one variant, through the project's launchers (single process each)."""
+    layers = data_layers(args)
+    ablation = ["--config", str(ABLATION)] if variant == "no_affordance" else []
+    common = [f"run.seed={args.seed}", *args.overrides]
+    stage1 = args.out / variant / "stage1"
+    stage2 = args.out / variant / "stage2"
+    cmd1 = [PY, str(REPO / "launch" / "stage1.py"), "--config", str(STAGE1), "--config", str(layers["stage1"]),
+            *ablation, f"run.dir={stage1}", *common]
+    cmd2 = [PY, str(REPO / "launch" / "stage2.py"), "--config", str(STAGE2), "--config", str(layers["stage2"]),
+            *ablation, f"run.dir={stage2}", f"run.init_from={stage1}", *common]
+    if args.stage1_steps:
+        cmd1.append(f"train.steps={args.stage1_steps}")
+    if args.stage2_steps:
+        cmd2.append(f"train.steps={args.stage2_steps}")
+    if variant == "no_affordance":  # after any override: the ablation has no codec to calibrate
+        cmd1.append("schedule.calibration_steps=0")
+        cmd2.append("schedule.calibration_steps=0")
+    return [cmd1, cmd2]
+
+
+def last_step(run_dir: Path) -> int:
+    path = run_dir / "metrics.jsonl"
+    if not path.is_file():
+        return 0
+    step = 0
+    with path.open() as f:
+        for line in f:
+            try:
+                step = max(step, int(json.loads(line).get("step", 0)))
+            except (ValueError, AttributeError):
+                continue
+    return step
+
+
+def steps_of(cmd: list[str]) -> int:
+    from awam_dist.config import load_config
+
+    configs = [cmd[i + 1] for i, a in enumerate(cmd) if a == "--config"]
+    overrides = [a for a in cmd if "=" in a and not a.startswith("-")]
+    return load_config(configs, overrides).train.steps
+
+
+def train(args: argparse.Namespace) -> None:
+    """Both variants at once, each its own chain Stage I -> Stage II in one process with jobs // 2 threads."""
+    from tqdm import tqdm
+
+    threads = max(1, args.jobs // len(VARIANTS))
+    chains = {v: train_commands(args, v) for v in VARIANTS}
+    totals = {v: [steps_of(c) for c in cmds] for v, cmds in chains.items()}
+    bars = {v: tqdm(total=sum(totals[v]), desc=f"train {v}", unit="step", position=i)
+            for i, v in enumerate(VARIANTS)}
+
+    def progress():
+        for v, bar in bars.items():
+            bar.n = min(last_step(args.out / v / "stage1"), totals[v][0]) + last_step(args.out / v / "stage2")
+            bar.refresh()
+
+    for stage in range(2):
+        run_all([(chains[v][stage], child_env(threads), args.out / "logs" / f"{v}-stage{stage + 1}.log")
+                 for v in VARIANTS], progress)
+    for bar in bars.values():
+        bar.close()
+
+
+# ----------------------------------------------------------------------------------------------------- open loop
+
+def task_of(sample: dict) -> str:
+    return str(sample["meta"]["task"])
+
+
+def clip_sets(cfg, args: argparse.Namespace) -> dict[str, list[dict]]:
+    """Normalised robot clips: 'fit' (every training clip: the baselines' fit), 'train' (the first
+    ``--open-loop-clips`` of them, scored), 'val' (every held-out clip)."""
+    from awam_dist.data.shards import read_samples
+
+    data = args.out / "data"
+    stats = [str(data / "stats.json")]
+    robot = [{"name": "r", "kind": "robot", "shards": [str(data / "robot" / "*.tar")]}]
+    val = [{"name": "v", "kind": "robot", "shards": [str(data / "val" / "robot" / "*.tar")]}]
+    fit = read_samples(robot, "robot", cfg.model, 10 ** 9, stats)
+    # spread the scored training clips over every task: every k-th clip in sorted order
+    k = max(1, len(fit) // max(1, args.open_loop_clips))
+    return {"fit": fit, "train": fit[::k][: args.open_loop_clips], "val": read_samples(val, "robot", cfg.model, 10 ** 9,
+                                                                                         stats)}
+
+
+def features(samples: list[dict], tasks: list[str]) -> np.ndarray:
+    state = np.stack([s["state"].numpy() for s in samples])
+    onehot = np.stack([np.eye(len(tasks))[tasks.index(task_of(s))] for s in samples])
+    return np.concatenate([state, onehot, np.ones((len(samples), 1))], axis=1)
+
+
+def actions(samples: list[dict]) -> np.ndarray:
+    return np.stack([s["action"].numpy() for s in samples])  # [N, T_A, d_A], normalised
+
+
+class Ridge:
+    """Ridge regression of the normalised chunk on [normalised state, one-hot task, 1] (bias unpenalised)."""
+
+    def __init__(self, samples: list[dict], tasks: list[str], lam: float = RIDGE_LAMBDA):
+        x, y = features(samples, tasks), actions(samples)
+        self.tasks, self.shape = tasks, y.shape[1:]
+        penalty = lam * np.eye(x.shape[1])
+        penalty[-1, -1] = 0.0
+        self.w = np.linalg.solve(x.T @ x + penalty, x.T @ y.reshape(len(y), -1))
+
+    def predict(self, samples: list[dict]) -> np.ndarray:
+        return (features(samples, self.tasks) @ self.w).reshape(-1, *self.shape)
+
+    def predict_state(self, state: np.ndarray, task: str) -> np.ndarray:
+        x = np.concatenate([state, np.eye(len(self.tasks))[self.tasks.index(task)], [1.0]])
+        return (x @ self.w).reshape(self.shape)
+
+
+def task_means(samples: list[dict], tasks: list[str]) -> dict[str, np.ndarray]:
+    y = actions(samples)
+    return {t: y[[task_of(s) == t for s in samples]].mean(axis=0) for t in tasks}
+
+
+def mean_fields(samples: list[dict], tasks: list[str]) -> dict[str, np.ndarray]:
+    """Per task and future frame, the mean training field over clips where that frame has a field."""
+    out = {}
+    for t in tasks:
+        rows = [s for s in samples if task_of(s) == t and "afd" in s]
+        fields = np.stack([s["afd"].numpy() for s in rows])  # [N, T, H, W]
+        valid = np.stack([np.asarray(s["meta"].get("afd_valid", [True] * fields.shape[1]), bool) for s in rows])
+        weight = valid[..., None, None].astype(np.float64)
+        out[t] = (fields * weight).sum(0) / np.maximum(weight.sum(0), 1.0)
+    return out
+
+
+def peak_error(predicted: np.ndarray, target: np.ndarray, valid) -> list[float]:
+    """Pixel distances between the argmax of the predicted and the target field, per frame with a field."""
+    errors = []
+    for p, t, ok in zip(predicted, target, valid):
+        if not ok or t.max() <= 0:
+            continue
+        pr, pc = np.unravel_index(np.argmax(p), p.shape)
+        tr, tc = np.unravel_index(np.argmax(t), t.shape)
+        errors.append(float(np.hypot(pr - tr, pc - tc)))
+    return errors
+
+
+def predict_clips(policy, samples: list[dict], seed: int = 0, batch: int = 8):
+    """The policy's sampler on stored clips (history latents, text, state): normalised chunks and fields."""
+    import torch
+
+    from awam_dist.data.batches import collate
+    from awam_dist.infer.sampler import generate
+
+    chunks, fields = [], []
+    h = policy.cfg.model.history_slots
+    for start in range(0, len(samples), batch):
+        part = collate([{k: v for k, v in s.items() if k in ("rgb", "text", "state")} for s in
+                        samples[start:start + batch]], "cpu")
+        generator = torch.Generator("cpu").manual_seed(seed + start)
+        out = generate(policy.model, part["rgb"][:, :, :h], part["text"], part.get("text_mask"), part["state"],
+                       policy.sampler, generator)
+        chunks.append(out.action.float().numpy())
+        if out.fields is not None:
+            fields.append(out.fields.float().numpy())
+    return np.concatenate(chunks), (np.concatenate(fields) if fields else None)
+
+
+def mse(predicted: np.ndarray, target: np.ndarray) -> float:
+    return float(np.mean((np.asarray(predicted) - target) ** 2))
+
+
+def sampler_overrides(args: argparse.Namespace) -> dict:
+    return {k: v for k, v in (("world_steps", args.world_steps), ("action_steps", args.action_steps),
+                              ("refine_steps", args.refine_steps)) if v is not None}
+
+
+def open_loop(args: argparse.Namespace, clips: dict, ridge: Ridge, means: dict, fields_mean: dict) -> dict:
+    from dataclasses import replace
+
+    from tqdm import tqdm
+
+    from awam_dist.infer.policy import load_policy
+
+    out = {"zero": {}, "task_mean": {}, "ridge": {}}
+    for split in ("train", "val"):
+        y = actions(clips[split])
+        out["zero"][split] = mse(0.0, y)
+        out["task_mean"][split] = mse(np.stack([means[task_of(s)] for s in clips[split]]), y)
+        out["ridge"][split] = mse(ridge.predict(clips[split]), y)
+    val = clips["val"]
+    with_field = [s for s in val if "afd" in s]
+    base = []
+    for s in with_field:
+        base += peak_error(fields_mean[task_of(s)], s["afd"].numpy(), s["meta"].get("afd_valid", [True] * 12))
+    out["task_mean"]["afd_peak_error_px"] = float(np.mean(base)) if base else None
+    bar = tqdm(total=len(VARIANTS) * (len(clips["train"]) + len(val)), desc="open loop", unit="clip")
+    for variant in VARIANTS:
+        policy = load_policy(args.out / variant / "stage2")
+        policy.sampler = replace(policy.sampler, **sampler_overrides(args))
+        row = {}
+        for split in ("train", "val"):
+            chunks, fields = predict_clips(policy, clips[split])
+            row[split] = mse(chunks, actions(clips[split]))
+            bar.update(len(clips[split]))
+            if split == "val" and fields is not None:
+                errors = []
+                for s, f in zip(val, fields):
+                    if "afd" in s:
+                        errors += peak_error(f, s["afd"].numpy(), s["meta"].get("afd_valid", [True] * 12))
+                row["afd_peak_error_px"] = float(np.mean(errors)) if errors else None
+        out[variant] = row
+    bar.close()
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------- closed loop
+
+def eval_command(args: argparse.Namespace, variant: str) -> list[str]:
+    cmd = [PY, str(REPO / "tools" / "eval_metaworld.py"), "--checkpoint", str(args.out / variant / "stage2"),
+           "--data", str(args.out / "data"), "--tasks", ",".join(args.tasks), "--episodes", str(args.eval_episodes),
+           "--seed", str(args.eval_seed), "--execute", str(args.execute), "--max-frames", str(args.max_frames),
+           "--out", str(args.out / variant / "eval.json")]
+    for key, value in sampler_overrides(args).items():
+        cmd += [f"--{key.replace('_', '-')}", str(value)]
+    return cmd
+
+
+def ridge_closed_loop(args: argparse.Namespace, ridge: Ridge) -> dict:
+    """The ridge policy on the evaluation episodes, through eval_metaworld's episode loop and its settings."""
+    import torch  # noqa: F401 (the statistics are tensors)
+    from tqdm import tqdm
+
+    sys.path.insert(0, str(REPO / "tools"))
+    import eval_metaworld as ev
+
+    from awam_dist.data.shards import Normalizer, resolve_stats
+    from awam_dist.config import load_config
+    from awam_dist.data.sources.metaworld import RecordSettings
+
+    cfg = load_config([str(STAGE1)], [o for o in args.overrides if o.startswith("model.")])
+    moments = Normalizer(resolve_stats([str(args.out / "data" / "stats.json")]), cfg.model).moments()
+    state_mean, state_std = [np.asarray(v, dtype=np.float64) for v in moments["state"]]
+    action_mean, action_std = [np.asarray(v, dtype=np.float64) for v in moments["action"]]
+    settings = ev.recorded_settings(RecordSettings(height=cfg.model.image_height, width=cfg.model.image_width),
+                                    args.out / "data" / "build.json")
+    rows = {}
+    bar = tqdm(total=len(args.tasks) * args.eval_episodes, desc="closed loop ridge", unit="ep")
+    for task in args.tasks:
+        def act(frames, instruction, state, task=task):
+            chunk = ridge.predict_state((np.asarray(state, np.float64) - state_mean) / state_std, task)
+            return chunk * action_std + action_mean
+        episodes = []
+        for index in range(args.eval_episodes):
+            episodes.append(ev.run_episode(task, index, args.eval_seed, act, settings, cfg.model.history_frames,
+                                           args.max_frames, args.execute))
+            bar.update(1)
+        rows[task] = ev.rates(episodes)
+    bar.close()
+    wins = sum(r["successes"] for r in rows.values())
+    total = sum(r["episodes"] for r in rows.values())
+    return {"tasks": rows, "overall": {"successes": wins, "episodes": total, "rate": wins / total}}
+
+
+def closed_loop(args: argparse.Namespace, ridge: Ridge) -> dict:
+    threads = max(1, args.jobs // len(VARIANTS))
+    print(f"closed loop: {len(VARIANTS)} policies x {len(args.tasks)} tasks x {args.eval_episodes} episodes "
+          f"(seeds from {args.eval_seed}); logs in {args.out / 'logs'}")
+    run_all([(eval_command(args, v), child_env(threads), args.out / "logs" / f"{v}-eval.log") for v in VARIANTS])
+    out = {v: json.loads((args.out / v / "eval.json").read_text()) for v in VARIANTS}
+    out["ridge"] = ridge_closed_loop(args, ridge)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------- report
+
+def rate(row: dict) -> float:
+    return float(row["rate"])
+
+
+def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) -> dict:
+    scripted = cl["full"]
+    report = {
+        "full": {"val_mse": ol["full"]["val"], "train_mse": ol["full"]["train"],
+                 "afd_peak_error_px": ol["full"].get("afd_peak_error_px"),
+                 "success": rate(cl["full"]["overall"]["policy"]),
+                 "tasks": {t: rate(r["policy"]) for t, r in cl["full"]["tasks"].items()}},
+        "no_affordance": {"val_mse": ol["no_affordance"]["val"], "train_mse": ol["no_affordance"]["train"],
+                          "success": rate(cl["no_affordance"]["overall"]["policy"]),
+                          "tasks": {t: rate(r["policy"]) for t, r in cl["no_affordance"]["tasks"].items()}},
+        "ridge": {"val_mse": ol["ridge"]["val"], "train_mse": ol["ridge"]["train"],
+                  "success": rate(cl["ridge"]["overall"]),
+                  "tasks": {t: rate(r) for t, r in cl["ridge"]["tasks"].items()}},
+        "task_mean": {"val_mse": ol["task_mean"]["val"], "train_mse": ol["task_mean"]["train"],
+                      "afd_peak_error_px": ol["task_mean"]["afd_peak_error_px"]},
+        "zero": {"val_mse": ol["zero"]["val"], "train_mse": ol["zero"]["train"]},
+        "scripted": {"success": rate(scripted["overall"]["scripted"]),
+                     "tasks": {t: rate(r["scripted"]) for t, r in scripted["tasks"].items()}},
+        "task_list": list(args.tasks), "seconds": round(seconds, 1),
+        "settings": {"preset": args.preset, "episodes": args.episodes, "val_episodes": args.val_episodes,
+                     "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed, "execute": args.execute,
+                     "max_frames": args.max_frames, "sampler": cl["full"].get("sampler"), "training_seeds": [args.seed],
+                     "overrides": args.overrides, "clips": {k: len(v) for k, v in ol.get("clips", {}).items()}},
+    }
+    return report
+
+
+def table(report: dict) -> str:
+    def f(v, fmt="{:.3f}"):
+        return "-" if v is None else fmt.format(v)
+
+    tasks = report["task_list"]
+    head = ["", "train MSE", "held-out MSE", "afd peak err (px)", "success", *tasks]
+    rows = []
+    for name in ("full", "no_affordance", "ridge", "task_mean", "zero", "scripted"):
+        r = report[name]
+        rows.append([name, f(r.get("train_mse")), f(r.get("val_mse")), f(r.get("afd_peak_error_px"), "{:.2f}"),
+                     f(r.get("success"), "{:.2f}"), *[f(r.get("tasks", {}).get(t), "{:.2f}") for t in tasks]])
+    widths = [max(len(str(row[i])) for row in [head, *rows]) for i in range(len(head))]
+    lines = ["| " + " | ".join(str(c).ljust(w) for c, w in zip(head, widths)) + " |",
+             "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
+    lines += ["| " + " | ".join(str(c).ljust(w) for c, w in zip(row, widths)) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def plot(report: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = report["task_list"]
+    who = [("full", "full"), ("no_affordance", "no_affordance"), ("ridge", "ridge(state, task)"),
+           ("scripted", "scripted expert")]
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4), gridspec_kw={"width_ratios": [3, 1.3, 1]})
+    x = np.arange(len(tasks) + 1)
+    width = 0.8 / len(who)
+    for i, (key, label) in enumerate(who):
+        values = [report[key]["tasks"].get(t, 0.0) for t in tasks] + [report[key]["success"]]
+        axes[0].bar(x + (i - (len(who) - 1) / 2) * width, values, width, label=label)
+    axes[0].set_xticks(x, [*tasks, "mean"], fontsize=8)
+    axes[0].set_ylim(0, 1.05)
+    axes[0].set_ylabel("closed-loop success")
+    axes[0].legend(fontsize=7)
+    names = ["full", "no_affordance", "ridge", "task_mean", "zero"]
+    axes[1].bar(names, [report[n]["val_mse"] for n in names], color="tab:gray")
+    axes[1].set_title("held-out action MSE (normalised)", fontsize=9)
+    axes[1].tick_params(axis="x", labelrotation=45, labelsize=7)
+    afd = [("full", report["full"]["afd_peak_error_px"]), ("task-mean field", report["task_mean"]["afd_peak_error_px"])]
+    axes[2].bar([a for a, _ in afd], [b or 0.0 for _, b in afd], color="tab:olive")
+    axes[2].set_title("afd peak error (px)", fontsize=9)
+    axes[2].tick_params(axis="x", labelsize=7)
+    fig.suptitle(f"policy benchmark: {report['settings']['eval_episodes']} episodes per task, "
+                 f"{report['seconds'] / 60:.0f} min", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def evaluate(args: argparse.Namespace, start: float) -> dict:
+    from awam_dist.config import load_config
+
+    cfg = load_config([str(STAGE1)], [o for o in args.overrides if o.startswith("model.")])
+    clips = clip_sets(cfg, args)
+    ridge = Ridge(clips["fit"], list(args.tasks))
+    ol = open_loop(args, clips, ridge, task_means(clips["fit"], list(args.tasks)),
+                   mean_fields(clips["fit"], list(args.tasks)))
+    ol["clips"] = {k: v for k, v in clips.items()}
+    cl = closed_loop(args, ridge)
+    report = make_report(args, ol, cl, time.perf_counter() - start)
+    (args.out / "report.json").write_text(json.dumps(report, indent=1))
+    plot(report, args.out / "bench.png")
+    return report
+
+
+def main(argv=None) -> dict | None:
+    args = parse(argv)
+    start = time.perf_counter()
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.only in (None, "data"):
+        build_data(args)
+    if args.only in (None, "train"):
+        train(args)
+    if args.only in (None, "eval"):
+        report = evaluate(args, start)
+        print(table(report))
+        print(f"wrote {args.out / 'report.json'} and {args.out / 'bench.png'} ({report['seconds'] / 60:.1f} min"
+              f"{'' if args.only is None else ', this stage only'})")
+        return report
+    return None
+
+
+if __name__ == "__main__":
+    main()
