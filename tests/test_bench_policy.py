@@ -110,3 +110,16 @@ def test_end_to_end_tiny(tmp_path):
     assert saved["task_list"] == ["reach-v3", "button-press-v3"] and (tmp_path / "bench.png").is_file()
     assert report["full"]["val_mse"] >= 0 and 0 <= saved["scripted"]["success"] <= 1
     assert (tmp_path / "full" / "stage2" / "metrics.jsonl").is_file()
+
+
+def test_run_all_runs_chains_in_order_side_by_side_and_stops_at_a_failure(tmp_path):
+    def append(name: str, text: str) -> tuple[list[str], dict, Path]:
+        code = f"open({str(tmp_path / name)!r}, 'a').write({text!r})"
+        return [sys.executable, "-c", code], dict(os.environ), tmp_path / "log.txt"
+
+    bp.run_all([[append("a", "1"), append("a", "2")], append("b", "x")], poll=0.05)
+    assert (tmp_path / "a").read_text() == "12" and (tmp_path / "b").read_text() == "x"
+    fail = ([sys.executable, "-c", "raise SystemExit(3)"], dict(os.environ), tmp_path / "fail.txt")
+    with pytest.raises(SystemExit, match="failed \\(3\\)"):
+        bp.run_all([[fail, append("c", "never")]], poll=0.05)
+    assert not (tmp_path / "c").exists()

@@ -16,8 +16,9 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
 2. **Training** (``OUT/full/{stage1,stage2}``, ``OUT/no_affordance/{stage1,stage2}``): launch/stage1.py
    then launch/stage2.py with configs/stage{1,2}_small.yaml, the ablation with
    configs/ablations/no_affordance.yaml layered on both, the same steps and batch (the same budget);
-   ``OUT/data.yaml`` is the layer that points the configs at ``OUT/data``. The two variants train at
-   the same time, one single-process run each with ``--jobs // 2`` threads. A finished run is not redone.
+   ``OUT/data_stage{1,2}.yaml`` are the layers that point the configs at ``OUT/data``. The two variants
+   train at the same time, one single-process chain each with ``--jobs // 2`` threads (a variant starts
+   its Stage II when its own Stage I is done). A finished run is not redone.
 3. **Evaluation**: open loop on the training clips (the first ``--open-loop-clips``) and on every
    held-out clip, the paper's sampler (35 + 35 + 8 steps unless ``--world-steps/--action-steps/
    --refine-steps`` say fewer; the defaults come from the config's ``sampler``) from a fixed seed:
@@ -112,28 +113,41 @@ def child_env(threads: int) -> dict:
             "MKL_NUM_THREADS": n, "OPENBLAS_NUM_THREADS": n, "PYTHONPATH": str(REPO)}
 
 
-def run_all(jobs: list[tuple[list[str], dict, Path]], progress=None, poll: float = 2.0) -> None:
-    """Run the commands at once (each with its env, output to its log); ``progress()`` is polled meanwhile."""
-    procs = []
-    for cmd, env, log in jobs:
+def run_all(jobs: list, progress=None, poll: float = 2.0) -> None:
+    """Run the jobs at once, ``progress()`` polled meanwhile. A job is ``(cmd, env, log)`` or a chain of them
+    (a list), whose commands run one after another (the next when the previous succeeded); output goes to
+    each command's log. The first failure stops everything and raises with the end of its log."""
+    chains = [list(job) if isinstance(job, list) else [job] for job in jobs]
+    running: list = [None] * len(chains)  # (Popen, cmd, log) per chain
+
+    def start(i: int) -> None:
+        cmd, env, log = chains[i].pop(0)
         log.parent.mkdir(parents=True, exist_ok=True)
-        procs.append((subprocess.Popen(cmd, env=env, cwd=REPO, stdout=log.open("a"), stderr=subprocess.STDOUT),
-                      cmd, log))
+        running[i] = (subprocess.Popen(cmd, env=env, cwd=REPO, stdout=log.open("a"), stderr=subprocess.STDOUT),
+                      cmd, log)
+
     try:
-        while any(proc.poll() is None for proc, _, _ in procs):
+        for i in range(len(chains)):
+            start(i)
+        while any(r is not None for r in running):
+            for i, r in enumerate(running):
+                if r is None or r[0].poll() is None:
+                    continue
+                proc, cmd, log = r
+                if proc.returncode:
+                    tail = log.read_text(errors="replace")[-3000:]
+                    raise SystemExit(f"failed ({proc.returncode}): {' '.join(map(str, cmd))}\n--- {log} (end) ---\n"
+                                     f"{tail}")
+                running[i] = None
+                if chains[i]:
+                    start(i)
             if progress:
                 progress()
             time.sleep(poll)
-        if progress:
-            progress()
     finally:
-        for proc, _, _ in procs:
-            if proc.poll() is None:
-                proc.terminate()
-    for proc, cmd, log in procs:
-        if proc.returncode:
-            tail = log.read_text(errors="replace")[-3000:]
-            raise SystemExit(f"failed ({proc.returncode}): {' '.join(map(str, cmd))}\n--- {log} (end) ---\n{tail}")
+        for r in running:
+            if r is not None and r[0].poll() is None:
+                r[0].terminate()
 
 
 # ----------------------------------------------------------------------------------------------------- data
@@ -253,9 +267,9 @@ def train(args: argparse.Namespace) -> None:
             bar.n = min(last_step(args.out / v / "stage1"), totals[v][0]) + last_step(args.out / v / "stage2")
             bar.refresh()
 
-    for stage in range(2):
-        run_all([(chains[v][stage], child_env(threads), args.out / "logs" / f"{v}-stage{stage + 1}.log")
-                 for v in VARIANTS], progress)
+    # each variant goes on to its Stage II as soon as its own Stage I is done (the ablation's is cheaper)
+    run_all([[(cmd, child_env(threads), args.out / "logs" / f"{v}-stage{stage + 1}.log")
+              for stage, cmd in enumerate(chains[v])] for v in VARIANTS], progress)
     for bar in bars.values():
         bar.close()
 
