@@ -41,3 +41,7 @@ data:
     - {name: metaworld_robot_val, kind: robot, shards: ["data/small/val/robot/*.tar"]}
     - {name: metaworld_human_val, kind: human, shards: ["data/small/val/human/*.tar"]}
   stats: [data/small/stats.json]
+  targets:
+    # MetaWorld's cameras are fixed, so the camera-shake filter can only fire on the arm's own motion: at
+    # 128 x 128 its 4 px threshold dropped 32% of the push clips and 10% of all (their actions with them).
+    max_camera_motion_px: 1.0e6
