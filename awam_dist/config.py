@@ -143,7 +143,7 @@ class OptimConfig:
     warmup_steps: int = 0
     schedule: str = "constant"  # constant | cosine
     min_lr_ratio: float = 0.0
-    implementation: str = "auto"  # auto (fused on CUDA, foreach elsewhere) | fused | foreach | for_loop
+    implementation: str = "auto"  # auto (= fused: the skip decided on the device) | fused | foreach | for_loop
 
 
 @dataclass
@@ -165,7 +165,8 @@ class DistConfig:
     reduce_dtype: str = "fp32"  # gradient reduction dtype: fp32 | bf16
     frozen_dtype: str = "bf16"  # FSDP2: storage of train.freeze modules (no fp32 master for weights that never change)
     activation_checkpointing: str = "off"  # off | full | selective
-    compile: bool = False  # per-block torch.compile (CUDA only)
+    compile: bool = False  # per-block torch.compile, fullgraph (CUDA, or CPU with inductor); text then bucketed
+    float8: bool = False  # torchao float8 linears in the World blocks + FSDP2 float8 all-gather (CUDA H100+ only)
     reshard_after_forward: bool = True  # free gathered parameters after each block's forward
     defer_reduce_scatter: bool = False  # reduce gradients only on a unit's last micro-batch (costs unsharded grads)
     deepspeed_config: str = "configs/deepspeed/zero3.json"  # relative to the repository or absolute
@@ -207,6 +208,9 @@ class DataConfig:
     source: str = "synthetic"  # synthetic: deterministic shaped batches; shards: data.sources
     robot_fraction: float = 0.5  # share of robot micro-batches (paper: 1:1)
     text_tokens: int = 16  # synthetic text length
+    # Text padded (masked) to the smallest of these lengths that holds it, so compiled blocks see a few static shapes;
+    # [] = the longest in the batch (with dist.compile: DEFAULT_TEXT_BUCKETS). Capped at model.max_text_tokens.
+    text_buckets: list[int] = field(default_factory=list)
     sources: list[DataSourceConfig] = field(default_factory=list)
     stats: list[str] = field(default_factory=list)  # normalisation statistics files (stats.json); empty = none
     num_workers: int = 0  # DataLoader workers per rank and kind
@@ -295,6 +299,7 @@ class LogConfig:
 
     wandb: str = "offline"  # offline (no network; `wandb sync` later) | online | disabled
     wandb_project: str = "affordance-wam"
+    every: int = 1  # optimiser steps between host reads of the step metrics (rows for every step; GPU: 10-50)
     val_every: int = 0  # optimiser steps between validation losses on data.validation (0: never)
     val_samples: int = 4  # validation clips per kind, the same on every rank and step
     preview_every: int = 0  # optimiser steps between preview PNGs of a validation clip (0: never)
@@ -415,12 +420,15 @@ def _validate(cfg: Config) -> None:
         value = getattr(getattr(cfg, section), name)
         if value not in allowed:
             raise ConfigError(f"config key '{key}' is {value!r}; valid values: {', '.join(allowed)}")
-    for key in ("train.steps", "train.micro_batch_size", "train.grad_accum", "checkpoint.every", "checkpoint.keep"):
+    for key in ("train.steps", "train.micro_batch_size", "train.grad_accum", "checkpoint.every", "checkpoint.keep",
+                "log.every"):
         section, name = key.split(".")
         if getattr(getattr(cfg, section), name) < 1:
             raise ConfigError(f"config key '{key}' must be at least 1")
     if not 0 <= cfg.train.stop_at <= cfg.train.steps:
         raise ConfigError("config key 'train.stop_at' must lie in [0, train.steps]")
+    if cfg.dist.float8 and cfg.dist.device == "cpu":
+        raise ConfigError("dist.float8=true needs a CUDA GPU with float8 matmuls (H100 or newer); dist.device is cpu")
     if not 0.0 <= cfg.data.robot_fraction <= 1.0:
         raise ConfigError("config key 'data.robot_fraction' must lie in [0, 1]")
     _validate_sources(cfg.data)

@@ -5,7 +5,8 @@ them): latents and text stay float16 when stored so, affordance fields stay uint
 crosses the worker queue, pinned memory and the host-to-device copy at half or a quarter of
 its float32 size. Where the samples of one batch differ in dtype (a data set mixing uint8 and
 float16 fields) that entry is made float32 on the host. Text is padded to the longest in the
-batch, with ``text_mask`` (False on padding).
+batch, with ``text_mask`` (False on padding); :func:`bucket_text` then pads it further to one of a few
+lengths (``data.text_buckets``) so that compiled blocks see static shapes.
 
 :class:`DeviceCopy` issues the copy to the device at once (``non_blocking``; on CUDA on a side
 stream, so the next micro-batch moves while the current one computes) and :meth:`DeviceCopy.take`
@@ -73,6 +74,37 @@ class DeviceCopy:
             for tensor in self.moved.values():
                 tensor.record_stream(current)
         return {k: as_float32(k, v) for k, v in self.moved.items()}
+
+
+DEFAULT_TEXT_BUCKETS = (32, 64, 128, 256, 512)
+
+
+def text_buckets(cfg) -> tuple[int, ...]:
+    """The text lengths of a run (``data.text_buckets``; with ``dist.compile`` and none given, DEFAULT_TEXT_BUCKETS),
+    capped at ``model.max_text_tokens`` (always the last bucket); () = no bucketing."""
+    buckets = tuple(cfg.data.text_buckets) or (DEFAULT_TEXT_BUCKETS if cfg.dist.compile else ())
+    if not buckets:
+        return ()
+    cap = cfg.model.max_text_tokens
+    return tuple(sorted({min(b, cap) for b in buckets} | {cap}))
+
+
+def bucket_text(batch: dict, buckets: tuple[int, ...]) -> dict:
+    """Pad 'text' [B, L, D] with zeros and 'text_mask' [B, L] with False (made all True if absent) to the smallest
+    bucket >= L, so compiled blocks see a few static shapes; masked keys leave the attention unchanged. Lengths
+    are host-known shapes: no sync. Unchanged without buckets or when L is a bucket."""
+    if not buckets or "text" not in batch:
+        return batch
+    text = batch["text"]
+    length = text.shape[1]
+    target = next((b for b in buckets if b >= length), length)
+    mask = batch.get("text_mask")
+    if mask is None:
+        mask = torch.ones(text.shape[:2], dtype=torch.bool, device=text.device)
+    if target == length:
+        return {**batch, "text_mask": mask}
+    return {**batch, "text": torch.nn.functional.pad(text, (0, 0, 0, target - length)),
+            "text_mask": torch.nn.functional.pad(mask, (0, target - length), value=False)}
 
 
 def collate(samples: list[dict], device) -> dict[str, torch.Tensor]:

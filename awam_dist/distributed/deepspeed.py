@@ -120,7 +120,7 @@ def part_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
 def deepspeed_config(cfg: Config, world_size: int, device: torch.device) -> dict:
     """The DeepSpeed config: ``dist.deepspeed_config`` with the keys our config owns filled in."""
     for key, supported in (("mesh", "fsdp"), ("activation_checkpointing", "off"), ("compile", False),
-                           ("defer_reduce_scatter", False)):
+                           ("defer_reduce_scatter", False), ("float8", False)):
         if getattr(cfg.dist, key) != supported:
             raise ConfigError(f"dist.{key}={getattr(cfg.dist, key)} is an FSDP2 setting that dist.backend=deepspeed "
                               f"does not support (set dist.{key}={supported})")
@@ -266,9 +266,9 @@ class DeepSpeedEngine:
             self.model.backward(terms["loss"] * scale, scale_wrt_gas=False)
         return {k: v.detach() for k, v in terms.items()}
 
-    def optimizer_step(self, skip: bool = False) -> StepReport:
+    def optimizer_step(self, skip: bool | torch.Tensor = False) -> StepReport:
         lr = self.model.get_lr()[0]
-        if skip:
+        if bool(skip):  # read on the host (a device tensor from the trainer): ZeRO-3 reads its own norm anyway
             self.model.optimizer.zero_grad(set_to_none=True)
             report = StepReport(math.nan, True, lr)
         else:

@@ -6,7 +6,11 @@ The trainer talks to an engine (the ``Engine`` protocol) through these calls:
   backward of one micro-batch; ``pending`` names the parts of the model ('world', 'action',
   'codec') that run again in a later micro-batch of the same step, ``runs`` those this one trains;
 - ``optimizer_step(skip)``: global gradient norm across shards, clipping, AdamW and the LR
-  schedule, or, when the loss or the norm is not finite (or ``skip``), no update at all;
+  schedule, or, when the loss or the norm is not finite (or ``skip``), no update at all. ``skip``
+  may be a device tensor: with the fused optimiser (the default) the decision stays on the device
+  (the norm, the clip coefficient and the skip are tensors; :func:`optim.fused_step_local` applies
+  the update or not), so the step never waits for the GPU; the report holds device tensors that
+  the trainer reads once per ``log.every`` steps;
 - ``checkpoint_states()`` / ``native_save`` / ``native_load``: what the checkpoint holds;
 - ``module``: the AffordanceWAM (for shapes and inference-style calls).
 
@@ -28,7 +32,6 @@ it, which matters for the Action Expert when the step's last micro-batch is a hu
 from __future__ import annotations
 
 import logging
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,15 +48,15 @@ from awam_dist.distributed.parallelize import (DTYPES, copy_into_shard, fsdp_uni
                                                parallelize)
 from awam_dist.model.awam import AffordanceWAM
 from awam_dist.model.weights import backbone_names
-from awam_dist.distributed.optim import build_optimizer, build_schedule
+from awam_dist.distributed.optim import build_optimizer, build_schedule, fused_step_local
 
 log = logging.getLogger(__name__)
 
 
 @dataclass
 class StepReport:
-    grad_norm: float  # global L2 norm before clipping (nan/inf when the step was skipped for it)
-    skipped: bool
+    grad_norm: float | torch.Tensor  # global L2 norm before clipping (nan/inf when the step was skipped for it)
+    skipped: bool | torch.Tensor  # a 0-dim device tensor when decided on the device (not read here)
     lr: float  # the learning rate this step used
 
 
@@ -71,7 +74,7 @@ class Engine(Protocol):
                    runs: frozenset[str] = frozenset({"world", "action", "codec"}),
                    **loss_kwargs) -> dict[str, torch.Tensor]: ...
 
-    def optimizer_step(self, skip: bool = False) -> StepReport: ...
+    def optimizer_step(self, skip: bool | torch.Tensor = False) -> StepReport: ...
 
     def checkpoint_states(self, trainable_only: bool = False) -> dict: ...
 
@@ -128,6 +131,7 @@ class FSDP2Engine:
         self.model = self.module = model
         self.params = [p for p in model.parameters() if p.requires_grad]
         self.optimizer = build_optimizer(model, cfg.optim, env.device)
+        self.device_skip = all(g["fused"] for g in self.optimizer.param_groups)  # optim.fused_step_local
         self.schedule = build_schedule(self.optimizer, cfg.optim, cfg.train.steps)
 
     def load_model_weights(self, path: str | Path) -> None:
@@ -176,21 +180,29 @@ class FSDP2Engine:
             (terms["loss"] * scale).backward()
         return {k: v.detach() for k, v in terms.items()}
 
-    def optimizer_step(self, skip: bool = False) -> StepReport:
+    def optimizer_step(self, skip: bool | torch.Tensor = False) -> StepReport:
+        """Clip, AdamW and the LR step, or no update where ``skip`` (bool or device bool tensor) or a non-finite
+        norm says so: decided on the device with the fused optimiser, by one host read otherwise."""
         lr = self.optimizer.param_groups[0]["lr"]
-        norm = global_grad_norm(self.params)
-        grad_norm = float(norm)
-        if skip or not math.isfinite(grad_norm):
-            self.optimizer.zero_grad(set_to_none=True)
-            self.schedule.step()  # the LR is a function of the step, skipped or not
-            return StepReport(grad_norm, True, lr)
-        if self.cfg.train.grad_clip > 0:
-            torch.nn.utils.clip_grads_with_norm_(self.params, self.cfg.train.grad_clip, norm.to(self.env.device),
-                                                 foreach=True)
-        self.optimizer.step()
-        self.schedule.step()
+        norm = global_grad_norm(self.params).to(self.env.device)
+        ok = torch.isfinite(norm) & ~torch.as_tensor(skip, device=self.env.device)
+        grads = [g.to_local() if hasattr(g, "to_local") else g for g in (p.grad for p in self.params) if g is not None]
+        if self.cfg.train.grad_clip > 0 and grads:  # torch's clip_grads_with_norm_, on the local shards
+            torch._foreach_mul_(grads, (self.cfg.train.grad_clip / (norm + 1e-6)).clamp(max=1.0))
+        if self.device_skip:
+            fused_step_local(self.optimizer, (~ok).float())
+            skipped = ~ok
+        else:  # foreach / for_loop AdamW cannot take the decision as a tensor: the host reads it
+            skipped = not bool(ok)
+            if not skipped:
+                self.optimizer.step()
+        self.schedule.step()  # the LR is a function of the step, skipped or not
         self.optimizer.zero_grad(set_to_none=True)
-        return StepReport(grad_norm, False, lr)
+        if self.cfg.dist.float8:  # the next float8 all-gather's scales, one all-reduce for all weights (torchtitan)
+            from torchao.float8 import precompute_float8_dynamic_scale_for_fsdp
+
+            precompute_float8_dynamic_scale_for_fsdp(self.model)
+        return StepReport(norm, skipped, lr)
 
     def checkpoint_states(self, trainable_only: bool = False) -> dict:
         """What a checkpoint holds; ``trainable_only`` leaves the frozen modules to the run's init."""

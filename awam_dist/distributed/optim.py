@@ -2,8 +2,9 @@
 
 Parameter groups: no weight decay for norms, biases, adaLN tables and learned embeddings
 (every parameter with fewer than two dimensions, and the per-stream embeddings), decay for
-every weight matrix and convolution kernel. The implementation is fused on CUDA and foreach
-elsewhere unless ``optim.implementation`` says otherwise; both work on FSDP2's DTensor shards.
+every weight matrix and convolution kernel. The implementation is fused (CUDA and CPU) unless
+``optim.implementation`` says otherwise; the FSDP2 engine then runs it over the local shards with the
+skip decided on the device (:func:`fused_step_local`).
 
 Optimiser state exists for every trainable parameter from the start (:func:`initialise_state`),
 exactly as AdamW would create it lazily at the parameter's first gradient: step 0, zero
@@ -43,11 +44,58 @@ def parameter_groups(model: nn.Module, weight_decay: float) -> list[dict]:
 
 
 def implementation_flags(cfg: OptimConfig, device: torch.device) -> dict[str, bool]:
-    """AdamW's ``fused``/``foreach`` arguments for ``optim.implementation`` on ``device``."""
+    """AdamW's ``fused``/``foreach`` arguments for ``optim.implementation`` on ``device`` (auto: fused, which torch
+    has for CUDA and the CPU, and which lets the engine skip a step without reading it on the host)."""
     impl = cfg.implementation
     if impl == "auto":
-        impl = "fused" if device.type == "cuda" else "foreach"
+        impl = "fused"
     return {"fused": {"fused": True}, "foreach": {"foreach": True}, "for_loop": {"foreach": False}}[impl]
+
+
+def _local(t: torch.Tensor) -> torch.Tensor:
+    return t.to_local() if hasattr(t, "to_local") else t
+
+
+@torch.no_grad()
+def fused_step_local(optimizer: torch.optim.AdamW, found_inf: torch.Tensor) -> None:
+    """One fused AdamW step over the local shards, applied or not as ``found_inf`` (a 0-dim float tensor on the
+    device, 0 or 1) says, without the host reading it.
+
+    The same kernel and arguments as ``torch.optim.AdamW(fused=True).step()`` with a GradScaler's
+    ``found_inf`` (torch's ``_fused_adam``: step counts +1, ``torch._fused_adamw_``, step counts -found_inf):
+    an applied step is exactly torch's; a skipped one leaves parameters, moments and step counts as they
+    were (the kernel returns early), as if AdamW had not run. The tensors are the DTensors' local shards, so
+    there is no DTensor dispatch per op (1,688 parameters at awam_5b). Parameters without a gradient are
+    left out, as AdamW leaves them. Needs an optimiser built with ``fused=True`` (its step counts live on
+    the device) and no amsgrad/maximize.
+    """
+    for group in optimizer.param_groups:
+        if not group["fused"] or group["amsgrad"] or group["maximize"]:
+            raise ValueError("fused_step_local needs AdamW(fused=True) without amsgrad or maximize")
+        params, grads, exp_avgs, exp_avg_sqs, steps = [], [], [], [], []
+        for p in group["params"]:
+            if p.grad is None:
+                continue
+            state = optimizer.state[p]
+            if not state:  # AdamW's lazy state (the engine creates it up front: initialise_state)
+                initialise_state(optimizer)
+            params.append(_local(p))
+            grads.append(_local(p.grad))
+            exp_avgs.append(_local(state["exp_avg"]))
+            exp_avg_sqs.append(_local(state["exp_avg_sq"]))
+            steps.append(state["step"])
+        if not params:
+            continue
+        beta1, beta2 = group["betas"]
+        grouped = torch.optim.Optimizer._group_tensors_by_device_and_dtype([params, grads, exp_avgs, exp_avg_sqs,
+                                                                             steps])
+        for (device, _), ((d_params, d_grads, d_avgs, d_sqs, d_steps), _) in grouped.items():
+            inf = found_inf.to(device, non_blocking=True)
+            torch._foreach_add_(d_steps, 1)
+            torch._fused_adamw_(d_params, d_grads, d_avgs, d_sqs, [], d_steps, amsgrad=False, lr=group["lr"],
+                                beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"], eps=group["eps"],
+                                maximize=False, grad_scale=None, found_inf=inf)
+            torch._foreach_sub_(d_steps, [inf] * len(d_steps))
 
 
 def build_optimizer(model: nn.Module, cfg: OptimConfig, device: torch.device) -> torch.optim.AdamW:

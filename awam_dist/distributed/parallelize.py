@@ -1,10 +1,12 @@
 """Parallelisation applied from outside the model, in torchtitan's order: AC -> compile -> FSDP2.
 
 ``parallelize(model, env, cfg)`` takes an AffordanceWAM built on the meta device and
+- converts the World blocks' linear layers to torchao float8 training (``dist.float8``, GPU only);
 - applies activation checkpointing to every World and Action block (``off``, ``full``, or
   ``selective``: matmul and attention outputs are kept, norms, activations and modulation
   are recomputed), with the composable API so parameter names do not change;
-- compiles each block (``dist.compile``, CUDA only);
+- compiles each block (``dist.compile``; CUDA or CPU/inductor, ``fullgraph``), the checkpointing then inside
+  the compiled forward (:func:`apply_compile`);
 - shards with FSDP2 ``fully_shard``: each World block, each Action block, the embedding
   groups, the time embeddings and output heads (kept in fp32, as Wan computes them), the
   codec (fp32), then the root, all with MixedPrecisionPolicy(param bf16, reduce fp32) by
@@ -62,21 +64,41 @@ def blocks(model: AffordanceWAM) -> list[nn.Module]:
     return list(model.world.blocks) + (list(model.action.blocks) if model.action is not None else [])
 
 
+def _context_fn(mode: str):
+    return partial(create_selective_checkpoint_contexts, _selective_policy) if mode == "selective" else None
+
+
 def apply_activation_checkpointing(model: AffordanceWAM, mode: str) -> None:
+    """Hook-based (composable) checkpointing of every block, for eager blocks; compiled blocks checkpoint inside
+    their compiled forward instead (:func:`apply_compile`)."""
     if mode == "off":
         return
-    context_fn = partial(create_selective_checkpoint_contexts, _selective_policy) if mode == "selective" else None
     for block in blocks(model):
-        composable_checkpoint(block, context_fn=context_fn)
+        composable_checkpoint(block, context_fn=_context_fn(mode))
 
 
-def apply_compile(model: AffordanceWAM, device: torch.device) -> None:
-    """Compile each block in place. Not yet run on a GPU here, nor combined with the hook-based
-    activation checkpointing above; check both on the first GPU run."""
-    if device.type != "cuda":
-        raise ConfigError("dist.compile=true compiles blocks for CUDA; this run is on CPU (set dist.compile=false)")
+# Compiled graphs per block forward: text-length buckets x (grad / no grad) x (World / Action reads) x batch sizes.
+COMPILE_CACHE_LIMIT = 64
+
+
+def apply_compile(model: AffordanceWAM, checkpointing: str = "off") -> None:
+    """``torch.compile(fullgraph=True)`` of each block's forward, in place (parameter names do not change), on CUDA
+    and on the CPU (inductor), with the block's activation checkpointing inside the compiled function.
+
+    torchtitan's order: checkpointing -> compile -> FSDP2. The forward becomes
+    ``torch.compile(checkpoint(forward))`` (``torch.utils.checkpoint``, non-reentrant, with the
+    selective policy's context for ``selective``), which dynamo traces as one graph with the
+    recomputation inside, instead of hook-based checkpointing around a compiled call; FSDP2's
+    hooks stay outside, on the module, as ``fully_shard`` later installs them. Shapes are static
+    (``dynamic=False``): text lengths come in a few buckets (data.text_buckets), each compiled once.
+    """
+    torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit, COMPILE_CACHE_LIMIT)
     for block in blocks(model):
-        block.compile()  # in place: parameter names stay as they are
+        forward = block.forward
+        if checkpointing != "off":
+            forward = partial(torch.utils.checkpoint.checkpoint, forward, use_reentrant=False,
+                              context_fn=_context_fn(checkpointing) or torch.utils.checkpoint.noop_context_fn)
+        block.forward = torch.compile(forward, fullgraph=True, dynamic=False)
 
 
 def fsdp_groups(model: AffordanceWAM) -> list[tuple[list[nn.Module], bool]]:
@@ -134,11 +156,40 @@ def apply_fsdp(model: AffordanceWAM, env: DistEnv, cfg: DistConfig) -> None:
         register_fsdp_forward_method(model.codec, "decode")
 
 
+def float8_filter(module: nn.Module, fqn: str) -> bool:
+    """The linear layers ``dist.float8`` converts: those of the World blocks with both sizes divisible by 16 (float8
+    matmul tiles). The Action Expert (1024 wide), embeddings, heads and the codec stay in bf16/fp32."""
+    return (fqn.startswith("world.blocks.") and isinstance(module, nn.Linear)
+            and module.in_features % 16 == 0 and module.out_features % 16 == 0)
+
+
+def apply_float8(model: AffordanceWAM, device: torch.device) -> int:
+    """torchao float8 training (torchtitan's recipe: dynamic tensorwise scaling, FSDP2 float8 all-gather) for the
+    World blocks' linear layers, before compile and FSDP2; returns how many were converted. GPU only: float8
+    matmuls need an H100-class CUDA device, so a CPU run is refused here (and at config load with
+    ``dist.device=cpu``). After every optimiser step the engine precomputes the float8 scales for the next
+    all-gather (``precompute_float8_dynamic_scale_for_fsdp``)."""
+    if device.type != "cuda":
+        raise ConfigError(f"dist.float8=true needs a CUDA GPU with float8 matmuls (H100 or newer); this run is on "
+                          f"{device.type} (set dist.float8=false)")
+    try:
+        from torchao.float8 import Float8LinearConfig, convert_to_float8_training
+    except ImportError as exc:
+        raise ConfigError(f"dist.float8=true needs torchao (pip install torchao): {exc}") from None
+    convert_to_float8_training(model, config=Float8LinearConfig(enable_fsdp_float8_all_gather=True),
+                               module_filter_fn=float8_filter)
+    return sum(type(m).__name__ == "Float8Linear" for m in model.modules())
+
+
 def parallelize(model: AffordanceWAM, env: DistEnv, cfg: DistConfig) -> AffordanceWAM:
-    """AC, then compile, then FSDP2, in place; returns the model."""
-    apply_activation_checkpointing(model, cfg.activation_checkpointing)
+    """float8 (``dist.float8``), AC, then compile (with the AC inside the compiled block), then FSDP2, in place;
+    returns the model."""
+    if cfg.float8:
+        log.info("dist.float8: %d World linear layers in float8", apply_float8(model, env.device))
     if cfg.compile:
-        apply_compile(model, env.device)
+        apply_compile(model, cfg.activation_checkpointing)
+    else:
+        apply_activation_checkpointing(model, cfg.activation_checkpointing)
     apply_fsdp(model, env, cfg)
     return model
 

@@ -177,17 +177,26 @@ class AffordanceWAM(nn.Module):
         return state
 
     def _timed_prediction(self, terms: dict, *args) -> dict:
-        """:meth:`predict_world`; its wall time goes to ``terms['predicted_world_s']`` (logged as its cost) and
-        its sample count to ``terms['predicted_world_samples']`` (for the FLOPs count)."""
-        if torch.cuda.is_available() and args[0].is_cuda:
-            torch.cuda.synchronize(args[0].device)
-        start = time.perf_counter()
-        world = self.predict_world(*args)
-        if torch.cuda.is_available() and args[0].is_cuda:
-            torch.cuda.synchronize(args[0].device)
-        terms["predicted_world_s"] = torch.tensor(time.perf_counter() - start, device=args[0].device)
+        """:meth:`predict_world`, timed without a host sync, and its sample count in
+        ``terms['predicted_world_samples']`` (for the FLOPs count). On CUDA the time is a pair of CUDA events
+        kept for :meth:`take_prediction_events` (the trainer reads them with the step's metrics); elsewhere it
+        goes to ``terms['predicted_world_s']`` (logged as its cost)."""
+        if args[0].is_cuda:
+            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            start.record()
+            world = self.predict_world(*args)
+            end.record()
+            self.__dict__.setdefault("prediction_events", []).append((start, end))
+        else:
+            start = time.perf_counter()
+            world = self.predict_world(*args)
+            terms["predicted_world_s"] = torch.tensor(time.perf_counter() - start, device=args[0].device)
         terms["predicted_world_samples"] = torch.tensor(args[0].shape[0])  # on the CPU: reading it never syncs
         return world
+
+    def take_prediction_events(self) -> list:
+        """The (start, end) CUDA events of the predicted Worlds made since the last call (none off CUDA)."""
+        return self.__dict__.pop("prediction_events", [])
 
     # ----------------------------------------------------------------------------- objective
     def forward(self, batch: dict, objective: str = "flow", **kwargs) -> dict[str, torch.Tensor]:

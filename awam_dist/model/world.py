@@ -122,8 +122,9 @@ class WorldExpert(nn.Module):
 
         world: {'rgb': [B, C, F, h, w], 'afd': [B, C_afd, F, h, w], 'heat': [B, C, F, h, w]} noisy latents;
         tau_w [B]; history [B, C, history_slots, h, w] clean; text [B, L, text_dim] (or its
-        precomputed :meth:`encode_text`, which then also holds the mask); text_mask [B, L] bool or None (all valid). ``heads=False`` skips the output heads; ``keep_kv=False``
-        returns no keys/values (so activation checkpointing can free them in World-only passes).
+        precomputed :meth:`encode_text`, which then also holds the mask); text_mask [B, L] bool or None (all
+        valid). ``heads=False`` skips the output heads; ``keep_kv=False`` returns no keys/values (so activation
+        checkpointing can free them in World-only passes).
         """
         missing = [s for s in self.streams if s not in world]
         if missing:

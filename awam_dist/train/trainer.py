@@ -10,6 +10,14 @@ micro-batches is the engine's business (engine.py). Loss terms are averaged over
 for the log; a non-finite loss or gradient norm skips the update (counted), and
 ``train.max_skipped_in_row`` such steps in a row stop the run.
 
+No host syncs inside a step: loss terms are reduced on the device, the skip is decided there
+(engine.optimizer_step with a device flag), and the host reads the step's values (terms, norm,
+skip flag, CUDA-event timings) once per ``log.every`` steps, and always before a checkpoint,
+validation, a preview and the last step, in one device-to-host copy (metrics.read_values). Every
+step still gets its row in metrics.jsonl, written at the read; the skipped-step counters and the
+``max_skipped_in_row`` stop are updated from those values, so with ``log.every`` > 1 the run stops
+at the read after the limit is reached (at most ``log.every - 1`` steps later).
+
 Fault injection for the fault-tolerance test: with ``AWAM_FAULT_AT_STEP=k`` the rank
 ``AWAM_FAULT_RANK`` (default: the last) kills itself before step k + 1 on the first
 attempt of a launch (TORCHELASTIC_RESTART_COUNT 0), so a launcher with restarts resumes.
@@ -19,10 +27,9 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import signal
-import time
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -30,6 +37,7 @@ import torch
 import torch.distributed as dist
 
 from awam_dist.config import Config, ConfigError, load_config, to_yaml
+from awam_dist.data.batches import bucket_text, text_buckets
 from awam_dist.data.sampler import HUMAN, ROBOT, batch_kinds
 from awam_dist.data.shards import ShardSource
 from awam_dist.data.synthetic import SyntheticSource
@@ -51,7 +59,7 @@ from awam_dist.distributed.engine import build_engine
 from awam_dist.distributed.env import DistEnv
 from awam_dist.train import schedule as curriculum
 from awam_dist.train.flops import device_peak_flops, micro_batch_flops, world_tokens
-from awam_dist.train.metrics import MetricsWriter, peak_memory_bytes
+from awam_dist.train.metrics import HostReads, MetricsWriter, StepTimer, event_seconds, peak_memory_bytes, read_values
 from awam_dist.train.validation import Validator, validation_sources
 
 log = logging.getLogger(__name__)
@@ -144,13 +152,10 @@ def micro_flops(cfg: Config, plan: curriculum.MicroPlan, batch: dict, terms: dic
                              world_trained="world" not in cfg.train.freeze)
 
 
-def reduce_terms(terms: list[tuple[str, dict[str, torch.Tensor]]], env: DistEnv, bad_samples: int) -> dict:
-    """Means over all ranks and micro-batches; loss_action over robot micro-batches only (absent if none);
-    'bad_samples' summed over ranks.
-
-    Also checks the SPMD rule at run time: every rank must have run the same kinds, or the step stops
-    with an error instead of hanging in a later collective.
-    """
+def reduce_terms_on_device(terms: list[tuple[str, dict[str, torch.Tensor]]], env: DistEnv, bad_samples: int
+                           ) -> tuple[torch.Tensor, list[int]]:
+    """Sums over all ranks and micro-batches of every term, then 'bad_samples', then the SPMD guard (2 values), as
+    one float64 device tensor (nothing read by the host), and each term's micro-batch count (known on the host)."""
     zero = torch.zeros((), dtype=torch.float64, device=env.device)
     names = TERMS + COSTS
     sums = torch.stack([sum((micro[name].double() for _, micro in terms if name in micro), zero) for name in names]
@@ -160,13 +165,51 @@ def reduce_terms(terms: list[tuple[str, dict[str, torch.Tensor]]], env: DistEnv,
     guard = torch.tensor([code, -code], dtype=torch.float64, device=env.device)
     dist.all_reduce(sums)
     dist.all_reduce(guard, op=dist.ReduceOp.MAX)
-    if guard[0] != -guard[1]:
+    return torch.cat([sums, guard]), counts
+
+
+def finite_terms(sums: torch.Tensor, counts: list[int]) -> torch.Tensor:
+    """Device bool: every loss term this step computed is finite (decides the skip without a host read)."""
+    present = [i for i, name in enumerate(TERMS) if counts[i]]
+    return torch.isfinite(sums[present]).all()
+
+
+def terms_from_values(values: list[float], counts: list[int], env: DistEnv) -> dict:
+    """The logged means of :func:`reduce_terms_on_device`'s values, read on the host; checks the SPMD guard."""
+    if values[-2] != -values[-1]:
         raise RuntimeError("ranks ran different micro-batch kinds in one step (the SPMD rule of DESIGN section 3 "
                            "is broken): the kind sequence must come from data/sampler.py alone")
-    totals = sums.tolist()
-    means = {name: totals[i] / (counts[i] * env.world_size) for i, name in enumerate(TERMS) if counts[i]}
-    costs = {name: totals[len(TERMS) + i] / env.world_size for i, name in enumerate(COSTS) if counts[len(TERMS) + i]}
-    return {**means, **costs, "bad_samples": int(totals[-1])}
+    means = {name: values[i] / (counts[i] * env.world_size) for i, name in enumerate(TERMS) if counts[i]}
+    costs = {name: values[len(TERMS) + i] / env.world_size for i, name in enumerate(COSTS) if counts[len(TERMS) + i]}
+    return {**means, **costs, "bad_samples": int(values[len(TERMS) + len(COSTS)])}
+
+
+def reduce_terms(terms: list[tuple[str, dict[str, torch.Tensor]]], env: DistEnv, bad_samples: int) -> dict:
+    """Means over all ranks and micro-batches; loss_action over robot micro-batches only (absent if none);
+    'bad_samples' summed over ranks (read now; the training loop reads them once per ``log.every`` steps).
+
+    Also checks the SPMD rule at run time: every rank must have run the same kinds, or the step stops
+    with an error instead of hanging in a later collective.
+    """
+    sums, counts = reduce_terms_on_device(terms, env, bad_samples)
+    return terms_from_values(read_values([sums])[0], counts, env)
+
+
+@dataclass
+class PendingStep:
+    """A step whose device values are not read yet: its host-side row and what the read will fill in."""
+
+    row: dict
+    sums: torch.Tensor
+    counts: list[int]
+    report: object  # engine.StepReport
+    timer: StepTimer
+    flops: float
+    tokens: int
+    data_s: float
+    prediction_events: list
+    host_reads: int | None
+    row_tail: dict
 
 
 def check_resumed_config(cfg: Config, checkpoint: Path, env: DistEnv) -> None:
@@ -303,59 +346,98 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
     tokens_per_sample = world_tokens(cfg.model)[0]
     peak = device_peak_flops(env.device)
     end = cfg.train.stop_at or cfg.train.steps
+    buckets = text_buckets(cfg)  # static text shapes for compiled blocks
+    host_reads = HostReads() if os.environ.get("AWAM_COUNT_HOST_READS") == "1" else None
+    counting = host_reads if host_reads is not None else nullcontext()
+    pending: list[PendingStep] = []
+
+    def read_pending() -> list[dict]:
+        """Read every pending step's device values at once and make their rows (the log read)."""
+        values = read_values([v for p in pending for v in (p.sums, p.report.grad_norm, p.report.skipped)])
+        rows = []
+        for i, p in enumerate(pending):
+            sums, grad_norm, skipped = values[3 * i: 3 * i + 3]
+            logged = terms_from_values(sums, p.counts, env)
+            grad_norm = grad_norm[0] if isinstance(grad_norm, list) else float(grad_norm)
+            skipped = bool(skipped[0] if isinstance(skipped, list) else skipped)
+            state.skipped_steps += skipped
+            state.skipped_in_row = state.skipped_in_row + 1 if skipped else 0
+            elapsed, ranks = p.timer.seconds(), env.world_size
+            row = {**p.row, **logged, **p.row_tail, "grad_norm": grad_norm, "skipped": skipped,
+                   "skipped_steps": state.skipped_steps,
+                   "samples_per_s": grad_accum * batch_size * ranks / elapsed,
+                   "tokens_per_s": p.tokens * ranks / elapsed,
+                   "mfu": p.flops / elapsed / peak if peak else None,  # per rank: every rank does the same work
+                   "mem_peak_bytes": peak_memory_bytes(env.device), "data_wait_frac": p.data_s / elapsed}
+            if p.prediction_events:  # on CUDA: this rank's time, from events (no sync in the step)
+                row["predicted_world_s"] = event_seconds(p.prediction_events)
+            if p.host_reads is not None:
+                row["host_reads"] = p.host_reads
+            rows.append((row, state.skipped_in_row))
+        pending.clear()
+        return rows
+
     while state.step < end:
         inject_fault(state.step, env)
-        start = time.perf_counter()
+        timer = StepTimer(env.device)
         plan = curriculum.step_plan(cfg.schedule, state.step)
         kinds = batch_kinds(cfg.run.seed, state.step, grad_accum, cfg.data.robot_fraction)
         plans = [curriculum.micro_plan(cfg.schedule, plan, cfg.run.seed, state.step, micro, kind, batch_size,
                                        grad_accum, cfg.model.loss.action, cfg.model.streams.independent_pipeline)
                  for micro, kind in enumerate(kinds)]
         terms, flops, tokens = [], 0.0, 0
+        reads_before = host_reads.count if host_reads is not None else 0
         waited = source.wait_s  # data wait: time blocked on the loader only
         for micro, (kind, micro_plan) in enumerate(zip(kinds, plans)):
-            batch, noise = micro_inputs(source.batch(state.step, micro, kind, env.device), micro_plan)
+            batch, noise = micro_inputs(bucket_text(source.batch(state.step, micro, kind, env.device), buckets),
+                                        micro_plan)
             upcoming = next_micro(cfg, state.step, micro, kinds, end)
             if upcoming is not None:  # its copy to the device overlaps this micro-batch's compute
                 source.prefetch(*upcoming, env.device)
-            pending = parts_pending([p.path for p in plans[micro + 1:]])
-            terms.append((kind, engine.micro_step(batch, 1 / grad_accum, pending, PARTS_RUN[micro_plan.path],
-                                                  noise=noise, **loss_kwargs(micro_plan, cfg))))
+            pending_parts = parts_pending([p.path for p in plans[micro + 1:]])
+            with counting:
+                terms.append((kind, engine.micro_step(batch, 1 / grad_accum, pending_parts, PARTS_RUN[micro_plan.path],
+                                                      noise=noise, **loss_kwargs(micro_plan, cfg))))
             flops += micro_flops(cfg, micro_plan, batch, terms[-1][1])
             tokens += batch_size * tokens_per_sample * (micro_plan.path != curriculum.CODEC_ONLY)
         data_s = source.wait_s - waited
-        logged = reduce_terms(terms, env, source.bad_samples)
-        checkpointer.wait_staged()  # an async save copies the parameters before they change
-        report = engine.optimizer_step(skip=not all(math.isfinite(logged[name]) for name in TERMS if name in logged))
+        with counting:
+            sums, counts = reduce_terms_on_device(terms, env, source.bad_samples)
+            checkpointer.wait_staged()  # an async save copies the parameters before they change
+            report = engine.optimizer_step(skip=~finite_terms(sums, counts))
+        timer.stop()
         state.step += 1
-        state.skipped_steps += report.skipped
-        state.skipped_in_row = state.skipped_in_row + 1 if report.skipped else 0
-        elapsed = time.perf_counter() - start
-        ranks = env.world_size
-        row = {"step": state.step, "stage": plan.stage, "phase": plan.phase, "kind": kinds,
-               "path": [p.name for p in plans], **logged, "lambda_action": plan.lambda_action,
-               "p_joint": plan.p_joint, "p_sync": plan.p_sync, "p_predicted_world": plan.p_predicted_world,
-               "lr": report.lr, "grad_norm": report.grad_norm, "skipped": report.skipped,
-               "skipped_steps": state.skipped_steps, "samples_per_s": grad_accum * batch_size * ranks / elapsed,
-               "tokens_per_s": tokens * ranks / elapsed,
-               "mfu": flops / elapsed / peak if peak else None,  # per rank: every rank does the same work
-               "mem_peak_bytes": peak_memory_bytes(env.device), "data_wait_frac": data_s / elapsed}
+        record = PendingStep(
+            row={"step": state.step, "stage": plan.stage, "phase": plan.phase, "kind": kinds,
+                 "path": [p.name for p in plans]},
+            sums=sums, counts=counts, report=report, timer=timer, flops=flops, tokens=tokens, data_s=data_s,
+            prediction_events=engine.module.take_prediction_events(),
+            host_reads=host_reads.count - reads_before if host_reads is not None else None,
+            row_tail={"lambda_action": plan.lambda_action, "p_joint": plan.p_joint, "p_sync": plan.p_sync,
+                      "p_predicted_world": plan.p_predicted_world, "lr": report.lr})
         if plan.phase == curriculum.ADAPTATION:
-            row["predicted_samples"] = sum(p.predicted_samples for p in plans) * ranks
-            row["adaptation_samples"] = grad_accum * batch_size * ranks
+            record.row_tail["predicted_samples"] = sum(p.predicted_samples for p in plans) * env.world_size
+            record.row_tail["adaptation_samples"] = grad_accum * batch_size * env.world_size
+        pending.append(record)
+        validate = validator is not None and cfg.log.val_every and (state.step % cfg.log.val_every == 0
+                                                                    or state.step == 1)
+        preview = validator is not None and cfg.log.preview_every and (state.step % cfg.log.preview_every == 0
+                                                                       or state.step == end)
         save = state.step % cfg.checkpoint.every == 0 or state.step == end
-        if validator is not None:  # every rank evaluates (the SPMD rule); rank 0 writes
-            validate = cfg.log.val_every and (state.step % cfg.log.val_every == 0 or state.step == 1)
-            if validate or (save and best.startswith("val_")):  # a checkpoint's validation score too
-                row.update(validator.losses(engine.module))
-            if cfg.log.preview_every and (state.step % cfg.log.preview_every == 0 or state.step == end):
-                row.update(validator.preview(engine.module, state.step))
-        metrics.write(row)
-        if state.skipped_in_row >= cfg.train.max_skipped_in_row:
-            raise TooManySkippedSteps(f"{state.skipped_in_row} steps in a row had a non-finite loss or gradient "
-                                      f"(last at step {state.step}); see {metrics.path}")
-        if save:
-            checkpointer.save(state.step, states, engine.native_save, score=row.get(best))
+        validate = validate or (validator is not None and save and best.startswith("val_"))  # its score
+        if save or validate or preview or state.step % cfg.log.every == 0:  # the log read
+            rows = read_pending()
+            if validate:  # every rank evaluates (the SPMD rule); rank 0 writes
+                rows[-1][0].update(validator.losses(engine.module))
+            if preview:
+                rows[-1][0].update(validator.preview(engine.module, state.step))
+            for row, skipped_in_row in rows:
+                metrics.write(row)
+                if skipped_in_row >= cfg.train.max_skipped_in_row:
+                    raise TooManySkippedSteps(f"{skipped_in_row} steps in a row had a non-finite loss or gradient "
+                                              f"(last at step {row['step']}); see {metrics.path}")
+            if save:
+                checkpointer.save(state.step, states, engine.native_save, score=rows[-1][0].get(best))
         checkpointer.poll()
     checkpointer.close()
     source.close()  # DataLoader workers end before the process group does
