@@ -90,11 +90,11 @@ def freeze(model: torch.nn.Module, prefixes: list[str]) -> None:
             p.requires_grad_(False)
 
 
-def global_grad_norm(params: list[torch.Tensor]) -> torch.Tensor:
-    """L2 norm of all gradients across every shard and rank (a plain scalar tensor)."""
+def global_grad_norm(params: list[torch.Tensor], device: torch.device | None = None) -> torch.Tensor:
+    """L2 norm of all gradients across every shard and rank (a plain scalar tensor, on ``device`` without gradients)."""
     grads = [p.grad for p in params if p.grad is not None]
     if not grads:
-        return torch.zeros(())
+        return torch.zeros((), device=device)
     norm = torch.nn.utils.get_total_norm(grads, norm_type=2.0, foreach=True)
     return norm.full_tensor() if hasattr(norm, "full_tensor") else norm
 
@@ -184,7 +184,7 @@ class FSDP2Engine:
         """Clip, AdamW and the LR step, or no update where ``skip`` (bool or device bool tensor) or a non-finite
         norm says so: decided on the device with the fused optimiser, by one host read otherwise."""
         lr = self.optimizer.param_groups[0]["lr"]
-        norm = global_grad_norm(self.params).to(self.env.device)
+        norm = global_grad_norm(self.params, self.env.device).to(self.env.device)
         ok = torch.isfinite(norm) & ~torch.as_tensor(skip, device=self.env.device)
         grads = [g.to_local() if hasattr(g, "to_local") else g for g in (p.grad for p in self.params) if g is not None]
         if self.cfg.train.grad_clip > 0 and grads:  # torch's clip_grads_with_norm_, on the local shards

@@ -162,16 +162,16 @@ def reduce_terms_on_device(terms: list[tuple[str, dict[str, torch.Tensor]]], env
                        + [zero + bad_samples])
     counts = [sum(name in micro for _, micro in terms) for name in names]
     code = float(sum(2 ** i for i, (kind, _) in enumerate(terms) if kind == ROBOT))
-    guard = torch.tensor([code, -code], dtype=torch.float64, device=env.device)
+    guard = torch.stack([zero + code, zero - code])  # made on the device: no host-to-device copy (a sync on CUDA)
     dist.all_reduce(sums)
     dist.all_reduce(guard, op=dist.ReduceOp.MAX)
     return torch.cat([sums, guard]), counts
 
 
 def finite_terms(sums: torch.Tensor, counts: list[int]) -> torch.Tensor:
-    """Device bool: every loss term this step computed is finite (decides the skip without a host read)."""
-    present = [i for i, name in enumerate(TERMS) if counts[i]]
-    return torch.isfinite(sums[present]).all()
+    """Device bool: every loss term this step computed is finite (decides the skip without a host read). A term
+    no micro-batch computed sums to 0, so all terms are checked at once (no index tensor to copy over)."""
+    return torch.isfinite(sums[:len(TERMS)]).all()
 
 
 def terms_from_values(values: list[float], counts: list[int], env: DistEnv) -> dict:
