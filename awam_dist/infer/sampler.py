@@ -47,6 +47,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
+from torch.utils._pytree import tree_flatten, tree_map, tree_unflatten
 
 from awam_dist.config import TIMESTEPS, SamplerConfig
 from awam_dist.model import flow
@@ -139,6 +140,65 @@ class TextCache:
         while len(self.entries) > self.size:
             self.entries.popitem(last=False)
         return encoded
+
+
+COMPILE_MODES = ("eager", "compiled", "cudagraph")
+
+
+class GraphedStep:
+    """One model call (a joint step or an Action-only step) captured as a CUDA graph at its first call and replayed
+    after: the tensors of the arguments (World state, times, action, the text keys/values, the World cache) are
+    copied into static copies, the graph replays the whole eager forward with one launch, and the outputs are
+    cloned (the next replay overwrites them). A call with other shapes or another structure is captured anew
+    (batch-1 inference has one of each). The call must not synchronise or make host tensors (tested on the
+    CPU: tests/test_model.py, tests/test_host_syncs.py)."""
+
+    def __init__(self, fn):
+        self.fn, self.key, self.graph = fn, None, None
+
+    def __call__(self, *args, **kwargs):
+        flat, spec = tree_flatten((args, kwargs))
+        key = (spec, tuple((t.shape, t.dtype, t.device) if isinstance(t, torch.Tensor) else t for t in flat))
+        if key != self.key:
+            self._capture(flat, spec)
+            self.key = key
+        for static, value in zip(self.static, flat):
+            if isinstance(value, torch.Tensor):
+                static.copy_(value)
+        self.graph.replay()
+        return tree_map(lambda t: t.clone() if isinstance(t, torch.Tensor) else t, self.out)
+
+    def _capture(self, flat, spec) -> None:
+        self.static = [t.clone() if isinstance(t, torch.Tensor) else t for t in flat]
+        args, kwargs = tree_unflatten(self.static, spec)
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):  # warm-up outside the capture (lazy tables, cuBLAS workspaces)
+            for _ in range(2):
+                self.fn(*args, **kwargs)
+        torch.cuda.current_stream().wait_stream(side)
+        self.graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self.graph):
+            self.out = self.fn(*args, **kwargs)
+
+
+def compile_steps(model: AffordanceWAM, mode: str) -> AffordanceWAM:
+    """How :func:`generate` runs the model's steps, set in place: ``eager`` leaves the model as it is;
+    ``compiled`` compiles every World and Action block's forward (``torch.compile``, fullgraph, static shapes:
+    identical blocks share one graph, so compilation takes one World and one Action block); ``cudagraph``
+    captures the joint step (``velocities``) and the Action-only step (``action_velocity``) as CUDA graphs
+    (:class:`GraphedStep`, CUDA only). Returns the model."""
+    if mode not in COMPILE_MODES:
+        raise ValueError(f"mode must be one of {', '.join(COMPILE_MODES)}, got {mode!r}")
+    if mode == "compiled":
+        for block in [*model.world.blocks, *(model.action.blocks if model.action is not None else [])]:
+            block.forward = torch.compile(block.forward, fullgraph=True, dynamic=False)
+    elif mode == "cudagraph":
+        if not torch.cuda.is_available() or next(model.parameters()).device.type != "cuda":
+            raise ValueError("CUDA graphs need the model on a CUDA device")
+        model.velocities = GraphedStep(model.velocities)
+        model.action_velocity = GraphedStep(model.action_velocity)
+    return model
 
 
 def padded_schedule(steps: int, evaluations: int, shift: float, start: float = 1.0, device=None) -> torch.Tensor:
