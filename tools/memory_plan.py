@@ -273,7 +273,7 @@ def one_step(cfg, env) -> dict:
     report = engine.optimizer_step()
     out["adamw"] = sum(local_bytes(state.get(key)) for state in engine.optimizer.state.values()
                        for key in ("exp_avg", "exp_avg_sq"))
-    out.update(kinds=kinds, skipped=report.skipped, seconds=time.perf_counter() - start,
+    out.update(kinds=kinds, skipped=bool(report.skipped), seconds=time.perf_counter() - start,
                trainable=sum(p.numel() for p in model.parameters() if p.requires_grad),
                total=sum(p.numel() for p in model.parameters()))
     return out
