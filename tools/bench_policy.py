@@ -439,8 +439,7 @@ def ridge_closed_loop(args: argparse.Namespace, ridge: Ridge) -> dict:
     import torch  # noqa: F401 (the statistics are tensors)
     from tqdm import tqdm
 
-    sys.path.insert(0, str(REPO / "tools"))
-    import eval_metaworld as ev
+    from tools import eval_metaworld as ev
 
     from awam_dist.data.shards import Normalizer, resolve_stats
     from awam_dist.config import load_config
