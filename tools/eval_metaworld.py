@@ -36,7 +36,7 @@ import argparse
 import json
 import os
 import time
-from dataclasses import fields, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +47,7 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 from awam_dist.data.sources.metaworld import (RecordSettings, Recorder, episode_seeds, make_env,  # noqa: E402
                                               proprio, scripted_policy, task_spec)
 from awam_dist.infer.client import PolicyClient  # noqa: E402
-from awam_dist.infer.sampler import SamplerConfig, add_sampler_arguments  # noqa: E402
+from awam_dist.infer.sampler import add_sampler_arguments, sampler_overrides  # noqa: E402
 
 
 def metaworld_action(action7: np.ndarray) -> np.ndarray:
@@ -152,17 +152,12 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--execute", type=int, default=4, help="actions of each chunk executed before asking again")
     p.add_argument("--max-frames", type=int, default=60, help="frames (of 4 simulator steps) per episode")
     add_sampler_arguments(p)
-    p.set_defaults(**{f.name: None for f in fields(SamplerConfig)})  # not given: the policy's own settings
     args = p.parse_args(argv)
     if (args.server is None) == (args.checkpoint is None):
         p.error("give either --checkpoint (a policy served in this process) or --server URL")
     if args.server and sampler_overrides(args):
         p.error("sampler options apply where the policy runs: pass them to serve_policy.py, not with --server")
     return args
-
-
-def sampler_overrides(args: argparse.Namespace) -> dict:
-    return {f.name: getattr(args, f.name) for f in fields(SamplerConfig) if getattr(args, f.name) is not None}
 
 
 def main(argv=None) -> dict:

@@ -43,7 +43,7 @@ from awam_dist.distributed.checkpoint import (completeness_problem, consolidated
                                               model_checkpoint, read_meta)
 from awam_dist.distributed.parallelize import DTYPES
 from awam_dist.infer import bundle as bundles
-from awam_dist.infer.sampler import SamplerConfig, add_sampler_arguments
+from awam_dist.infer.sampler import SamplerConfig, add_sampler_arguments, sampler_overrides
 
 SIZE_UNITS = {"": 1, "b": 1, "kb": 10**3, "mb": 10**6, "gb": 10**9, "tb": 10**12,
               "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40}
@@ -216,10 +216,6 @@ def export_bundle(checkpoint: Path, out: Path, dtype: str = "bf16", encoders: Pa
                                 max_shard_bytes=max_shard_bytes, copy_encoders_below=copy_encoders_below)
 
 
-def sampler_overrides(args: argparse.Namespace) -> dict:
-    return {f.name: getattr(args, f.name) for f in fields(SamplerConfig) if getattr(args, f.name, None) is not None}
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", type=Path, help="a run directory or a checkpoints/step_<N> directory")
@@ -235,7 +231,6 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--copy-encoders-below", type=parse_size, default=bundles.DEFAULT_COPY_ENCODERS_BELOW,
                         help="copy an encoder component up to this size, else name it by checksum (default 1GB)")
     add_sampler_arguments(parser)  # the bundle's sampler defaults; not given: the run's sampler settings
-    parser.set_defaults(**{f.name: None for f in fields(SamplerConfig)})
     args = parser.parse_args(argv)
     if args.checkpoint is None and not args.verify:
         parser.error("--checkpoint is required with --bundle and --out")

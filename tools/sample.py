@@ -24,7 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +35,7 @@ from PIL import Image, ImageDraw
 from awam_dist.data.sampler import ROBOT  # noqa: E402
 from awam_dist.data.shards import collate, read_samples  # noqa: E402
 from awam_dist.infer.policy import Policy, load_policy  # noqa: E402
-from awam_dist.infer.sampler import Generation, add_sampler_arguments, generate, sampler_from_arguments  # noqa: E402
+from awam_dist.infer.sampler import Generation, add_sampler_arguments, generate, sampler_overrides  # noqa: E402
 from awam_dist.train.validation import peak_errors, picture_grid, world_rows  # noqa: E402
 from tools.inspect_shard import plot_actions  # noqa: E402
 
@@ -91,8 +91,9 @@ def from_frames(args, policy: Policy) -> tuple[dict, dict, Generation]:
 def main(argv=None) -> dict:
     args = parse(argv)
     try:
-        policy = load_policy(args.checkpoint, args.encoders, args.device, args.stats,
-                             sampler=sampler_from_arguments(args))
+        policy = load_policy(args.checkpoint, args.encoders, args.device, args.stats)
+        policy.sampler = replace(policy.sampler, **sampler_overrides(args))  # the run's, where not given
+        policy.sampler.check()
     except ValueError as exc:
         sys.exit(f"error: {exc}")
     sample, batch, out = from_shard(args, policy) if args.shard else from_frames(args, policy)

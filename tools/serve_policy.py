@@ -23,13 +23,13 @@ import argparse
 import logging
 import signal
 import sys
-from dataclasses import fields, replace
+from dataclasses import replace
 
 from awam_dist.infer.server import PolicyServer, policy_handler
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    from awam_dist.infer.sampler import SamplerConfig, add_sampler_arguments
+    from awam_dist.infer.sampler import add_sampler_arguments
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--checkpoint", required=True, help="policy bundle, run or checkpoint directory, or export")
@@ -41,7 +41,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--stats", default=None, help="normalisation statistics file")
     parser.add_argument("--verbose", action="store_true", help="log every request")
     add_sampler_arguments(parser)
-    parser.set_defaults(**{f.name: None for f in fields(SamplerConfig)})  # not given: the bundle's or run's
     return parser.parse_args(argv)
 
 
@@ -57,12 +56,12 @@ def main(argv: list[str] | None = None) -> int:
     # websockets logs each frame at DEBUG and repeats our "listening" line at INFO.
     logging.getLogger("websockets").setLevel(logging.INFO if args.verbose else logging.WARNING)
     from awam_dist.infer.policy import load_policy
+    from awam_dist.infer.sampler import sampler_overrides
 
     try:
         policy = load_policy(args.checkpoint, encoders=args.encoders, device=args.device, stats=args.stats,
                              dataset=args.dataset)
-        overrides = {f.name: getattr(args, f.name) for f in fields(policy.sampler) if getattr(args, f.name) is not None}
-        policy.sampler = replace(policy.sampler, **overrides)
+        policy.sampler = replace(policy.sampler, **sampler_overrides(args))
         policy.sampler.check()
     except ValueError as exc:  # a bundle, statistics, checkpoint or sampler problem: named, without a traceback
         print(f"error: {exc}", file=sys.stderr)

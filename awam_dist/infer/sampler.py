@@ -44,7 +44,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 from torch.utils._pytree import tree_flatten, tree_map, tree_unflatten
@@ -55,18 +55,22 @@ from awam_dist.model.awam import KV, AffordanceWAM, EncodedText
 
 
 def add_sampler_arguments(parser) -> None:
-    """The command-line options of the tools that sample (tools/sample.py, tools/eval_metaworld.py)."""
+    """The sampler options of the tools that sample, serve or export; an option not given keeps the run's (or the
+    bundle's) ``sampler`` setting (:func:`sampler_overrides`)."""
     defaults = SamplerConfig()
     for name in ("world_steps", "action_steps", "refine_steps"):
-        parser.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name))
+        parser.add_argument(f"--{name.replace('_', '-')}", type=int, help=f"default: the run's (SamplerConfig: "
+                            f"{getattr(defaults, name)})")
     for name in ("world_shift", "action_shift", "refine_strength"):
-        parser.add_argument(f"--{name.replace('_', '-')}", type=float, default=getattr(defaults, name))
-    parser.add_argument("--timesteps", choices=TIMESTEPS, default=defaults.timesteps,
-                        help="shared: the Action follows the World's grid (tau_A = tau_W); separate: its own schedule")
+        parser.add_argument(f"--{name.replace('_', '-')}", type=float, help=f"default: the run's (SamplerConfig: "
+                            f"{getattr(defaults, name)})")
+    parser.add_argument("--timesteps", choices=TIMESTEPS, help="shared: the Action follows the World's grid "
+                        "(tau_A = tau_W); separate: its own schedule (default: the run's)")
 
 
-def sampler_from_arguments(args) -> SamplerConfig:
-    return SamplerConfig(**{name: getattr(args, name) for name in SamplerConfig.__dataclass_fields__})
+def sampler_overrides(args) -> dict:
+    """The sampler options given on the command line (see :func:`add_sampler_arguments`)."""
+    return {f.name: getattr(args, f.name) for f in fields(SamplerConfig) if getattr(args, f.name, None) is not None}
 
 
 @dataclass
