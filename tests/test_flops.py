@@ -12,12 +12,11 @@ from awam_dist.train.flops import (action_block_flops, action_forward_flops, mic
 from tests.conftest import CONFIGS
 
 
-@pytest.mark.parametrize("overrides", [[], ["model.streams.heat_to_action=true"], ["model.streams.heat=false"]])
-def test_block_flops_match_the_counted_matmuls_and_attention(overrides):
+def counted_flops(cfg) -> tuple[dict[str, int], int]:
+    """FLOPs per module of one joint forward of ``cfg``'s model on 2 robot clips, counted on the meta device, and
+    the text length."""
     from awam_dist.model.awam import AffordanceWAM
 
-    cfg = load_config(CONFIGS / "model" / "awam_5b.yaml",
-                      ["model.world.num_layers=1", "model.action.num_layers=1", *overrides]).model
     with torch.device("meta"):  # nothing is computed: the counter reads shapes
         model = AffordanceWAM(cfg)
         batch = model.example_batch(2, robot=True)
@@ -25,8 +24,14 @@ def test_block_flops_match_the_counted_matmuls_and_attention(overrides):
     counter = FlopCounterMode(display=False)
     with counter:
         model(batch, noise=noise, action_path="joint", lambda_action=1.0)
-    counted = {name: sum(ops.values()) for name, ops in counter.get_flop_counts().items()}
-    text = batch["text"].shape[1]
+    return {name: sum(ops.values()) for name, ops in counter.get_flop_counts().items()}, batch["text"].shape[1]
+
+
+@pytest.mark.parametrize("overrides", [[], ["model.streams.heat_to_action=true"], ["model.streams.heat=false"]])
+def test_block_flops_match_the_counted_matmuls_and_attention(overrides):
+    cfg = load_config(CONFIGS / "model" / "awam_5b.yaml",
+                      ["model.world.num_layers=1", "model.action.num_layers=1", *overrides]).model
+    counted, text = counted_flops(cfg)
     assert counted["AffordanceWAM.world.blocks.0"] == pytest.approx(2 * world_block_flops(cfg, text), rel=1e-3)
     assert counted["AffordanceWAM.action.blocks.0"] == pytest.approx(2 * action_block_flops(cfg, text), rel=1e-3)
     # the whole experts: embeddings, time embeddings and heads are left out (a few per cent at one layer)
@@ -45,19 +50,9 @@ def test_micro_batch_flops_count_each_pass():
 
 
 def test_late_fusion_flops_count_one_world_reading_block():
-    from awam_dist.model.awam import AffordanceWAM
-
     cfg = load_config(CONFIGS / "model" / "awam_5b.yaml", ["model.world.num_layers=2", "model.action.num_layers=2",
                                                            "model.streams.late_fusion=true"]).model
-    with torch.device("meta"):
-        model = AffordanceWAM(cfg)
-        batch = model.example_batch(2, robot=True)
-        noise = model.draw_noise(2)
-    counter = FlopCounterMode(display=False)
-    with counter:
-        model(batch, noise=noise, action_path="joint", lambda_action=1.0)
-    counted = {name: sum(ops.values()) for name, ops in counter.get_flop_counts().items()}
-    text = batch["text"].shape[1]
+    counted, text = counted_flops(cfg)
     reading, alone = action_block_flops(cfg, text), action_block_flops(cfg, text, reads_world=False)
     assert alone < reading
     assert counted["AffordanceWAM.action.blocks.0"] == pytest.approx(2 * alone, rel=1e-3)
