@@ -69,3 +69,19 @@ def final_params(run_dir: Path) -> dict:
 def max_difference(a: dict, b: dict) -> float:
     assert a.keys() == b.keys()
     return max(float((a[k].double() - b[k].double()).abs().max()) for k in a)
+
+
+def assert_same_run(a: Path, b: Path) -> None:
+    """Two runs that computed the same thing: equal metrics rows (but the MEASURED fields) and final parameters."""
+    assert computed(metrics(a)) == computed(metrics(b))
+    assert max_difference(final_params(a), final_params(b)) == 0.0
+
+
+def straight_and_resumed(root: Path, *overrides: str, stop_at: int, nproc: int = 2) -> tuple[Path, Path]:
+    """The run straight, and the same run stopped at ``stop_at`` and resumed; asserts they are the same run."""
+    straight, resumed = root / "straight", root / "resumed"
+    launch(nproc, straight, *overrides)
+    launch(nproc, resumed, *overrides, f"train.stop_at={stop_at}")
+    launch(nproc, resumed, *overrides)
+    assert_same_run(resumed, straight)
+    return straight, resumed

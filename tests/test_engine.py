@@ -7,7 +7,6 @@ split (resume, fault restart, async save) must agree exactly. A run's randomness
 function of the global sample index (data/synthetic.py), not of the world size.
 """
 
-import os
 import shutil
 import sys
 
@@ -15,7 +14,7 @@ import pytest
 
 from awam_dist.distributed.checkpoint import Checkpointer, consolidated_model_state
 from awam_dist.config import CheckpointConfig
-from tests.launch import REPO, computed, final_params, launch, max_difference, metrics
+from tests.launch import REPO, computed, final_params, launch, max_difference, metrics, straight_and_resumed
 
 pytestmark = pytest.mark.slow
 
@@ -196,10 +195,5 @@ def test_training_on_shards_resumes_exactly_and_counts_bad_samples(tmp_path):
                f"{{name: human, kind: human, shards: ['{human['shards']}']}}]")
     args = (*BASE, "train.steps=6", "checkpoint.every=3", "train.micro_batch_size=1", "data.shuffle_buffer=4",
             *sources)
-    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
-    launch(2, straight, *args)
-    launch(2, resumed, *args, "train.stop_at=3")
-    launch(2, resumed, *args)
-    assert max_difference(final_params(resumed), final_params(straight)) == 0.0
-    assert rows(resumed) == rows(straight)
+    straight, _ = straight_and_resumed(tmp_path, *args, stop_at=3)
     assert rows(straight)[-1]["bad_samples"] >= 1 and all(r["loss"] is not None for r in rows(straight))

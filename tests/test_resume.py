@@ -20,7 +20,7 @@ from awam_dist.config import load_config
 from awam_dist.data.sampler import batch_kinds
 from awam_dist.distributed.checkpoint import INIT, consolidated_model_state
 from awam_dist.train.schedule import step_plan
-from tests.launch import REPO, STAGE2, TOY, computed, final_params, launch, max_difference, metrics
+from tests.launch import REPO, STAGE2, TOY, assert_same_run, final_params, launch, max_difference, metrics
 
 pytestmark = pytest.mark.slow
 
@@ -53,11 +53,6 @@ def chain(run_dir, stops, *overrides, ranks=None, micro_batches=None, script=Non
         batch = () if micro_batches is None else (f"train.micro_batch_size={micro_batches[i]}",)
         until = () if stop is None else (f"train.stop_at={stop}",)
         launch(nproc, run_dir, *overrides, *batch, *until, **extra)
-
-
-def assert_same_run(a, b):
-    assert computed(metrics(a)) == computed(metrics(b))
-    assert max_difference(final_params(a), final_params(b)) == 0.0
 
 
 @pytest.fixture(scope="module")

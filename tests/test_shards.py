@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from awam_dist.data.sampler import HUMAN, ROBOT
-from awam_dist.data.schema import BadSample, clip_frames, validate
+from awam_dist.data.schema import BadSample, validate
 from awam_dist.data.shards import (DataSourceError, SampleStream, ShardSource, ShardWriter, StatsError,
                                    TooManyBadSamples, compute_stats, encode_sample, load_stats, write_stats)
 from awam_dist.data.synthetic import random_shard_sample, sample_noise
@@ -43,6 +43,14 @@ def write_source(root: Path, name: str, kind: str, shards: int, per_shard: int, 
             written[key] = make_sample(rng, kind, dataset)
             writer.write(key, written[key])
     return {"name": name, "kind": kind, "shards": str(root / name / "*.tar"), "weight": 1.0}, written
+
+
+def first_epoch_keys(stream) -> list[str]:
+    """The keys a stream yields before it starts its second pass over the shards."""
+    seen = []
+    while (sample := next(stream))["__epoch__"] == 0:
+        seen.append(sample["__key__"])
+    return seen
 
 
 def take(stream, n: int) -> list[dict]:
@@ -269,12 +277,7 @@ def test_bad_inputs_are_skipped_counted_and_never_unpickled(tmp_path, caplog):
     source = {"name": "h", "kind": HUMAN, "shards": str(tmp_path / "h" / "*.tar")}
     stream = SampleStream([source], 0, 1, 0, M, max_bad_in_a_row=3, buffer_size=1)
     with caplog.at_level(logging.WARNING, logger="awam_dist.data.shards"):
-        seen = []
-        while True:
-            sample = next(stream)
-            if sample["__epoch__"] > 0:
-                break
-            seen.append(sample["__key__"])
+        seen = first_epoch_keys(stream)
     assert sorted(seen) == sorted(expected_good)
     assert not marker.exists(), "a pickle payload ran"
     messages = [r.getMessage() for r in caplog.records if "bad human sample" in r.getMessage()]
@@ -441,12 +444,7 @@ def test_bad_url_shards_are_counted(http_root, transport, caplog):
                                                      else f"{base}/h/h-{{000000..000003}}.tar")}
     stream = SampleStream([source], 0, 1, 0, M, buffer_size=1)
     with caplog.at_level(logging.WARNING, logger="awam_dist.data.shards"):
-        seen = []
-        while True:
-            sample = next(stream)
-            if sample["__epoch__"] > 0:
-                break
-            seen.append(sample["__key__"])
+        seen = first_epoch_keys(stream)
     assert sorted(seen) == [f"h{i}" for i in (0, 2, 3, 4, 5, 6, 7)]
     assert stream.bad_samples == 2 and stream.bad_shards == 1
     messages = [r.getMessage() for r in caplog.records]
@@ -477,7 +475,7 @@ def test_fsspec_urls_glob_and_read(tmp_path):
 @pytest.mark.slow
 def test_training_on_url_shards_resumes_exactly_on_two_ranks(http_root):
     """Robot shards through ``pipe:cat``, human shards from the loopback HTTP server; 2 gloo ranks, 2 workers each."""
-    from tests.launch import final_params, launch, max_difference
+    from tests.launch import straight_and_resumed
     from tests.test_engine import BASE, rows
 
     www, base = http_root
@@ -495,12 +493,7 @@ def test_training_on_url_shards_resumes_exactly_on_two_ranks(http_root):
             "data.num_workers=2", "data.source=shards", "data.stats=[]",
             f"data.sources=[{{name: robot, kind: robot, shards: ['{robot}']}}, "
             f"{{name: human, kind: human, shards: ['{human}']}}]")
-    straight, resumed = www.parent / "straight", www.parent / "resumed"
-    launch(2, straight, *args)
-    launch(2, resumed, *args, "train.stop_at=3")
-    launch(2, resumed, *args)
-    assert max_difference(final_params(resumed), final_params(straight)) == 0.0
-    assert rows(resumed) == rows(straight)
+    straight, _ = straight_and_resumed(www.parent, *args, stop_at=3)
     assert rows(straight)[-1]["bad_samples"] >= 1 and all(r["loss"] is not None for r in rows(straight))
 
 
