@@ -159,8 +159,8 @@ def train_steps(cfg, env, steps: int, warmup: int = 2, losses: bool = False) -> 
             pending = parts_pending([m[1].path for m in micros[i + 1:]])
             terms.append((kind, engine.micro_step(batch, 1 / len(micros), pending, PARTS_RUN[p.path], noise=noise,
                                                   **loss_kwargs(p, cfg))))
-        sums, counts = reduce_terms_on_device(terms, env, 0)
-        report = engine.optimizer_step(skip=~finite_terms(sums, counts))
+        sums, _ = reduce_terms_on_device(terms, env, 0)
+        report = engine.optimizer_step(skip=~finite_terms(sums))
         return terms, sums, report
 
     for micros in batches[:warmup]:

@@ -2,7 +2,7 @@
 
 The trainer talks to an engine (the ``Engine`` protocol) through these calls:
 
-- ``micro_step(batch, scale, pending, **loss_kwargs)``: forward (the model's loss) and
+- ``micro_step(batch, scale, pending, runs, **loss_kwargs)``: forward (the model's loss) and
   backward of one micro-batch; ``pending`` names the parts of the model ('world', 'action',
   'codec') that run again in a later micro-batch of the same step, ``runs`` those this one trains;
 - ``optimizer_step(skip)``: global gradient norm across shards, clipping, AdamW and the LR
@@ -46,9 +46,9 @@ from awam_dist.distributed.checkpoint import ModelState, OptimizerState, model_c
 from awam_dist.distributed.env import DistEnv
 from awam_dist.distributed.parallelize import (DTYPES, copy_into_shard, fsdp_units, load_pretrained, materialise,
                                                parallelize)
+from awam_dist.distributed.optim import build_optimizer, build_schedule, fused_step_local
 from awam_dist.model.awam import AffordanceWAM
 from awam_dist.model.weights import backbone_names
-from awam_dist.distributed.optim import build_optimizer, build_schedule, fused_step_local
 
 log = logging.getLogger(__name__)
 

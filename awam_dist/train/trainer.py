@@ -168,7 +168,7 @@ def reduce_terms_on_device(terms: list[tuple[str, dict[str, torch.Tensor]]], env
     return torch.cat([sums, guard]), counts
 
 
-def finite_terms(sums: torch.Tensor, counts: list[int]) -> torch.Tensor:
+def finite_terms(sums: torch.Tensor) -> torch.Tensor:
     """Device bool: every loss term this step computed is finite (decides the skip without a host read). A term
     no micro-batch computed sums to 0, so all terms are checked at once (no index tensor to copy over)."""
     return torch.isfinite(sums[:len(TERMS)]).all()
@@ -404,7 +404,7 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
         with counting:
             sums, counts = reduce_terms_on_device(terms, env, source.bad_samples)
             checkpointer.wait_staged()  # an async save copies the parameters before they change
-            report = engine.optimizer_step(skip=~finite_terms(sums, counts))
+            report = engine.optimizer_step(skip=~finite_terms(sums))
         timer.stop()
         state.step += 1
         record = PendingStep(
@@ -419,12 +419,12 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
             record.row_tail["predicted_samples"] = sum(p.predicted_samples for p in plans) * env.world_size
             record.row_tail["adaptation_samples"] = grad_accum * batch_size * env.world_size
         pending.append(record)
-        validate = validator is not None and cfg.log.val_every and (state.step % cfg.log.val_every == 0
-                                                                    or state.step == 1)
+        save = state.step % cfg.checkpoint.every == 0 or state.step == end
+        validate = validator is not None and bool(
+            cfg.log.val_every and (state.step % cfg.log.val_every == 0 or state.step == 1)
+            or save and best.startswith("val_"))  # a checkpoint's score for checkpoints/best
         preview = validator is not None and cfg.log.preview_every and (state.step % cfg.log.preview_every == 0
                                                                        or state.step == end)
-        save = state.step % cfg.checkpoint.every == 0 or state.step == end
-        validate = validate or (validator is not None and save and best.startswith("val_"))  # its score
         if save or validate or preview or state.step % cfg.log.every == 0:  # the log read
             rows = read_pending()
             if validate:  # every rank evaluates (the SPMD rule); rank 0 writes
