@@ -101,22 +101,19 @@ class OptimizerState(Stateful):
 
     def __init__(self, model: torch.nn.Module, optimizer: torch.optim.Optimizer):
         self.model, self.optimizer = model, optimizer
-        self.absent: set[str] = set()  # keys of untrained parameters' state that the checkpoint to load lacks
+        self.absent: dict = {}  # the fresh state of untrained parameters that the checkpoint to load lacks
 
     def state_dict(self):
         state = get_optimizer_state_dict(self.model, self.optimizer, options=_OPTIM_OPTIONS)
         return {k: v for k, v in state.items() if k not in self.absent}
 
     def load_state_dict(self, state_dict) -> None:
-        if self.absent:
-            fresh = get_optimizer_state_dict(self.model, self.optimizer, options=_OPTIM_OPTIONS)
-            state_dict = {**{k: fresh[k] for k in self.absent}, **state_dict}
-            self.absent = set()
+        state_dict, self.absent = {**self.absent, **state_dict}, {}
         set_optimizer_state_dict(self.model, self.optimizer, state_dict, options=_OPTIM_OPTIONS)
 
     def expect(self, stored: set[str], prefix: str) -> None:
         """Accept a checkpoint (keys ``stored``, this state under ``prefix``) that lacks whole parameters' state."""
-        ours = {k for k in get_optimizer_state_dict(self.model, self.optimizer, options=_OPTIM_OPTIONS)}
+        ours = get_optimizer_state_dict(self.model, self.optimizer, options=_OPTIM_OPTIONS)
         missing = {k for k in ours if prefix + k not in stored}
         params = {k.removeprefix("state.").rsplit(".", 1)[0] for k in missing if k.startswith("state.")}
         partial = [k for k in missing if not k.startswith("state.")]
@@ -127,7 +124,7 @@ class OptimizerState(Stateful):
         if params:
             log.warning("the checkpoint has no optimiser state for %d parameters that had not trained yet (a "
                         "checkpoint from before eager optimiser state); they start with fresh state", len(params))
-        self.absent = missing
+        self.absent = {k: ours[k] for k in missing}
 
 
 class ObjectState(Stateful):
