@@ -6,30 +6,34 @@ defaults: [model/small.yaml]
 run:
   dir: runs/stage1_small
 train:
-  steps: 400
+  steps: 2000
   micro_batch_size: 4
   grad_accum: 2
 optim:
   lr: 1.0e-3
-  warmup_steps: 30
+  warmup_steps: 50
   schedule: cosine
   min_lr_ratio: 0.05
 checkpoint:
-  every: 100
+  every: 250
   keep: 2
 dist:
   device: cpu
+  # fp32 compute: this CPU has no native bf16 matmul (no avx512_bf16/AMX), where a bf16 [704, 128] x [128, 256]
+  # product takes 33 ms against 0.34 ms in fp32; a Stage I step takes 1.88 s in bf16 and 0.39 s in fp32
+  # (tools/bench_train.py --config configs/stage1_small.yaml, 2 threads). GPU configs keep bf16.
+  param_dtype: fp32
 schedule:  # phases scaled to the run: calibration, World-only warmup, then Action with the curriculum ramps
   calibration_steps: 20
-  world_warmup_steps: 60
-  lambda_action: {start: 0.0, end: 1.0, steps: 40}
-  p_joint: {start: 0.25, end: 0.9, steps: 250}
-  p_sync: {start: 0.0, end: 0.5, steps: 250}
-  p_predicted_world: {start: 0.0, end: 0.5, steps: 250}
+  world_warmup_steps: 300
+  lambda_action: {start: 0.0, end: 1.0, steps: 100}
+  p_joint: {start: 0.25, end: 0.9, steps: 1200}
+  p_sync: {start: 0.0, end: 0.5, steps: 1200}
+  p_predicted_world: {start: 0.0, end: 0.5, steps: 1200}
   predicted_world_steps: 6  # a predicted World in training: 6 Euler steps (inference: 35), a cost trade-off
 log:
   wandb: disabled
-  val_every: 100
+  val_every: 250
   val_samples: 8
   preview_every: 0
 data:

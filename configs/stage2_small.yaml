@@ -6,7 +6,7 @@ run:
   dir: runs/stage2_small
   init_from: runs/stage1_small
 train:
-  steps: 200
+  steps: 1000
   micro_batch_size: 4
   grad_accum: 2
   freeze: [world]  # the World with its afd codec (config.py: train.freeze)
@@ -16,17 +16,19 @@ optim:
   schedule: cosine
   min_lr_ratio: 0.1
 checkpoint:
-  every: 100
+  every: 250
   keep: 2
 dist:
   device: cpu
+  param_dtype: fp32  # no native bf16 matmul on this CPU (see configs/stage1_small.yaml)
+  frozen_dtype: fp32
 schedule:
   stage: stage2
   stage2_predicted_fraction: 0.25
   predicted_world_steps: 6
 log:
   wandb: disabled
-  val_every: 100
+  val_every: 250
   val_samples: 8
   preview_every: 0
 data:
