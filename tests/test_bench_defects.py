@@ -88,3 +88,19 @@ def test_eval_reads_the_recorded_steps_per_frame_and_camera(tmp_path):
         ev.recorded_settings(ev.RecordSettings(height=128, width=128), build)
     args = ev.parse(["--checkpoint", "x", "--data", str(data), "--out", str(tmp_path / "e.json")])
     assert args.data == data
+
+
+def test_parallel_builder_parts_record_their_settings_without_renaming_each_others_file(tmp_path):
+    """The benchmark's builder parts start together and each records build.json (a shared temporary name
+    made one part fail with FileNotFoundError)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from awam_dist.data.build import check_settings
+
+    settings = {"tasks": ["reach-v3"], "steps_per_frame": 5}
+    outs = [tmp_path / f"out{i}" for i in range(20)]
+    with ThreadPoolExecutor(4) as pool:
+        list(pool.map(lambda out: check_settings(out, settings), [o for o in outs for _ in range(4)]))
+    for out in outs:
+        assert json.loads((out / "build.json").read_text()) == settings
+        assert [p.name for p in out.iterdir()] == ["build.json"]  # no temporary file left behind
