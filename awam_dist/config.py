@@ -168,6 +168,11 @@ class DistConfig:
     compile: bool = False  # per-block torch.compile, fullgraph (CUDA, or CPU with inductor); text then bucketed
     float8: bool = False  # torchao float8 linears in the World blocks + FSDP2 float8 all-gather (CUDA H100+ only)
     reshard_after_forward: bool = True  # free gathered parameters after each block's forward
+    # The Action Expert's blocks are small (1024 wide, a fifth of a World block): consecutive blocks sharded together
+    # make fewer, larger all-gathers (0 = all its blocks in one unit), and kept gathered from forward to backward they
+    # are not gathered again for backward (memory: the units' full compute-dtype size; tools/memory_plan.py counts it).
+    action_unit_blocks: int = 1
+    action_reshard_after_forward: bool = True
     defer_reduce_scatter: bool = False  # reduce gradients only on a unit's last micro-batch (costs unsharded grads)
     deepspeed_config: str = "configs/deepspeed/zero3.json"  # relative to the repository or absolute
     timeout_s: int = 1800  # collective timeout
@@ -425,6 +430,8 @@ def _validate(cfg: Config) -> None:
         section, name = key.split(".")
         if getattr(getattr(cfg, section), name) < 1:
             raise ConfigError(f"config key '{key}' must be at least 1")
+    if cfg.dist.action_unit_blocks < 0:
+        raise ConfigError("config key 'dist.action_unit_blocks' must be >= 0 (0: every Action block in one unit)")
     if not 0 <= cfg.train.stop_at <= cfg.train.steps:
         raise ConfigError("config key 'train.stop_at' must lie in [0, train.steps]")
     if cfg.dist.float8 and cfg.dist.device == "cpu":

@@ -46,6 +46,11 @@ dist:
   # saves full checkpointing's extra forward (about a quarter of the step); selective if a longer text or
   # batch runs short of memory
   activation_checkpointing: "off"  # quoted: YAML reads a bare off as false
+  # The Action Expert as 6 FSDP2 units of 5 blocks (240 MiB all-gathers instead of 30 of 48 MiB), kept gathered from
+  # forward to backward (no second all-gather in backward): 1.41 GiB more per GPU, which the planner shows fits
+  # (tools/memory_plan.py --config configs/stage1_paper.yaml --world-size 64)
+  action_unit_blocks: 5
+  action_reshard_after_forward: false
 schedule:
   calibration_steps: 500          # codec reconstruction only
   world_warmup_steps: 7000        # the paper: 7,000 for the full 11-slot World (5,000 for an 8-slot one)

@@ -30,6 +30,11 @@ dist:
   # tools/memory_plan.py --config configs/stage2_robocasa.yaml --world-size 64 (GiB per GPU, 8 clips): peak
   # off 5.3, selective 5.8, full 5.6 of 80; the frozen World keeps nothing, so checkpointing saves no memory here
   activation_checkpointing: "off"  # quoted: YAML reads a bare off as false
+  # The Action Expert as 6 FSDP2 units of 5 blocks (240 MiB all-gathers instead of 30 of 48 MiB), kept gathered from
+  # forward to backward (no second all-gather in backward): 1.41 GiB more per GPU, which the planner shows fits
+  # (tools/memory_plan.py --config configs/stage1_paper.yaml --world-size 64)
+  action_unit_blocks: 5
+  action_reshard_after_forward: false
 schedule:
   stage: stage2
   stage2_predicted_fraction: 0.25

@@ -197,3 +197,13 @@ def test_training_on_shards_resumes_exactly_and_counts_bad_samples(tmp_path):
             *sources)
     straight, _ = straight_and_resumed(tmp_path, *args, stop_at=3)
     assert rows(straight)[-1]["bad_samples"] >= 1 and all(r["loss"] is not None for r in rows(straight))
+
+
+def test_action_expert_in_one_unit_kept_gathered_changes_nothing(reference, tmp_path):
+    """dist.action_unit_blocks=0 (every Action block in one FSDP2 unit) with the unit kept gathered from forward to
+    backward computes the reference run's steps."""
+    proc = launch(2, tmp_path, *BASE, "train.micro_batch_size=2", "dist.action_unit_blocks=0",
+                  "dist.action_reshard_after_forward=false")
+    assert "the Action blocks in 1 unit(s), kept gathered from forward to backward" in proc.stderr
+    assert_close_rows(rows(tmp_path), rows(reference), rel=1e-6)
+    assert max_difference(final_params(tmp_path), final_params(reference)) < 1e-6

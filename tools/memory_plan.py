@@ -135,19 +135,24 @@ class Unit:
     part: str  # 'world', 'action' or 'codec', as parallelize.fsdp_units assigns it (the root is 'world')
     params: list[tuple[str, torch.Tensor]]
     in_fp32: bool
+    kept: bool = False  # stays gathered from its forward to its backward (reshard_after_forward=False)
 
 
-def planned_units(model: AffordanceWAM) -> list[Unit]:
-    """The FSDP2 units of ``parallelize``: those of ``fsdp_groups``, then the root (the leftovers)."""
+def planned_units(model: AffordanceWAM, dist_cfg=None) -> list[Unit]:
+    """The FSDP2 units of ``parallelize`` for ``dist_cfg`` (a DistConfig; None: the defaults): those of
+    ``fsdp_groups``, then the root (the leftovers)."""
+    blocks = dist_cfg.action_unit_blocks if dist_cfg is not None else 1
+    keep_action = dist_cfg is not None and not dist_cfg.action_reshard_after_forward
+    action_blocks = {id(b) for b in (model.action.blocks if model.action is not None else [])}
     names = {id(p): n for n, p in model.named_parameters()}
     module_names = {id(m): n for n, m in model.named_modules()}
     units, seen = [], set()
-    for modules, in_fp32 in fsdp_groups(model):
+    for modules, in_fp32 in fsdp_groups(model, blocks):
         params = [(names[id(p)], p) for m in modules for p in m.parameters()]
         seen.update(id(p) for _, p in params)
         first = module_names[id(modules[0])]
         label = first + (f" +{len(modules) - 1}" if len(modules) > 1 else "")
-        units.append(Unit(label, first.split(".")[0], params, in_fp32))
+        units.append(Unit(label, first.split(".")[0], params, in_fp32, keep_action and id(modules[0]) in action_blocks))
     root = [(n, p) for n, p in model.named_parameters() if id(p) not in seen]
     units.append(Unit("<root>", "world", root, False))
     return units
@@ -173,6 +178,8 @@ def plan(units: list[Unit], shard: int, frozen: list[str], kinds: list[str], fro
     params = grads = adamw = 0
     grads_of, unsharded_of = {}, {}  # per part: sharded fp32 grads / unsharded fp32 grads of its trainable params
     fwd, bwd = [], []  # per unit: bytes gathered in forward / needed during its backward
+    kept = sum((FP32 if u.in_fp32 else BF16) * shard * sum(shard_numel(p.shape, shard) for _, p in u.params)
+               for u in units if u.kept)  # held from the forward through the backward
     for unit in units:
         width = FP32 if unit.in_fp32 else BF16
         gathered = sum(shard * shard_numel(p.shape, shard) for _, p in unit.params)  # padded full size
@@ -184,18 +191,21 @@ def plan(units: list[Unit], shard: int, frozen: list[str], kinds: list[str], fro
             adamw += 2 * FP32 * shard_numel(p.shape, shard)
             grads_of[unit.part] = grads_of.get(unit.part, 0) + FP32 * shard_numel(p.shape, shard)
             unsharded_of[unit.part] = unsharded_of.get(unit.part, 0) + FP32 * p.numel()
-        fwd.append(width * gathered)
+        if not unit.kept:
+            fwd.append(width * gathered)
         if trainable:
             trainable_gathered = sum(shard * shard_numel(p.shape, shard) for _, p in trainable)
-            # own parameters + own gradients (compute dtype) + fp32 reduce-scatter input
-            bwd.append((width * gathered, width * gathered + width * trainable_gathered + FP32 * trainable_gathered))
+            # own parameters + own gradients (compute dtype) + fp32 reduce-scatter input; a kept unit's parameters
+            # are already in `kept`, and it prefetches nothing
+            own = 0 if unit.kept else width * gathered
+            bwd.append((own, own + width * trainable_gathered + FP32 * trainable_gathered))
     fwd.sort(reverse=True)
-    gather_fwd = sum(fwd[:2])
-    gather_bwd = 0
+    gather_fwd = kept + sum(fwd[:2])
+    gather_bwd = kept
     if bwd:
         bwd.sort(key=lambda b: b[1], reverse=True)
         prefetch = max((b[0] for b in bwd[1:]), default=0)  # the next unit's gathered parameters
-        gather_bwd = bwd[0][1] + prefetch
+        gather_bwd += bwd[0][1] + prefetch
     total = params + grads + adamw
     transient = max(gather_fwd, gather_bwd)
     peak = total + transient
@@ -206,7 +216,7 @@ def plan(units: list[Unit], shard: int, frozen: list[str], kinds: list[str], fro
         accum = max(accum, unsharded)
         peak_defer = max(peak_defer, params + adamw + unsharded + sharded + transient)
     return {"params": params, "grads": grads, "adamw": adamw, "sum": total, "gather_fwd": gather_fwd,
-            "gather_bwd": gather_bwd, "peak": peak, "accum": accum, "peak_defer": peak_defer}
+            "gather_bwd": gather_bwd, "kept": kept, "peak": peak, "accum": accum, "peak_defer": peak_defer}
 
 
 def worst_order(units: list[Unit], shard: int, frozen: list[str], kinds: list[str], frozen_width: int = FP32
@@ -428,7 +438,7 @@ def config_plan(configs: list[str], world_size: int, overrides: list[str], gpu_m
     from awam_dist.data.sampler import batch_kinds
 
     model, cfg = meta_model([Path(c) if Path(c).exists() else REPO / c for c in configs], overrides)
-    units = planned_units(model)
+    units = planned_units(model, cfg.dist)
     shard = (cfg.dist.shard_size or gpus_per_node) if cfg.dist.mesh == "hsdp" else world_size
     frozen = list(cfg.train.freeze)
     frozen_width = {"bf16": BF16, "fp32": FP32}[getattr(cfg.dist, "frozen_dtype", "bf16")]
@@ -456,6 +466,18 @@ def config_plan(configs: list[str], world_size: int, overrides: list[str], gpu_m
     choice = fitting[0] if fitting else None  # off recomputes nothing, selective recomputes elementwise work only
     print(f"activation checkpointing that fits with the least recompute: {choice or 'none fits'}"
           f" (configured: {cfg.dist.activation_checkpointing})")
+    if model.action is not None:
+        action_units = [u for u in units if u.name.startswith("action.blocks")]
+        unit_bytes = max(BF16 * sum(p.numel() for _, p in u.params) for u in action_units)
+        kept_units = [Unit(u.name, u.part, u.params, u.in_fp32, u.name.startswith("action.blocks")) for u in units]
+        kept = worst_order(kept_units, shard, frozen, list(kinds), frozen_width)
+        mode = cfg.dist.activation_checkpointing
+        kept_peak = kept["peak"] + acts[mode]
+        print(f"Action Expert: {len(action_units)} FSDP2 units (dist.action_unit_blocks={cfg.dist.action_unit_blocks}), "
+              f"{unit_bytes / 2**20:.0f} MiB gathered per unit; kept gathered from forward to backward they hold "
+              f"{gib(kept['kept'])} GiB more: peak with AC {mode} {gib(kept_peak)} GiB, "
+              f"{'fits' if kept_peak <= budget else 'does not fit'} (dist.action_reshard_after_forward="
+              f"{str(cfg.dist.action_reshard_after_forward).lower()})")
     if model.action is not None:
         print_table("Stage II at this size (World and codec frozen): GiB", ["row", "GiB"], stage2_rows(model, units, shard))
 

@@ -123,6 +123,8 @@ class FSDP2Engine:
         else:
             model.to_empty(device=env.device)
         self.units = fsdp_units(model)
+        keep = not cfg.dist.reshard_after_forward, not cfg.dist.action_reshard_after_forward
+        self.kept_gathered = [unit for unit, part in self.units if keep[0] or (keep[1] and part == "action")]
         for unit, _ in self.units:
             # Gather each unit once now: FSDP2 fails in a backward that first meets a unit which has never been
             # gathered (the Action Expert when a resumed run starts with a human micro-batch).
@@ -198,6 +200,8 @@ class FSDP2Engine:
                 self.optimizer.step()
         self.schedule.step()  # the LR is a function of the step, skipped or not
         self.optimizer.zero_grad(set_to_none=True)
+        for unit in self.kept_gathered:  # a gathered copy left by a no-grad forward (validation, a predicted
+            unit.reshard()                # World) would be stale now: the next forward gathers the new values
         if self.cfg.dist.float8:  # the next float8 all-gather's scales, one all-reduce for all weights (torchtitan)
             from torchao.float8 import precompute_float8_dynamic_scale_for_fsdp
 

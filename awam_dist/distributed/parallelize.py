@@ -7,8 +7,9 @@
   are recomputed), with the composable API so parameter names do not change;
 - compiles each block (``dist.compile``; CUDA or CPU/inductor, ``fullgraph``), the checkpointing then inside
   the compiled forward (:func:`apply_compile`);
-- shards with FSDP2 ``fully_shard``: each World block, each Action block, the embedding
-  groups, the time embeddings and output heads (kept in fp32, as Wan computes them), the
+- shards with FSDP2 ``fully_shard``: each World block, each run of ``dist.action_unit_blocks``
+  Action blocks (kept gathered from forward to backward with ``dist.action_reshard_after_forward=false``),
+  the embedding groups, the time embeddings and output heads (kept in fp32, as Wan computes them), the
   codec (fp32), then the root, all with MixedPrecisionPolicy(param bf16, reduce fp32) by
   default and ``dist.reshard_after_forward``.
 ``materialise(model, env, seed)`` then allocates the local shards and initialises them one
@@ -101,8 +102,16 @@ def apply_compile(model: AffordanceWAM, checkpointing: str = "off") -> None:
         block.forward = torch.compile(forward, fullgraph=True, dynamic=False)
 
 
-def fsdp_groups(model: AffordanceWAM) -> list[tuple[list[nn.Module], bool]]:
-    """FSDP2 units below the root: (modules sharded together, computed in fp32)."""
+def action_block_groups(model: AffordanceWAM, blocks_per_unit: int = 1) -> list[list[nn.Module]]:
+    """The Action blocks in runs of ``blocks_per_unit`` consecutive blocks (0: one run of all), one FSDP2 unit each."""
+    action = list(model.action.blocks) if model.action is not None else []
+    size = blocks_per_unit or len(action) or 1
+    return [action[i:i + size] for i in range(0, len(action), size)]
+
+
+def fsdp_groups(model: AffordanceWAM, action_unit_blocks: int = 1) -> list[tuple[list[nn.Module], bool]]:
+    """FSDP2 units below the root: (modules sharded together, computed in fp32); ``action_unit_blocks``
+    consecutive Action blocks per unit (``dist.action_unit_blocks``)."""
     world = model.world
     groups: list[tuple[list[nn.Module], bool]] = [([block], False) for block in world.blocks]
     embed = [world.patch_embedding, world.text_embedding]
@@ -114,7 +123,7 @@ def fsdp_groups(model: AffordanceWAM) -> list[tuple[list[nn.Module], bool]]:
     groups += [(embed, False), ([world.time_embedding, world.time_projection], True), (heads, True)]
     if model.action is not None:
         a = model.action
-        groups += [([block], False) for block in a.blocks]
+        groups += [(run, False) for run in action_block_groups(model, action_unit_blocks)]
         groups += [([a.action_embedding, a.state_embedding, a.text_embedding], False),
                    ([a.time_embedding, a.time_projection, a.head], True)]
     if model.codec is not None:
@@ -142,9 +151,15 @@ def apply_fsdp(model: AffordanceWAM, env: DistEnv, cfg: DistConfig) -> None:
     compute = MixedPrecisionPolicy(DTYPES[cfg.param_dtype], reduce_dtype, cast_forward_inputs=False)
     fp32 = MixedPrecisionPolicy(torch.float32, reduce_dtype, cast_forward_inputs=False)
     mesh = env.mesh if cfg.mesh == "hsdp" else env.shard_mesh
-    for modules, in_fp32 in fsdp_groups(model):
+    runs = action_block_groups(model, cfg.action_unit_blocks)
+    kept = {id(block) for run in runs for block in run if not cfg.action_reshard_after_forward}
+    groups = fsdp_groups(model, cfg.action_unit_blocks)
+    for modules, in_fp32 in groups:
+        reshard = cfg.reshard_after_forward and id(modules[0]) not in kept
         fully_shard(modules if len(modules) > 1 else modules[0], mesh=mesh, mp_policy=fp32 if in_fp32 else compute,
-                    reshard_after_forward=cfg.reshard_after_forward)
+                    reshard_after_forward=reshard)
+    log.info("FSDP2: %d units and the root; the Action blocks in %d unit(s)%s", len(groups), len(runs),
+             ", kept gathered from forward to backward" if kept else "")
     fully_shard(model, mesh=mesh, mp_policy=compute, reshard_after_forward=cfg.reshard_after_forward)
     # Entry points besides forward (= the objectives). Each reshards the root's own parameters when it returns, so
     # a method that uses them after calling one of these must itself be one (pytorch's register_fsdp_forward_method).
