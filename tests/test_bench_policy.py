@@ -1,8 +1,9 @@
 """The policy benchmark's pieces (tools/bench_policy.py): parallel builds, baselines, report, table, plot.
 
-The whole pipeline at its tiny preset (data, both variants through Stage I + II, open- and closed-loop
-evaluation) takes about 1.5 minutes on 2 cores; it runs here only with AWAM_BENCH_E2E=1:
-    AWAM_BENCH_E2E=1 .venv/bin/python -m pytest -q tests/test_bench_policy.py -k end_to_end
+The whole pipeline at its tiny preset (data with parallel builder parts, both variants through Stage I + II,
+open- and closed-loop evaluation) takes about 1.5 minutes on 2 cores and runs in CI (marked slow), so that the
+benchmark keeps working between its long runs:
+    .venv/bin/python -m pytest -q tests/test_bench_policy.py -k end_to_end
 """
 
 from __future__ import annotations
@@ -79,7 +80,7 @@ def test_report_table_and_plot(tmp_path):
           "ridge": {"train": 0.3, "val": 0.4}, "task_mean": {"train": 0.5, "val": 0.5, "afd_peak_error_px": 3.0},
           "zero": {"train": 1.0, "val": 1.0}}
     args = argparse.Namespace(tasks=tasks, preset="tiny", episodes=1, val_episodes=1, eval_episodes=2, eval_seed=1000,
-                              execute=4, max_frames=60, seed=0, overrides=[])
+                              execute=4, max_frames=60, seed=0, overrides=[], variants=list(bp.VARIANTS))
     report = bp.make_report(args, ol, cl, 12.0)
     for key, names in {"full": ["val_mse", "afd_peak_error_px", "success", "tasks"],
                        "no_affordance": ["val_mse", "success", "tasks"], "ridge": ["val_mse", "success"],
@@ -90,6 +91,12 @@ def test_report_table_and_plot(tmp_path):
     assert "no_affordance" in text and "0.300" in text and "scripted" in text
     bp.plot(report, tmp_path / "bench.png")
     assert (tmp_path / "bench.png").stat().st_size > 1000
+    # a lever study trains one variant (--variants full): its report, table and plot leave the other out
+    one = bp.make_report(argparse.Namespace(**{**vars(args), "variants": ["full"]}), ol, cl, 12.0)
+    assert "no_affordance" not in one and "no_affordance" not in bp.table(one) and one["full"]["val_mse"] == 0.3
+    bp.plot(one, tmp_path / "one.png")
+    with pytest.raises(SystemExit):
+        bp.parse(["--variants", "full,rgb_only"])
 
 
 def test_training_commands_give_both_variants_the_same_budget(tmp_path):
@@ -103,7 +110,7 @@ def test_training_commands_give_both_variants_the_same_budget(tmp_path):
     assert load_config(layers).train.freeze == ["world"]
 
 
-@pytest.mark.skipif(os.environ.get("AWAM_BENCH_E2E") != "1", reason="about 1.5 minutes: AWAM_BENCH_E2E=1 runs it")
+@pytest.mark.slow
 def test_end_to_end_tiny(tmp_path):
     report = bp.main(["--out", str(tmp_path), "--preset", "tiny"])
     saved = json.loads((tmp_path / "report.json").read_text())

@@ -92,6 +92,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--world-steps", type=int, help="fewer sampler steps than the paper's 35 (documented option)")
     p.add_argument("--action-steps", type=int)
     p.add_argument("--refine-steps", type=int)
+    p.add_argument("--variants", default=",".join(VARIANTS),
+                   help=f"comma-separated of {','.join(VARIANTS)} (one variant: a lever study; default both)")
     p.add_argument("--jobs", type=int, help="processes at a time (default 2: the cores of this machine)")
     p.add_argument("overrides", nargs="*", help="dotted.key=value overrides for both stages and variants")
     args = p.parse_args(argv)
@@ -100,6 +102,9 @@ def parse(argv=None) -> argparse.Namespace:
         if key != "overrides" and getattr(args, key, None) is None:
             setattr(args, key, value)
     args.tasks = [t for t in (args.tasks or ",".join(TASKS)).split(",") if t]
+    args.variants = [v for v in args.variants.split(",") if v]
+    if not args.variants or set(args.variants) - set(VARIANTS):
+        p.error(f"--variants {','.join(args.variants)}: choose from {','.join(VARIANTS)}")
     args.max_frames = args.max_frames or 60
     args.overrides = list(preset.get("overrides", [])) + list(args.overrides)
     args.out = args.out.resolve()
@@ -256,11 +261,11 @@ def train(args: argparse.Namespace) -> None:
     """Both variants at once, each its own chain Stage I -> Stage II in one process with jobs // 2 threads."""
     from tqdm import tqdm
 
-    threads = max(1, args.jobs // len(VARIANTS))
-    chains = {v: train_commands(args, v) for v in VARIANTS}
+    threads = max(1, args.jobs // len(args.variants))
+    chains = {v: train_commands(args, v) for v in args.variants}
     totals = {v: [steps_of(c) for c in cmds] for v, cmds in chains.items()}
     bars = {v: tqdm(total=sum(totals[v]), desc=f"train {v}", unit="step", position=i)
-            for i, v in enumerate(VARIANTS)}
+            for i, v in enumerate(args.variants)}
 
     def progress():
         for v, bar in bars.items():
@@ -269,7 +274,7 @@ def train(args: argparse.Namespace) -> None:
 
     # each variant goes on to its Stage II as soon as its own Stage I is done (the ablation's is cheaper)
     run_all([[(cmd, child_env(threads), args.out / "logs" / f"{v}-stage{stage + 1}.log")
-              for stage, cmd in enumerate(chains[v])] for v in VARIANTS], progress)
+              for stage, cmd in enumerate(chains[v])] for v in args.variants], progress)
     for bar in bars.values():
         bar.close()
 
@@ -402,8 +407,8 @@ def open_loop(args: argparse.Namespace, clips: dict, ridge: Ridge, means: dict, 
     for s in with_field:
         base += peak_error(fields_mean[task_of(s)], s["afd"].numpy(), s["meta"].get("afd_valid", [True] * 12))
     out["task_mean"]["afd_peak_error_px"] = float(np.mean(base)) if base else None
-    bar = tqdm(total=len(VARIANTS) * (len(clips["train"]) + len(val)), desc="open loop", unit="clip")
-    for variant in VARIANTS:
+    bar = tqdm(total=len(args.variants) * (len(clips["train"]) + len(val)), desc="open loop", unit="clip")
+    for variant in args.variants:
         policy = load_policy(args.out / variant / "stage2")
         policy.sampler = replace(policy.sampler, **sampler_overrides(args))
         row = {}
@@ -470,11 +475,12 @@ def ridge_closed_loop(args: argparse.Namespace, ridge: Ridge) -> dict:
 
 
 def closed_loop(args: argparse.Namespace, ridge: Ridge) -> dict:
-    threads = max(1, args.jobs // len(VARIANTS))
-    print(f"closed loop: {len(VARIANTS)} policies x {len(args.tasks)} tasks x {args.eval_episodes} episodes "
+    threads = max(1, args.jobs // len(args.variants))
+    print(f"closed loop: {len(args.variants)} policies x {len(args.tasks)} tasks x {args.eval_episodes} episodes "
           f"(seeds from {args.eval_seed}); logs in {args.out / 'logs'}")
-    run_all([(eval_command(args, v), child_env(threads), args.out / "logs" / f"{v}-eval.log") for v in VARIANTS])
-    out = {v: json.loads((args.out / v / "eval.json").read_text()) for v in VARIANTS}
+    run_all([(eval_command(args, v), child_env(threads), args.out / "logs" / f"{v}-eval.log")
+             for v in args.variants])
+    out = {v: json.loads((args.out / v / "eval.json").read_text()) for v in args.variants}
     out["ridge"] = ridge_closed_loop(args, ridge)
     return out
 
@@ -486,15 +492,16 @@ def rate(row: dict) -> float:
 
 
 def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) -> dict:
-    scripted = cl["full"]
-    report = {
-        "full": {"val_mse": ol["full"]["val"], "train_mse": ol["full"]["train"],
-                 "afd_peak_error_px": ol["full"].get("afd_peak_error_px"),
-                 "success": rate(cl["full"]["overall"]["policy"]),
-                 "tasks": {t: rate(r["policy"]) for t, r in cl["full"]["tasks"].items()}},
-        "no_affordance": {"val_mse": ol["no_affordance"]["val"], "train_mse": ol["no_affordance"]["train"],
-                          "success": rate(cl["no_affordance"]["overall"]["policy"]),
-                          "tasks": {t: rate(r["policy"]) for t, r in cl["no_affordance"]["tasks"].items()}},
+    report = {}
+    for variant in args.variants:
+        row = {"val_mse": ol[variant]["val"], "train_mse": ol[variant]["train"],
+               "success": rate(cl[variant]["overall"]["policy"]),
+               "tasks": {t: rate(r["policy"]) for t, r in cl[variant]["tasks"].items()}}
+        if ol[variant].get("afd_peak_error_px") is not None:
+            row["afd_peak_error_px"] = ol[variant]["afd_peak_error_px"]
+        report[variant] = row
+    scripted = cl[args.variants[0]]  # every eval_metaworld run scores the scripted expert on the same episodes
+    report.update({
         "ridge": {"val_mse": ol["ridge"]["val"], "train_mse": ol["ridge"]["train"],
                   "success": rate(cl["ridge"]["overall"]),
                   "tasks": {t: rate(r) for t, r in cl["ridge"]["tasks"].items()}},
@@ -506,9 +513,10 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
         "task_list": list(args.tasks), "seconds": round(seconds, 1),
         "settings": {"preset": args.preset, "episodes": args.episodes, "val_episodes": args.val_episodes,
                      "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed, "execute": args.execute,
-                     "max_frames": args.max_frames, "sampler": cl["full"].get("sampler"), "training_seeds": [args.seed],
-                     "overrides": args.overrides, "clips": {k: len(v) for k, v in ol.get("clips", {}).items()}},
-    }
+                     "max_frames": args.max_frames, "sampler": scripted.get("sampler"), "training_seeds": [args.seed],
+                     "variants": list(args.variants), "overrides": args.overrides,
+                     "clips": {k: len(v) for k, v in ol.get("clips", {}).items()}},
+    })
     return report
 
 
@@ -519,7 +527,7 @@ def table(report: dict) -> str:
     tasks = report["task_list"]
     head = ["", "train MSE", "held-out MSE", "afd peak err (px)", "success", *tasks]
     rows = []
-    for name in ("full", "no_affordance", "ridge", "task_mean", "zero", "scripted"):
+    for name in (*[v for v in VARIANTS if v in report], "ridge", "task_mean", "zero", "scripted"):
         r = report[name]
         rows.append([name, f(r.get("train_mse")), f(r.get("val_mse")), f(r.get("afd_peak_error_px"), "{:.2f}"),
                      f(r.get("success"), "{:.2f}"), *[f(r.get("tasks", {}).get(t), "{:.2f}") for t in tasks]])
@@ -537,8 +545,7 @@ def plot(report: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     tasks = report["task_list"]
-    who = [("full", "full"), ("no_affordance", "no_affordance"), ("ridge", "ridge(state, task)"),
-           ("scripted", "scripted expert")]
+    who = [(v, v) for v in VARIANTS if v in report] + [("ridge", "ridge(state, task)"), ("scripted", "scripted expert")]
     fig, axes = plt.subplots(1, 3, figsize=(14, 4), gridspec_kw={"width_ratios": [3, 1.3, 1]})
     x = np.arange(len(tasks) + 1)
     width = 0.8 / len(who)
@@ -549,11 +556,12 @@ def plot(report: dict, path: Path) -> None:
     axes[0].set_ylim(0, 1.05)
     axes[0].set_ylabel("closed-loop success")
     axes[0].legend(fontsize=7)
-    names = ["full", "no_affordance", "ridge", "task_mean", "zero"]
+    names = [v for v in VARIANTS if v in report] + ["ridge", "task_mean", "zero"]
     axes[1].bar(names, [report[n]["val_mse"] for n in names], color="tab:gray")
     axes[1].set_title("held-out action MSE (normalised)", fontsize=9)
     axes[1].tick_params(axis="x", labelrotation=45, labelsize=7)
-    afd = [("full", report["full"]["afd_peak_error_px"]), ("task-mean field", report["task_mean"]["afd_peak_error_px"])]
+    afd = [("full", report.get("full", {}).get("afd_peak_error_px")),
+           ("task-mean field", report["task_mean"]["afd_peak_error_px"])]
     axes[2].bar([a for a, _ in afd], [b or 0.0 for _, b in afd], color="tab:olive")
     axes[2].set_title("afd peak error (px)", fontsize=9)
     axes[2].tick_params(axis="x", labelsize=7)
