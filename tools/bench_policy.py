@@ -1,7 +1,7 @@
 """The policy benchmark (`make bench-policy`): build a MetaWorld data set, train the CPU-scale model and its
 no_affordance ablation through Stage I and Stage II, and compare them with simple baselines, open and closed loop.
 
-    python tools/bench_policy.py --out runs/bench-policy            # the benchmark (about an hour on 2 cores)
+    python tools/bench_policy.py --out runs/bench-policy            # the benchmark (about 40 minutes on 2 idle cores)
     python tools/bench_policy.py --out /tmp/bp --preset tiny        # the same pipeline in about a minute (tests)
     python tools/bench_policy.py --out runs/bench-policy --only eval --world-steps 10 --action-steps 10
 
@@ -18,7 +18,8 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
    configs/ablations/no_affordance.yaml layered on both, the same steps and batch (the same budget);
    ``OUT/data_stage{1,2}.yaml`` are the layers that point the configs at ``OUT/data``. The two variants
    train at the same time, one single-process chain each with ``--jobs // 2`` threads (a variant starts
-   its Stage II when its own Stage I is done). A finished run is not redone.
+   its Stage II when its own Stage I is done, and in a whole run its closed-loop evaluation when its Stage
+   II is done). A finished run is not redone. ``--variants full`` trains one variant (a lever study).
 3. **Evaluation**: open loop on the training clips (the first ``--open-loop-clips``) and on every
    held-out clip, the paper's sampler (35 + 35 + 8 steps unless ``--world-steps/--action-steps/
    --refine-steps`` say fewer; the defaults come from the config's ``sampler``) from a fixed seed:
@@ -26,15 +27,16 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
    per-task mean chunk, ridge regression of the chunk on [state, one-hot task, 1] with
    ``RIDGE_LAMBDA``), and the afd peak error of the predicted World (pixels between the argmax of the
    predicted and the target field, over held-out robot clips' frames with a field) beside the per-task
-   mean training field. Closed loop: tools/eval_metaworld.py per trained variant (the two in
-   parallel), ``--eval-episodes`` per task from ``--eval-seed`` (1000: placements and reset seeds
+   mean training field. Closed loop: tools/eval_metaworld.py per trained variant (after its training, or
+   here if its ``eval.json`` is older than its newest checkpoint), ``--eval-episodes`` per task from ``--eval-seed`` (1000: placements and reset seeds
    disjoint from the builder's seed 0), beside MetaWorld's scripted expert on the same episodes (from
    the same report) and the ridge policy (its chunk executed as the model's: ``--execute`` actions,
    then asked again).
 
 Writes ``OUT/report.json`` (the keys of issue 13; MSE on normalised actions of held-out clips, rates in
 [0, 1]), ``OUT/bench.png`` (success per task and policy, beside the MSE and afd panels) and prints one
-table. One training seed (``--seed``); its spread is not measured.
+table. One training seed (``--seed``) per run; a second seed is a second run (``--seed 1``, another
+``--out``; a copy of ``OUT/data`` skips the build).
 """
 
 from __future__ import annotations
@@ -272,9 +274,14 @@ def train(args: argparse.Namespace) -> None:
             bar.n = min(last_step(args.out / v / "stage1"), totals[v][0]) + last_step(args.out / v / "stage2")
             bar.refresh()
 
-    # each variant goes on to its Stage II as soon as its own Stage I is done (the ablation's is cheaper)
-    run_all([[(cmd, child_env(threads), args.out / "logs" / f"{v}-stage{stage + 1}.log")
-              for stage, cmd in enumerate(chains[v])] for v in args.variants], progress)
+    # each variant goes on to its Stage II as soon as its own Stage I is done (the ablation's is cheaper), and in a
+    # whole run to its closed-loop evaluation, on the core the other variant's longer training leaves idle
+    jobs = {v: [(cmd, child_env(threads), args.out / "logs" / f"{v}-stage{stage + 1}.log")
+                for stage, cmd in enumerate(chains[v])] for v in args.variants}
+    if args.only is None:
+        for v in args.variants:
+            jobs[v].append((eval_command(args, v), child_env(threads), args.out / "logs" / f"{v}-eval.log"))
+    run_all(list(jobs.values()), progress)
     for bar in bars.values():
         bar.close()
 
@@ -474,12 +481,18 @@ def ridge_closed_loop(args: argparse.Namespace, ridge: Ridge) -> dict:
     return {"tasks": rows, "overall": {"successes": wins, "episodes": total, "rate": wins / total}}
 
 
+def evaluated(args: argparse.Namespace, variant: str) -> bool:
+    """Whether VARIANT/eval.json scores the variant's newest Stage II checkpoint (it was written after it)."""
+    result, latest = args.out / variant / "eval.json", args.out / variant / "stage2" / "checkpoints" / "latest"
+    return result.is_file() and latest.is_file() and result.stat().st_mtime >= latest.stat().st_mtime
+
+
 def closed_loop(args: argparse.Namespace, ridge: Ridge) -> dict:
-    threads = max(1, args.jobs // len(args.variants))
+    todo = [v for v in args.variants if not evaluated(args, v)]  # a whole run evaluated them after training
+    threads = max(1, args.jobs // max(1, len(todo)))
     print(f"closed loop: {len(args.variants)} policies x {len(args.tasks)} tasks x {args.eval_episodes} episodes "
-          f"(seeds from {args.eval_seed}); logs in {args.out / 'logs'}")
-    run_all([(eval_command(args, v), child_env(threads), args.out / "logs" / f"{v}-eval.log")
-             for v in args.variants])
+          f"(seeds from {args.eval_seed}; {len(args.variants) - len(todo)} already scored); logs in {args.out / 'logs'}")
+    run_all([(eval_command(args, v), child_env(threads), args.out / "logs" / f"{v}-eval.log") for v in todo])
     out = {v: json.loads((args.out / v / "eval.json").read_text()) for v in args.variants}
     out["ridge"] = ridge_closed_loop(args, ridge)
     return out
