@@ -42,7 +42,7 @@ dist:
   param_dtype: bf16
   reduce_dtype: fp32
   # tools/memory_plan.py --config configs/stage1_paper.yaml --world-size 64 (GiB per GPU, 4 clips, 30 layers):
-  # peak off 32.5 (activations 20.2), selective 23.3 (11.0), full 15.5 (3.2) of 80: off fits with room and
+  # peak off 33.9 (activations 20.2), selective 24.7 (11.0), full 16.9 (3.2) of 80: off fits with room and
   # saves full checkpointing's extra forward (about a quarter of the step); selective if a longer text or
   # batch runs short of memory
   activation_checkpointing: "off"  # quoted: YAML reads a bare off as false

@@ -28,7 +28,7 @@ dist:
   param_dtype: bf16
   reduce_dtype: fp32
   # tools/memory_plan.py --config configs/stage2_robocasa.yaml --world-size 64 (GiB per GPU, 8 clips): peak
-  # off 5.3, selective 5.8, full 5.6 of 80; the frozen World keeps nothing, so checkpointing saves no memory here
+  # off 6.8, selective 7.3, full 7.2 of 80; the frozen World keeps nothing, so checkpointing saves no memory here
   activation_checkpointing: "off"  # quoted: YAML reads a bare off as false
   # The Action Expert as 6 FSDP2 units of 5 blocks (240 MiB all-gathers instead of 30 of 48 MiB), kept gathered from
   # forward to backward (no second all-gather in backward): 1.41 GiB more per GPU, which the planner shows fits

@@ -27,9 +27,9 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
    per-task mean chunk, ridge regression of the chunk on [state, one-hot task, 1] with
    ``RIDGE_LAMBDA``), and the afd peak error of the predicted World (pixels between the argmax of the
    predicted and the target field, over held-out robot clips' frames with a field) beside the per-task
-   mean training field. Closed loop: tools/eval_metaworld.py per trained variant (after its training, or
-   here if its ``eval.json`` is older than its newest checkpoint), ``--eval-episodes`` per task from ``--eval-seed`` (1000: placements and reset seeds
-   disjoint from the builder's seed 0), beside MetaWorld's scripted expert on the same episodes (from
+   mean training field. Closed loop: tools/eval_metaworld.py per trained variant (after its training,
+   or here if its ``eval.json`` is older than its newest checkpoint), ``--eval-episodes`` per task from
+   ``--eval-seed`` (1000: placements and reset seeds disjoint from the builder's seed 0), beside MetaWorld's scripted expert on the same episodes (from
    the same report) and the ridge policy (its chunk executed as the model's: ``--execute`` actions,
    then asked again).
 
@@ -491,7 +491,8 @@ def closed_loop(args: argparse.Namespace, ridge: Ridge) -> dict:
     todo = [v for v in args.variants if not evaluated(args, v)]  # a whole run evaluated them after training
     threads = max(1, args.jobs // max(1, len(todo)))
     print(f"closed loop: {len(args.variants)} policies x {len(args.tasks)} tasks x {args.eval_episodes} episodes "
-          f"(seeds from {args.eval_seed}; {len(args.variants) - len(todo)} already scored); logs in {args.out / 'logs'}")
+          f"(seeds from {args.eval_seed}; {len(args.variants) - len(todo)} already scored); "
+          f"logs in {args.out / 'logs'}")
     run_all([(eval_command(args, v), child_env(threads), args.out / "logs" / f"{v}-eval.log") for v in todo])
     out = {v: json.loads((args.out / v / "eval.json").read_text()) for v in args.variants}
     out["ridge"] = ridge_closed_loop(args, ridge)

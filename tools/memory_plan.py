@@ -65,6 +65,9 @@ Accounting model (per GPU; rank 0 is reported because it holds the fullest shard
   fp32 reduce-scatter input FSDP2 copies them into (reduce dtype fp32); the largest
   trainable unit is the bound. In Stage II the frozen World gets no backward (no parameter
   of it and no input of it requires grad), so only Action units count.
+- kept: units built with ``reshard_after_forward=False`` (the Action blocks with
+  ``dist.action_reshard_after_forward=false``) hold their gathered parameters from forward to backward;
+  their full size is added to both gather terms (and leaves the largest-two bound).
 - peak est. (the default path) = sum + max(gather fwd, gather bwd).
 - no-sync (``dist.defer_reduce_scatter=true`` only): a unit whose part ('world', 'action',
   'codec') is in ``pending`` skips its reduce-scatter, and FSDP2 keeps its *unsharded*
@@ -473,9 +476,10 @@ def config_plan(configs: list[str], world_size: int, overrides: list[str], gpu_m
         kept = worst_order(kept_units, shard, frozen, list(kinds), frozen_width)
         mode = cfg.dist.activation_checkpointing
         kept_peak = kept["peak"] + acts[mode]
-        print(f"Action Expert: {len(action_units)} FSDP2 units (dist.action_unit_blocks={cfg.dist.action_unit_blocks}), "
+        print(f"Action Expert: {len(action_units)} FSDP2 units "
+              f"(dist.action_unit_blocks={cfg.dist.action_unit_blocks}), "
               f"{unit_bytes / 2**20:.0f} MiB gathered per unit; kept gathered from forward to backward they hold "
-              f"{gib(kept['kept'])} GiB more: peak with AC {mode} {gib(kept_peak)} GiB, "
+              f"{gib(kept['kept'])} GiB: peak with AC {mode} {gib(kept_peak)} GiB, "
               f"{'fits' if kept_peak <= budget else 'does not fit'} (dist.action_reshard_after_forward="
               f"{str(cfg.dist.action_reshard_after_forward).lower()})")
     if model.action is not None:
