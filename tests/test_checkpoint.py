@@ -117,7 +117,7 @@ def test_eager_optimizer_state_equals_lazy_state_at_a_late_first_gradient(implem
     early, late = torch.nn.Linear(4, 4), torch.nn.Linear(4, 4)
     model = torch.nn.Sequential(early, late)
     lazy_model = __import__("copy").deepcopy(model)
-    eager = build_optimizer(model, cfg, torch.device("cpu"))
+    eager = build_optimizer(model, cfg)
     assert all(float(eager.state[p]["step"]) == 0 for p in model.parameters())
     groups = parameter_groups(lazy_model, cfg.weight_decay)
     lazy = torch.optim.AdamW(groups, lr=cfg.lr, eps=cfg.eps, **({"foreach": implementation == "foreach"}))
@@ -158,7 +158,7 @@ def test_a_checkpoint_without_state_for_untrained_parameters_still_loads(tmp_pat
 
     new = torch.nn.Sequential(torch.nn.Linear(3, 3), torch.nn.Linear(3, 3))
     new.load_state_dict(old.state_dict())
-    eager = build_optimizer(new, cfg, torch.device("cpu"))
+    eager = build_optimizer(new, cfg)
     Checkpointer(tmp_path, CheckpointConfig(), 0, 1).load(tmp_path, {"optim": OptimizerState(new, eager)})
     for p_old, p_new in zip(old[0].parameters(), new[0].parameters()):
         assert float(eager.state[p_new]["step"]) == 2 and torch.equal(eager.state[p_new]["exp_avg"],

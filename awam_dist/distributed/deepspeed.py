@@ -230,7 +230,7 @@ class DeepSpeedEngine:
         if not groups:
             raise ValueError("the model has no trainable parameters")
         self.optimizer = PartAdamW(groups, lr=cfg.optim.lr, betas=tuple(cfg.optim.betas), eps=cfg.optim.eps,
-                                   **implementation_flags(cfg.optim, env.device))
+                                   **implementation_flags(cfg.optim))
         self.parts = frozenset(group["part"] for group in groups)
         self.ran: set[str] = set()  # the parts that ran in this step's micro-batches so far
         self.model, *_ = deepspeed.initialize(

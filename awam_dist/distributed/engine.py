@@ -46,7 +46,7 @@ from awam_dist.distributed.checkpoint import ModelState, OptimizerState, model_c
 from awam_dist.distributed.env import DistEnv
 from awam_dist.distributed.parallelize import (DTYPES, copy_into_shard, fsdp_units, load_pretrained, materialise,
                                                parallelize)
-from awam_dist.distributed.optim import build_optimizer, build_schedule, fused_step_local
+from awam_dist.distributed.optim import build_optimizer, build_schedule, fused_step_local, local_shard
 from awam_dist.model.awam import AffordanceWAM
 from awam_dist.model.weights import backbone_names
 
@@ -123,8 +123,8 @@ class FSDP2Engine:
         else:
             model.to_empty(device=env.device)
         self.units = fsdp_units(model)
-        keep = not cfg.dist.reshard_after_forward, not cfg.dist.action_reshard_after_forward
-        self.kept_gathered = [unit for unit, part in self.units if keep[0] or (keep[1] and part == "action")]
+        self.kept_gathered = [unit for unit, part in self.units if not cfg.dist.reshard_after_forward
+                              or (part == "action" and not cfg.dist.action_reshard_after_forward)]
         for unit, _ in self.units:
             # Gather each unit once now: FSDP2 fails in a backward that first meets a unit which has never been
             # gathered (the Action Expert when a resumed run starts with a human micro-batch).
@@ -132,7 +132,7 @@ class FSDP2Engine:
             unit.reshard()
         self.model = self.module = model
         self.params = [p for p in model.parameters() if p.requires_grad]
-        self.optimizer = build_optimizer(model, cfg.optim, env.device)
+        self.optimizer = build_optimizer(model, cfg.optim)
         self.device_skip = all(g["fused"] for g in self.optimizer.param_groups)  # optim.fused_step_local
         self.schedule = build_schedule(self.optimizer, cfg.optim, cfg.train.steps)
 
@@ -188,7 +188,7 @@ class FSDP2Engine:
         lr = self.optimizer.param_groups[0]["lr"]
         norm = global_grad_norm(self.params, self.env.device).to(self.env.device)
         ok = torch.isfinite(norm) & ~torch.as_tensor(skip, device=self.env.device)
-        grads = [g.to_local() if hasattr(g, "to_local") else g for g in (p.grad for p in self.params) if g is not None]
+        grads = [local_shard(p.grad) for p in self.params if p.grad is not None]
         if self.cfg.train.grad_clip > 0 and grads:  # torch's clip_grads_with_norm_, on the local shards
             torch._foreach_mul_(grads, (self.cfg.train.grad_clip / (norm + 1e-6)).clamp(max=1.0))
         if self.device_skip:

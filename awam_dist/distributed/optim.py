@@ -43,16 +43,17 @@ def parameter_groups(model: nn.Module, weight_decay: float) -> list[dict]:
             if g["params"]]
 
 
-def implementation_flags(cfg: OptimConfig, device: torch.device) -> dict[str, bool]:
-    """AdamW's ``fused``/``foreach`` arguments for ``optim.implementation`` on ``device`` (auto: fused, which torch
-    has for CUDA and the CPU, and which lets the engine skip a step without reading it on the host)."""
+def implementation_flags(cfg: OptimConfig) -> dict[str, bool]:
+    """AdamW's ``fused``/``foreach`` arguments for ``optim.implementation`` (auto: fused, which torch has for CUDA
+    and the CPU, and which lets the engine skip a step without reading it on the host)."""
     impl = cfg.implementation
     if impl == "auto":
         impl = "fused"
     return {"fused": {"fused": True}, "foreach": {"foreach": True}, "for_loop": {"foreach": False}}[impl]
 
 
-def _local(t: torch.Tensor) -> torch.Tensor:
+def local_shard(t: torch.Tensor) -> torch.Tensor:
+    """A DTensor's local shard (a plain tensor as it is)."""
     return t.to_local() if hasattr(t, "to_local") else t
 
 
@@ -79,10 +80,10 @@ def fused_step_local(optimizer: torch.optim.AdamW, found_inf: torch.Tensor) -> N
             state = optimizer.state[p]
             if not state:  # AdamW's lazy state (the engine creates it up front: initialise_state)
                 initialise_state(optimizer)
-            params.append(_local(p))
-            grads.append(_local(p.grad))
-            exp_avgs.append(_local(state["exp_avg"]))
-            exp_avg_sqs.append(_local(state["exp_avg_sq"]))
+            params.append(local_shard(p))
+            grads.append(local_shard(p.grad))
+            exp_avgs.append(local_shard(state["exp_avg"]))
+            exp_avg_sqs.append(local_shard(state["exp_avg_sq"]))
             steps.append(state["step"])
         if not params:
             continue
@@ -98,12 +99,12 @@ def fused_step_local(optimizer: torch.optim.AdamW, found_inf: torch.Tensor) -> N
             torch._foreach_sub_(d_steps, [inf] * len(d_steps))
 
 
-def build_optimizer(model: nn.Module, cfg: OptimConfig, device: torch.device) -> torch.optim.AdamW:
+def build_optimizer(model: nn.Module, cfg: OptimConfig) -> torch.optim.AdamW:
     groups = parameter_groups(model, cfg.weight_decay)
     if not groups:
         raise ValueError("the model has no trainable parameters")
     optimizer = torch.optim.AdamW(groups, lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps,
-                                  **implementation_flags(cfg, device))
+                                  **implementation_flags(cfg))
     initialise_state(optimizer)
     return optimizer
 
