@@ -85,9 +85,9 @@ def build(config: Path | str = FULL, overrides: list[str] = (), layers: int | No
     torch.manual_seed(0)
     with torch.device(device):
         model = AffordanceWAM(cfg)
-    for modules, in_fp32 in fsdp_groups(model):
-        if not in_fp32:
-            for m in modules:
+    for group in fsdp_groups(model):
+        if not group.in_fp32:
+            for m in group.modules:
                 m.to(torch.bfloat16)
     return model
 

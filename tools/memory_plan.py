@@ -101,7 +101,7 @@ import itertools
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -144,18 +144,15 @@ class Unit:
 def planned_units(model: AffordanceWAM, dist_cfg=None) -> list[Unit]:
     """The FSDP2 units of ``parallelize`` for ``dist_cfg`` (a DistConfig; None: the defaults): those of
     ``fsdp_groups``, then the root (the leftovers)."""
-    blocks = dist_cfg.action_unit_blocks if dist_cfg is not None else 1
-    keep_action = dist_cfg is not None and not dist_cfg.action_reshard_after_forward
-    action_blocks = {id(b) for b in (model.action.blocks if model.action is not None else [])}
     names = {id(p): n for n, p in model.named_parameters()}
     module_names = {id(m): n for n, m in model.named_modules()}
     units, seen = [], set()
-    for modules, in_fp32 in fsdp_groups(model, blocks):
-        params = [(names[id(p)], p) for m in modules for p in m.parameters()]
+    for group in fsdp_groups(model, dist_cfg):
+        params = [(names[id(p)], p) for m in group.modules for p in m.parameters()]
         seen.update(id(p) for _, p in params)
-        first = module_names[id(modules[0])]
-        label = first + (f" +{len(modules) - 1}" if len(modules) > 1 else "")
-        units.append(Unit(label, first.split(".")[0], params, in_fp32, keep_action and id(modules[0]) in action_blocks))
+        first = module_names[id(group.modules[0])]
+        label = first + (f" +{len(group.modules) - 1}" if len(group.modules) > 1 else "")
+        units.append(Unit(label, first.split(".")[0], params, group.in_fp32, not group.reshard_after_forward))
     root = [(n, p) for n, p in model.named_parameters() if id(p) not in seen]
     units.append(Unit("<root>", "world", root, False))
     return units
@@ -472,7 +469,7 @@ def config_plan(configs: list[str], world_size: int, overrides: list[str], gpu_m
     if model.action is not None:
         action_units = [u for u in units if u.name.startswith("action.blocks")]
         unit_bytes = max(BF16 * sum(p.numel() for _, p in u.params) for u in action_units)
-        kept_units = [Unit(u.name, u.part, u.params, u.in_fp32, u.name.startswith("action.blocks")) for u in units]
+        kept_units = planned_units(model, replace(cfg.dist, action_reshard_after_forward=False))
         kept = worst_order(kept_units, shard, frozen, list(kinds), frozen_width)
         mode = cfg.dist.activation_checkpointing
         kept_peak = kept["peak"] + acts[mode]

@@ -23,6 +23,7 @@ from __future__ import annotations
 import logging
 import warnings
 from functools import partial
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -109,25 +110,40 @@ def action_block_groups(model: AffordanceWAM, blocks_per_unit: int = 1) -> list[
     return [action[i:i + size] for i in range(0, len(action), size)]
 
 
-def fsdp_groups(model: AffordanceWAM, action_unit_blocks: int = 1) -> list[tuple[list[nn.Module], bool]]:
-    """FSDP2 units below the root: (modules sharded together, computed in fp32); ``action_unit_blocks``
-    consecutive Action blocks per unit (``dist.action_unit_blocks``)."""
+class FSDPGroup(NamedTuple):
+    """One FSDP2 unit below the root: the modules sharded together, whether it computes in fp32, and whether it
+    frees its gathered parameters after forward."""
+
+    modules: list[nn.Module]
+    in_fp32: bool
+    reshard_after_forward: bool
+
+
+def fsdp_groups(model: AffordanceWAM, cfg: DistConfig | None = None) -> list[FSDPGroup]:
+    """The FSDP2 units below the root for ``cfg`` (None: DistConfig's defaults): ``dist.action_unit_blocks``
+    consecutive Action blocks per unit, kept gathered from forward to backward with
+    ``dist.action_reshard_after_forward=false``; every unit follows ``dist.reshard_after_forward``."""
+    cfg = cfg or DistConfig()
+    reshard = cfg.reshard_after_forward
     world = model.world
-    groups: list[tuple[list[nn.Module], bool]] = [([block], False) for block in world.blocks]
+    groups = [FSDPGroup([block], False, reshard) for block in world.blocks]
     embed = [world.patch_embedding, world.text_embedding]
     heads = [world.head]
     for stream in world.streams[1:]:
         patch_embedding, head = world.stream_modules(stream)
         embed.append(patch_embedding)
         heads.append(head)
-    groups += [(embed, False), ([world.time_embedding, world.time_projection], True), (heads, True)]
+    groups += [FSDPGroup(embed, False, reshard),
+               FSDPGroup([world.time_embedding, world.time_projection], True, reshard),
+               FSDPGroup(heads, True, reshard)]
     if model.action is not None:
         a = model.action
-        groups += [(run, False) for run in action_block_groups(model, action_unit_blocks)]
-        groups += [([a.action_embedding, a.state_embedding, a.text_embedding], False),
-                   ([a.time_embedding, a.time_projection, a.head], True)]
+        groups += [FSDPGroup(run, False, reshard and cfg.action_reshard_after_forward)
+                   for run in action_block_groups(model, cfg.action_unit_blocks)]
+        groups += [FSDPGroup([a.action_embedding, a.state_embedding, a.text_embedding], False, reshard),
+                   FSDPGroup([a.time_embedding, a.time_projection, a.head], True, reshard)]
     if model.codec is not None:
-        groups.append(([model.codec], True))
+        groups.append(FSDPGroup([model.codec], True, reshard))
     return groups
 
 
@@ -151,15 +167,14 @@ def apply_fsdp(model: AffordanceWAM, env: DistEnv, cfg: DistConfig) -> None:
     compute = MixedPrecisionPolicy(DTYPES[cfg.param_dtype], reduce_dtype, cast_forward_inputs=False)
     fp32 = MixedPrecisionPolicy(torch.float32, reduce_dtype, cast_forward_inputs=False)
     mesh = env.mesh if cfg.mesh == "hsdp" else env.shard_mesh
-    runs = action_block_groups(model, cfg.action_unit_blocks)
-    kept = {id(block) for run in runs for block in run if not cfg.action_reshard_after_forward}
-    groups = fsdp_groups(model, cfg.action_unit_blocks)
-    for modules, in_fp32 in groups:
-        reshard = cfg.reshard_after_forward and id(modules[0]) not in kept
-        fully_shard(modules if len(modules) > 1 else modules[0], mesh=mesh, mp_policy=fp32 if in_fp32 else compute,
-                    reshard_after_forward=reshard)
-    log.info("FSDP2: %d units and the root; the Action blocks in %d unit(s)%s", len(groups), len(runs),
-             ", kept gathered from forward to backward" if kept else "")
+    groups = fsdp_groups(model, cfg)
+    for group in groups:
+        fully_shard(group.modules if len(group.modules) > 1 else group.modules[0], mesh=mesh,
+                    mp_policy=fp32 if group.in_fp32 else compute, reshard_after_forward=group.reshard_after_forward)
+    if model.action is not None:
+        log.info("FSDP2: %d units and the root; the Action blocks in %d unit(s)%s", len(groups),
+                 len(action_block_groups(model, cfg.action_unit_blocks)),
+                 "" if cfg.action_reshard_after_forward else ", kept gathered from forward to backward")
     fully_shard(model, mesh=mesh, mp_policy=compute, reshard_after_forward=cfg.reshard_after_forward)
     # Entry points besides forward (= the objectives). Each reshards the root's own parameters when it returns, so
     # a method that uses them after calling one of these must itself be one (pytorch's register_fsdp_forward_method).
