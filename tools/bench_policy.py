@@ -390,17 +390,13 @@ def mse(predicted: np.ndarray, target: np.ndarray) -> float:
     return float(np.mean((np.asarray(predicted) - target) ** 2))
 
 
-def sampler_overrides(args: argparse.Namespace) -> dict:
-    return {k: v for k, v in (("world_steps", args.world_steps), ("action_steps", args.action_steps),
-                              ("refine_steps", args.refine_steps)) if v is not None}
-
-
 def open_loop(args: argparse.Namespace, clips: dict, ridge: Ridge, means: dict, fields_mean: dict) -> dict:
     from dataclasses import replace
 
     from tqdm import tqdm
 
     from awam_dist.infer.policy import load_policy
+    from awam_dist.infer.sampler import sampler_overrides
 
     out = {"zero": {}, "task_mean": {}, "ridge": {}}
     for split in ("train", "val"):
@@ -437,6 +433,8 @@ def open_loop(args: argparse.Namespace, clips: dict, ridge: Ridge, means: dict, 
 # ----------------------------------------------------------------------------------------------------- closed loop
 
 def eval_command(args: argparse.Namespace, variant: str) -> list[str]:
+    from awam_dist.infer.sampler import sampler_overrides  # the options given: --world/action/refine-steps
+
     cmd = [PY, str(REPO / "tools" / "eval_metaworld.py"), "--checkpoint", str(args.out / variant / "stage2"),
            "--data", str(args.out / "data"), "--tasks", ",".join(args.tasks), "--episodes", str(args.eval_episodes),
            "--seed", str(args.eval_seed), "--execute", str(args.execute), "--max-frames", str(args.max_frames),

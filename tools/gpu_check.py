@@ -46,8 +46,9 @@ from pathlib import Path
 
 import torch
 
+from tools.bench_infer import BUDGET_S, build, timed  # BUDGET_S: a 12-step chunk at 10 FPS
+
 REPO = Path(__file__).resolve().parents[1]
-BUDGET_S = 1.2  # a 12-step chunk at 10 FPS
 
 
 # ----------------------------------------------------------------------------- rows
@@ -210,35 +211,23 @@ def attention_core(device: torch.device, dtype: torch.dtype, repeats: int) -> di
         a = action_attention(aq, ak, av, wk[:, :, :visible], wv[:, :, :visible])
         ((w.float().square().sum() + a.float().square().sum()) / (w.numel() + a.numel())).backward()
 
-    def timed(fn):
-        sync(device)
-        t = time.perf_counter()
-        fn()
-        sync(device)
-        return time.perf_counter() - t
-
     for fn in (dense, decomposition):  # warm-up
         fn(), fn()
     times = {"dense": [], "decomposition": []}
     for _ in range(repeats):  # alternating
         for name, fn in (("dense", dense), ("decomposition", decomposition)):
-            times[name].append(timed(fn))
+            times[name].append(timed(fn, device))
     out = {f"{k}_s": statistics.median(v) for k, v in times.items()}
     return out
 
 
 def inference_chunk(device: torch.device, smoke: bool, mode: str, repeats: int) -> dict:
     """Median latency of one chunk (35 + 35 + 8 steps, batch 1) with the steps run as ``mode``."""
-    from awam_dist.config import SamplerConfig, load_config
+    from awam_dist.config import SamplerConfig
     from awam_dist.infer.sampler import compile_steps, generate
-    from awam_dist.model.awam import AffordanceWAM
 
     config = "configs/model/toy.yaml" if smoke else "configs/model/awam_5b.yaml"
-    torch.manual_seed(0)
-    with torch.device(device):
-        model = AffordanceWAM(load_config(REPO / config).model)
-    model = model.to(torch.float32 if smoke else torch.bfloat16).eval()
-    compile_steps(model, mode)
+    model = compile_steps(build(config, [], device, torch.float32 if smoke else torch.bfloat16), mode)
     x = model.example_batch(1, generator=torch.Generator().manual_seed(0), text_tokens=64, device=device)
     history, text, state = x["rgb"][:, :, : model.cfg.history_slots], x["text"], x["state"]
     sampler = SamplerConfig()
@@ -250,13 +239,7 @@ def inference_chunk(device: torch.device, smoke: bool, mode: str, repeats: int) 
     chunk(), chunk()  # warm-up (compilation, CUDA-graph recording)
     sync(device)
     warm = time.perf_counter() - start
-    times = []
-    for _ in range(repeats):
-        sync(device)
-        t = time.perf_counter()
-        chunk()
-        sync(device)
-        times.append(time.perf_counter() - t)
+    times = [timed(chunk, device) for _ in range(repeats)]
     return {"latency_s": statistics.median(times), "warmup_s": warm,
             "mem_peak_gib": torch.cuda.max_memory_allocated(device) / 2**30 if device.type == "cuda" else None}
 
