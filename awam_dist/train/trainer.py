@@ -175,24 +175,16 @@ def finite_terms(sums: torch.Tensor) -> torch.Tensor:
 
 
 def terms_from_values(values: list[float], counts: list[int], env: DistEnv) -> dict:
-    """The logged means of :func:`reduce_terms_on_device`'s values, read on the host; checks the SPMD guard."""
+    """The logged means of :func:`reduce_terms_on_device`'s values, read on the host: over all ranks and
+    micro-batches, loss_action over robot micro-batches only (absent if none), 'bad_samples' summed over ranks.
+    Checks the SPMD rule: a rank that ran other kinds than the rest stops every rank here with an error instead
+    of hanging in a later collective."""
     if values[-2] != -values[-1]:
         raise RuntimeError("ranks ran different micro-batch kinds in one step (the SPMD rule of DESIGN section 3 "
                            "is broken): the kind sequence must come from data/sampler.py alone")
     means = {name: values[i] / (counts[i] * env.world_size) for i, name in enumerate(TERMS) if counts[i]}
     costs = {name: values[len(TERMS) + i] / env.world_size for i, name in enumerate(COSTS) if counts[len(TERMS) + i]}
     return {**means, **costs, "bad_samples": int(values[len(TERMS) + len(COSTS)])}
-
-
-def reduce_terms(terms: list[tuple[str, dict[str, torch.Tensor]]], env: DistEnv, bad_samples: int) -> dict:
-    """Means over all ranks and micro-batches; loss_action over robot micro-batches only (absent if none);
-    'bad_samples' summed over ranks (read now; the training loop reads them once per ``log.every`` steps).
-
-    Also checks the SPMD rule at run time: every rank must have run the same kinds, or the step stops
-    with an error instead of hanging in a later collective.
-    """
-    sums, counts = reduce_terms_on_device(terms, env, bad_samples)
-    return terms_from_values(read_values([sums])[0], counts, env)
 
 
 @dataclass

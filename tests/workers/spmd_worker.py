@@ -18,7 +18,8 @@ from awam_dist.data.sampler import HUMAN, ROBOT, batch_kinds
 from awam_dist.data.synthetic import SyntheticSource
 from awam_dist.distributed.engine import FSDP2Engine
 from awam_dist.distributed.env import finish, setup
-from awam_dist.train.trainer import parts_pending, reduce_terms
+from awam_dist.train.metrics import read_values
+from awam_dist.train.trainer import parts_pending, reduce_terms_on_device, terms_from_values
 
 
 def main() -> None:
@@ -46,7 +47,8 @@ def main() -> None:
     terms = {"loss": torch.ones(()), "loss_rgb": torch.ones(())}
     kinds = [ROBOT, HUMAN] if env.rank == 1 else [HUMAN, ROBOT]
     try:
-        reduce_terms([(kind, terms) for kind in kinds], env, bad_samples=0)
+        sums, counts = reduce_terms_on_device([(kind, terms) for kind in kinds], env, bad_samples=0)
+        terms_from_values(read_values([sums])[0], counts, env)  # the trainer's log read, where the guard is checked
         guard = "no error"
     except RuntimeError as exc:
         guard = str(exc)
