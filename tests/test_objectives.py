@@ -18,10 +18,14 @@ def test_calibration_trains_the_codec_alone(generator):
     model = random_model()
     calls = []
     model.world.register_forward_hook(lambda *_: calls.append("world"))
-    terms = model(model.example_batch(2, generator=generator), objective="calibration")
+    batch = model.example_batch(2, generator=generator)
+    terms = model(batch, objective="calibration")
     terms["loss"].backward()
-    assert set(terms) == {"loss", "loss_rec"} and calls == []
+    assert set(terms) == {"loss", "loss_rec", "rec_zero"} and calls == []
     assert _grad_parts(model) == {"codec"}
+    assert torch.allclose(terms["rec_zero"], (batch["afd"].float() ** 2).mean()) and terms["rec_zero"] > 0
+    empty = {**batch, "afd": torch.zeros_like(batch["afd"])}
+    assert model(empty, objective="calibration")["rec_zero"] == 0  # an empty field: an all-zero output is exact
 
 
 def test_predicted_world_integrates_the_world_expert_without_gradient(generator):

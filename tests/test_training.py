@@ -23,7 +23,8 @@ CURRICULUM = ("train.steps=9", "checkpoint.every=3", "train.micro_batch_size=1",
 @pytest.fixture(scope="module")
 def stage1(tmp_path_factory):
     run = tmp_path_factory.mktemp("stage1")
-    launch(2, run, *CURRICULUM)
+    proc = launch(2, run, *CURRICULUM)
+    (run / "launch.stderr").write_text(proc.stderr)
     return run
 
 
@@ -37,10 +38,14 @@ def test_stage1_metrics_show_the_curriculum(stage1):
         robot_paths = [p for k, p in zip(r["kind"], r["path"]) if k == "robot"]
         if r["phase"] == "calibration":
             assert set(r["path"]) == {"codec"} and set(r) >= {"loss_rec"} and "loss_rgb" not in r
+            assert r["rec_zero"] > 0
         elif r["phase"] == "world_warmup":
             assert set(r["path"]) == {"world"} and "loss_action" not in r and "loss_rgb" in r
         else:
             assert robot_paths[0] in ("joint", "fixed-predicted") and "loss_action" in r
+    # 2 calibration updates teach the codec nothing: the check at their end says so, once
+    assert (stage1 / "launch.stderr").read_text().count("codec calibration ended at step 2") == 1
+    assert rows[1]["loss_rec"] > 0.5 * rows[1]["rec_zero"]
     lambdas = [r["lambda_action"] for r in rows]
     assert lambdas[:5] == [0, 0, 0, 0, 0] and lambdas[5:] == [0.25, 0.5, 0.75, 1.0]
     assert any(p == "fixed-predicted" for r in rows for p in r["path"])  # p_joint starts at 0

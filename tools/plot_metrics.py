@@ -5,7 +5,8 @@
 Each run directory becomes one column of panels: the World flow losses (train, thin; and
 validation, thick with markers: ``val_loss_rgb``, ``val_loss_afd``, ``val_loss_heat``), the
 Action loss (train ``loss_action`` where a robot micro-batch ran, and ``val_loss_action``),
-the codec reconstruction loss, and the curriculum (``lambda_action``, ``p_joint``, ``p_sync``,
+the codec reconstruction loss (beside an all-zero output's during calibration: a codec
+still at that line has not learned the peaks), and the curriculum (``lambda_action``, ``p_joint``, ``p_sync``,
 ``p_predicted_world``) with the phases shaded. The summary prints, per run and validation
 term, the first and last values and their ratio (how far the loss fell), then where the
 run's metrics, previews and checkpoints are.
@@ -69,6 +70,7 @@ def plot(runs: list[tuple[Path, list[dict]]], out: Path) -> None:
                     label="val loss_action")
         rec.plot(*series(rows, "loss_rec"), color="tab:purple", alpha=0.35, lw=0.8, label="train loss_rec")
         rec.plot(*series(rows, "val_loss_rec"), color="tab:purple", lw=2, marker="o", ms=3, label="val loss_rec")
+        rec.plot(*series(rows, "rec_zero"), color="tab:gray", ls="--", lw=0.8, label="all-zero output (calibration)")
         for term in CURRICULUM:
             curriculum.plot(*series(rows, term), lw=1.5, label=term)
         curriculum.set_ylim(-0.05, 1.05)

@@ -64,8 +64,23 @@ from awam_dist.train.validation import Validator, validation_sources
 
 log = logging.getLogger(__name__)
 
-TERMS = ("loss", "loss_rgb", "loss_afd", "loss_heat", "loss_rec", "loss_action")
+TERMS = ("loss", "loss_rgb", "loss_afd", "loss_heat", "loss_rec", "loss_action", "rec_zero")
+CALIBRATED = 0.5  # a calibrated codec's reconstruction MSE is below this fraction of an all-zero output's
 COSTS = ("predicted_world_s",)  # summed over a step's micro-batches (then averaged over ranks)
+
+
+def check_calibration(row: dict) -> None:
+    """At the last calibration update: warn if the codec still reconstructs the fields about as well as an all-zero
+    output. Fields are mostly empty, so a codec first learns to output nothing and only later the peaks, and its
+    latent (the afd flow target) changes a lot when it does: a World trained on it before is trained on a moving
+    target (measured on configs/stage1_small.yaml: 20 calibration updates left the codec there, and its
+    World-only warmup was spent on that latent; it learns the peaks at about 200)."""
+    rec, zero = row.get("loss_rec"), row.get("rec_zero")
+    if rec is not None and zero and rec > CALIBRATED * zero:
+        log.warning("codec calibration ended at step %d with reconstruction MSE %.3g, %.0f%% of an all-zero "
+                    "output's %.3g: the codec has not learned the affordance peaks yet, and the World will train on "
+                    "an afd latent that is still changing; raise schedule.calibration_steps", row["step"], rec,
+                    100 * rec / zero, zero)
 
 
 class TooManySkippedSteps(RuntimeError):
@@ -425,6 +440,9 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
                 rows[-1][0].update(validator.preview(engine.module, state.step))
             for row, skipped_in_row in rows:
                 metrics.write(row)
+                if env.is_main and row["phase"] == curriculum.CALIBRATION and (
+                        row["step"] == cfg.schedule.calibration_steps):
+                    check_calibration(row)
                 if skipped_in_row >= cfg.train.max_skipped_in_row:
                     raise TooManySkippedSteps(f"{skipped_in_row} steps in a row had a non-finite loss or gradient "
                                               f"(last at step {row['step']}); see {metrics.path}")
