@@ -67,6 +67,20 @@ def test_baselines_and_peak_errors():
     shifted = np.roll(clips[1]["afd"].numpy(), 4, axis=2)  # 4 px to the right
     assert bp.peak_error(shifted, clips[1]["afd"].numpy(), [True] * 12) == [4.0] * 12
 
+    class ShiftingCodec(torch.nn.Module):  # the fields themselves as latent; decoding moves them by `shift` px
+        def __init__(self, shift):
+            super().__init__()
+            self.shift, self.scale = shift, torch.nn.Parameter(torch.ones(()))
+
+        def encode(self, fields):
+            return fields * self.scale
+
+        def decode(self, latent):
+            return torch.roll(latent, self.shift, dims=-1)
+
+    assert bp.codec_peak_error(ShiftingCodec(0), clips[:3], batch=2) == 0.0
+    assert bp.codec_peak_error(ShiftingCodec(3), clips[:3], batch=2) == 3.0
+
 
 def test_report_table_and_plot(tmp_path):
     tasks = ["reach-v3", "push-v3"]
@@ -76,7 +90,7 @@ def test_report_table_and_plot(tmp_path):
                "scripted": {"rate": 1.0, "successes": 4, "episodes": 4}}
     cl = {v: {"tasks": cl_tasks, "overall": overall, "sampler": {}} for v in bp.VARIANTS}
     cl["ridge"] = {"tasks": {t: {"rate": 0.25} for t in tasks}, "overall": {"rate": 0.25}}
-    ol = {"full": {"train": 0.2, "val": 0.3, "afd_peak_error_px": 2.0}, "no_affordance": {"train": 0.25, "val": 0.35},
+    ol = {"full": {"train": 0.2, "val": 0.3, "afd_peak_error_px": 2.0, "codec_peak_error_px": 0.5}, "no_affordance": {"train": 0.25, "val": 0.35},
           "ridge": {"train": 0.3, "val": 0.4}, "task_mean": {"train": 0.5, "val": 0.5, "afd_peak_error_px": 3.0},
           "zero": {"train": 1.0, "val": 1.0}}
     args = argparse.Namespace(tasks=tasks, preset="tiny", episodes=1, val_episodes=1, eval_episodes=2, eval_seed=1000,
@@ -89,6 +103,7 @@ def test_report_table_and_plot(tmp_path):
     assert report["task_list"] == tasks and report["seconds"] == 12.0 and report["full"]["tasks"]["push-v3"] == 0.5
     text = bp.table(report)
     assert "no_affordance" in text and "0.300" in text and "scripted" in text
+    assert report["full"]["codec_peak_error_px"] == 0.5 and "reconstruction of the held-out fields: 0.50 px" in text
     bp.plot(report, tmp_path / "bench.png")
     assert (tmp_path / "bench.png").stat().st_size > 1000
     # a lever study trains one variant (--variants full): its report, table and plot leave the other out
@@ -100,11 +115,14 @@ def test_report_table_and_plot(tmp_path):
 
 
 def test_training_commands_give_both_variants_the_same_budget(tmp_path):
-    args = bp.parse(["--out", str(tmp_path), "--stage1-steps", "7", "--stage2-steps", "5"])
+    args = bp.parse(["--out", str(tmp_path), "--stage1-steps", "7", "--stage2-steps", "5", "schedule.calibration_steps=3"])
     full, ablated = bp.train_commands(args, "full"), bp.train_commands(args, "no_affordance")
     assert str(bp.ABLATION) in ablated[0] and str(bp.ABLATION) in ablated[1] and str(bp.ABLATION) not in full[0]
+    # the ablation skips the 3 codec-only updates: both train 4 expert updates in Stage I and 5 in Stage II
+    assert bp.steps_of(full[0]) == 7 and bp.config_of(full[0]).schedule.calibration_steps == 3
+    assert bp.steps_of(ablated[0]) == 4 and bp.config_of(ablated[0]).schedule.calibration_steps == 0
     for cmds in (full, ablated):
-        assert bp.steps_of(cmds[0]) == 7 and bp.steps_of(cmds[1]) == 5
+        assert bp.steps_of(cmds[1]) == 5
         assert any(a.startswith("run.init_from=") and a.endswith("stage1") for a in cmds[1])
     layers = [c for i, c in enumerate(ablated[1]) if ablated[1][i - 1] == "--config"]
     assert load_config(layers).train.freeze == ["world"]

@@ -15,7 +15,8 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
    machine); finished shards are skipped, and a last pass without ``--part`` writes stats.json.
 2. **Training** (``OUT/full/{stage1,stage2}``, ``OUT/no_affordance/{stage1,stage2}``): launch/stage1.py
    then launch/stage2.py with configs/stage{1,2}_small.yaml, the ablation with
-   configs/ablations/no_affordance.yaml layered on both, the same steps and batch (the same budget);
+   configs/ablations/no_affordance.yaml layered on both, the same batch and the same expert updates (the
+   same budget: the ablation has no codec and skips the full model's codec-only calibration updates);
    ``OUT/data_stage{1,2}.yaml`` are the layers that point the configs at ``OUT/data``. The two variants
    train at the same time, one single-process chain each with ``--jobs // 2`` threads (a variant starts
    its Stage II when its own Stage I is done, and in a whole run its closed-loop evaluation when its Stage
@@ -231,8 +232,11 @@ def train_commands(args: argparse.Namespace, variant: str) -> list[list[str]]:
         cmd1.append(f"train.steps={args.stage1_steps}")
     if args.stage2_steps:
         cmd2.append(f"train.steps={args.stage2_steps}")
-    if variant == "no_affordance":  # after any override: the ablation has no codec to calibrate
-        cmd1.append("schedule.calibration_steps=0")
+    if variant == "no_affordance":
+        # after any override: the ablation has no codec to calibrate, and skips the full model's codec-only
+        # updates, so that both train the same World warmup and Action phase (the same expert budget)
+        full = config_of(train_commands(args, "full")[0])
+        cmd1 += ["schedule.calibration_steps=0", f"train.steps={max(1, full.train.steps - full.schedule.calibration_steps)}"]
         cmd2.append("schedule.calibration_steps=0")
     return [cmd1, cmd2]
 
@@ -251,12 +255,17 @@ def last_step(run_dir: Path) -> int:
     return step
 
 
-def steps_of(cmd: list[str]) -> int:
+def config_of(cmd: list[str]):
+    """The config that a launcher command trains with (its --config layers and overrides)."""
     from awam_dist.config import load_config
 
     configs = [cmd[i + 1] for i, a in enumerate(cmd) if a == "--config"]
     overrides = [a for a in cmd if "=" in a and not a.startswith("-")]
-    return load_config(configs, overrides).train.steps
+    return load_config(configs, overrides)
+
+
+def steps_of(cmd: list[str]) -> int:
+    return config_of(cmd).train.steps
 
 
 def train(args: argparse.Namespace) -> None:
@@ -386,6 +395,22 @@ def predict_clips(policy, samples: list[dict], seed: int = 0, batch: int = 8):
     return np.concatenate(chunks), (np.concatenate(fields) if fields else None)
 
 
+def codec_peak_error(codec, samples: list[dict], batch: int = 32) -> float | None:
+    """The afd peak error of the trained codec's own reconstruction of the targets: the floor that the predicted
+    World's afd (decoded by the same codec) can reach."""
+    import torch
+
+    errors = []
+    with torch.inference_mode():
+        for start in range(0, len(samples), batch):
+            part = samples[start:start + batch]
+            dtype = next(codec.parameters()).dtype
+            fields = codec.decode(codec.encode(torch.stack([s["afd"] for s in part]).to(dtype))).float().numpy()
+            for s, f in zip(part, fields):
+                errors += peak_error(f, s["afd"].numpy(), s["meta"].get("afd_valid", [True] * len(f)))
+    return float(np.mean(errors)) if errors else None
+
+
 def mse(predicted: np.ndarray, target: np.ndarray) -> float:
     return float(np.mean((np.asarray(predicted) - target) ** 2))
 
@@ -425,6 +450,8 @@ def open_loop(args: argparse.Namespace, clips: dict, ridge: Ridge, means: dict, 
                     if "afd" in s:
                         errors += peak_error(f, s["afd"].numpy(), s["meta"].get("afd_valid", [True] * 12))
                 row["afd_peak_error_px"] = float(np.mean(errors)) if errors else None
+        if policy.model.codec is not None:
+            row["codec_peak_error_px"] = codec_peak_error(policy.model.codec, with_field)
         out[variant] = row
     bar.close()
     return out
@@ -509,8 +536,9 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
         row = {"val_mse": ol[variant]["val"], "train_mse": ol[variant]["train"],
                "success": rate(cl[variant]["overall"]["policy"]),
                "tasks": {t: rate(r["policy"]) for t, r in cl[variant]["tasks"].items()}}
-        if ol[variant].get("afd_peak_error_px") is not None:
-            row["afd_peak_error_px"] = ol[variant]["afd_peak_error_px"]
+        for key in ("afd_peak_error_px", "codec_peak_error_px"):
+            if ol[variant].get(key) is not None:
+                row[key] = ol[variant][key]
         report[variant] = row
     scripted = cl[args.variants[0]]  # every eval_metaworld run scores the scripted expert on the same episodes
     report.update({
@@ -547,6 +575,9 @@ def table(report: dict) -> str:
     lines = ["| " + " | ".join(str(c).ljust(w) for c, w in zip(head, widths)) + " |",
              "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
     lines += ["| " + " | ".join(str(c).ljust(w) for c, w in zip(row, widths)) + " |" for row in rows]
+    if report.get("full", {}).get("codec_peak_error_px") is not None:
+        lines.append(f"afd codec's own reconstruction of the held-out fields: {report['full']['codec_peak_error_px']:.2f} px "
+                     "(the floor for the predicted World's afd)")
     return "\n".join(lines)
 
 
@@ -573,7 +604,8 @@ def plot(report: dict, path: Path) -> None:
     axes[1].set_title("held-out action MSE (normalised)", fontsize=9)
     axes[1].tick_params(axis="x", labelrotation=45, labelsize=7)
     afd = [("full", report.get("full", {}).get("afd_peak_error_px")),
-           ("task-mean field", report["task_mean"]["afd_peak_error_px"])]
+           ("task-mean field", report["task_mean"]["afd_peak_error_px"]),
+           ("codec recon", report.get("full", {}).get("codec_peak_error_px"))]
     axes[2].bar([a for a, _ in afd], [b or 0.0 for _, b in afd], color="tab:olive")
     axes[2].set_title("afd peak error (px)", fontsize=9)
     axes[2].tick_params(axis="x", labelsize=7)
