@@ -84,10 +84,10 @@ def test_baselines_and_peak_errors():
 
 def test_report_table_and_plot(tmp_path):
     tasks = ["reach-v3", "push-v3"]
-    cl_tasks = {t: {"policy": {"rate": 0.5, "successes": 1, "episodes": 2},
-                    "scripted": {"rate": 1.0, "successes": 2, "episodes": 2}} for t in tasks}
-    overall = {"policy": {"rate": 0.5, "successes": 2, "episodes": 4},
-               "scripted": {"rate": 1.0, "successes": 4, "episodes": 4}}
+    cl_tasks = {t: {"policy": {"rate": 0.5, "successes": 1, "episodes": 2, "closest_cm": 4.0},
+                    "scripted": {"rate": 1.0, "successes": 2, "episodes": 2, "closest_cm": 1.0}} for t in tasks}
+    overall = {"policy": {"rate": 0.5, "successes": 2, "episodes": 4, "closest_cm": 4.0},
+               "scripted": {"rate": 1.0, "successes": 4, "episodes": 4, "closest_cm": 1.0}}
     cl = {v: {"tasks": cl_tasks, "overall": overall, "sampler": {}} for v in bp.VARIANTS}
     cl["ridge"] = {"tasks": {t: {"rate": 0.25} for t in tasks}, "overall": {"rate": 0.25}}
     ol = {"full": {"train": 0.2, "val": 0.3, "afd_peak_error_px": 2.0, "codec_peak_error_px": 0.5}, "no_affordance": {"train": 0.25, "val": 0.35},
@@ -103,6 +103,8 @@ def test_report_table_and_plot(tmp_path):
     assert report["task_list"] == tasks and report["seconds"] == 12.0 and report["full"]["tasks"]["push-v3"] == 0.5
     text = bp.table(report)
     assert "no_affordance" in text and "0.300" in text and "scripted" in text
+    assert report["full"]["closest_cm"] == 4.0 and report["scripted"]["tasks_closest_cm"]["push-v3"] == 1.0
+    assert report["ridge"]["closest_cm"] is None and "closest (cm)" in text  # a ridge row from before the measure
     assert report["full"]["codec_peak_error_px"] == 0.5 and "reconstruction of the held-out fields: 0.50 px" in text
     bp.plot(report, tmp_path / "bench.png")
     assert (tmp_path / "bench.png").stat().st_size > 1000

@@ -49,3 +49,18 @@ def test_eval_runs_the_toy_policy_and_the_scripted_baseline(toy_run, tmp_path):
         main(["--server", bare.url, "--out", str(tmp_path / "x.json"), *EPISODES])
     with pytest.raises(SystemExit):
         main(["--server", server.url, "--checkpoint", str(toy_run), "--out", str(tmp_path / "x.json")])
+
+
+def test_closest_approach_tells_a_policy_that_reaches_from_one_that_stays():
+    import numpy as np
+
+    from awam_dist.data.sources.metaworld import RecordSettings
+    from tools.eval_metaworld import rates, run_episode
+
+    settings = RecordSettings(height=32, width=32)
+    expert = run_episode("reach-v3", 0, 1000, None, settings, 5, 40, 4)
+    still = run_episode("reach-v3", 0, 1000, lambda frames, instruction, state: np.zeros((12, 7)), settings, 5, 40, 4)
+    # reach-v3 succeeds within 5 cm of the goal; holding still keeps the starting distance (the same placement)
+    assert expert["success"] and expert["closest_cm"] < 5.0
+    assert not still["success"] and still["closest_cm"] > 2 * expert["closest_cm"] and still["closest_cm"] > 5.0
+    assert rates([expert, still])["closest_cm"] == round((expert["closest_cm"] + still["closest_cm"]) / 2, 2)

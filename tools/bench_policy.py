@@ -35,7 +35,8 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
    then asked again).
 
 Writes ``OUT/report.json`` (the keys of issue 13; MSE on normalised actions of held-out clips, rates in
-[0, 1]), ``OUT/bench.png`` (success per task and policy, beside the MSE and afd panels) and prints one
+[0, 1]; ``closest_cm``: eval_metaworld's mean closest approach of the gripper to the task's point, overall
+and per task), ``OUT/bench.png`` (success per task and policy, beside the MSE and afd panels) and prints one
 table. One training seed (``--seed``) per run; a second seed is a second run (``--seed 1``, another
 ``--out``; a copy of ``OUT/data`` skips the build).
 """
@@ -503,7 +504,9 @@ def ridge_closed_loop(args: argparse.Namespace, ridge: Ridge) -> dict:
     bar.close()
     wins = sum(r["successes"] for r in rows.values())
     total = sum(r["episodes"] for r in rows.values())
-    return {"tasks": rows, "overall": {"successes": wins, "episodes": total, "rate": wins / total}}
+    closest = sum(r["closest_cm"] * r["episodes"] for r in rows.values()) / total
+    return {"tasks": rows, "overall": {"successes": wins, "episodes": total, "rate": wins / total,
+                                       "closest_cm": round(closest, 2)}}
 
 
 def evaluated(args: argparse.Namespace, variant: str) -> bool:
@@ -530,12 +533,19 @@ def rate(row: dict) -> float:
     return float(row["rate"])
 
 
+def closest(row: dict) -> float | None:
+    """The mean closest approach (cm) of a closed-loop row (None in an eval.json from before it was measured)."""
+    return row.get("closest_cm")
+
+
 def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) -> dict:
     report = {}
     for variant in args.variants:
         row = {"val_mse": ol[variant]["val"], "train_mse": ol[variant]["train"],
                "success": rate(cl[variant]["overall"]["policy"]),
-               "tasks": {t: rate(r["policy"]) for t, r in cl[variant]["tasks"].items()}}
+               "tasks": {t: rate(r["policy"]) for t, r in cl[variant]["tasks"].items()},
+               "closest_cm": closest(cl[variant]["overall"]["policy"]),
+               "tasks_closest_cm": {t: closest(r["policy"]) for t, r in cl[variant]["tasks"].items()}}
         for key in ("afd_peak_error_px", "codec_peak_error_px"):
             if ol[variant].get(key) is not None:
                 row[key] = ol[variant][key]
@@ -544,12 +554,16 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
     report.update({
         "ridge": {"val_mse": ol["ridge"]["val"], "train_mse": ol["ridge"]["train"],
                   "success": rate(cl["ridge"]["overall"]),
-                  "tasks": {t: rate(r) for t, r in cl["ridge"]["tasks"].items()}},
+                  "tasks": {t: rate(r) for t, r in cl["ridge"]["tasks"].items()},
+                  "closest_cm": closest(cl["ridge"]["overall"]),
+                  "tasks_closest_cm": {t: closest(r) for t, r in cl["ridge"]["tasks"].items()}},
         "task_mean": {"val_mse": ol["task_mean"]["val"], "train_mse": ol["task_mean"]["train"],
                       "afd_peak_error_px": ol["task_mean"]["afd_peak_error_px"]},
         "zero": {"val_mse": ol["zero"]["val"], "train_mse": ol["zero"]["train"]},
         "scripted": {"success": rate(scripted["overall"]["scripted"]),
-                     "tasks": {t: rate(r["scripted"]) for t, r in scripted["tasks"].items()}},
+                     "tasks": {t: rate(r["scripted"]) for t, r in scripted["tasks"].items()},
+                     "closest_cm": closest(scripted["overall"]["scripted"]),
+                     "tasks_closest_cm": {t: closest(r["scripted"]) for t, r in scripted["tasks"].items()}},
         "task_list": list(args.tasks), "seconds": round(seconds, 1),
         "settings": {"preset": args.preset, "episodes": args.episodes, "val_episodes": args.val_episodes,
                      "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed, "execute": args.execute,
@@ -565,12 +579,13 @@ def table(report: dict) -> str:
         return "-" if v is None else fmt.format(v)
 
     tasks = report["task_list"]
-    head = ["", "train MSE", "held-out MSE", "afd peak err (px)", "success", *tasks]
+    head = ["", "train MSE", "held-out MSE", "afd peak err (px)", "success", *tasks, "closest (cm)"]
     rows = []
     for name in (*[v for v in VARIANTS if v in report], "ridge", "task_mean", "zero", "scripted"):
         r = report[name]
         rows.append([name, f(r.get("train_mse")), f(r.get("val_mse")), f(r.get("afd_peak_error_px"), "{:.2f}"),
-                     f(r.get("success"), "{:.2f}"), *[f(r.get("tasks", {}).get(t), "{:.2f}") for t in tasks]])
+                     f(r.get("success"), "{:.2f}"), *[f(r.get("tasks", {}).get(t), "{:.2f}") for t in tasks],
+                     f(r.get("closest_cm"), "{:.1f}")])
     widths = [max(len(str(row[i])) for row in [head, *rows]) for i in range(len(head))]
     lines = ["| " + " | ".join(str(c).ljust(w) for c, w in zip(head, widths)) + " |",
              "|" + "|".join("-" * (w + 2) for w in widths) + "|"]

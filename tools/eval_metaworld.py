@@ -26,8 +26,12 @@ frames (frame 0 repeated before the start, as the training clips do) and the pro
 Receding horizon: of each 12-step chunk the first ``--execute`` actions run, then the policy
 is asked again. The 7-D action maps back to MetaWorld's ``(dx, dy, dz, grip)`` (dimensions 0,
 1, 2 and 6, clipped to [-1, 1]). An episode succeeds when MetaWorld reports success within
-``--max-frames`` frames. Writes per-task and overall success rates with episode counts, seeds
-and settings as JSON, and prints a table.
+``--max-frames`` frames. Beside success, each episode records ``closest_cm``: the closest the
+gripper's tool centre came to the task's point (the affordance annotation's point: the puck, the
+drawer handle, the button, reach's goal), until success or the end, a graded measure that 6
+episodes of success or failure cannot give (did the policy at least reach the object?). Writes
+per-task and overall success rates and mean closest approach with episode counts, seeds and
+settings as JSON, and prints a table.
 """
 
 from __future__ import annotations
@@ -45,7 +49,7 @@ from tqdm import tqdm
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 from awam_dist.data.sources.metaworld import (RecordSettings, Recorder, episode_seeds, make_env,  # noqa: E402
-                                              proprio, scripted_policy, task_spec)
+                                              proprio, scripted_policy, target_point, task_spec)
 from awam_dist.infer.client import PolicyClient  # noqa: E402
 from awam_dist.infer.sampler import add_sampler_arguments, sampler_overrides  # noqa: E402
 
@@ -66,6 +70,7 @@ def run_episode(task: str, index: int, seed: int, act, settings: RecordSettings,
     obs, _ = env.reset(seed=reset_seed)
     recorder = Recorder(env, [settings.robot_camera], settings.height, settings.width)
     frames, plan, queries, success = [], [], 0, None
+    closest = float(np.linalg.norm(env.tcp_center - target_point(env, obs, task)))
     try:
         for n in range(max_frames):
             frames.append(recorder.rgb(settings.robot_camera))
@@ -79,6 +84,7 @@ def run_episode(task: str, index: int, seed: int, act, settings: RecordSettings,
                 action = metaworld_action(plan.pop(0))
             for _ in range(settings.steps_per_frame):
                 obs, _, _, _, info = env.step(action)
+                closest = min(closest, float(np.linalg.norm(env.tcp_center - target_point(env, obs, task))))
                 if info.get("success"):
                     success = n + 1
                     break
@@ -88,12 +94,16 @@ def run_episode(task: str, index: int, seed: int, act, settings: RecordSettings,
         recorder.close()
         env.close()
     return {"task": task, "episode": index, "variant": variant, "reset_seed": reset_seed, "instruction": instruction,
-            "success": success is not None, "success_frame": success, "queries": queries}
+            "success": success is not None, "success_frame": success, "queries": queries,
+            "closest_cm": round(100 * closest, 2)}
 
 
 def rates(episodes: list[dict]) -> dict:
+    """Successes and rate, and the mean closest approach of the gripper to the task's point (cm)."""
     wins = sum(e["success"] for e in episodes)
-    return {"successes": wins, "episodes": len(episodes), "rate": wins / len(episodes) if episodes else None}
+    closest = [e["closest_cm"] for e in episodes if e.get("closest_cm") is not None]
+    return {"successes": wins, "episodes": len(episodes), "rate": wins / len(episodes) if episodes else None,
+            "closest_cm": round(float(np.mean(closest)), 2) if closest else None}
 
 
 def observation_settings(metadata: dict, url: str) -> tuple[int, RecordSettings]:
@@ -130,10 +140,12 @@ def recorded_settings(settings: RecordSettings, build: Path | None) -> RecordSet
 
 
 def table(report: dict) -> str:
-    lines = [f"{'task':<18} {'policy':>16} {'scripted expert':>16}"]
+    lines = [f"{'task':<18} {'policy':>16} {'scripted expert':>16}   closest approach (cm): policy / scripted"]
     for task, row in [*report["tasks"].items(), ("overall", report["overall"])]:
         cells = [f"{r['rate']:.2f} ({r['successes']}/{r['episodes']})" for r in (row["policy"], row["scripted"])]
-        lines.append(f"{task:<18} {cells[0]:>16} {cells[1]:>16}")
+        closest = " / ".join("-" if r.get("closest_cm") is None else f"{r['closest_cm']:.1f}"
+                             for r in (row["policy"], row["scripted"]))
+        lines.append(f"{task:<18} {cells[0]:>16} {cells[1]:>16}   {closest}")
     return "\n".join(lines)
 
 
