@@ -90,7 +90,8 @@ def test_report_table_and_plot(tmp_path):
                "scripted": {"rate": 1.0, "successes": 4, "episodes": 4, "closest_cm": 1.0}}
     cl = {v: {"tasks": cl_tasks, "overall": overall, "sampler": {}} for v in bp.VARIANTS}
     cl["ridge"] = {"tasks": {t: {"rate": 0.25} for t in tasks}, "overall": {"rate": 0.25}}
-    ol = {"full": {"train": 0.2, "val": 0.3, "afd_peak_error_px": 2.0, "codec_peak_error_px": 0.5}, "no_affordance": {"train": 0.25, "val": 0.35},
+    ol = {"full": {"train": 0.2, "val": 0.3, "afd_peak_error_px": 2.0, "afd_peak_error_median_px": 1.0,
+                   "codec_peak_error_px": 0.5}, "no_affordance": {"train": 0.25, "val": 0.35},
           "ridge": {"train": 0.3, "val": 0.4}, "task_mean": {"train": 0.5, "val": 0.5, "afd_peak_error_px": 3.0},
           "zero": {"train": 1.0, "val": 1.0}}
     args = argparse.Namespace(tasks=tasks, preset="tiny", episodes=1, val_episodes=1, eval_episodes=2, eval_seed=1000,
@@ -103,6 +104,8 @@ def test_report_table_and_plot(tmp_path):
     assert report["task_list"] == tasks and report["seconds"] == 12.0 and report["full"]["tasks"]["push-v3"] == 0.5
     text = bp.table(report)
     assert "no_affordance" in text and "0.300" in text and "scripted" in text
+    assert "| 2.00 (median 1.0) " in text and "| 3.00 " in text  # the mean field's row has no median here
+    assert bp.peak_summary([1.0, 2.0, 9.0]) == {"afd_peak_error_px": 4.0, "afd_peak_error_median_px": 2.0}
     assert report["full"]["closest_cm"] == 4.0 and report["scripted"]["tasks_closest_cm"]["push-v3"] == 1.0
     assert report["ridge"]["closest_cm"] is None and "closest (cm)" in text  # a ridge row from before the measure
     assert report["full"]["codec_peak_error_px"] == 0.5 and "reconstruction of the held-out fields: 0.50 px" in text

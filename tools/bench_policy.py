@@ -396,6 +396,14 @@ def predict_clips(policy, samples: list[dict], seed: int = 0, batch: int = 8):
     return np.concatenate(chunks), (np.concatenate(fields) if fields else None)
 
 
+def peak_summary(errors: list[float]) -> dict:
+    """The mean peak error (the issue's figure) and the median: a flat predicted field puts its argmax anywhere,
+    often on the border, and such frames dominate the mean while the median shows where the peaks usually land."""
+    if not errors:
+        return {"afd_peak_error_px": None}
+    return {"afd_peak_error_px": float(np.mean(errors)), "afd_peak_error_median_px": float(np.median(errors))}
+
+
 def codec_peak_error(codec, samples: list[dict], batch: int = 32) -> float | None:
     """The afd peak error of the trained codec's own reconstruction of the targets: the floor that the predicted
     World's afd (decoded by the same codec) can reach."""
@@ -435,7 +443,7 @@ def open_loop(args: argparse.Namespace, clips: dict, ridge: Ridge, means: dict, 
     base = []
     for s in with_field:
         base += peak_error(fields_mean[task_of(s)], s["afd"].numpy(), s["meta"].get("afd_valid", [True] * 12))
-    out["task_mean"]["afd_peak_error_px"] = float(np.mean(base)) if base else None
+    out["task_mean"].update(peak_summary(base))
     bar = tqdm(total=len(args.variants) * (len(clips["train"]) + len(val)), desc="open loop", unit="clip")
     for variant in args.variants:
         policy = load_policy(args.out / variant / "stage2")
@@ -450,7 +458,7 @@ def open_loop(args: argparse.Namespace, clips: dict, ridge: Ridge, means: dict, 
                 for s, f in zip(val, fields):
                     if "afd" in s:
                         errors += peak_error(f, s["afd"].numpy(), s["meta"].get("afd_valid", [True] * 12))
-                row["afd_peak_error_px"] = float(np.mean(errors)) if errors else None
+                row.update(peak_summary(errors))
         if policy.model.codec is not None:
             row["codec_peak_error_px"] = codec_peak_error(policy.model.codec, with_field)
         out[variant] = row
@@ -546,7 +554,7 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
                "tasks": {t: rate(r["policy"]) for t, r in cl[variant]["tasks"].items()},
                "closest_cm": closest(cl[variant]["overall"]["policy"]),
                "tasks_closest_cm": {t: closest(r["policy"]) for t, r in cl[variant]["tasks"].items()}}
-        for key in ("afd_peak_error_px", "codec_peak_error_px"):
+        for key in ("afd_peak_error_px", "afd_peak_error_median_px", "codec_peak_error_px"):
             if ol[variant].get(key) is not None:
                 row[key] = ol[variant][key]
         report[variant] = row
@@ -558,7 +566,7 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
                   "closest_cm": closest(cl["ridge"]["overall"]),
                   "tasks_closest_cm": {t: closest(r) for t, r in cl["ridge"]["tasks"].items()}},
         "task_mean": {"val_mse": ol["task_mean"]["val"], "train_mse": ol["task_mean"]["train"],
-                      "afd_peak_error_px": ol["task_mean"]["afd_peak_error_px"]},
+                      **{k: v for k, v in ol["task_mean"].items() if k.startswith("afd_")}},
         "zero": {"val_mse": ol["zero"]["val"], "train_mse": ol["zero"]["train"]},
         "scripted": {"success": rate(scripted["overall"]["scripted"]),
                      "tasks": {t: rate(r["scripted"]) for t, r in scripted["tasks"].items()},
@@ -578,12 +586,16 @@ def table(report: dict) -> str:
     def f(v, fmt="{:.3f}"):
         return "-" if v is None else fmt.format(v)
 
+    def afd(r):
+        median = r.get("afd_peak_error_median_px")
+        return f(r.get("afd_peak_error_px"), "{:.2f}") + ("" if median is None else f" (median {median:.1f})")
+
     tasks = report["task_list"]
-    head = ["", "train MSE", "held-out MSE", "afd peak err (px)", "success", *tasks, "closest (cm)"]
+    head = ["", "train MSE", "held-out MSE", "afd peak err (px): mean (median)", "success", *tasks, "closest (cm)"]
     rows = []
     for name in (*[v for v in VARIANTS if v in report], "ridge", "task_mean", "zero", "scripted"):
         r = report[name]
-        rows.append([name, f(r.get("train_mse")), f(r.get("val_mse")), f(r.get("afd_peak_error_px"), "{:.2f}"),
+        rows.append([name, f(r.get("train_mse")), f(r.get("val_mse")), afd(r),
                      f(r.get("success"), "{:.2f}"), *[f(r.get("tasks", {}).get(t), "{:.2f}") for t in tasks],
                      f(r.get("closest_cm"), "{:.1f}")])
     widths = [max(len(str(row[i])) for row in [head, *rows]) for i in range(len(head))]
