@@ -6,7 +6,7 @@ defaults: [model/small.yaml]
 run:
   dir: runs/stage1_small
 train:
-  steps: 2000
+  steps: 2280  # 300 codec-only calibration updates (cheap: no expert runs), then 300 World-only, then 1,680 Action
   micro_batch_size: 4
   grad_accum: 2
 optim:
@@ -24,7 +24,9 @@ dist:
   # (tools/bench_train.py --config configs/stage1_small.yaml, 2 threads). GPU configs keep bf16.
   param_dtype: fp32
 schedule:  # phases scaled to the run: calibration, World-only warmup, then Action with the curriculum ramps
-  calibration_steps: 20
+  # the codec learns the peaks of these 128 x 128 fields at about 200 updates (before, it outputs nothing and its
+  # latent still changes): the World trains on the finished latent (docs/training.md, Stage I curriculum)
+  calibration_steps: 300
   world_warmup_steps: 300
   lambda_action: {start: 0.0, end: 1.0, steps: 100}
   p_joint: {start: 0.25, end: 0.9, steps: 1200}

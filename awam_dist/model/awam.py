@@ -221,13 +221,12 @@ class AffordanceWAM(nn.Module):
 
     def calibration_loss(self, batch: dict, noise: dict | None = None) -> dict[str, torch.Tensor]:
         """Codec calibration (the first Stage I phase): reconstruction of the afd fields only; no expert runs.
-        'rec_zero' (no gradient) is the MSE of an all-zero reconstruction, the trainer's check that calibration ended
-        with a codec that reconstructs the peaks."""
+        'rec_zero' is the MSE of an all-zero reconstruction (what a codec that has not learned the peaks scores), for
+        the trainer's check that calibration ended with a codec that reconstructs them."""
         if self.codec is None:
             raise ValueError("codec calibration needs the afd stream (model.streams.afd); set "
                              "schedule.calibration_steps: 0 for a model without it")
         _, rec = self.codec(batch["afd"])
-        # the reconstruction MSE of an all-zero output: what a codec that has not learned the peaks scores
         return {"loss": rec, "loss_rec": rec, "rec_zero": batch["afd"].float().square().mean()}
 
     def draw_noise(self, batch_size: int, generator: torch.Generator | None = None, device=None) -> dict:
