@@ -65,8 +65,9 @@ ABLATION = REPO / "configs" / "ablations" / "no_affordance.yaml"
 
 # settings of a whole run; the command line overrides each
 PRESETS = {
-    "bench": {"episodes": 20, "val_episodes": 2, "clips_per_episode": 5, "stage1_steps": None, "stage2_steps": None,
-              "open_loop_clips": 48, "eval_episodes": 6, "jobs": 2},
+    # 15 clips per episode: a current frame about every 3rd frame of the 60, where closed loop asks every 4th
+    "bench": {"episodes": 20, "val_episodes": 2, "clips_per_episode": 15, "stage1_steps": None, "stage2_steps": None,
+              "open_loop_clips": 48, "eval_episodes": 10, "jobs": 2},
     # the same pipeline at a toy size, for tests: minutes become seconds, numbers mean nothing
     "tiny": {"episodes": 1, "val_episodes": 1, "clips_per_episode": 2, "stage1_steps": 3, "stage2_steps": 2,
              "open_loop_clips": 2, "eval_episodes": 1, "jobs": 2, "tasks": "reach-v3,button-press-v3",
