@@ -238,7 +238,8 @@ def train_commands(args: argparse.Namespace, variant: str) -> list[list[str]]:
         # after any override: the ablation has no codec to calibrate, and skips the full model's codec-only
         # updates, so that both train the same World warmup and Action phase (the same expert budget)
         full = config_of(train_commands(args, "full")[0])
-        cmd1 += ["schedule.calibration_steps=0", f"train.steps={max(1, full.train.steps - full.schedule.calibration_steps)}"]
+        expert_updates = max(1, full.train.steps - full.schedule.calibration_steps)
+        cmd1 += ["schedule.calibration_steps=0", f"train.steps={expert_updates}"]
         cmd2.append("schedule.calibration_steps=0")
     return [cmd1, cmd2]
 
@@ -410,11 +411,10 @@ def codec_peak_error(codec, samples: list[dict], batch: int = 32) -> float | Non
     World's afd (decoded by the same codec) can reach."""
     import torch
 
-    errors = []
+    errors, dtype = [], next(codec.parameters()).dtype
     with torch.inference_mode():
         for start in range(0, len(samples), batch):
             part = samples[start:start + batch]
-            dtype = next(codec.parameters()).dtype
             fields = codec.decode(codec.encode(torch.stack([s["afd"] for s in part]).to(dtype))).float().numpy()
             for s, f in zip(part, fields):
                 errors += peak_error(f, s["afd"].numpy(), s["meta"].get("afd_valid", [True] * len(f)))
@@ -603,9 +603,10 @@ def table(report: dict) -> str:
     lines = ["| " + " | ".join(str(c).ljust(w) for c, w in zip(head, widths)) + " |",
              "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
     lines += ["| " + " | ".join(str(c).ljust(w) for c, w in zip(row, widths)) + " |" for row in rows]
-    if report.get("full", {}).get("codec_peak_error_px") is not None:
-        lines.append(f"afd codec's own reconstruction of the held-out fields: {report['full']['codec_peak_error_px']:.2f} px "
-                     "(the floor for the predicted World's afd)")
+    codec = report.get("full", {}).get("codec_peak_error_px")
+    if codec is not None:
+        lines.append(f"afd codec's own reconstruction of the held-out fields: {codec:.2f} px (the floor for the "
+                     "predicted World's afd)")
     return "\n".join(lines)
 
 

@@ -28,8 +28,8 @@ is asked again. The 7-D action maps back to MetaWorld's ``(dx, dy, dz, grip)`` (
 1, 2 and 6, clipped to [-1, 1]). An episode succeeds when MetaWorld reports success within
 ``--max-frames`` frames. Beside success, each episode records ``closest_cm``: the closest the
 gripper's tool centre came to the task's point (the affordance annotation's point: the puck, the
-drawer handle, the button, reach's goal), until success or the end, a graded measure that 6
-episodes of success or failure cannot give (did the policy at least reach the object?). Writes
+drawer handle, the button's body, reach's goal), until success or the end: a graded measure that a
+handful of successes and failures cannot give (did the policy at least reach the object?). Writes
 per-task and overall success rates and mean closest approach with episode counts, seeds and
 settings as JSON, and prints a table.
 """
