@@ -44,8 +44,8 @@ from safetensors import safe_open
 from awam_dist.config import Config, ConfigError
 from awam_dist.distributed.checkpoint import ModelState, OptimizerState, model_checkpoint, verified_init
 from awam_dist.distributed.env import DistEnv
-from awam_dist.distributed.parallelize import (DTYPES, copy_into_shard, fsdp_units, load_pretrained, materialise,
-                                               parallelize)
+from awam_dist.distributed.parallelize import (DTYPES, copy_into_shard, fsdp_groups, fsdp_units, load_pretrained,
+                                               materialise, parallelize)
 from awam_dist.distributed.optim import build_optimizer, build_schedule, fused_step_local, local_shard
 from awam_dist.model.awam import AffordanceWAM
 from awam_dist.model.weights import backbone_names
@@ -123,8 +123,10 @@ class FSDP2Engine:
         else:
             model.to_empty(device=env.device)
         self.units = fsdp_units(model)
-        self.kept_gathered = [unit for unit, part in self.units if not cfg.dist.reshard_after_forward
-                              or (part == "action" and not cfg.dist.action_reshard_after_forward)]
+        kept = {id(m) for group in fsdp_groups(model, cfg.dist) if not group.reshard_after_forward
+                for m in group.modules}  # the rule apply_fsdp sharded them by; the root follows the global flag
+        self.kept_gathered = [unit for unit, _ in self.units
+                              if id(unit) in kept or (unit is model and not cfg.dist.reshard_after_forward)]
         for unit, _ in self.units:
             # Gather each unit once now: FSDP2 fails in a backward that first meets a unit which has never been
             # gathered (the Action Expert when a resumed run starts with a human micro-batch).
