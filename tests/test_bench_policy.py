@@ -58,7 +58,20 @@ def test_baselines_and_peak_errors():
     clips = _clips(40, tasks, rng)
     ridge = bp.Ridge(clips, tasks, lam=1e-6)
     assert bp.mse(ridge.predict(clips), bp.actions(clips)) < 1e-6  # the target is linear in (state, task)
-    assert np.allclose(ridge.predict_state(clips[0]["state"].numpy(), "reach-v3"), bp.actions(clips[:1])[0], atol=1e-4)
+    assert np.allclose(ridge.predict_one(clips[0]["state"].numpy(), "reach-v3"), bp.actions(clips[:1])[0], atol=1e-4)
+    # on latents: the target also moves with the history latent's first entry, which the state-only ridge cannot see
+    for c in clips:
+        c["rgb"] = torch.tensor(rng.normal(size=(2, 3, 2, 2)), dtype=torch.float32)  # [C, slots, h, w]
+        c["action"] = c["action"] + 2.0 * c["rgb"][0, 0, 0, 0]
+        c["meta"]["episode"] = f"{c['meta']['task']}-{rng.integers(8)}"
+    seeing, blind = bp.Ridge(clips, tasks, history=1), bp.Ridge(clips, tasks)
+    assert seeing.lam in bp.RIDGE_LAMBDAS and bp.mse(seeing.predict(clips), bp.actions(clips)) < 0.05
+    assert bp.mse(blind.predict(clips), bp.actions(clips)) > 1.0
+    one = seeing.predict_one(clips[0]["state"].numpy(), clips[0]["meta"]["task"], clips[0]["rgb"].numpy())
+    assert np.allclose(one, seeing.predict(clips[:1])[0])
+    folds = bp.episode_folds(clips, 3)
+    for name in {c["meta"]["episode"] for c in clips}:  # an episode's clips share one fold
+        assert len({f for f, c in zip(folds, clips) if c["meta"]["episode"] == name}) == 1
     means = bp.task_means(clips, tasks)
     assert means["push-v3"].shape == (12, 7)
     assert bp.mse(np.stack([means[bp.task_of(c)] for c in clips]), bp.actions(clips)) > 0.5
@@ -90,9 +103,12 @@ def test_report_table_and_plot(tmp_path):
                "scripted": {"rate": 1.0, "successes": 4, "episodes": 4, "closest_cm": 1.0}}
     cl = {v: {"tasks": cl_tasks, "overall": overall, "sampler": {}} for v in bp.VARIANTS}
     cl["ridge"] = {"tasks": {t: {"rate": 0.25} for t in tasks}, "overall": {"rate": 0.25}}
+    cl["ridge_latents"] = {"tasks": {t: {"rate": 0.75, "closest_cm": 2.0} for t in tasks},
+                           "overall": {"rate": 0.75, "closest_cm": 2.0}}
     ol = {"full": {"train": 0.2, "val": 0.3, "afd_peak_error_px": 2.0, "afd_peak_error_median_px": 1.0,
                    "codec_peak_error_px": 0.5}, "no_affordance": {"train": 0.25, "val": 0.35},
-          "ridge": {"train": 0.3, "val": 0.4}, "task_mean": {"train": 0.5, "val": 0.5, "afd_peak_error_px": 3.0},
+          "ridge": {"train": 0.3, "val": 0.4}, "ridge_latents": {"train": 0.1, "val": 0.15, "lambda": 10.0},
+          "task_mean": {"train": 0.5, "val": 0.5, "afd_peak_error_px": 3.0},
           "zero": {"train": 1.0, "val": 1.0}}
     args = argparse.Namespace(tasks=tasks, preset="tiny", episodes=1, val_episodes=1, eval_episodes=2, eval_seed=1000,
                               execute=4, max_frames=60, seed=0, overrides=[], variants=list(bp.VARIANTS))
@@ -108,6 +124,8 @@ def test_report_table_and_plot(tmp_path):
     assert bp.peak_summary([1.0, 2.0, 9.0]) == {"afd_peak_error_px": 4.0, "afd_peak_error_median_px": 2.0}
     assert report["full"]["closest_cm"] == 4.0 and report["scripted"]["tasks_closest_cm"]["push-v3"] == 1.0
     assert report["ridge"]["closest_cm"] is None and "closest (cm)" in text  # a ridge row from before the measure
+    assert report["ridge_latents"]["lambda"] == 10.0 and report["ridge_latents"]["success"] == 0.75
+    assert "| ridge_latents " in text and "0.150" in text
     assert report["full"]["codec_peak_error_px"] == 0.5 and "reconstruction of the held-out fields: 0.50 px" in text
     bp.plot(report, tmp_path / "bench.png")
     assert (tmp_path / "bench.png").stat().st_size > 1000

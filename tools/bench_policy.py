@@ -24,15 +24,16 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
 3. **Evaluation**: open loop on the training clips (the first ``--open-loop-clips``) and on every
    held-out clip, the paper's sampler (35 + 35 + 8 steps unless ``--world-steps/--action-steps/
    --refine-steps`` say fewer; the defaults come from the config's ``sampler``) from a fixed seed:
-   action MSE in normalised units beside three baselines fitted on the training clips only (zeros, the
-   per-task mean chunk, ridge regression of the chunk on [state, one-hot task, 1] with
-   ``RIDGE_LAMBDA``), and the afd peak error of the predicted World (pixels between the argmax of the
+   action MSE in normalised units beside four baselines fitted on the training clips only (zeros, the
+   per-task mean chunk, and two ridge regressions of the chunk: ``ridge`` on [state, one-hot task, 1] and
+   ``ridge_latents`` on the same plus the flattened history RGB latents, the model's own visual input; each
+   penalty chosen from ``RIDGE_LAMBDAS`` by cross-validation over training episodes), and the afd peak error of the predicted World (pixels between the argmax of the
    predicted and the target field, over held-out robot clips' frames with a field) beside the per-task
    mean training field. Closed loop: tools/eval_metaworld.py per trained variant (after its training,
    or here if its ``eval.json`` is older than its newest checkpoint), ``--eval-episodes`` per task from
    ``--eval-seed`` (1000: placements and reset seeds disjoint from the builder's seed 0), beside MetaWorld's scripted expert on the same episodes (from
-   the same report) and the ridge policy (its chunk executed as the model's: ``--execute`` actions,
-   then asked again).
+   the same report) and both ridge policies (a chunk executed as the model's: ``--execute`` actions,
+   then asked again; ``ridge_latents`` encodes the observed frames with the data set's VAE, as the policy does).
 
 Writes ``OUT/report.json`` (the keys of issue 13; MSE on normalised actions of held-out clips, rates in
 [0, 1]; ``closest_cm``: eval_metaworld's mean closest approach of the gripper to the task's point, overall
@@ -59,7 +60,10 @@ REPO = Path(__file__).resolve().parents[1]
 PY = sys.executable
 TASKS = ("reach-v3", "push-v3", "drawer-open-v3", "button-press-v3")
 VARIANTS = ("full", "no_affordance")
-RIDGE_LAMBDA = 1.0  # fixed, not tuned on evaluation data
+RIDGE_LAMBDAS = (0.1, 1.0, 10.0, 100.0, 1000.0)  # chosen by cross-validation on training episodes, never on held-out
+RIDGE_FOLDS = 5
+# the linear baselines, by report key: on the state and the task, and also on the history RGB latents the model sees
+RIDGES = {"ridge": "ridge(state, task)", "ridge_latents": "ridge(state, task, latents)"}
 STAGE1, STAGE2 = REPO / "configs" / "stage1_small.yaml", REPO / "configs" / "stage2_small.yaml"
 ABLATION = REPO / "configs" / "ablations" / "no_affordance.yaml"
 
@@ -320,31 +324,62 @@ def clip_sets(cfg, args: argparse.Namespace) -> dict[str, list[dict]]:
                                                                                          stats)}
 
 
-def features(samples: list[dict], tasks: list[str]) -> np.ndarray:
+def features(samples: list[dict], tasks: list[str], history: int = 0) -> np.ndarray:
+    """[normalised state, one-hot task, 1], after the first ``history`` latent slots of the clip's RGB (flattened)
+    when ``history`` > 0."""
     state = np.stack([s["state"].numpy() for s in samples])
     onehot = np.stack([np.eye(len(tasks))[tasks.index(task_of(s))] for s in samples])
-    return np.concatenate([state, onehot, np.ones((len(samples), 1))], axis=1)
+    parts = [state, onehot, np.ones((len(samples), 1))]
+    if history:
+        parts.insert(0, np.stack([s["rgb"][:, :history].float().numpy().reshape(-1) for s in samples]))
+    return np.concatenate(parts, axis=1)
 
 
 def actions(samples: list[dict]) -> np.ndarray:
     return np.stack([s["action"].numpy() for s in samples])  # [N, T_A, d_A], normalised
 
 
-class Ridge:
-    """Ridge regression of the normalised chunk on [normalised state, one-hot task, 1] (bias unpenalised)."""
+def episode_folds(samples: list[dict], folds: int) -> np.ndarray:
+    """A fold index per clip, whole episodes per fold (clips of one episode share frames)."""
+    names = [str(s["meta"].get("episode", i)) for i, s in enumerate(samples)]
+    order = {name: i % folds for i, name in enumerate(sorted(set(names)))}
+    return np.array([order[n] for n in names])
 
-    def __init__(self, samples: list[dict], tasks: list[str], lam: float = RIDGE_LAMBDA):
-        x, y = features(samples, tasks), actions(samples)
-        self.tasks, self.shape = tasks, y.shape[1:]
+
+class Ridge:
+    """Ridge regression of the normalised chunk on :func:`features` (the bias unpenalised): on [state, task], or with
+    ``history`` > 0 also on the history RGB latents, the model's own visual input (a linear policy on the same
+    inputs). ``lam`` None chooses the penalty from RIDGE_LAMBDAS by cross-validation over the training episodes."""
+
+    def __init__(self, samples: list[dict], tasks: list[str], lam: float | None = None, history: int = 0):
+        x, y = features(samples, tasks, history), actions(samples)
+        self.tasks, self.shape, self.history = tasks, y.shape[1:], history
+        y = y.reshape(len(y), -1)
+        if lam is None:
+            folds = episode_folds(samples, RIDGE_FOLDS)
+            errors = {}
+            for candidate in RIDGE_LAMBDAS:
+                errors[candidate] = np.mean([np.mean((x[folds == k] @ self.solve(x[folds != k], y[folds != k],
+                                                                                 candidate) - y[folds == k]) ** 2)
+                                             for k in range(RIDGE_FOLDS)])
+            lam = min(errors, key=errors.get)
+        self.lam = lam
+        self.w = self.solve(x, y, lam)
+
+    @staticmethod
+    def solve(x: np.ndarray, y: np.ndarray, lam: float) -> np.ndarray:
         penalty = lam * np.eye(x.shape[1])
         penalty[-1, -1] = 0.0
-        self.w = np.linalg.solve(x.T @ x + penalty, x.T @ y.reshape(len(y), -1))
+        return np.linalg.solve(x.T @ x + penalty, x.T @ y)
 
     def predict(self, samples: list[dict]) -> np.ndarray:
-        return (features(samples, self.tasks) @ self.w).reshape(-1, *self.shape)
+        return (features(samples, self.tasks, self.history) @ self.w).reshape(-1, *self.shape)
 
-    def predict_state(self, state: np.ndarray, task: str) -> np.ndarray:
+    def predict_one(self, state: np.ndarray, task: str, latents: np.ndarray | None = None) -> np.ndarray:
+        """The chunk for one observation: normalised state, task and (with ``history``) RGB latents [C, S, h, w]."""
         x = np.concatenate([state, np.eye(len(self.tasks))[self.tasks.index(task)], [1.0]])
+        if self.history:
+            x = np.concatenate([np.asarray(latents, np.float64)[:, :self.history].reshape(-1), x])
         return (x @ self.w).reshape(self.shape)
 
 
@@ -425,7 +460,7 @@ def mse(predicted: np.ndarray, target: np.ndarray) -> float:
     return float(np.mean((np.asarray(predicted) - target) ** 2))
 
 
-def open_loop(args: argparse.Namespace, clips: dict, ridge: Ridge, means: dict, fields_mean: dict) -> dict:
+def open_loop(args: argparse.Namespace, clips: dict, ridges: dict[str, Ridge], means: dict, fields_mean: dict) -> dict:
     from dataclasses import replace
 
     from tqdm import tqdm
@@ -433,12 +468,13 @@ def open_loop(args: argparse.Namespace, clips: dict, ridge: Ridge, means: dict, 
     from awam_dist.infer.policy import load_policy
     from awam_dist.infer.sampler import sampler_overrides
 
-    out = {"zero": {}, "task_mean": {}, "ridge": {}}
+    out = {"zero": {}, "task_mean": {}, **{name: {"lambda": ridge.lam} for name, ridge in ridges.items()}}
     for split in ("train", "val"):
         y = actions(clips[split])
         out["zero"][split] = mse(0.0, y)
         out["task_mean"][split] = mse(np.stack([means[task_of(s)] for s in clips[split]]), y)
-        out["ridge"][split] = mse(ridge.predict(clips[split]), y)
+        for name, ridge in ridges.items():
+            out[name][split] = mse(ridge.predict(clips[split]), y)
     val = clips["val"]
     with_field = [s for s in val if "afd" in s]
     base = []
@@ -481,15 +517,17 @@ def eval_command(args: argparse.Namespace, variant: str) -> list[str]:
     return cmd
 
 
-def ridge_closed_loop(args: argparse.Namespace, ridge: Ridge) -> dict:
-    """The ridge policy on the evaluation episodes, through eval_metaworld's episode loop and its settings."""
+def ridge_closed_loop(args: argparse.Namespace, ridge: Ridge, name: str = "ridge") -> dict:
+    """A ridge policy on the evaluation episodes, through eval_metaworld's episode loop and its settings; one on
+    latents encodes the observed frames with the data set's frozen VAE, as the model's policy does."""
     import torch  # noqa: F401 (the statistics are tensors)
     from tqdm import tqdm
 
     from tools import eval_metaworld as ev
 
-    from awam_dist.data.shards import Normalizer, resolve_stats
     from awam_dist.config import load_config
+    from awam_dist.data.encoders import FrozenEncoders
+    from awam_dist.data.shards import Normalizer, resolve_stats
     from awam_dist.data.sources.metaworld import RecordSettings
 
     cfg = load_config([str(STAGE1)], [o for o in args.overrides if o.startswith("model.")])
@@ -498,11 +536,13 @@ def ridge_closed_loop(args: argparse.Namespace, ridge: Ridge) -> dict:
     action_mean, action_std = [np.asarray(v, dtype=np.float64) for v in moments["action"]]
     settings = ev.recorded_settings(RecordSettings(height=cfg.model.image_height, width=cfg.model.image_width),
                                     args.out / "data" / "build.json")
+    encoders = FrozenEncoders.load(args.out / "data" / "encoders", cfg.model) if ridge.history else None
     rows = {}
-    bar = tqdm(total=len(args.tasks) * args.eval_episodes, desc="closed loop ridge", unit="ep")
+    bar = tqdm(total=len(args.tasks) * args.eval_episodes, desc=f"closed loop {name}", unit="ep")
     for task in args.tasks:
         def act(frames, instruction, state, task=task):
-            chunk = ridge.predict_state((np.asarray(state, np.float64) - state_mean) / state_std, task)
+            latents = encoders.encode_video(frames[None])[0] if encoders is not None else None
+            chunk = ridge.predict_one((np.asarray(state, np.float64) - state_mean) / state_std, task, latents)
             return chunk * action_std + action_mean
         episodes = []
         for index in range(args.eval_episodes):
@@ -524,7 +564,7 @@ def evaluated(args: argparse.Namespace, variant: str) -> bool:
     return result.is_file() and latest.is_file() and result.stat().st_mtime >= latest.stat().st_mtime
 
 
-def closed_loop(args: argparse.Namespace, ridge: Ridge) -> dict:
+def closed_loop(args: argparse.Namespace, ridges: dict[str, Ridge]) -> dict:
     todo = [v for v in args.variants if not evaluated(args, v)]  # a whole run evaluated them after training
     threads = max(1, args.jobs // max(1, len(todo)))
     print(f"closed loop: {len(args.variants)} policies x {len(args.tasks)} tasks x {args.eval_episodes} episodes "
@@ -532,7 +572,8 @@ def closed_loop(args: argparse.Namespace, ridge: Ridge) -> dict:
           f"logs in {args.out / 'logs'}")
     run_all([(eval_command(args, v), child_env(threads), args.out / "logs" / f"{v}-eval.log") for v in todo])
     out = {v: json.loads((args.out / v / "eval.json").read_text()) for v in args.variants}
-    out["ridge"] = ridge_closed_loop(args, ridge)
+    for name, ridge in ridges.items():
+        out[name] = ridge_closed_loop(args, ridge, name)
     return out
 
 
@@ -561,11 +602,12 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
         report[variant] = row
     scripted = cl[args.variants[0]]  # every eval_metaworld run scores the scripted expert on the same episodes
     report.update({
-        "ridge": {"val_mse": ol["ridge"]["val"], "train_mse": ol["ridge"]["train"],
-                  "success": rate(cl["ridge"]["overall"]),
-                  "tasks": {t: rate(r) for t, r in cl["ridge"]["tasks"].items()},
-                  "closest_cm": closest(cl["ridge"]["overall"]),
-                  "tasks_closest_cm": {t: closest(r) for t, r in cl["ridge"]["tasks"].items()}},
+        **{name: {"val_mse": ol[name]["val"], "train_mse": ol[name]["train"], "lambda": ol[name].get("lambda"),
+                  "success": rate(cl[name]["overall"]),
+                  "tasks": {t: rate(r) for t, r in cl[name]["tasks"].items()},
+                  "closest_cm": closest(cl[name]["overall"]),
+                  "tasks_closest_cm": {t: closest(r) for t, r in cl[name]["tasks"].items()}}
+           for name in RIDGES if name in ol and name in cl},
         "task_mean": {"val_mse": ol["task_mean"]["val"], "train_mse": ol["task_mean"]["train"],
                       **{k: v for k, v in ol["task_mean"].items() if k.startswith("afd_")}},
         "zero": {"val_mse": ol["zero"]["val"], "train_mse": ol["zero"]["train"]},
@@ -594,7 +636,8 @@ def table(report: dict) -> str:
     tasks = report["task_list"]
     head = ["", "train MSE", "held-out MSE", "afd peak err (px): mean (median)", "success", *tasks, "closest (cm)"]
     rows = []
-    for name in (*[v for v in VARIANTS if v in report], "ridge", "task_mean", "zero", "scripted"):
+    for name in (*[v for v in VARIANTS if v in report], *[r for r in RIDGES if r in report], "task_mean", "zero",
+                 "scripted"):
         r = report[name]
         rows.append([name, f(r.get("train_mse")), f(r.get("val_mse")), afd(r),
                      f(r.get("success"), "{:.2f}"), *[f(r.get("tasks", {}).get(t), "{:.2f}") for t in tasks],
@@ -617,7 +660,8 @@ def plot(report: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     tasks = report["task_list"]
-    who = [(v, v) for v in VARIANTS if v in report] + [("ridge", "ridge(state, task)"), ("scripted", "scripted expert")]
+    who = ([(v, v) for v in VARIANTS if v in report] + [(r, label) for r, label in RIDGES.items() if r in report]
+           + [("scripted", "scripted expert")])
     fig, axes = plt.subplots(1, 3, figsize=(14, 4), gridspec_kw={"width_ratios": [3, 1.3, 1]})
     x = np.arange(len(tasks) + 1)
     width = 0.8 / len(who)
@@ -628,7 +672,7 @@ def plot(report: dict, path: Path) -> None:
     axes[0].set_ylim(0, 1.05)
     axes[0].set_ylabel("closed-loop success")
     axes[0].legend(fontsize=7)
-    names = [v for v in VARIANTS if v in report] + ["ridge", "task_mean", "zero"]
+    names = [v for v in VARIANTS if v in report] + [r for r in RIDGES if r in report] + ["task_mean", "zero"]
     axes[1].bar(names, [report[n]["val_mse"] for n in names], color="tab:gray")
     axes[1].set_title("held-out action MSE (normalised)", fontsize=9)
     axes[1].tick_params(axis="x", labelrotation=45, labelsize=7)
@@ -650,11 +694,12 @@ def evaluate(args: argparse.Namespace, start: float) -> dict:
 
     cfg = load_config([str(STAGE1)], [o for o in args.overrides if o.startswith("model.")])
     clips = clip_sets(cfg, args)
-    ridge = Ridge(clips["fit"], list(args.tasks))
-    ol = open_loop(args, clips, ridge, task_means(clips["fit"], list(args.tasks)),
+    ridges = {name: Ridge(clips["fit"], list(args.tasks), history=cfg.model.history_slots if "latents" in name else 0)
+              for name in RIDGES}
+    ol = open_loop(args, clips, ridges, task_means(clips["fit"], list(args.tasks)),
                    mean_fields(clips["fit"], list(args.tasks)))
     ol["clips"] = {k: v for k, v in clips.items()}
-    cl = closed_loop(args, ridge)
+    cl = closed_loop(args, ridges)
     report = make_report(args, ol, cl, time.perf_counter() - start)
     (args.out / "report.json").write_text(json.dumps(report, indent=1))
     plot(report, args.out / "bench.png")
