@@ -285,6 +285,9 @@ class SamplerConfig:
     action_shift: float = 1.0  # separate schedule, independent pipeline, refinement
     refine_strength: float = 0.25  # re-noise the chunk to this tau, then integrate to 0
     refine_steps: int = 8  # 0: no refinement
+    # std of the Gaussian noise the chunk starts from and is re-noised with: 1 is the prior the Action Expert trained
+    # on; below 1 samples at a lower temperature, nearer the conditional mean (docs/benchmarks.md#policy-benchmark)
+    action_noise: float = 1.0
 
     def check(self) -> None:
         """ValueError naming the field for values the types cannot rule out."""
@@ -294,6 +297,8 @@ class SamplerConfig:
             raise ValueError("world_shift and action_shift must be positive")
         if not 0 < self.refine_strength <= 1:
             raise ValueError("refine_strength must lie in (0, 1]")
+        if not 0 <= self.action_noise <= 1:
+            raise ValueError("action_noise must lie in [0, 1]")
         if self.timesteps not in TIMESTEPS:
             raise ValueError(f"timesteps is {self.timesteps!r}; valid values: {', '.join(TIMESTEPS)}")
 

@@ -120,3 +120,24 @@ def test_bad_sampler_settings_are_named():
     with pytest.raises(ValueError, match="refine_strength"):
         generate(model, **inputs(model), cfg=SamplerConfig(refine_strength=0.0),
                  generator=torch.Generator().manual_seed(0))
+
+
+def test_action_noise_scales_the_noise_the_chunk_starts_from():
+    from dataclasses import replace
+
+    model = random_model().eval()
+    x = inputs(model)
+    velocities, starts, out = model.velocities, {}, {}
+    for scale in (1.0, 0.5, 0.0):
+        def first_action(*args, scale=scale, **kwargs):  # the chunk of the first joint step: where it starts
+            starts.setdefault(scale, kwargs["action"].clone())
+            return velocities(*args, **kwargs)
+
+        model.velocities = first_action
+        out[scale] = generate(model, **x, cfg=replace(FAST, action_noise=scale), generator=torch.Generator().manual_seed(3))
+    model.velocities = velocities
+    torch.testing.assert_close(starts[0.5], 0.5 * starts[1.0])  # the same draws, scaled
+    assert torch.count_nonzero(starts[0.0]) == 0 and torch.count_nonzero(starts[1.0]) == starts[1.0].numel()
+    assert not torch.equal(out[0.0].action, out[1.0].action) and torch.isfinite(out[0.0].action).all()
+    with pytest.raises(ValueError, match="action_noise"):
+        SamplerConfig(action_noise=1.5).check()

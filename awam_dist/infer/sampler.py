@@ -61,7 +61,7 @@ def add_sampler_arguments(parser) -> None:
     for name in ("world_steps", "action_steps", "refine_steps"):
         parser.add_argument(f"--{name.replace('_', '-')}", type=int, help=f"default: the run's (SamplerConfig: "
                             f"{getattr(defaults, name)})")
-    for name in ("world_shift", "action_shift", "refine_strength"):
+    for name in ("world_shift", "action_shift", "refine_strength", "action_noise"):
         parser.add_argument(f"--{name.replace('_', '-')}", type=float, help=f"default: the run's (SamplerConfig: "
                             f"{getattr(defaults, name)})")
     parser.add_argument("--timesteps", choices=TIMESTEPS, help="shared: the Action follows the World's grid "
@@ -255,7 +255,7 @@ def refine(model: AffordanceWAM, world: dict, history, text, text_mask, state, a
     """
     if cfg.refine_steps == 0:
         return action
-    noise = torch.randn(action.shape, generator=generator, device=action.device)
+    noise = cfg.action_noise * torch.randn(action.shape, generator=generator, device=action.device)
     a = flow.interpolate(action, noise, torch.full((action.shape[0],), cfg.refine_strength, device=action.device))
     if cache and reads is None:
         reads = world_cache(model, world, history, text, text_mask)
@@ -280,7 +280,7 @@ def generate(model: AffordanceWAM, history: torch.Tensor, text: torch.Tensor, te
     shapes = model.shapes()
     streams = model.world.streams
     world = {name: torch.randn(b, *shapes[name], generator=generator, device=device) for name in streams}
-    action = torch.randn(b, *shapes["action"], generator=generator, device=device)
+    action = cfg.action_noise * torch.randn(b, *shapes["action"], generator=generator, device=device)
     given = history
     history, state = history.to(dtype), state.to(dtype)
     text = text.to(dtype)  # the same tensor when already in the model's dtype (its identity finds the cache entry)
