@@ -151,6 +151,22 @@ def test_training_commands_give_both_variants_the_same_budget(tmp_path):
     assert load_config(layers).train.freeze == ["world"]
 
 
+def test_a_variant_is_scored_again_when_its_checkpoint_or_the_sampler_options_change(tmp_path):
+    latest = tmp_path / "full" / "stage2" / "checkpoints" / "latest"
+    latest.parent.mkdir(parents=True)
+    latest.write_text("step_00000010")
+    result = tmp_path / "full" / "eval.json"
+    result.write_text(json.dumps({"sampler": {"world_steps": 35, "action_noise": 1.0}}))
+    os.utime(latest, (0, 0))  # the evaluation is newer than the checkpoint
+    assert bp.evaluated(bp.parse(["--out", str(tmp_path)]), "full")
+    assert bp.evaluated(bp.parse(["--out", str(tmp_path), "--action-noise", "1"]), "full")
+    assert not bp.evaluated(bp.parse(["--out", str(tmp_path), "--action-noise", "0"]), "full")
+    assert not bp.evaluated(bp.parse(["--out", str(tmp_path), "--world-steps", "10"]), "full")
+    os.utime(result, (0, 0))
+    os.utime(latest, None)  # a newer checkpoint
+    assert not bp.evaluated(bp.parse(["--out", str(tmp_path)]), "full")
+
+
 @pytest.mark.slow
 def test_end_to_end_tiny(tmp_path):
     report = bp.main(["--out", str(tmp_path), "--preset", "tiny"])

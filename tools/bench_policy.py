@@ -101,6 +101,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--world-steps", type=int, help="fewer sampler steps than the paper's 35 (documented option)")
     p.add_argument("--action-steps", type=int)
     p.add_argument("--refine-steps", type=int)
+    p.add_argument("--action-noise", type=float, help="std of the chunk's starting noise (default: the config's "
+                   "sampler.action_noise; 0: the deterministic flow, a documented option)")
     p.add_argument("--variants", default=",".join(VARIANTS),
                    help=f"comma-separated of {','.join(VARIANTS)} (one variant: a lever study; default both)")
     p.add_argument("--jobs", type=int, help="processes at a time (default 2: the cores of this machine)")
@@ -559,9 +561,15 @@ def ridge_closed_loop(args: argparse.Namespace, ridge: Ridge, name: str = "ridge
 
 
 def evaluated(args: argparse.Namespace, variant: str) -> bool:
-    """Whether VARIANT/eval.json scores the variant's newest Stage II checkpoint (it was written after it)."""
+    """Whether VARIANT/eval.json scores the variant's newest Stage II checkpoint (it was written after it) with the
+    sampler options given here."""
+    from awam_dist.infer.sampler import sampler_overrides
+
     result, latest = args.out / variant / "eval.json", args.out / variant / "stage2" / "checkpoints" / "latest"
-    return result.is_file() and latest.is_file() and result.stat().st_mtime >= latest.stat().st_mtime
+    if not (result.is_file() and latest.is_file() and result.stat().st_mtime >= latest.stat().st_mtime):
+        return False
+    sampler = json.loads(result.read_text()).get("sampler") or {}
+    return all(sampler.get(key) == value for key, value in sampler_overrides(args).items())
 
 
 def closed_loop(args: argparse.Namespace, ridges: dict[str, Ridge]) -> dict:
