@@ -134,7 +134,8 @@ def test_action_noise_scales_the_noise_the_chunk_starts_from():
             return velocities(*args, **kwargs)
 
         model.velocities = first_action
-        out[scale] = generate(model, **x, cfg=replace(FAST, action_noise=scale), generator=torch.Generator().manual_seed(3))
+        out[scale] = generate(model, **x, cfg=replace(FAST, action_noise=scale),
+                              generator=torch.Generator().manual_seed(3))
     model.velocities = velocities
     torch.testing.assert_close(starts[0.5], 0.5 * starts[1.0])  # the same draws, scaled
     assert torch.count_nonzero(starts[0.0]) == 0 and torch.count_nonzero(starts[1.0]) == starts[1.0].numel()

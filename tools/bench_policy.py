@@ -27,13 +27,15 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
    action MSE in normalised units beside four baselines fitted on the training clips only (zeros, the
    per-task mean chunk, and two ridge regressions of the chunk: ``ridge`` on [state, one-hot task, 1] and
    ``ridge_latents`` on the same plus the flattened history RGB latents, the model's own visual input; each
-   penalty chosen from ``RIDGE_LAMBDAS`` by cross-validation over training episodes), and the afd peak error of the predicted World (pixels between the argmax of the
-   predicted and the target field, over held-out robot clips' frames with a field) beside the per-task
-   mean training field. Closed loop: tools/eval_metaworld.py per trained variant (after its training,
-   or here if its ``eval.json`` is older than its newest checkpoint), ``--eval-episodes`` per task from
-   ``--eval-seed`` (1000: placements and reset seeds disjoint from the builder's seed 0), beside MetaWorld's scripted expert on the same episodes (from
-   the same report) and both ridge policies (a chunk executed as the model's: ``--execute`` actions,
-   then asked again; ``ridge_latents`` encodes the observed frames with the data set's VAE, as the policy does).
+   penalty chosen from ``RIDGE_LAMBDAS`` by cross-validation over training episodes), and the afd peak
+   error of the predicted World (pixels between the argmax of the predicted and the target field, over
+   held-out robot clips' frames with a field) beside the per-task mean training field. Closed loop:
+   tools/eval_metaworld.py per trained variant (after its training, or here if its ``eval.json`` is older
+   than its newest checkpoint or used other sampler options), ``--eval-episodes`` per task from
+   ``--eval-seed`` (1000: placements and reset seeds disjoint from the builder's seed 0), beside
+   MetaWorld's scripted expert on the same episodes (from the same report) and both ridge policies (a
+   chunk executed as the model's: ``--execute`` actions, then asked again; ``ridge_latents`` encodes the
+   observed frames with the data set's VAE, as the policy does).
 
 Writes ``OUT/report.json`` (the keys of issue 13; MSE on normalised actions of held-out clips, rates in
 [0, 1]; ``closest_cm``: eval_metaworld's mean closest approach of the gripper to the task's point, overall
