@@ -1,7 +1,7 @@
 """The policy benchmark (`make bench-policy`): build a MetaWorld data set, train the CPU-scale model and its
 no_affordance ablation through Stage I and Stage II, and compare them with simple baselines, open and closed loop.
 
-    python tools/bench_policy.py --out runs/bench-policy            # the benchmark (about 45 minutes on 2 idle cores)
+    python tools/bench_policy.py --out runs/bench-policy            # the benchmark (about 50 minutes on 2 idle cores)
     python tools/bench_policy.py --out /tmp/bp --preset tiny        # the same pipeline in about a minute (tests)
     python tools/bench_policy.py --out runs/bench-policy --only eval --world-steps 10 --action-steps 10
 
