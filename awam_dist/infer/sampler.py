@@ -34,6 +34,9 @@ evaluation, the reference; the results are identical). A :class:`TextCache` pass
 keeps them across chunks for the same instruction (the policy keeps one). Everything runs under
 ``torch.inference_mode``.
 
+The chunk's starting and re-noising draws are scaled by ``action_noise`` (1, the prior the Action Expert
+trained on; 0 follows the flow from the noise's mean, a deterministic chunk).
+
 Everything random comes from one ``torch.Generator``, so a seed gives the same actions. The
 model runs in the dtype of its parameters (BF16 on a GPU, fp32 on the CPU); latents and the
 integrator state stay fp32. Actions come out normalised; :class:`ActionScale` maps them back
