@@ -72,6 +72,12 @@ def test_baselines_and_peak_errors():
     folds = bp.episode_folds(clips, 3)
     for name in {c["meta"]["episode"] for c in clips}:  # an episode's clips share one fold
         assert len({f for f, c in zip(folds, clips) if c["meta"]["episode"] == name}) == 1
+    # fewer episodes than folds (the tiny preset): the empty folds score nothing, and no penalty is NaN-chosen
+    for c in clips:
+        c["meta"]["episode"] = f"{c['meta']['task']}-0"
+    with np.errstate(all="raise"):
+        assert bp.Ridge(clips, tasks, history=1).lam in bp.RIDGE_LAMBDAS
+        assert bp.Ridge(clips[:1], tasks[:1]).lam == 1.0  # one episode: nothing to hold out
     means = bp.task_means(clips, tasks)
     assert means["push-v3"].shape == (12, 7)
     assert bp.mse(np.stack([means[bp.task_of(c)] for c in clips]), bp.actions(clips)) > 0.5

@@ -344,7 +344,8 @@ def actions(samples: list[dict]) -> np.ndarray:
 
 
 def episode_folds(samples: list[dict], folds: int) -> np.ndarray:
-    """A fold index per clip, whole episodes per fold (clips of one episode share frames)."""
+    """A fold index per clip, whole episodes per fold (clips of one episode share frames); with fewer episodes than
+    ``folds``, one fold per episode."""
     names = [str(s["meta"].get("episode", i)) for i, s in enumerate(samples)]
     order = {name: i % folds for i, name in enumerate(sorted(set(names)))}
     return np.array([order[n] for n in names])
@@ -353,19 +354,22 @@ def episode_folds(samples: list[dict], folds: int) -> np.ndarray:
 class Ridge:
     """Ridge regression of the normalised chunk on :func:`features` (the bias unpenalised): on [state, task], or with
     ``history`` > 0 also on the history RGB latents, the model's own visual input (a linear policy on the same
-    inputs). ``lam`` None chooses the penalty from RIDGE_LAMBDAS by cross-validation over the training episodes."""
+    inputs). ``lam`` None chooses the penalty from RIDGE_LAMBDAS by cross-validation over the training episodes (with
+    a single episode there is nothing to hold out, and it takes 1)."""
 
     def __init__(self, samples: list[dict], tasks: list[str], lam: float | None = None, history: int = 0):
         x, y = features(samples, tasks, history), actions(samples)
         self.tasks, self.shape, self.history = tasks, y.shape[1:], history
         y = y.reshape(len(y), -1)
+        folds = episode_folds(samples, RIDGE_FOLDS)
+        if lam is None and len(np.unique(folds)) < 2:
+            lam = 1.0  # one episode: nothing to hold out
         if lam is None:
-            folds = episode_folds(samples, RIDGE_FOLDS)
             errors = {}
-            for candidate in RIDGE_LAMBDAS:
+            for candidate in RIDGE_LAMBDAS:  # fewer episodes than folds: the empty folds score nothing
                 errors[candidate] = np.mean([np.mean((x[folds == k] @ self.solve(x[folds != k], y[folds != k],
                                                                                  candidate) - y[folds == k]) ** 2)
-                                             for k in range(RIDGE_FOLDS)])
+                                             for k in np.unique(folds)])
             lam = min(errors, key=errors.get)
         self.lam = lam
         self.w = self.solve(x, y, lam)
