@@ -64,8 +64,8 @@ TASKS = ("reach-v3", "push-v3", "drawer-open-v3", "button-press-v3")
 VARIANTS = ("full", "no_affordance")
 RIDGE_LAMBDAS = (0.1, 1.0, 10.0, 100.0, 1000.0)  # chosen by cross-validation on training episodes, never on held-out
 RIDGE_FOLDS = 5
-# the linear baselines, by report key: on the state and the task, and also on the history RGB latents the model sees
-RIDGES = {"ridge": "ridge(state, task)", "ridge_latents": "ridge(state, task, latents)"}
+# the linear baselines, by report key: (label, whether it also reads the history RGB latents the model sees)
+RIDGES = {"ridge": ("ridge(state, task)", False), "ridge_latents": ("ridge(state, task, latents)", True)}
 STAGE1, STAGE2 = REPO / "configs" / "stage1_small.yaml", REPO / "configs" / "stage2_small.yaml"
 ABLATION = REPO / "configs" / "ablations" / "no_affordance.yaml"
 
@@ -328,15 +328,22 @@ def clip_sets(cfg, args: argparse.Namespace) -> dict[str, list[dict]]:
                                                                                          stats)}
 
 
-def features(samples: list[dict], tasks: list[str], history: int = 0) -> np.ndarray:
-    """[normalised state, one-hot task, 1], after the first ``history`` latent slots of the clip's RGB (flattened)
-    when ``history`` > 0."""
-    state = np.stack([s["state"].numpy() for s in samples])
-    onehot = np.stack([np.eye(len(tasks))[tasks.index(task_of(s))] for s in samples])
-    parts = [state, onehot, np.ones((len(samples), 1))]
-    if history:
-        parts.insert(0, np.stack([s["rgb"][:, :history].float().numpy().reshape(-1) for s in samples]))
+def feature_rows(states: np.ndarray, names: list[str], tasks: list[str], latents: np.ndarray | None = None
+                 ) -> np.ndarray:
+    """[flattened latents, normalised state, one-hot task, 1] per row; ``latents`` [N, C, S, h, w] (the slots to
+    read) or None."""
+    parts = [np.asarray(states, np.float64), np.eye(len(tasks))[[tasks.index(n) for n in names]],
+             np.ones((len(names), 1))]
+    if latents is not None:
+        parts.insert(0, np.asarray(latents, np.float64).reshape(len(names), -1))
     return np.concatenate(parts, axis=1)
+
+
+def features(samples: list[dict], tasks: list[str], history: int = 0) -> np.ndarray:
+    """:func:`feature_rows` of stored clips, with the first ``history`` latent slots of their RGB when > 0."""
+    latents = np.stack([s["rgb"][:, :history].float().numpy() for s in samples]) if history else None
+    return feature_rows(np.stack([s["state"].numpy() for s in samples]), [task_of(s) for s in samples], tasks,
+                        latents)
 
 
 def actions(samples: list[dict]) -> np.ndarray:
@@ -362,14 +369,15 @@ class Ridge:
         self.tasks, self.shape, self.history = tasks, y.shape[1:], history
         y = y.reshape(len(y), -1)
         folds = episode_folds(samples, RIDGE_FOLDS)
-        if lam is None and len(np.unique(folds)) < 2:
+        present = np.unique(folds)  # fewer episodes than folds: the empty folds score nothing
+        if lam is None and len(present) < 2:
             lam = 1.0  # one episode: nothing to hold out
         if lam is None:
             errors = {}
-            for candidate in RIDGE_LAMBDAS:  # fewer episodes than folds: the empty folds score nothing
+            for candidate in RIDGE_LAMBDAS:
                 errors[candidate] = np.mean([np.mean((x[folds == k] @ self.solve(x[folds != k], y[folds != k],
                                                                                  candidate) - y[folds == k]) ** 2)
-                                             for k in np.unique(folds)])
+                                             for k in present])
             lam = min(errors, key=errors.get)
         self.lam = lam
         self.w = self.solve(x, y, lam)
@@ -385,10 +393,8 @@ class Ridge:
 
     def predict_one(self, state: np.ndarray, task: str, latents: np.ndarray | None = None) -> np.ndarray:
         """The chunk for one observation: normalised state, task and (with ``history``) RGB latents [C, S, h, w]."""
-        x = np.concatenate([state, np.eye(len(self.tasks))[self.tasks.index(task)], [1.0]])
-        if self.history:
-            x = np.concatenate([np.asarray(latents, np.float64)[:, :self.history].reshape(-1), x])
-        return (x @ self.w).reshape(self.shape)
+        read = np.asarray(latents)[None, :, :self.history] if self.history else None
+        return (feature_rows(np.asarray(state)[None], [task], self.tasks, read) @ self.w).reshape(self.shape)
 
 
 def task_means(samples: list[dict], tasks: list[str]) -> dict[str, np.ndarray]:
@@ -621,7 +627,7 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
                   "tasks": {t: rate(r) for t, r in cl[name]["tasks"].items()},
                   "closest_cm": closest(cl[name]["overall"]),
                   "tasks_closest_cm": {t: closest(r) for t, r in cl[name]["tasks"].items()}}
-           for name in RIDGES if name in ol and name in cl},
+           for name in RIDGES},
         "task_mean": {"val_mse": ol["task_mean"]["val"], "train_mse": ol["task_mean"]["train"],
                       **{k: v for k, v in ol["task_mean"].items() if k.startswith("afd_")}},
         "zero": {"val_mse": ol["zero"]["val"], "train_mse": ol["zero"]["train"]},
@@ -674,7 +680,7 @@ def plot(report: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     tasks = report["task_list"]
-    who = ([(v, v) for v in VARIANTS if v in report] + [(r, label) for r, label in RIDGES.items() if r in report]
+    who = ([(v, v) for v in VARIANTS if v in report] + [(r, label) for r, (label, _) in RIDGES.items() if r in report]
            + [("scripted", "scripted expert")])
     fig, axes = plt.subplots(1, 3, figsize=(14, 4), gridspec_kw={"width_ratios": [3, 1.3, 1]})
     x = np.arange(len(tasks) + 1)
@@ -708,8 +714,8 @@ def evaluate(args: argparse.Namespace, start: float) -> dict:
 
     cfg = load_config([str(STAGE1)], [o for o in args.overrides if o.startswith("model.")])
     clips = clip_sets(cfg, args)
-    ridges = {name: Ridge(clips["fit"], list(args.tasks), history=cfg.model.history_slots if "latents" in name else 0)
-              for name in RIDGES}
+    ridges = {name: Ridge(clips["fit"], list(args.tasks), history=cfg.model.history_slots if latents else 0)
+              for name, (_, latents) in RIDGES.items()}
     ol = open_loop(args, clips, ridges, task_means(clips["fit"], list(args.tasks)),
                    mean_fields(clips["fit"], list(args.tasks)))
     ol["clips"] = {k: v for k, v in clips.items()}
