@@ -34,6 +34,8 @@ def test_the_benchmark_builds_in_parts_with_one_thread_each(tmp_path):
     for cmd, env, log in commands:
         assert env["OMP_NUM_THREADS"] == env["MKL_NUM_THREADS"] == "1" and "--toy" in cmd
         assert cmd[cmd.index("--out") + 1] == str(tmp_path / "data")
+        # episodes long enough that clips' current frames reach the scripted expert's successes (frame 23)
+        assert cmd[cmd.index("--frames") + 1] == "40"
     assert bp.units_total(args) == 4 * (args.episodes // 2 + 1)  # 2 episodes a shard, 1 held-out unit per task
 
 
@@ -116,8 +118,8 @@ def test_report_table_and_plot(tmp_path):
           "ridge": {"train": 0.3, "val": 0.4}, "ridge_latents": {"train": 0.1, "val": 0.15, "lambda": 10.0},
           "task_mean": {"train": 0.5, "val": 0.5, "afd_peak_error_px": 3.0},
           "zero": {"train": 1.0, "val": 1.0}}
-    args = argparse.Namespace(tasks=tasks, preset="tiny", episodes=1, val_episodes=1, eval_episodes=2, eval_seed=1000,
-                              execute=4, max_frames=60, seed=0, overrides=[], variants=list(bp.VARIANTS))
+    args = argparse.Namespace(tasks=tasks, preset="tiny", episodes=1, val_episodes=1, frames=20, clips_per_episode=2,
+                              eval_episodes=2, eval_seed=1000, execute=4, max_frames=60, seed=0, overrides=[], variants=list(bp.VARIANTS))
     report = bp.make_report(args, ol, cl, 12.0)
     for key, names in {"full": ["val_mse", "afd_peak_error_px", "success", "tasks"],
                        "no_affordance": ["val_mse", "success", "tasks"], "ridge": ["val_mse", "success"],
@@ -180,6 +182,7 @@ def test_end_to_end_tiny(tmp_path):
     assert saved["task_list"] == ["reach-v3", "button-press-v3"] and (tmp_path / "bench.png").is_file()
     assert report["full"]["val_mse"] >= 0 and 0 <= saved["scripted"]["success"] <= 1
     assert (tmp_path / "full" / "stage2" / "metrics.jsonl").is_file()
+    assert json.loads((tmp_path / "data" / "build.json").read_text())["frames"] == saved["settings"]["frames"] == 20
 
 
 def test_run_all_runs_chains_in_order_side_by_side_and_stops_at_a_failure(tmp_path):

@@ -71,11 +71,13 @@ ABLATION = REPO / "configs" / "ablations" / "no_affordance.yaml"
 
 # settings of a whole run; the command line overrides each
 PRESETS = {
-    # 15 clips per episode: a current frame about every 3rd frame of the 60, where closed loop asks every 4th
-    "bench": {"episodes": 20, "val_episodes": 2, "clips_per_episode": 15, "stage1_steps": None, "stage2_steps": None,
-              "open_loop_clips": 48, "eval_episodes": 10, "jobs": 2},
+    # 40 frames per episode: a clip's current frame can be any of 0-27 (its 12 future frames must be recorded), which
+    # covers the whole task (the scripted expert succeeds by frame 23) and the closed loop's queries until then; 15
+    # clips per episode: a current frame about every 2nd of those, where closed loop asks every 4th
+    "bench": {"episodes": 20, "val_episodes": 2, "frames": 40, "clips_per_episode": 15, "stage1_steps": None,
+              "stage2_steps": None, "open_loop_clips": 48, "eval_episodes": 10, "jobs": 2},
     # the same pipeline at a toy size, for tests: minutes become seconds, numbers mean nothing
-    "tiny": {"episodes": 1, "val_episodes": 1, "clips_per_episode": 2, "stage1_steps": 3, "stage2_steps": 2,
+    "tiny": {"episodes": 1, "val_episodes": 1, "frames": 20, "clips_per_episode": 2, "stage1_steps": 3, "stage2_steps": 2,
              "open_loop_clips": 2, "eval_episodes": 1, "jobs": 2, "tasks": "reach-v3,button-press-v3",
              "world_steps": 2, "action_steps": 2, "refine_steps": 1, "max_frames": 4,
              "overrides": ["schedule.calibration_steps=1", "schedule.world_warmup_steps=1", "log.val_every=0",
@@ -91,6 +93,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--tasks", help=f"comma-separated MetaWorld v3 tasks (default {','.join(TASKS)})")
     p.add_argument("--episodes", type=int, help="training episodes per task")
     p.add_argument("--val-episodes", type=int, help="held-out episodes per task")
+    p.add_argument("--frames", type=int, help="frames recorded per episode (a clip's current frame: 0 to frames - 13)")
     p.add_argument("--clips-per-episode", type=int)
     p.add_argument("--stage1-steps", type=int, help="Stage I updates (default: configs/stage1_small.yaml)")
     p.add_argument("--stage2-steps", type=int, help="Stage II updates (default: configs/stage2_small.yaml)")
@@ -173,7 +176,7 @@ def run_all(jobs: list, progress=None, poll: float = 2.0) -> None:
 def build_args(args: argparse.Namespace) -> list[str]:
     return [str(REPO / "tools" / "build_metaworld.py"), "--toy", "--out", str(args.out / "data"),
             "--config", str(STAGE1), "--episodes", str(args.episodes), "--val-episodes", str(args.val_episodes),
-            "--tasks", ",".join(args.tasks), "--clips-per-episode", str(args.clips_per_episode),
+            "--tasks", ",".join(args.tasks), "--frames", str(args.frames), "--clips-per-episode", str(args.clips_per_episode),
             "--episodes-per-shard", "2"]
 
 
@@ -637,7 +640,7 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
                      "tasks_closest_cm": {t: closest(r["scripted"]) for t, r in scripted["tasks"].items()}},
         "task_list": list(args.tasks), "seconds": round(seconds, 1),
         "settings": {"preset": args.preset, "episodes": args.episodes, "val_episodes": args.val_episodes,
-                     "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed, "execute": args.execute,
+                     "frames": args.frames, "clips_per_episode": args.clips_per_episode, "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed, "execute": args.execute,
                      "max_frames": args.max_frames, "sampler": scripted.get("sampler"), "training_seeds": [args.seed],
                      "variants": list(args.variants), "overrides": args.overrides,
                      "clips": {k: len(v) for k, v in ol.get("clips", {}).items()}},
