@@ -119,7 +119,8 @@ def test_report_table_and_plot(tmp_path):
           "task_mean": {"train": 0.5, "val": 0.5, "afd_peak_error_px": 3.0},
           "zero": {"train": 1.0, "val": 1.0}}
     args = argparse.Namespace(tasks=tasks, preset="tiny", episodes=1, val_episodes=1, frames=20, clips_per_episode=2,
-                              eval_episodes=2, eval_seed=1000, execute=4, max_frames=60, seed=0, overrides=[], variants=list(bp.VARIANTS))
+                              eval_episodes=2, eval_seed=1000, execute=4, max_frames=60, seed=0, overrides=[],
+                              variants=list(bp.VARIANTS))
     report = bp.make_report(args, ol, cl, 12.0)
     for key, names in {"full": ["val_mse", "afd_peak_error_px", "success", "tasks"],
                        "no_affordance": ["val_mse", "success", "tasks"], "ridge": ["val_mse", "success"],

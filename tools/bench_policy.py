@@ -8,11 +8,12 @@ no_affordance ablation through Stage I and Stage II, and compare them with simpl
 Every stage reuses the project's tools and resumes where it stopped (rerun the same command):
 
 1. **Data** (``OUT/data``): tools/build_metaworld.py with tiny random encoders (``--toy``) at the shapes
-   of configs/stage1_small.yaml, ``--episodes`` training and ``--val-episodes`` held-out episodes per
-   task of ``--tasks``, robot clips from one camera and action-free "human" clips from another. The
-   build runs as ``--jobs`` processes ``--part i/n`` with one thread each (``OMP_NUM_THREADS=1``: each
-   builder's numpy/torch would otherwise start a thread per core and the parts oversubscribe the
-   machine); finished shards are skipped, and a last pass without ``--part`` writes stats.json.
+   of configs/stage1_small.yaml, ``--episodes`` training and ``--val-episodes`` held-out episodes of
+   ``--frames`` frames (40: a clip's current frame can be 0-27, the whole task) per task of ``--tasks``,
+   robot clips from one camera and action-free "human" clips from another. The build runs as ``--jobs``
+   processes ``--part i/n`` with one thread each (``OMP_NUM_THREADS=1``: each builder's numpy/torch would
+   otherwise start a thread per core and the parts oversubscribe the machine); finished shards are skipped,
+   and a last pass without ``--part`` writes stats.json.
 2. **Training** (``OUT/full/{stage1,stage2}``, ``OUT/no_affordance/{stage1,stage2}``): launch/stage1.py
    then launch/stage2.py with configs/stage{1,2}_small.yaml, the ablation with
    configs/ablations/no_affordance.yaml layered on both, the same batch and the same expert updates (the
@@ -77,9 +78,10 @@ PRESETS = {
     "bench": {"episodes": 20, "val_episodes": 2, "frames": 40, "clips_per_episode": 15, "stage1_steps": None,
               "stage2_steps": None, "open_loop_clips": 48, "eval_episodes": 10, "jobs": 2},
     # the same pipeline at a toy size, for tests: minutes become seconds, numbers mean nothing
-    "tiny": {"episodes": 1, "val_episodes": 1, "frames": 20, "clips_per_episode": 2, "stage1_steps": 3, "stage2_steps": 2,
-             "open_loop_clips": 2, "eval_episodes": 1, "jobs": 2, "tasks": "reach-v3,button-press-v3",
-             "world_steps": 2, "action_steps": 2, "refine_steps": 1, "max_frames": 4,
+    "tiny": {"episodes": 1, "val_episodes": 1, "frames": 20, "clips_per_episode": 2, "stage1_steps": 3,
+             "stage2_steps": 2, "open_loop_clips": 2, "eval_episodes": 1, "jobs": 2,
+             "tasks": "reach-v3,button-press-v3", "world_steps": 2, "action_steps": 2, "refine_steps": 1,
+             "max_frames": 4,
              "overrides": ["schedule.calibration_steps=1", "schedule.world_warmup_steps=1", "log.val_every=0",
                            "model.world.num_layers=1", "model.action.num_layers=1", "checkpoint.every=2"]},
 }
@@ -176,8 +178,8 @@ def run_all(jobs: list, progress=None, poll: float = 2.0) -> None:
 def build_args(args: argparse.Namespace) -> list[str]:
     return [str(REPO / "tools" / "build_metaworld.py"), "--toy", "--out", str(args.out / "data"),
             "--config", str(STAGE1), "--episodes", str(args.episodes), "--val-episodes", str(args.val_episodes),
-            "--tasks", ",".join(args.tasks), "--frames", str(args.frames), "--clips-per-episode", str(args.clips_per_episode),
-            "--episodes-per-shard", "2"]
+            "--tasks", ",".join(args.tasks), "--frames", str(args.frames),
+            "--clips-per-episode", str(args.clips_per_episode), "--episodes-per-shard", "2"]
 
 
 def build_commands(args: argparse.Namespace) -> list[tuple[list[str], dict, Path]]:
@@ -640,7 +642,8 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
                      "tasks_closest_cm": {t: closest(r["scripted"]) for t, r in scripted["tasks"].items()}},
         "task_list": list(args.tasks), "seconds": round(seconds, 1),
         "settings": {"preset": args.preset, "episodes": args.episodes, "val_episodes": args.val_episodes,
-                     "frames": args.frames, "clips_per_episode": args.clips_per_episode, "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed, "execute": args.execute,
+                     "frames": args.frames, "clips_per_episode": args.clips_per_episode,
+                     "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed, "execute": args.execute,
                      "max_frames": args.max_frames, "sampler": scripted.get("sampler"), "training_seeds": [args.seed],
                      "variants": list(args.variants), "overrides": args.overrides,
                      "clips": {k: len(v) for k, v in ol.get("clips", {}).items()}},
