@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -36,7 +37,21 @@ def launch(nproc: int, run_dir: Path, *overrides: str, config: Path | tuple[Path
            "log.wandb=disabled", *overrides]
     full_env = {**os.environ, "OMP_NUM_THREADS": "1", **(env or {})}
     timeout = timeout or 200 + 100 * nproc  # ranks share 2 cores in CI
-    proc = subprocess.run(cmd, cwd=REPO, env=full_env, capture_output=True, text=True, timeout=timeout)
+    with subprocess.Popen(cmd, cwd=REPO, env=full_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          text=True) as child:
+        try:
+            stdout, stderr = child.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            # SIGTERM, which the launcher passes on to its ranks (each in a session of its own, so a SIGKILL of
+            # the launcher alone would leave them running, holding the cores for the rest of the suite).
+            child.send_signal(signal.SIGTERM)
+            try:
+                stdout, stderr = child.communicate(timeout=60)
+            except subprocess.TimeoutExpired:
+                child.kill()
+                stdout, stderr = child.communicate()
+            raise AssertionError(f"{' '.join(cmd)} timed out after {timeout} s:\n{stdout[-4000:]}\n{stderr[-8000:]}")
+    proc = subprocess.CompletedProcess(cmd, child.returncode, stdout, stderr)
     if check and proc.returncode != 0:
         raise AssertionError(f"{' '.join(cmd)} failed with {proc.returncode}:\n{proc.stdout[-4000:]}\n"
                              f"{proc.stderr[-8000:]}")

@@ -40,9 +40,15 @@ def params(run_dir: Path, step: int | None = None) -> dict:
 
 @pytest.fixture(scope="module")
 def straight(tmp_path_factory, deepspeed) -> Path:
-    """6 steps in bf16 (the backend's default), checkpoints at steps 3 and 6."""
+    """6 steps in bf16 (the backend's default), checkpoints at steps 3 and 6.
+
+    Beside a torch extension lock that a run killed while DeepSpeed compiled its shared-memory op left behind:
+    the engine must not build that op (it would wait on the lock until the launch times out)."""
     run_dir = tmp_path_factory.mktemp("straight")
-    launch(2, run_dir, *SHORT, *deepspeed)
+    extensions = tmp_path_factory.mktemp("torch_extensions")
+    (extensions / "deepspeed_shm_comm").mkdir()
+    (extensions / "deepspeed_shm_comm" / "lock").touch()
+    launch(2, run_dir, *SHORT, *deepspeed, env={"TORCH_EXTENSIONS_DIR": str(extensions)})
     return run_dir
 
 

@@ -45,6 +45,8 @@
   dist.defer_reduce_scatter. Under bf16 all modules compute in bf16, also the time
   embeddings, heads and codec that FSDP2 keeps in fp32, and frozen parameters (train.freeze)
   have no fp32 master: they are stored and exported bf16-rounded.
+- On CPU, DeepSpeed's shared-memory all-reduce op is not built (:func:`skip_shared_memory_comm_op`):
+  ZeRO-3 does not use it, and its JIT build hung every run after a run killed during it.
 """
 
 from __future__ import annotations
@@ -212,10 +214,23 @@ def copy_into_partition(param: torch.Tensor, full: torch.Tensor) -> None:
         safe_set_local_fp32_param(param, master.float())
 
 
+def skip_shared_memory_comm_op() -> None:
+    """Keep DeepSpeed's CPU backend from JIT-compiling its shared-memory all-reduce op in ``init_distributed``.
+
+    Only DeepSpeed's inference all-reduce uses that op (``deepspeed_shm_comm``), not ZeRO-3. Building it takes
+    35-85 s on 2 cores for every new install, inside the first run, and a run killed during the build leaves
+    torch's extension lock behind, on which every later run waits forever. Marking the op incompatible is
+    DeepSpeed's own way of skipping an op (``build_shm_op`` then returns None).
+    """
+    deepspeed.ops.__compatible_ops__["deepspeed_shm_comm"] = False
+
+
 class DeepSpeedEngine:
     def __init__(self, cfg: Config, env: DistEnv, pretrained: str | None = None):
         self.cfg, self.env = cfg, env
         os.environ.setdefault("LOCAL_RANK", str(env.local_rank))  # zero.Init reads it; absent without a launcher
+        if env.device.type == "cpu":
+            skip_shared_memory_comm_op()
         deepspeed.init_distributed(dist_backend=env.backend)  # joins the process group env.setup created
         ds_config = deepspeed_config(cfg, env.world_size, env.device)
         model = build_partitioned_model(cfg, ds_config, DTYPES[cfg.dist.param_dtype], env.device)
