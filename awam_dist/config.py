@@ -86,6 +86,9 @@ class LossConfig:
     rec: float = 0.1
     action: float = 1.0
     tau_shift: float = 1.0  # timestep shift applied to tau ~ U(0, 1) during training
+    # (tau_A, chunk noise) draws per robot clip: the World runs once per clip and the Action Expert once per draw,
+    # reading that clip's World keys/values (model/awam.py); the World is most of a step's cost (train/flops.py)
+    action_samples: int = 1
 
 
 @dataclass
@@ -479,6 +482,8 @@ def _validate(cfg: Config) -> None:
     if len(cfg.optim.betas) != 2:
         raise ConfigError("config key 'optim.betas' must have two entries")
     m = cfg.model
+    if m.loss.action_samples < 1:
+        raise ConfigError("model.loss.action_samples must be >= 1 (action draws per robot clip)")
     if m.world.dim % m.world.num_heads:
         raise ConfigError("model.world.dim must be divisible by model.world.num_heads")
     if len(m.patch_size) != 3:

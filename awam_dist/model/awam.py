@@ -22,6 +22,10 @@ alone), ``adaptation`` (:meth:`adaptation_loss`, Stage II: the World frozen and 
 without autograd state, the Action Expert trained on its detached features) and
 ``predict`` (:meth:`predicted_world`, for previews).
 
+``loss.action_samples`` = R draws (tau_A, chunk noise) per robot clip in every objective: the World runs
+once per clip and the Action Expert once per draw on that clip's keys/values (the Action Expert is a few
+percent of a step's FLOPs, so R = 4 costs little and averages the action loss over four times the draws).
+
 Ablations are config switches (``model.streams``): no afd / no heat remove streams (heat
 without afd: heat reads RGB + heat, action reads RGB); ``heat_to_action`` lets action read heat
 keys; ``late_fusion`` makes the last Action block the only World-to-Action fusion (it reads the
@@ -63,6 +67,17 @@ class EncodedText(NamedTuple):
 def split_text(text) -> tuple:
     """(World text, Action text): the two parts of an :class:`EncodedText`, or raw features twice."""
     return (text.world, text.action) if isinstance(text, EncodedText) else (text, text)
+
+
+def repeat_samples(x, r: int):
+    """Every sample of ``x`` ``r`` times in a row (sample b at rows b * r .. b * r + r - 1): a tensor, or a list or
+    (named) tuple of them such as per-block keys/values or a :class:`TextCondition`; None stays None."""
+    if x is None or r == 1:
+        return x
+    if isinstance(x, torch.Tensor):
+        return x.repeat_interleave(r, 0)
+    items = [repeat_samples(v, r) for v in x]
+    return type(x)(*items) if hasattr(x, "_fields") else type(x)(items)
 
 
 class AffordanceWAM(nn.Module):
@@ -119,15 +134,15 @@ class AffordanceWAM(nn.Module):
 
         ``text_mask`` [B, L] marks valid text tokens (each row needs at least one); None = all valid.
         ``text`` may be an :class:`EncodedText` of the same features (the same result, without recomputing them).
+        ``action`` may hold several draws per clip (:meth:`action_velocity`); the World runs once per clip.
         """
-        world_text, action_text = split_text(text)
-        out, kv = self.world(world, tau_w, history, world_text, text_mask, keep_kv=action is not None)
+        out, kv = self.world(world, tau_w, history, split_text(text)[0], text_mask, keep_kv=action is not None)
         if action is not None:
             if self.action is None:
                 raise ValueError("this model has no Action Expert (model.action.enabled is false)")
             if tau_a is None or state is None:
                 raise ValueError("the joint forward needs tau_a and state together with action")
-            out["action"] = self.action(action, tau_a, state, self.action_reads(kv), action_text, text_mask)
+            out["action"] = self.action_velocity(self.action_reads(kv), action, tau_a, state, text, text_mask)
         return out
 
     def world_features(self, world, history, text, text_mask=None, detach: bool = True) -> KV:
@@ -146,8 +161,17 @@ class AffordanceWAM(nn.Module):
         return self.action_reads(kv, detach=detach)
 
     def action_velocity(self, reads: KV, action, tau_a, state, text, text_mask=None) -> torch.Tensor:
-        """Action velocity from World keys/values already selected by :meth:`action_reads`."""
-        return self.action(action, tau_a, state, reads, split_text(text)[1], text_mask)
+        """Action velocity from World keys/values already selected by :meth:`action_reads`.
+
+        ``action`` and ``tau_a`` may hold R draws per clip ([B * R, ...], clip b's at rows b * R ..
+        b * R + R - 1; ``loss.action_samples`` in training): the keys/values, the state and the text, which belong
+        to the B clips, are repeated to match, so the World that made them ran once per clip.
+        """
+        r, rest = divmod(action.shape[0], state.shape[0])
+        if rest or not r:
+            raise ValueError(f"the chunk batch ({action.shape[0]}) must be a multiple of the clips' ({state.shape[0]})")
+        reads, state, text, text_mask = (repeat_samples(x, r) for x in (reads, state, split_text(text)[1], text_mask))
+        return self.action(action, tau_a, state, reads, text, text_mask)
 
     def action_velocity_fixed_world(self, world, history, text, text_mask, action, tau_a, state,
                                     detach: bool = True) -> torch.Tensor:
@@ -240,7 +264,24 @@ class AffordanceWAM(nn.Module):
             draws[name] = torch.randn(batch_size, *shapes[name], generator=generator, device=device)
         for name in self.world.streams:  # the starting noise of a predicted World
             draws[f"prior_{name}"] = torch.randn(batch_size, *shapes[name], generator=generator, device=device)
+        more = self.cfg.loss.action_samples - 1
+        if self.action is not None and more:  # drawn last: the draws above do not depend on action_samples
+            draws["tau_a_more"] = flow.shift_tau(torch.rand(batch_size, more, generator=generator, device=device), shift)
+            draws["action_more"] = torch.randn(batch_size, more, *shapes["action"], generator=generator, device=device)
         return draws
+
+    def action_draws(self, draws: dict, sync_with: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(tau_A [B * R], chunk noise [B * R, T_A, d_A]) of :meth:`draw_noise`'s draws for B clips, R =
+        ``loss.action_samples`` per clip, clip b's at rows b * R .. b * R + R - 1; with ``sync_with`` (tau_W [B]),
+        every draw of a clip takes its tau_W (the synchronised path)."""
+        r = self.cfg.loss.action_samples
+        tau, noise = draws["tau_a"], draws["action"]
+        if r > 1:
+            tau = torch.cat([tau[:, None], draws["tau_a_more"]], 1).flatten()
+            noise = torch.cat([noise[:, None], draws["action_more"]], 1).flatten(0, 1)
+        if sync_with is not None:
+            tau = repeat_samples(sync_with, r)
+        return tau, noise
 
     def loss(self, batch: dict, generator: torch.Generator | None = None, action_path: str = "joint",
              sync_tau: bool = False, lambda_action: float | None = None, detach_fixed_world: bool = True,
@@ -282,9 +323,10 @@ class AffordanceWAM(nn.Module):
             raise ValueError(f"action_path must be 'joint' or 'fixed', got {action_path!r}")
         joint = robot and action_path == "joint" and not cfg.streams.independent_pipeline
         if robot:
-            tau_a = tau_w if sync_tau else draws["tau_a"]
-            action_noise = draws["action"].to(batch["action"].dtype)
-            noisy_action = flow.interpolate(batch["action"], action_noise, tau_a)
+            tau_a, action_noise = self.action_draws(draws, tau_w if sync_tau else None)
+            clean_action = repeat_samples(batch["action"], cfg.loss.action_samples)
+            action_noise = action_noise.to(clean_action.dtype)
+            noisy_action = flow.interpolate(clean_action, action_noise, tau_a)
 
         if joint:
             pred = self.velocities(noisy, tau_w, history, text, text_mask, noisy_action, tau_a, batch["state"])
@@ -308,7 +350,7 @@ class AffordanceWAM(nn.Module):
         if "loss_rec" in terms:
             total = total + weights.rec * terms["loss_rec"]
         if robot:
-            terms["loss_action"] = flow.flow_loss(pred["action"], flow.velocity_target(batch["action"], action_noise))
+            terms["loss_action"] = flow.flow_loss(pred["action"], flow.velocity_target(clean_action, action_noise))
             lam = weights.action if lambda_action is None else lambda_action
             total = total + lam * terms["loss_action"]
         return {"loss": total, **terms}
@@ -362,10 +404,11 @@ class AffordanceWAM(nn.Module):
                 world = {k: torch.cat([v[:keep], predicted[k][keep - first:].to(v.dtype)]) for k, v in world.items()}
                 tau_w = torch.cat([tau_w[:keep], torch.zeros_like(tau_w[keep:])])
             reads = self.world_reads(world, tau_w, history, text, text_mask, detach=True)
-        action = batch["action"]
-        action_noise = noise["action"].to(action.dtype)
-        tau_a = noise["tau_a"]
-        pred = self.action(flow.interpolate(action, action_noise, tau_a), tau_a, batch["state"], reads, text, text_mask)
+        tau_a, action_noise = self.action_draws(noise)
+        action = repeat_samples(batch["action"], cfg.loss.action_samples)
+        action_noise = action_noise.to(action.dtype)
+        pred = self.action_velocity(reads, flow.interpolate(action, action_noise, tau_a), tau_a, batch["state"], text,
+                                    text_mask)
         terms["loss_action"] = flow.flow_loss(pred, flow.velocity_target(action, action_noise))
         lam = cfg.loss.action if lambda_action is None else lambda_action
         return {"loss": lam * terms["loss_action"], **terms}

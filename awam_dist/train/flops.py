@@ -80,7 +80,8 @@ def micro_batch_flops(cfg: ModelConfig, path: str, text_tokens: int, batch_size:
                       predicted_world_steps: int = 0, world_trained: bool = True) -> float:
     """FLOPs of a micro-batch of ``batch_size`` samples taking ``path`` (schedule.MicroPlan names), of which
     ``predicted_samples`` had a predicted World made (``predicted_world_steps`` World forwards each)."""
-    world, action = world_forward_flops(cfg, text_tokens), action_forward_flops(cfg, text_tokens)
+    world = world_forward_flops(cfg, text_tokens)
+    action = action_forward_flops(cfg, text_tokens) * cfg.loss.action_samples  # per clip: R draws (model/awam.py)
     w = 3.0 if world_trained else 1.0
     predicting = predicted_samples * predicted_world_steps * world
     if path == "codec":
