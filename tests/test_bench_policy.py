@@ -120,7 +120,7 @@ def test_report_table_and_plot(tmp_path):
           "zero": {"train": 1.0, "val": 1.0}}
     args = argparse.Namespace(tasks=tasks, preset="tiny", episodes=1, val_episodes=1, frames=20, clips_per_episode=2,
                               eval_episodes=2, eval_seed=1000, execute=4, max_frames=60, seed=0, overrides=[],
-                              variants=list(bp.VARIANTS))
+                              variants=list(bp.VARIANTS), jobs=2, threads=None)
     report = bp.make_report(args, ol, cl, 12.0)
     for key, names in {"full": ["val_mse", "afd_peak_error_px", "success", "tasks"],
                        "no_affordance": ["val_mse", "success", "tasks"], "ridge": ["val_mse", "success"],
@@ -141,6 +141,10 @@ def test_report_table_and_plot(tmp_path):
     # a lever study trains one variant (--variants full): its report, table and plot leave the other out
     one = bp.make_report(argparse.Namespace(**{**vars(args), "variants": ["full"]}), ol, cl, 12.0)
     assert "no_affordance" not in one and "no_affordance" not in bp.table(one) and one["full"]["val_mse"] == 0.3
+    # the thread count changes a run's rounding, so the report records it: jobs // variants unless --threads says
+    assert report["settings"]["training_threads"] == 1 and one["settings"]["training_threads"] == 2
+    pinned = bp.make_report(argparse.Namespace(**{**vars(args), "variants": ["full"], "threads": 1}), ol, cl, 12.0)
+    assert pinned["settings"]["training_threads"] == 1
     bp.plot(one, tmp_path / "one.png")
     with pytest.raises(SystemExit):
         bp.parse(["--variants", "full,rgb_only"])
@@ -158,6 +162,19 @@ def test_training_commands_give_both_variants_the_same_budget(tmp_path):
         assert any(a.startswith("run.init_from=") and a.endswith("stage1") for a in cmds[1])
     layers = [c for i, c in enumerate(ablated[1]) if ablated[1][i - 1] == "--config"]
     assert load_config(layers).train.freeze == ["world"]
+
+
+def test_a_finished_stage_is_not_launched_again(tmp_path):
+    """A lever study copies a finished Stage I and overrides a key of Stage II only (``model.loss.action_samples``);
+    relaunching Stage I would refuse to resume with the changed model config, so a finished stage is skipped."""
+    run = tmp_path / "stage1"
+    assert not bp.finished(run, 5)
+    final = run / "checkpoints" / "step_00000005"
+    final.mkdir(parents=True)
+    (final / "model.distcp").write_bytes(b"12345")
+    assert not bp.finished(run, 5)  # no complete.json: the save did not finish
+    (final / "complete.json").write_text(json.dumps({"files": {"model.distcp": 5}}))
+    assert bp.finished(run, 5) and not bp.finished(run, 6)  # a longer run (more steps) is not finished
 
 
 def test_a_variant_is_scored_again_when_its_checkpoint_or_the_sampler_options_change(tmp_path):

@@ -19,7 +19,7 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
    configs/ablations/no_affordance.yaml layered on both, the same batch and the same expert updates (the
    same budget: the ablation has no codec and skips the full model's codec-only calibration updates);
    ``OUT/data_stage{1,2}.yaml`` are the layers that point the configs at ``OUT/data``. The two variants
-   train at the same time, one single-process chain each with ``--jobs // 2`` threads (a variant starts
+   train at the same time, one single-process chain each with ``--threads`` (default ``--jobs // 2``) threads (a variant starts
    its Stage II when its own Stage I is done, and in a whole run its closed-loop evaluation when its Stage
    II is done). A finished run is not redone. ``--variants full`` trains one variant (a lever study).
 3. **Evaluation**: open loop on the training clips (the first ``--open-loop-clips``) and on every
@@ -113,6 +113,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--variants", default=",".join(VARIANTS),
                    help=f"comma-separated of {','.join(VARIANTS)} (one variant: a lever study; default both)")
     p.add_argument("--jobs", type=int, help="processes at a time (default 2: the cores of this machine)")
+    p.add_argument("--threads", type=int, help="threads per training process (default jobs // variants). The count "
+                   "changes the rounding, which after a Stage I acts like another seed: a one-variant lever study "
+                   "compared with a run of both variants needs the same --threads (1 at the defaults)")
     p.add_argument("overrides", nargs="*", help="dotted.key=value overrides for both stages and variants")
     args = p.parse_args(argv)
     preset = PRESETS[args.preset]
@@ -271,6 +274,14 @@ def last_step(run_dir: Path) -> int:
     return step
 
 
+def finished(run_dir: Path, steps: int) -> bool:
+    """The run holds a complete checkpoint of its last step: its command is not launched again (so overrides for a
+    later stage, such as a Stage II lever's ``model.loss`` key, need not match the config it was trained with)."""
+    from awam_dist.distributed.checkpoint import completeness_problem, step_name
+
+    return completeness_problem(run_dir / "checkpoints" / step_name(steps)) is None
+
+
 def config_of(cmd: list[str]):
     """The config that a launcher command trains with (its --config layers and overrides)."""
     from awam_dist.config import load_config
@@ -284,11 +295,15 @@ def steps_of(cmd: list[str]) -> int:
     return config_of(cmd).train.steps
 
 
+def training_threads(args: argparse.Namespace) -> int:
+    return args.threads or max(1, args.jobs // len(args.variants))
+
+
 def train(args: argparse.Namespace) -> None:
-    """Both variants at once, each its own chain Stage I -> Stage II in one process with jobs // 2 threads."""
+    """Both variants at once, each its own chain Stage I -> Stage II in one process with ``training_threads``."""
     from tqdm import tqdm
 
-    threads = max(1, args.jobs // len(args.variants))
+    threads = training_threads(args)
     chains = {v: train_commands(args, v) for v in args.variants}
     totals = {v: [steps_of(c) for c in cmds] for v, cmds in chains.items()}
     bars = {v: tqdm(total=sum(totals[v]), desc=f"train {v}", unit="step", position=i)
@@ -302,7 +317,9 @@ def train(args: argparse.Namespace) -> None:
     # each variant goes on to its Stage II as soon as its own Stage I is done (the ablation's is cheaper), and in a
     # whole run to its closed-loop evaluation, on the core the other variant's longer training leaves idle
     jobs = {v: [(cmd, child_env(threads), args.out / "logs" / f"{v}-stage{stage + 1}.log")
-                for stage, cmd in enumerate(chains[v])] for v in args.variants}
+                for stage, cmd in enumerate(chains[v]) if not finished(args.out / v / f"stage{stage + 1}",
+                                                                        totals[v][stage])]
+            for v in args.variants}
     if args.only is None:
         for v in args.variants:
             jobs[v].append((eval_command(args, v), child_env(threads), args.out / "logs" / f"{v}-eval.log"))
@@ -645,7 +662,8 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
                      "frames": args.frames, "clips_per_episode": args.clips_per_episode,
                      "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed, "execute": args.execute,
                      "max_frames": args.max_frames, "sampler": scripted.get("sampler"), "training_seeds": [args.seed],
-                     "variants": list(args.variants), "overrides": args.overrides,
+                     "variants": list(args.variants), "training_threads": training_threads(args),
+                     "overrides": args.overrides,
                      "clips": {k: len(v) for k, v in ol.get("clips", {}).items()}},
     })
     return report
