@@ -19,9 +19,10 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
    configs/ablations/no_affordance.yaml layered on both, the same batch and the same expert updates (the
    same budget: the ablation has no codec and skips the full model's codec-only calibration updates);
    ``OUT/data_stage{1,2}.yaml`` are the layers that point the configs at ``OUT/data``. The two variants
-   train at the same time, one single-process chain each with ``--threads`` (default ``--jobs // 2``) threads (a variant starts
-   its Stage II when its own Stage I is done, and in a whole run its closed-loop evaluation when its Stage
-   II is done). A finished run is not redone. ``--variants full`` trains one variant (a lever study).
+   train at the same time, one single-process chain each with ``--threads`` (default ``--jobs // 2``)
+   threads (a variant starts its Stage II when its own Stage I is done, and in a whole run its closed-loop
+   evaluation when its Stage II is done). A finished run (a complete checkpoint of its last step) is not
+   launched again. ``--variants full`` trains one variant (a lever study).
 3. **Evaluation**: open loop on the training clips (the first ``--open-loop-clips``) and on every
    held-out clip, the paper's sampler (35 + 35 + 8 steps unless ``--world-steps/--action-steps/
    --refine-steps`` say fewer; the defaults come from the config's ``sampler``) from a fixed seed:

@@ -24,7 +24,7 @@ without autograd state, the Action Expert trained on its detached features) and
 
 ``loss.action_samples`` = R draws (tau_A, chunk noise) per robot clip in every objective: the World runs
 once per clip and the Action Expert once per draw on that clip's keys/values (the Action Expert is a few
-percent of a step's FLOPs, so R = 4 costs little and averages the action loss over four times the draws).
+percent of a step's FLOPs, so R = 4 costs little; on the policy benchmark it did not help, docs/model.md).
 
 Ablations are config switches (``model.streams``): no afd / no heat remove streams (heat
 without afd: heat reads RGB + heat, action reads RGB); ``heat_to_action`` lets action read heat
@@ -266,7 +266,8 @@ class AffordanceWAM(nn.Module):
             draws[f"prior_{name}"] = torch.randn(batch_size, *shapes[name], generator=generator, device=device)
         more = self.cfg.loss.action_samples - 1
         if self.action is not None and more:  # drawn last: the draws above do not depend on action_samples
-            draws["tau_a_more"] = flow.shift_tau(torch.rand(batch_size, more, generator=generator, device=device), shift)
+            uniform = torch.rand(batch_size, more, generator=generator, device=device)
+            draws["tau_a_more"] = flow.shift_tau(uniform, shift)
             draws["action_more"] = torch.randn(batch_size, more, *shapes["action"], generator=generator, device=device)
         return draws
 
