@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from awam_dist.config import load_config
+from awam_dist.config import ConfigError, load_config
 from awam_dist.model import AffordanceWAM, flow
 from awam_dist.model.action import frame_time
 from awam_dist.model.joint import action_attention, world_attention
@@ -302,6 +302,23 @@ def test_meta_build_then_materialise_and_init():
     assert torch.equal(norm.weight, torch.ones_like(norm.weight))
     terms = model.loss(model.example_batch(2, generator=torch.Generator().manual_seed(0)))
     assert torch.isfinite(terms["loss"])
+
+
+def test_codec_latent_scale_centres_on_the_empty_code_and_decodes_the_same():
+    """model.codec.latent_scale: the target is (latent - empty field's latent) / scale; decode inverts it exactly."""
+    torch.manual_seed(0)
+    plain = AffordanceWAM(toy_config().model).codec
+    scaled = AffordanceWAM(toy_config("model.codec.latent_scale=0.4").model).codec
+    scaled.load_state_dict(plain.state_dict())
+    fields = torch.rand(3, 12, plain.field_size[0], plain.field_size[1]) ** 8
+    empty = torch.zeros_like(fields[:1])
+    latent, rec = scaled(fields)
+    torch.testing.assert_close(latent, (plain.encode(fields) - plain.encode(empty)) / 0.4, atol=1e-5, rtol=0)
+    assert scaled.encode(empty).abs().max() < 1e-5  # an empty field is the zero latent
+    torch.testing.assert_close(rec, plain(fields)[1], atol=1e-6, rtol=1e-5)  # reconstruction unchanged
+    torch.testing.assert_close(scaled.decode(latent), plain.decode(plain.encode(fields)), atol=1e-5, rtol=0)
+    with pytest.raises(ConfigError, match="latent_scale"):
+        toy_config("model.codec.latent_scale=0")
 
 
 @pytest.mark.slow

@@ -10,6 +10,15 @@ collapses: the fields are mostly empty, the sigmoid saturates at 0 there, and it
 gradient never lets the small peak be learned; on the toy MetaWorld fields the peak error of
 a sigmoid codec stayed at 44 px, the linear one reached 1.1 px in 300 updates.) The codec's
 (detached) latent is the afd stream's flow target.
+
+The fields are mostly empty, so the RMS-normalised latent is mostly one constant code, the empty
+field's: on the policy benchmark's fields 91% of its variance is that constant, and what tells one
+field from another has an RMS of 0.39. Under unit Gaussian noise that structure is drowned from
+tau of about 0.3 on, and the World sampled from noise predicted nearly flat fields (maximum
+0.02-0.09 where the targets reach 1). ``model.codec.latent_scale`` (null: off) makes the target the
+latent minus the empty field's code (the encoder's output for an all-zero field, with the current
+weights), divided by that scale: Stable Diffusion's VAE scaling factor, with the empty code as the
+mean. :meth:`decode` inverts it, so the reconstruction is unchanged.
 """
 
 from __future__ import annotations
@@ -40,6 +49,8 @@ class AffordanceCodec(nn.Module):
             up += [nn.ConvTranspose2d(widths[i], widths[max(i - 1, 0)], 4, stride=2, padding=1), nn.SiLU()]
         up.append(nn.Conv2d(widths[0], self.frames, 3, padding=1))
         self.decoder = nn.Sequential(*up)
+        self.latent_scale = cfg.codec.latent_scale
+        self.field_size = (cfg.image_height, cfg.image_width)
 
     def init_parameters(self, name: str, module: nn.Module) -> None:
         """PyTorch's default convolution initialisation of one module's own parameters."""
@@ -52,12 +63,23 @@ class AffordanceCodec(nn.Module):
         if t != self.slots * self.frames:
             raise ValueError(f"expected {self.slots * self.frames} affordance fields, got {t}")
         x = fields.to(self.encoder[0].weight.dtype).reshape(b * self.slots, self.frames, h, w)
-        z = self.encoder(x)
-        z = F.rms_norm(z.float().transpose(1, -1), (z.shape[1],)).transpose(1, -1).type_as(z)
-        return z.unflatten(0, (b, self.slots)).transpose(1, 2)
+        z = self._normalised(self.encoder(x)).unflatten(0, (b, self.slots)).transpose(1, 2)
+        return z if self.latent_scale is None else (z - self.empty_code()) / self.latent_scale
+
+    @staticmethod
+    def _normalised(z: torch.Tensor) -> torch.Tensor:
+        return F.rms_norm(z.float().transpose(1, -1), (z.shape[1],)).transpose(1, -1).type_as(z)
+
+    def empty_code(self) -> torch.Tensor:
+        """The RMS-normalised latent of an all-zero slot, [1, C_afd, 1, h, w] (it broadcasts over batch and slots)."""
+        weight = self.encoder[0].weight
+        empty = torch.zeros(1, self.frames, *self.field_size, dtype=weight.dtype, device=weight.device)
+        return self._normalised(self.encoder(empty))[:, :, None]
 
     def _decode_linear(self, latent: torch.Tensor) -> torch.Tensor:
         b = latent.shape[0]
+        if self.latent_scale is not None:
+            latent = latent * self.latent_scale + self.empty_code()
         x = latent.transpose(1, 2).flatten(0, 1).to(self.decoder[0].weight.dtype)
         fields = self.decoder(x)
         return fields.reshape(b, self.slots * self.frames, *fields.shape[-2:])
