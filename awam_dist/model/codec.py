@@ -88,14 +88,7 @@ class AffordanceCodec(nn.Module):
         """latent [B, C_afd, slots, h, w] -> fields [B, T, H, W] in [0, 1]."""
         return self._decode_linear(latent).clamp(0, 1)
 
-    def forward(self, fields: torch.Tensor, structure: bool = False) -> tuple[torch.Tensor, ...]:
-        """(latent, reconstruction MSE) of a batch of fields; called as a module so FSDP hooks run. With ``structure``
-        a third value: the RMS of the RMS-normalised latent minus the empty field's code (before any
-        ``latent_scale``), detached: the value that ``model.codec.latent_scale`` takes (codec calibration logs it)."""
+    def forward(self, fields: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(latent, reconstruction MSE) of a batch of fields; called as a module so FSDP hooks run."""
         latent = self.encode(fields)
-        rec = F.mse_loss(self._decode_linear(latent).float(), fields.float())
-        if not structure:
-            return latent, rec
-        with torch.no_grad():
-            deviation = latent - self.empty_code() if self.latent_scale is None else latent * self.latent_scale
-        return latent, rec, deviation.float().pow(2).mean().sqrt()
+        return latent, F.mse_loss(self._decode_linear(latent).float(), fields.float())
