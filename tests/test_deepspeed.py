@@ -103,14 +103,15 @@ def test_resume_on_another_world_size_is_a_clear_error(straight, tmp_path, deeps
 
 
 def test_matches_fsdp2_and_loads_wan_weights(tmp_path, deepspeed):
-    """fp32 ZeRO-3 and fp32 FSDP2 from the same Wan weights reach the same parameters (to 1e-6) with clipping on."""
+    """fp32 ZeRO-3 and fp32 FSDP2 from the same Wan weights reach the same parameters (to 1e-6) with clipping on
+    and the afd target centred and scaled (model.codec.latent_scale)."""
     world = {k.removeprefix("world."): v.clone() for k, v in random_model().state_dict().items()
              if k.startswith("world.") and not k.startswith(("world.afd_", "world.heat_"))}
     weights = tmp_path / "wan" / "diffusion_pytorch_model.safetensors"
     weights.parent.mkdir()
     save_file(world, weights)
     common = (*FAST, "train.steps=3", "checkpoint.every=3", f"run.wan_weights={weights.parent}",
-              "optim.warmup_steps=2", "train.grad_clip=0.05")
+              "optim.warmup_steps=2", "train.grad_clip=0.05", "model.codec.latent_scale=0.4")
     launch(2, tmp_path / "fsdp2", *common)
     launch(2, tmp_path / "deepspeed", *common, *deepspeed)
 

@@ -21,7 +21,10 @@ def test_calibration_trains_the_codec_alone(generator):
     batch = model.example_batch(2, generator=generator)
     terms = model(batch, objective="calibration")
     terms["loss"].backward()
-    assert set(terms) == {"loss", "loss_rec", "rec_zero"} and calls == []
+    assert set(terms) == {"loss", "loss_rec", "rec_zero", "afd_latent_rms"} and calls == []
+    # the latent's deviation from the empty field's code: what model.codec.latent_scale is set to
+    deviation = model.codec.encode(batch["afd"]) - model.codec.encode(torch.zeros_like(batch["afd"][:1]))
+    torch.testing.assert_close(terms["afd_latent_rms"], deviation.pow(2).mean().sqrt())
     assert _grad_parts(model) == {"codec"}
     assert torch.allclose(terms["rec_zero"], (batch["afd"].float() ** 2).mean()) and terms["rec_zero"] > 0
     empty = {**batch, "afd": torch.zeros_like(batch["afd"])}

@@ -44,7 +44,11 @@ def test_stage1_metrics_show_the_curriculum(stage1):
         else:
             assert robot_paths[0] in ("joint", "fixed-predicted") and "loss_action" in r
     # 2 calibration updates teach the codec nothing: the check at their end says so, once
-    assert (stage1 / "launch.stderr").read_text().count("codec calibration ended at step 2") == 1
+    stderr = (stage1 / "launch.stderr").read_text()
+    assert stderr.count("codec calibration ended at step 2") == 1
+    # and it logs the afd latent's structure once (two unit-RMS codes differ by RMS 2 at most)
+    assert stderr.count("afd latent after codec calibration (step 2)") == 1
+    assert 0 < rows[1]["afd_latent_rms"] < 2 and "afd_latent_rms" not in rows[2]
     assert rows[1]["loss_rec"] > 0.5 * rows[1]["rec_zero"]
     lambdas = [r["lambda_action"] for r in rows]
     assert lambdas[:5] == [0, 0, 0, 0, 0] and lambdas[5:] == [0.25, 0.5, 0.75, 1.0]

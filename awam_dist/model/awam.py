@@ -246,12 +246,14 @@ class AffordanceWAM(nn.Module):
     def calibration_loss(self, batch: dict, noise: dict | None = None) -> dict[str, torch.Tensor]:
         """Codec calibration (the first Stage I phase): reconstruction of the afd fields only; no expert runs.
         'rec_zero' is the MSE of an all-zero reconstruction (what a codec that has not learned the peaks scores), for
-        the trainer's check that calibration ended with a codec that reconstructs them."""
+        the trainer's check that calibration ended with a codec that reconstructs them; 'afd_latent_rms' is the RMS
+        of the latent's deviation from the empty field's code, the value for ``model.codec.latent_scale``."""
         if self.codec is None:
             raise ValueError("codec calibration needs the afd stream (model.streams.afd); set "
                              "schedule.calibration_steps: 0 for a model without it")
-        _, rec = self.codec(batch["afd"])
-        return {"loss": rec, "loss_rec": rec, "rec_zero": batch["afd"].float().square().mean()}
+        _, rec, structure = self.codec(batch["afd"], structure=True)
+        return {"loss": rec, "loss_rec": rec, "rec_zero": batch["afd"].float().square().mean(),
+                "afd_latent_rms": structure}
 
     def draw_noise(self, batch_size: int, generator: torch.Generator | None = None, device=None) -> dict:
         """Every random draw of one :meth:`loss` call: 'tau_w', 'tau_a' [B] and Gaussian noise per World stream

@@ -59,12 +59,25 @@ class AffordanceCodec(nn.Module):
 
     def encode(self, fields: torch.Tensor) -> torch.Tensor:
         """fields [B, T, H, W] in [0, 1] (T = slots * frames_per_slot) -> latent [B, C_afd, slots, h, w]."""
+        normalised, empty = self._encode(fields, with_empty=self.latent_scale is not None)
+        return self._target(normalised, empty)
+
+    def _encode(self, fields: torch.Tensor, with_empty: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(the RMS-normalised latent [B, C_afd, slots, h, w], and with ``with_empty`` the empty field's code
+        [1, C_afd, 1, h, w], which broadcasts over batch and slots) from one encoder pass: the all-zero slot rides
+        along as one more sample."""
         b, t, h, w = fields.shape
         if t != self.slots * self.frames:
             raise ValueError(f"expected {self.slots * self.frames} affordance fields, got {t}")
         x = fields.to(self.encoder[0].weight.dtype).reshape(b * self.slots, self.frames, h, w)
-        z = self._normalised(self.encoder(x)).unflatten(0, (b, self.slots)).transpose(1, 2)
-        return z if self.latent_scale is None else (z - self.empty_code()) / self.latent_scale
+        if with_empty:
+            x = torch.cat([x, x.new_zeros(1, *x.shape[1:])])
+        z = self._normalised(self.encoder(x))
+        empty = z[-1:, :, None] if with_empty else None
+        return z[:b * self.slots].unflatten(0, (b, self.slots)).transpose(1, 2), empty
+
+    def _target(self, normalised: torch.Tensor, empty: torch.Tensor | None) -> torch.Tensor:
+        return normalised if self.latent_scale is None else (normalised - empty) / self.latent_scale
 
     @staticmethod
     def _normalised(z: torch.Tensor) -> torch.Tensor:
@@ -76,10 +89,10 @@ class AffordanceCodec(nn.Module):
         empty = torch.zeros(1, self.frames, *self.field_size, dtype=weight.dtype, device=weight.device)
         return self._normalised(self.encoder(empty))[:, :, None]
 
-    def _decode_linear(self, latent: torch.Tensor) -> torch.Tensor:
+    def _decode_linear(self, latent: torch.Tensor, empty: torch.Tensor | None = None) -> torch.Tensor:
         b = latent.shape[0]
         if self.latent_scale is not None:
-            latent = latent * self.latent_scale + self.empty_code()
+            latent = latent * self.latent_scale + (self.empty_code() if empty is None else empty)
         x = latent.transpose(1, 2).flatten(0, 1).to(self.decoder[0].weight.dtype)
         fields = self.decoder(x)
         return fields.reshape(b, self.slots * self.frames, *fields.shape[-2:])
@@ -88,7 +101,14 @@ class AffordanceCodec(nn.Module):
         """latent [B, C_afd, slots, h, w] -> fields [B, T, H, W] in [0, 1]."""
         return self._decode_linear(latent).clamp(0, 1)
 
-    def forward(self, fields: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(latent, reconstruction MSE) of a batch of fields; called as a module so FSDP hooks run."""
-        latent = self.encode(fields)
-        return latent, F.mse_loss(self._decode_linear(latent).float(), fields.float())
+    def forward(self, fields: torch.Tensor, structure: bool = False) -> tuple[torch.Tensor, ...]:
+        """(latent, reconstruction MSE) of a batch of fields; called as a module so FSDP hooks run. With ``structure``
+        a third value, detached: the RMS of the RMS-normalised latent's deviation from the empty field's code
+        (before any ``latent_scale``), the value that ``model.codec.latent_scale`` takes (codec calibration logs
+        it). The encoder runs once, the empty field's slot included."""
+        normalised, empty = self._encode(fields, with_empty=structure or self.latent_scale is not None)
+        latent = self._target(normalised, empty)
+        rec = F.mse_loss(self._decode_linear(latent, empty).float(), fields.float())
+        if not structure:
+            return latent, rec
+        return latent, rec, (normalised - empty).detach().float().pow(2).mean().sqrt()

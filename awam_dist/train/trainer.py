@@ -64,7 +64,7 @@ from awam_dist.train.validation import Validator, validation_sources
 
 log = logging.getLogger(__name__)
 
-TERMS = ("loss", "loss_rgb", "loss_afd", "loss_heat", "loss_rec", "loss_action", "rec_zero")
+TERMS = ("loss", "loss_rgb", "loss_afd", "loss_heat", "loss_rec", "loss_action", "rec_zero", "afd_latent_rms")
 CALIBRATED = 0.5  # a calibrated codec's reconstruction MSE is below this fraction of an all-zero output's
 COSTS = ("predicted_world_s",)  # summed over a step's micro-batches (then averaged over ranks)
 
@@ -81,6 +81,11 @@ def check_calibration(row: dict) -> None:
                     "output's %.3g: the codec has not learned the affordance peaks yet, and the World will train on "
                     "an afd latent that is still changing; raise schedule.calibration_steps", row["step"], rec,
                     100 * rec / zero, zero)
+    structure = row.get("afd_latent_rms")
+    if structure is not None:
+        log.info("afd latent after codec calibration (step %d): its RMS deviation from the empty field's code is "
+                 "%.3g, the value for model.codec.latent_scale (it gives the fields' structure unit scale in the "
+                 "flow target)", row["step"], structure)
 
 
 class TooManySkippedSteps(RuntimeError):
