@@ -193,6 +193,29 @@ def test_a_variant_is_scored_again_when_its_checkpoint_or_the_sampler_options_ch
     assert not bp.evaluated(bp.parse(["--out", str(tmp_path)]), "full")
 
 
+def test_ridge_closed_loops_run_once_per_data_set_and_settings(tmp_path, monkeypatch):
+    calls = []
+
+    def score(args, ridge, name):
+        calls.append((name, args.eval_seed))
+        return {"overall": {"successes": len(calls)}}
+
+    monkeypatch.setattr(bp, "ridge_closed_loop", score)
+    ridges = {name: argparse.Namespace(w=np.full((3, 2), float(i))) for i, name in enumerate(bp.RIDGES)}
+    (tmp_path / "data").mkdir()
+    args = bp.parse(["--out", str(tmp_path)])
+    first = bp.scored_ridges(args, ridges)
+    copy = tmp_path / "copy" / "data"  # a lever study's hard-linked copy of the data set keeps its own scores
+    copy.parent.mkdir()
+    os.link(tmp_path / "data" / bp.RIDGE_SCORES, copy.parent / bp.RIDGE_SCORES)
+    assert bp.scored_ridges(args, ridges) == first and len(calls) == 2  # scored before: not run again
+    assert bp.scored_ridges(bp.parse(["--out", str(tmp_path), "--eval-seed", "7"]), ridges) != first
+    ridges["ridge"].w = ridges["ridge"].w + 1  # another fit
+    bp.scored_ridges(args, ridges)
+    assert calls == [("ridge", 1000), ("ridge_latents", 1000), ("ridge", 7), ("ridge_latents", 7), ("ridge", 1000)]
+    assert len(json.loads((copy.parent / bp.RIDGE_SCORES).read_text())) == 2
+
+
 @pytest.mark.slow
 def test_end_to_end_tiny(tmp_path):
     report = bp.main(["--out", str(tmp_path), "--preset", "tiny"])
@@ -201,6 +224,8 @@ def test_end_to_end_tiny(tmp_path):
     assert report["full"]["val_mse"] >= 0 and 0 <= saved["scripted"]["success"] <= 1
     assert (tmp_path / "full" / "stage2" / "metrics.jsonl").is_file()
     assert json.loads((tmp_path / "data" / "build.json").read_text())["frames"] == saved["settings"]["frames"] == 20
+    scores = json.loads((tmp_path / "data" / bp.RIDGE_SCORES).read_text())  # kept for the next run on this data
+    assert sorted(bp.rate(r["overall"]) for r in scores.values()) == sorted(saved[n]["success"] for n in bp.RIDGES)
 
 
 def test_run_all_runs_chains_in_order_side_by_side_and_stops_at_a_failure(tmp_path):

@@ -37,7 +37,9 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
    ``--eval-seed`` (1000: placements and reset seeds disjoint from the builder's seed 0), beside
    MetaWorld's scripted expert on the same episodes (from the same report) and both ridge policies (a
    chunk executed as the model's: ``--execute`` actions, then asked again; ``ridge_latents`` encodes the
-   observed frames with the data set's VAE, as the policy does).
+   observed frames with the data set's VAE, as the policy does). The ridge policies are deterministic given
+   the data set, so their closed loops run once per fit and evaluation settings and are kept in
+   ``OUT/data/ridge_closed_loop.json`` (a lever study on a copy of the data set reuses them).
 
 Writes ``OUT/report.json`` (the keys of issue 13; MSE on normalised actions of held-out clips, rates in
 [0, 1]; ``closest_cm``: eval_metaworld's mean closest approach of the gripper to the task's point, overall
@@ -49,6 +51,7 @@ table. One training seed (``--seed``) per run; a second seed is a second run (``
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import subprocess
@@ -607,6 +610,37 @@ def evaluated(args: argparse.Namespace, variant: str) -> bool:
     return all(sampler.get(key) == value for key, value in sampler_overrides(args).items())
 
 
+RIDGE_SCORES = "ridge_closed_loop.json"  # under OUT/data: the ridge policies' closed loops, by ridge_key
+
+
+def ridge_key(args: argparse.Namespace, ridge: Ridge, name: str) -> str:
+    """What a ridge policy's closed loop depends on beside the data set: its weights and the evaluation settings."""
+    digest = hashlib.sha256(np.ascontiguousarray(ridge.w, dtype=np.float64).tobytes())
+    digest.update(json.dumps([name, list(args.tasks), args.eval_episodes, args.eval_seed, args.execute,
+                              args.max_frames, [o for o in args.overrides if o.startswith("model.")]]).encode())
+    return digest.hexdigest()[:16]
+
+
+def scored_ridges(args: argparse.Namespace, ridges: dict[str, Ridge]) -> dict:
+    """The ridge policies' closed loops, each run once per data set and settings (about 10 minutes for the two on
+    the default benchmark): a lever study on a copy of the data set reuses them. The file is replaced, never
+    written in place, so that a hard-linked copy of the data set (``cp -al``) keeps its own."""
+    path = args.out / "data" / RIDGE_SCORES
+    scores = json.loads(path.read_text()) if path.is_file() else {}
+    out = {}
+    for name, ridge in ridges.items():
+        key = ridge_key(args, ridge, name)
+        if key in scores:
+            print(f"closed loop {name}: scored before on this data set with these settings ({path})")
+        else:
+            scores[key] = ridge_closed_loop(args, ridge, name)
+            partial = path.with_suffix(".partial")
+            partial.write_text(json.dumps(scores, indent=1))
+            os.replace(partial, path)
+        out[name] = scores[key]
+    return out
+
+
 def closed_loop(args: argparse.Namespace, ridges: dict[str, Ridge]) -> dict:
     todo = [v for v in args.variants if not evaluated(args, v)]  # a whole run evaluated them after training
     threads = max(1, args.jobs // max(1, len(todo)))
@@ -615,9 +649,7 @@ def closed_loop(args: argparse.Namespace, ridges: dict[str, Ridge]) -> dict:
           f"logs in {args.out / 'logs'}")
     run_all([(eval_command(args, v), child_env(threads), args.out / "logs" / f"{v}-eval.log") for v in todo])
     out = {v: json.loads((args.out / v / "eval.json").read_text()) for v in args.variants}
-    for name, ridge in ridges.items():
-        out[name] = ridge_closed_loop(args, ridge, name)
-    return out
+    return {**out, **scored_ridges(args, ridges)}
 
 
 # ----------------------------------------------------------------------------------------------------- report
