@@ -48,7 +48,7 @@ bench-policy: setup
 	$(PY) tools/bench_policy.py --out $(BENCH_OUT) $(BENCH_ARGS)
 
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=15
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -74,7 +74,8 @@ def check_calibration(row: dict) -> None:
     output. Fields are mostly empty, so a codec first learns to output nothing and only later the peaks, and its
     latent (the afd flow target) changes a lot when it does: a World trained on it before is trained on a moving
     target (measured on configs/stage1_small.yaml: 20 calibration updates left the codec there, and its
-    World-only warmup was spent on that latent; it learns the peaks at about 200)."""
+    World-only warmup was spent on that latent; it learns the peaks at about 200). Then log the latent's RMS deviation
+    from the empty field's code, the value for model.codec.latent_scale."""
     rec, zero = row.get("loss_rec"), row.get("rec_zero")
     if rec is not None and zero and rec > CALIBRATED * zero:
         log.warning("codec calibration ended at step %d with reconstruction MSE %.3g, %.0f%% of an all-zero "
