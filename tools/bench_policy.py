@@ -625,6 +625,8 @@ def scored_ridges(args: argparse.Namespace, ridges: dict[str, Ridge]) -> dict:
     """The ridge policies' closed loops, each run once per data set and settings (about 10 minutes for the two on
     the default benchmark): a lever study on a copy of the data set reuses them. The file is replaced, never
     written in place, so that a hard-linked copy of the data set (``cp -al``) keeps its own."""
+    from awam_dist.files import write_text_atomically
+
     path = args.out / "data" / RIDGE_SCORES
     scores = json.loads(path.read_text()) if path.is_file() else {}
     out = {}
@@ -634,9 +636,7 @@ def scored_ridges(args: argparse.Namespace, ridges: dict[str, Ridge]) -> dict:
             print(f"closed loop {name}: scored before on this data set with these settings ({path})")
         else:
             scores[key] = ridge_closed_loop(args, ridge, name)
-            partial = path.with_suffix(".partial")
-            partial.write_text(json.dumps(scores, indent=1))
-            os.replace(partial, path)
+            write_text_atomically(path, json.dumps(scores, indent=1))
         out[name] = scores[key]
     return out
 
