@@ -1,8 +1,9 @@
 """dist.backend=deepspeed (ZeRO-3) on 2 gloo ranks through the real entry point.
 
-Training with the 1:1 human/robot mix, checkpoints, an exact resume after a crash, parity
-with FSDP2 (which also checks Wan weight loading, clipping and the gradient accumulation of
-the Action Expert after a human micro-batch), and the skipping of non-finite steps.
+Training with the 1:1 human/robot mix, checkpoints, parity with FSDP2 (which also checks Wan
+weight loading, clipping and the gradient accumulation of the Action Expert after a human
+micro-batch), and the skipping of non-finite steps. Exact resume, from every phase of the
+curriculum and after a killed rank, is in test_resume.py.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from awam_dist.distributed.checkpoint import completeness_problem, read_meta  # 
 from awam_dist.distributed.deepspeed import consolidated_model_state_deepspeed  # noqa: E402
 from awam_dist.model import AffordanceWAM  # noqa: E402
 from tests.conftest import random_model, toy_config  # noqa: E402
-from tests.launch import FAST, computed, final_params, launch, max_difference, metrics  # noqa: E402
+from tests.launch import FAST, final_params, launch, max_difference, metrics  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
@@ -79,18 +80,6 @@ def test_trains_human_and_robot_micro_batches(straight):
     assert {name: t.shape for name, t in final.items()} == shapes
     assert all(t.isfinite().all() for t in final.values())
     assert max_difference(final, earlier) > 0
-
-
-def test_resume_after_a_crash_is_exact(straight, tmp_path, deepspeed):
-    """6 steps straight == 3 steps, a rank killed, resume, 3 more: identical parameters (exactly) and rows."""
-    run_dir = tmp_path / "resumed"
-    crashed = launch(2, run_dir, *SHORT, *deepspeed, env={"AWAM_FAULT_AT_STEP": "3"}, check=False)
-    assert crashed.returncode != 0
-    assert checkpoint(run_dir) == checkpoint(run_dir, 3)
-    assert metrics(run_dir)[-1]["step"] == 3 and metrics(straight)[3]["kind"][0] == "human"
-    launch(2, run_dir, *SHORT, *deepspeed)
-    assert max_difference(params(straight), params(run_dir)) == 0.0
-    assert computed(metrics(run_dir)) == computed(metrics(straight))
 
 
 def test_resume_on_another_world_size_is_a_clear_error(straight, tmp_path, deepspeed):

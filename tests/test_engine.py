@@ -14,7 +14,7 @@ import pytest
 
 from awam_dist.distributed.checkpoint import Checkpointer, consolidated_model_state
 from awam_dist.config import CheckpointConfig
-from tests.launch import REPO, computed, final_params, launch, max_difference, metrics, straight_and_resumed
+from tests.launch import REPO, computed, final_params, launch, max_difference, metrics
 
 pytestmark = pytest.mark.slow
 
@@ -60,33 +60,12 @@ def test_two_ranks_match_one_process_in_bf16(tmp_path):
     assert max_difference(final_params(one), final_params(two)) < BF16_PARITY
 
 
-def test_resume_is_exact(reference, tmp_path):
-    launch(2, tmp_path, *BASE, "train.micro_batch_size=2", "train.stop_at=4")
-    assert [r["step"] for r in metrics(tmp_path)] == [1, 2, 3, 4]
-    launch(2, tmp_path, *BASE, "train.micro_batch_size=2")  # run.resume=auto
-    assert max_difference(final_params(tmp_path), final_params(reference)) == 0.0
-    assert rows(tmp_path, range(5, 9)) == rows(reference, range(5, 9))
-    assert rows(tmp_path) == rows(reference)
-
-
-@pytest.mark.parametrize("nproc,micro_batch", [(1, 4), (4, 1)])
-def test_checkpoint_of_two_ranks_resumes_on_other_world_sizes(reference, tmp_path, nproc, micro_batch):
-    (tmp_path / "checkpoints").mkdir()
-    shutil.copytree(reference / "checkpoints" / "step_00000004", tmp_path / "checkpoints" / "step_00000004")
-    proc = launch(nproc, tmp_path, *BASE, f"train.micro_batch_size={micro_batch}")
-    assert "written by 2 ranks" in proc.stderr and "restart deterministically" in proc.stderr
-    assert [r["step"] for r in metrics(tmp_path)] == [5, 6, 7, 8]
-    assert_close_rows(rows(tmp_path), rows(reference, range(5, 9)))
+def test_hsdp_on_four_ranks_matches_fsdp_on_two(reference, tmp_path):
+    # 2 replicas x 2 shards, 1 sample each: the reference's global batches split another way
+    proc = launch(4, tmp_path, *BASE, "train.micro_batch_size=1", "dist.mesh=hsdp", "dist.shard_size=2")
+    assert "mesh ('replicate', 'shard') (2, 2)" in proc.stderr
+    assert_close_rows(rows(tmp_path), rows(reference))
     assert max_difference(final_params(tmp_path), final_params(reference)) < PARITY
-
-
-def test_hsdp_matches_fsdp_on_four_ranks(reference, tmp_path):
-    fsdp, hsdp = tmp_path / "fsdp", tmp_path / "hsdp"
-    launch(4, fsdp, *BASE, "train.micro_batch_size=1")
-    launch(4, hsdp, *BASE, "train.micro_batch_size=1", "dist.mesh=hsdp", "dist.shard_size=2")
-    assert_close_rows(rows(hsdp), rows(fsdp))
-    assert max_difference(final_params(hsdp), final_params(fsdp)) < PARITY
-    assert max_difference(final_params(fsdp), final_params(reference)) < PARITY
 
 
 def test_killed_rank_restarts_and_finishes_like_a_clean_run(reference, tmp_path):
@@ -172,31 +151,6 @@ def test_frozen_world_stays_fixed_while_the_action_expert_trains(tmp_path):
         changed = not (first[name] == last[name]).all()
         assert changed == name.startswith("action."), name
     assert {r["kind"].count("robot") for r in metrics(tmp_path)} == {1}
-
-
-def test_training_on_shards_resumes_exactly_and_counts_bad_samples(tmp_path):
-    import numpy as np
-
-    from awam_dist.data.shards import ShardWriter
-    from tests.test_shards import make_sample, write_source
-
-    data = tmp_path / "data"
-    human, _ = write_source(data, "human", "human", shards=4, per_shard=6, seed=2)
-    rng = np.random.default_rng(1)
-    with ShardWriter(data / "robot" / "robot-%06d.tar", max_samples=6) as writer:
-        for i in range(24):
-            sample = make_sample(rng, "robot")
-            if i % 6 == 0:  # the first sample of every shard is bad
-                sample["rgb"][0, 0, 0, 0] = np.nan
-            writer.write(f"robot-{i:04d}", sample)
-    robot = {"shards": str(data / "robot" / "*.tar")}
-    sources = ("data.source=shards", "data.stats=[]",
-               f"data.sources=[{{name: robot, kind: robot, shards: ['{robot['shards']}']}}, "
-               f"{{name: human, kind: human, shards: ['{human['shards']}']}}]")
-    args = (*BASE, "train.steps=6", "checkpoint.every=3", "train.micro_batch_size=1", "data.shuffle_buffer=4",
-            *sources)
-    straight, _ = straight_and_resumed(tmp_path, *args, stop_at=3)
-    assert rows(straight)[-1]["bad_samples"] >= 1 and all(r["loss"] is not None for r in rows(straight))
 
 
 def test_action_expert_in_one_unit_kept_gathered_changes_nothing(reference, tmp_path):

@@ -1,7 +1,7 @@
 """Resume from any moment of a run, on real gloo ranks: a checkpoint from every phase of the Stage I curriculum
 (codec calibration, World-only warmup, the Action ramps, a step whose last micro-batch was human) and from Stage
-II continues exactly as the run that never stopped, for FSDP2 (sync and async saves), for DeepSpeed ZeRO-3, and,
-resharded, on 1 and 4 ranks.
+II continues exactly as the run that never stopped, for FSDP2 (async saves, and sync ones in the other chains), for
+DeepSpeed ZeRO-3 (one of its stops a killed rank), and, resharded, on 1 and 4 ranks (the log says so).
 
 Every chain is compared with one straight run on every metrics row (losses, grad norm, curriculum) and on the
 final parameters: exactly where the batch split is the same, within fp32 rounding where the world size changes.
@@ -45,14 +45,22 @@ def test_the_stops_cover_every_phase_after_human_last_micro_batches():
     assert all(batch_kinds(0, stop - 1, 2, 0.5)[-1] == "human" for stop in STOPS)
 
 
-def chain(run_dir, stops, *overrides, ranks=None, micro_batches=None, script=None, config=None):
-    """Run to each stop in turn (a checkpoint, then a new launch that resumes from it), then to the end."""
-    extra = {} if script is None else {"script": script, "config": config}
+def chain(run_dir, stops, *overrides, ranks=None, micro_batches=None, crash_at=None):
+    """Run to each stop in turn (a checkpoint, then a new launch that resumes from it), then to the end; the stop
+    ``crash_at`` is a rank killing itself after that step's checkpoint (AWAM_FAULT_AT_STEP). The launches' results."""
+    procs = []
     for i, stop in enumerate([*stops, None]):
         nproc = 2 if ranks is None else ranks[i]
         batch = () if micro_batches is None else (f"train.micro_batch_size={micro_batches[i]}",)
+        if stop is not None and stop == crash_at:
+            procs.append(launch(nproc, run_dir, *overrides, *batch, env={"AWAM_FAULT_AT_STEP": str(stop)},
+                                check=False))
+            assert procs[-1].returncode != 0 and "kills itself" in procs[-1].stderr
+            assert metrics(run_dir)[-1]["step"] == stop
+            continue
         until = () if stop is None else (f"train.stop_at={stop}",)
-        launch(nproc, run_dir, *overrides, *batch, *until, **extra)
+        procs.append(launch(nproc, run_dir, *overrides, *batch, *until))
+    return procs
 
 
 @pytest.fixture(scope="module")
@@ -62,18 +70,18 @@ def straight(tmp_path_factory):
     return run
 
 
-def test_resume_from_every_phase_is_exact(straight, tmp_path):
-    chain(tmp_path, STOPS, *CURRICULUM)
-    assert_same_run(tmp_path, straight)
-
-
-def test_resume_from_async_saves_is_exact(straight, tmp_path):
-    chain(tmp_path, (3,), *CURRICULUM, "checkpoint.async_save=true")  # the Action Expert's state is still empty
+def test_resume_from_every_phase_is_exact_with_async_saves(straight, tmp_path):
+    # the straight run saved synchronously: async checkpoints hold the same state (the other chains save in sync)
+    procs = chain(tmp_path, STOPS, *CURRICULUM, "checkpoint.async_save=true")
+    assert all("async save of step" in p.stderr for p in procs)
     assert_same_run(tmp_path, straight)
 
 
 def test_resume_from_every_phase_on_other_world_sizes(straight, tmp_path):
-    chain(tmp_path, STOPS, *CURRICULUM, ranks=(2, 1, 4, 2), micro_batches=(2, 4, 1, 2))
+    procs = chain(tmp_path, STOPS, *CURRICULUM, ranks=(2, 1, 4, 2), micro_batches=(2, 4, 1, 2))
+    for proc, (written, now) in zip(procs[1:], ((2, 1), (1, 4), (4, 2))):
+        assert f"was written by {written} ranks, this run has {now}" in proc.stderr
+        assert "data positions restart deterministically" in proc.stderr
     a, b = metrics(tmp_path), metrics(straight)
     assert [r["step"] for r in a] == [r["step"] for r in b] and [r["path"] for r in a] == [r["path"] for r in b]
     for x, y in zip(a, b):
@@ -87,7 +95,7 @@ def test_resume_from_every_phase_on_other_world_sizes(straight, tmp_path):
 def test_deepspeed_resume_from_every_phase_is_exact_and_idle_parts_match_fsdp2(straight, tmp_path, deepspeed):
     ds_straight, ds_chain = tmp_path / "straight", tmp_path / "chain"
     launch(2, ds_straight, *CURRICULUM, *deepspeed)
-    chain(ds_chain, STOPS, *CURRICULUM, *deepspeed)
+    chain(ds_chain, STOPS, *CURRICULUM, *deepspeed, crash_at=3)  # the stop in warmup: a rank killed, not a stop_at
     assert_same_run(ds_chain, ds_straight)
     # The Action Expert first trains at step 5: the step count and bias correction of its first update, and no
     # weight decay before it, as FSDP2's lazily created AdamW state has them.
