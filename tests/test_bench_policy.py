@@ -71,6 +71,9 @@ def test_baselines_and_peak_errors():
     assert bp.mse(blind.predict(clips), bp.actions(clips)) > 1.0
     one = seeing.predict_one(clips[0]["state"].numpy(), clips[0]["meta"]["task"], clips[0]["rgb"].numpy())
     assert np.allclose(one, seeing.predict(clips[:1])[0])
+    # a fit is named by what it reads (the scores' cache key), not by its weights' rounding
+    assert bp.Ridge(clips, tasks, history=1).fit_key == seeing.fit_key
+    assert len({seeing.fit_key, blind.fit_key, bp.Ridge(clips[1:], tasks).fit_key}) == 3
     folds = bp.episode_folds(clips, 3)
     for name in {c["meta"]["episode"] for c in clips}:  # an episode's clips share one fold
         assert len({f for f, c in zip(folds, clips) if c["meta"]["episode"] == name}) == 1
@@ -201,7 +204,7 @@ def test_ridge_closed_loops_run_once_per_data_set_and_settings(tmp_path, monkeyp
         return {"overall": {"successes": len(calls)}}
 
     monkeypatch.setattr(bp, "ridge_closed_loop", score)
-    ridges = {name: argparse.Namespace(w=np.full((3, 2), float(i))) for i, name in enumerate(bp.RIDGES)}
+    ridges = {name: argparse.Namespace(fit_key=f"fit{i}") for i, name in enumerate(bp.RIDGES)}
     (tmp_path / "data").mkdir()
     args = bp.parse(["--out", str(tmp_path)])
     first = bp.scored_ridges(args, ridges)
@@ -210,7 +213,7 @@ def test_ridge_closed_loops_run_once_per_data_set_and_settings(tmp_path, monkeyp
     os.link(tmp_path / "data" / bp.RIDGE_SCORES, copy.parent / bp.RIDGE_SCORES)
     assert bp.scored_ridges(args, ridges) == first and len(calls) == 2  # scored before: not run again
     assert bp.scored_ridges(bp.parse(["--out", str(tmp_path), "--eval-seed", "7"]), ridges) != first
-    ridges["ridge"].w = ridges["ridge"].w + 1  # another fit
+    ridges["ridge"].fit_key = "another fit"
     bp.scored_ridges(args, ridges)
     assert calls == [("ridge", 1000), ("ridge_latents", 1000), ("ridge", 7), ("ridge_latents", 7), ("ridge", 1000)]
     assert len(json.loads((copy.parent / bp.RIDGE_SCORES).read_text())) == 2
@@ -226,6 +229,11 @@ def test_end_to_end_tiny(tmp_path):
     assert json.loads((tmp_path / "data" / "build.json").read_text())["frames"] == saved["settings"]["frames"] == 20
     scores = json.loads((tmp_path / "data" / bp.RIDGE_SCORES).read_text())  # kept for the next run on this data
     assert sorted(bp.rate(r["overall"]) for r in scores.values()) == sorted(saved[n]["success"] for n in bp.RIDGES)
+    assert (tmp_path / "logs" / "ridges.log").is_file()  # scored beside the training, the report read them
+    for variant in bp.VARIANTS:  # each variant's open loop, scored by its own job after its training
+        scored = json.loads((tmp_path / variant / bp.OPEN_LOOP).read_text())
+        assert scored["row"]["val"] == saved[variant]["val_mse"] and scored["key"]["clips"] == {"train": 2, "val": 4}
+        assert scored["key"]["checkpoint"] == "step_00000002" and scored["key"]["sampler"]["world_steps"] == 2
 
 
 def test_run_all_runs_chains_in_order_side_by_side_and_stops_at_a_failure(tmp_path):

@@ -39,7 +39,11 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
    chunk executed as the model's: ``--execute`` actions, then asked again; ``ridge_latents`` encodes the
    observed frames with the data set's VAE, as the policy does). The ridge policies are deterministic given
    the data set, so their closed loops run once per fit and evaluation settings and are kept in
-   ``OUT/data/ridge_closed_loop.json`` (a lever study on a copy of the data set reuses them).
+   ``OUT/data/ridge_closed_loop.json`` (a lever study on a copy of the data set reuses them). A variant's open
+   loop is kept in ``OUT/VARIANT/open_loop.json`` with the checkpoint, sampler options and clips it scored. A
+   whole run scores each variant's closed and open loop right after its training (``--only open-loop``), and
+   the ridge policies after the cheaper variant's (``--only ridges``), on the core that the other variant's
+   longer training leaves idle; what is left at the end is reading those files and the baselines' open loop.
 
 Writes ``OUT/report.json`` (the keys of issue 13; MSE on normalised actions of held-out clips, rates in
 [0, 1]; ``closest_cm``: eval_metaworld's mean closest approach of the gripper to the task's point, overall
@@ -95,7 +99,9 @@ def parse(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--out", type=Path, default=REPO / "runs" / "bench-policy")
     p.add_argument("--preset", choices=sorted(PRESETS), default="bench")
-    p.add_argument("--only", choices=("data", "train", "eval"), help="run one stage (the earlier ones must be done)")
+    p.add_argument("--only", choices=("data", "train", "eval", "ridges", "open-loop"),
+                   help="run one stage (the earlier ones must be done). ridges: score the ridge policies' closed "
+                   "loops; open-loop: score the --variants open loop (what a whole run runs beside its training)")
     p.add_argument("--tasks", help=f"comma-separated MetaWorld v3 tasks (default {','.join(TASKS)})")
     p.add_argument("--episodes", type=int, help="training episodes per task")
     p.add_argument("--val-episodes", type=int, help="held-out episodes per task")
@@ -133,6 +139,7 @@ def parse(argv=None) -> argparse.Namespace:
     args.max_frames = args.max_frames or 60
     args.overrides = list(preset.get("overrides", [])) + list(args.overrides)
     args.out = args.out.resolve()
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # for the side jobs of a whole run (bench_policy again)
     return args
 
 
@@ -325,11 +332,25 @@ def train(args: argparse.Namespace) -> None:
                                                                         totals[v][stage])]
             for v in args.variants}
     if args.only is None:
+        # and then its open loop; the ridge policies' closed loops follow the variant that trains for the fewest
+        # updates, so that only the other variant's evaluation is left when the training ends
         for v in args.variants:
             jobs[v].append((eval_command(args, v), child_env(threads), args.out / "logs" / f"{v}-eval.log"))
+            jobs[v].append((side_command(args, "open-loop", v), child_env(threads),
+                            args.out / "logs" / f"{v}-open-loop.log"))
+        first = min(args.variants, key=lambda v: sum(totals[v]))
+        jobs[first].append((side_command(args, "ridges"), child_env(threads), args.out / "logs" / "ridges.log"))
+        print(f"training {', '.join(args.variants)}; each is evaluated after its training, and the ridge policies "
+              f"after {first}'s; logs in {args.out / 'logs'}")
     run_all(list(jobs.values()), progress)
     for bar in bars.values():
         bar.close()
+
+
+def side_command(args: argparse.Namespace, step: str, variant: str | None = None) -> list[str]:
+    """This benchmark's command line again for one evaluation step (``--only ridges`` or ``--only open-loop``)."""
+    return [PY, str(Path(__file__).resolve()), *args.argv, "--out", str(args.out), "--only", step,
+            *(["--variants", variant] if variant else [])]  # the later flags win; the job runs in the repository
 
 
 # ----------------------------------------------------------------------------------------------------- open loop
@@ -395,6 +416,11 @@ class Ridge:
         self.tasks, self.shape, self.history = tasks, y.shape[1:], history
         y = y.reshape(len(y), -1)
         folds = episode_folds(samples, RIDGE_FOLDS)
+        # what the fit depends on, exactly (the weights themselves differ in rounding with the BLAS thread count)
+        digest = hashlib.sha256(np.ascontiguousarray(x).tobytes() + np.ascontiguousarray(y).tobytes() +
+                                folds.tobytes())
+        digest.update(json.dumps([tasks, history, lam, RIDGE_LAMBDAS]).encode())
+        self.fit_key = digest.hexdigest()[:16]
         present = np.unique(folds)  # fewer episodes than folds: the empty folds score nothing
         if lam is None and len(present) < 2:
             lam = 1.0  # one episode: nothing to hold out
@@ -500,14 +526,9 @@ def mse(predicted: np.ndarray, target: np.ndarray) -> float:
     return float(np.mean((np.asarray(predicted) - target) ** 2))
 
 
-def open_loop(args: argparse.Namespace, clips: dict, ridges: dict[str, Ridge], means: dict, fields_mean: dict) -> dict:
-    from dataclasses import replace
-
-    from tqdm import tqdm
-
-    from awam_dist.infer.policy import load_policy
-    from awam_dist.infer.sampler import sampler_overrides
-
+def baselines_open_loop(clips: dict, ridges: dict[str, Ridge], means: dict, fields_mean: dict) -> dict:
+    """The trivial answers' action MSE (zeros, the per-task mean, the ridges) per split, and the per-task mean
+    field's afd peak error on the held-out clips."""
     out = {"zero": {}, "task_mean": {}, **{name: {"lambda": ridge.lam} for name, ridge in ridges.items()}}
     for split in ("train", "val"):
         y = actions(clips[split])
@@ -515,31 +536,75 @@ def open_loop(args: argparse.Namespace, clips: dict, ridges: dict[str, Ridge], m
         out["task_mean"][split] = mse(np.stack([means[task_of(s)] for s in clips[split]]), y)
         for name, ridge in ridges.items():
             out[name][split] = mse(ridge.predict(clips[split]), y)
-    val = clips["val"]
-    with_field = [s for s in val if "afd" in s]
     base = []
-    for s in with_field:
-        base += peak_error(fields_mean[task_of(s)], s["afd"].numpy(), s["meta"].get("afd_valid", [True] * 12))
+    for s in clips["val"]:
+        if "afd" in s:
+            base += peak_error(fields_mean[task_of(s)], s["afd"].numpy(), s["meta"].get("afd_valid", [True] * 12))
     out["task_mean"].update(peak_summary(base))
-    bar = tqdm(total=len(args.variants) * (len(clips["train"]) + len(val)), desc="open loop", unit="clip")
-    for variant in args.variants:
-        policy = load_policy(args.out / variant / "stage2")
-        policy.sampler = replace(policy.sampler, **sampler_overrides(args))
-        row = {}
-        for split in ("train", "val"):
-            chunks, fields = predict_clips(policy, clips[split])
-            row[split] = mse(chunks, actions(clips[split]))
-            bar.update(len(clips[split]))
-            if split == "val" and fields is not None:
-                errors = []
-                for s, f in zip(val, fields):
-                    if "afd" in s:
-                        errors += peak_error(f, s["afd"].numpy(), s["meta"].get("afd_valid", [True] * 12))
-                row.update(peak_summary(errors))
-        if policy.model.codec is not None:
-            row["codec_peak_error_px"] = codec_peak_error(policy.model.codec, with_field)
-        out[variant] = row
+    return out
+
+
+def variant_open_loop(args: argparse.Namespace, clips: dict, variant: str) -> dict:
+    """The trained variant's action MSE per split, its predicted afd peak error and its codec's floor."""
+    from dataclasses import replace
+
+    from tqdm import tqdm
+
+    from awam_dist.infer.policy import load_policy
+    from awam_dist.infer.sampler import sampler_overrides
+
+    policy = load_policy(args.out / variant / "stage2")
+    policy.sampler = replace(policy.sampler, **sampler_overrides(args))
+    val, row = clips["val"], {}
+    bar = tqdm(total=len(clips["train"]) + len(val), desc=f"open loop {variant}", unit="clip")
+    for split in ("train", "val"):
+        chunks, fields = predict_clips(policy, clips[split])
+        row[split] = mse(chunks, actions(clips[split]))
+        bar.update(len(clips[split]))
+        if split == "val" and fields is not None:
+            errors = []
+            for s, f in zip(val, fields):
+                if "afd" in s:
+                    errors += peak_error(f, s["afd"].numpy(), s["meta"].get("afd_valid", [True] * 12))
+            row.update(peak_summary(errors))
     bar.close()
+    if policy.model.codec is not None:
+        row["codec_peak_error_px"] = codec_peak_error(policy.model.codec, [s for s in val if "afd" in s])
+    return row
+
+
+OPEN_LOOP = "open_loop.json"  # under OUT/VARIANT: its open loop, with what it scored
+
+
+def open_loop_key(args: argparse.Namespace, clips: dict, variant: str) -> dict:
+    """What a variant's open loop depends on: its newest Stage II checkpoint, the sampler options, the clips."""
+    from awam_dist.infer.sampler import sampler_overrides
+
+    latest = args.out / variant / "stage2" / "checkpoints" / "latest"
+    return {"checkpoint": latest.read_text().strip() if latest.is_file() else None,
+            "sampler": sampler_overrides(args), "clips": {k: len(clips[k]) for k in ("train", "val")}}
+
+
+def scored_open_loop(args: argparse.Namespace, clips: dict, variant: str) -> dict:
+    """The variant's open loop, from OUT/VARIANT/open_loop.json when that scored the same checkpoint (and was written
+    after it) with the same sampler options and clips, otherwise computed here and written there."""
+    from awam_dist.files import write_text_atomically
+
+    path, latest = args.out / variant / OPEN_LOOP, args.out / variant / "stage2" / "checkpoints" / "latest"
+    key = open_loop_key(args, clips, variant)
+    if path.is_file() and latest.is_file() and path.stat().st_mtime >= latest.stat().st_mtime:
+        saved = json.loads(path.read_text())
+        if saved.get("key") == key:
+            return saved["row"]
+    row = variant_open_loop(args, clips, variant)
+    write_text_atomically(path, json.dumps({"key": key, "row": row}, indent=1))
+    return row
+
+
+def open_loop(args: argparse.Namespace, clips: dict, ridges: dict[str, Ridge], means: dict, fields_mean: dict) -> dict:
+    out = baselines_open_loop(clips, ridges, means, fields_mean)
+    for variant in args.variants:
+        out[variant] = scored_open_loop(args, clips, variant)
     return out
 
 
@@ -614,10 +679,10 @@ RIDGE_SCORES = "ridge_closed_loop.json"  # under OUT/data: the ridge policies' c
 
 
 def ridge_key(args: argparse.Namespace, ridge: Ridge, name: str) -> str:
-    """What a ridge policy's closed loop depends on beside the data set: its weights and the evaluation settings."""
-    digest = hashlib.sha256(np.ascontiguousarray(ridge.w, dtype=np.float64).tobytes())
-    digest.update(json.dumps([name, list(args.tasks), args.eval_episodes, args.eval_seed, args.execute,
-                              args.max_frames, [o for o in args.overrides if o.startswith("model.")]]).encode())
+    """What a ridge policy's closed loop depends on: its fit (``Ridge.fit_key``) and the evaluation settings."""
+    digest = hashlib.sha256(json.dumps([ridge.fit_key, name, list(args.tasks), args.eval_episodes, args.eval_seed,
+                                        args.execute, args.max_frames,
+                                        [o for o in args.overrides if o.startswith("model.")]]).encode())
     return digest.hexdigest()[:16]
 
 
@@ -766,13 +831,30 @@ def plot(report: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def fitted_ridges(cfg, args: argparse.Namespace, clips: dict) -> dict[str, Ridge]:
+    return {name: Ridge(clips["fit"], list(args.tasks), history=cfg.model.history_slots if latents else 0)
+            for name, (_, latents) in RIDGES.items()}
+
+
+def evaluate_side(args: argparse.Namespace) -> None:
+    """``--only ridges`` or ``--only open-loop``: one evaluation step into its cache, which evaluate() then reads."""
+    from awam_dist.config import load_config
+
+    cfg = load_config([str(STAGE1)], [o for o in args.overrides if o.startswith("model.")])
+    clips = clip_sets(cfg, args)
+    if args.only == "ridges":
+        scored_ridges(args, fitted_ridges(cfg, args, clips))
+    else:
+        for variant in args.variants:
+            scored_open_loop(args, clips, variant)
+
+
 def evaluate(args: argparse.Namespace, start: float) -> dict:
     from awam_dist.config import load_config
 
     cfg = load_config([str(STAGE1)], [o for o in args.overrides if o.startswith("model.")])
     clips = clip_sets(cfg, args)
-    ridges = {name: Ridge(clips["fit"], list(args.tasks), history=cfg.model.history_slots if latents else 0)
-              for name, (_, latents) in RIDGES.items()}
+    ridges = fitted_ridges(cfg, args, clips)
     ol = open_loop(args, clips, ridges, task_means(clips["fit"], list(args.tasks)),
                    mean_fields(clips["fit"], list(args.tasks)))
     ol["clips"] = {k: v for k, v in clips.items()}
@@ -791,6 +873,9 @@ def main(argv=None) -> dict | None:
         build_data(args)
     if args.only in (None, "train"):
         train(args)
+    if args.only in ("ridges", "open-loop"):
+        evaluate_side(args)
+        return None
     if args.only in (None, "eval"):
         report = evaluate(args, start)
         print(table(report))
