@@ -47,8 +47,10 @@ BENCH_ARGS ?=
 bench-policy: setup
 	$(PY) tools/bench_policy.py --out $(BENCH_OUT) $(BENCH_ARGS)
 
+# One pytest-xdist worker per core, each test file on one worker (its module fixtures, such as a reference run, are
+# computed once); the suite's gloo ranks are single-threaded and leave a core partly idle while they start up.
 test: setup
-	$(PY) -m pytest -q --durations=15
+	$(PY) -m pytest -q -n auto --dist loadfile --durations=15
 
 clean:
 	rm -rf $(VENV) .pytest_cache

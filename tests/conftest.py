@@ -31,11 +31,17 @@ def random_model(*overrides: str, seed: int = 0) -> AffordanceWAM:
 
 @pytest.fixture(scope="session")
 def toy_data() -> Path:
-    """The embedded MetaWorld toy data set at data/toy (what configs/stage1_toy.yaml reads), built if missing."""
+    """The embedded MetaWorld toy data set at data/toy (what configs/stage1_toy.yaml reads), built if missing (by one
+    pytest-xdist worker while the others wait on the lock)."""
+    import fcntl
+
     from tools.build_metaworld import TOY_DATA, main
 
-    if not (TOY_DATA / "report.json").exists():
-        main(["--toy"])
+    TOY_DATA.parent.mkdir(parents=True, exist_ok=True)
+    with open(TOY_DATA.parent / ".toy.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (TOY_DATA / "report.json").exists():
+            main(["--toy"])
     return TOY_DATA
 
 
