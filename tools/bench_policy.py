@@ -590,9 +590,8 @@ def scored_open_loop(args: argparse.Namespace, clips: dict, variant: str) -> dic
     after it) with the same sampler options and clips, otherwise computed here and written there."""
     from awam_dist.files import write_text_atomically
 
-    path, latest = args.out / variant / OPEN_LOOP, args.out / variant / "stage2" / "checkpoints" / "latest"
-    key = open_loop_key(args, clips, variant)
-    if path.is_file() and latest.is_file() and path.stat().st_mtime >= latest.stat().st_mtime:
+    path, key = args.out / variant / OPEN_LOOP, open_loop_key(args, clips, variant)
+    if written_after_checkpoint(args, variant, path):
         saved = json.loads(path.read_text())
         if saved.get("key") == key:
             return saved["row"]
@@ -630,12 +629,11 @@ def ridge_closed_loop(args: argparse.Namespace, ridge: Ridge, name: str = "ridge
 
     from tools import eval_metaworld as ev
 
-    from awam_dist.config import load_config
     from awam_dist.data.encoders import FrozenEncoders
     from awam_dist.data.shards import Normalizer, resolve_stats
     from awam_dist.data.sources.metaworld import RecordSettings
 
-    cfg = load_config([str(STAGE1)], [o for o in args.overrides if o.startswith("model.")])
+    cfg = model_config(args)
     moments = Normalizer(resolve_stats([str(args.out / "data" / "stats.json")]), cfg.model).moments()
     state_mean, state_std = [np.asarray(v, dtype=np.float64) for v in moments["state"]]
     action_mean, action_std = [np.asarray(v, dtype=np.float64) for v in moments["action"]]
@@ -663,13 +661,19 @@ def ridge_closed_loop(args: argparse.Namespace, ridge: Ridge, name: str = "ridge
                                        "closest_cm": round(closest, 2)}}
 
 
+def written_after_checkpoint(args: argparse.Namespace, variant: str, result: Path) -> bool:
+    """Whether ``result`` exists and was written after the variant's newest Stage II checkpoint."""
+    latest = args.out / variant / "stage2" / "checkpoints" / "latest"
+    return result.is_file() and latest.is_file() and result.stat().st_mtime >= latest.stat().st_mtime
+
+
 def evaluated(args: argparse.Namespace, variant: str) -> bool:
     """Whether VARIANT/eval.json scores the variant's newest Stage II checkpoint (it was written after it) with the
     sampler options given here."""
     from awam_dist.infer.sampler import sampler_overrides
 
-    result, latest = args.out / variant / "eval.json", args.out / variant / "stage2" / "checkpoints" / "latest"
-    if not (result.is_file() and latest.is_file() and result.stat().st_mtime >= latest.stat().st_mtime):
+    result = args.out / variant / "eval.json"
+    if not written_after_checkpoint(args, variant, result):
         return False
     sampler = json.loads(result.read_text()).get("sampler") or {}
     return all(sampler.get(key) == value for key, value in sampler_overrides(args).items())
@@ -831,6 +835,13 @@ def plot(report: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def model_config(args: argparse.Namespace):
+    """The Stage I config with the ``model.`` overrides: the shapes and statistics the evaluation reads clips with."""
+    from awam_dist.config import load_config
+
+    return load_config([str(STAGE1)], [o for o in args.overrides if o.startswith("model.")])
+
+
 def fitted_ridges(cfg, args: argparse.Namespace, clips: dict) -> dict[str, Ridge]:
     return {name: Ridge(clips["fit"], list(args.tasks), history=cfg.model.history_slots if latents else 0)
             for name, (_, latents) in RIDGES.items()}
@@ -838,9 +849,7 @@ def fitted_ridges(cfg, args: argparse.Namespace, clips: dict) -> dict[str, Ridge
 
 def evaluate_side(args: argparse.Namespace) -> None:
     """``--only ridges`` or ``--only open-loop``: one evaluation step into its cache, which evaluate() then reads."""
-    from awam_dist.config import load_config
-
-    cfg = load_config([str(STAGE1)], [o for o in args.overrides if o.startswith("model.")])
+    cfg = model_config(args)
     clips = clip_sets(cfg, args)
     if args.only == "ridges":
         scored_ridges(args, fitted_ridges(cfg, args, clips))
@@ -850,9 +859,7 @@ def evaluate_side(args: argparse.Namespace) -> None:
 
 
 def evaluate(args: argparse.Namespace, start: float) -> dict:
-    from awam_dist.config import load_config
-
-    cfg = load_config([str(STAGE1)], [o for o in args.overrides if o.startswith("model.")])
+    cfg = model_config(args)
     clips = clip_sets(cfg, args)
     ridges = fitted_ridges(cfg, args, clips)
     ol = open_loop(args, clips, ridges, task_means(clips["fit"], list(args.tasks)),
