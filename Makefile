@@ -12,12 +12,16 @@ osmesa:
 		SUDO=$$( [ "$$(id -u)" -eq 0 ] || echo sudo ); \
 		$$SUDO apt-get install -y -q libosmesa6 || { $$SUDO apt-get update -q && $$SUDO apt-get install -y -q libosmesa6; }; }
 
+# The installer is uv (astral-sh/uv, from the registry): the same pins as pip in about 25 s instead of 3.5 min, most
+# of CI's set-up. It does not read pip's configuration, so pip's find-links (the folder holding this machine's CPU
+# build of torch) are handed on; if uv cannot install, pip does the same two steps.
+FIND_LINKS = $(sort $(PIP_FIND_LINKS) $(shell python3 -m pip config get global.find-links 2>/dev/null))
+UV_INSTALL = $(VENV)/bin/uv pip install --quiet --python $(PY) $(addprefix --find-links ,$(FIND_LINKS))
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
-	$(PIP) install --quiet --upgrade pip
 	# torch first: the CPU build of 2.13.0 on this machine; the package's range then installs nothing more.
-	$(PIP) install --quiet torch==2.13.0
-	$(PIP) install --quiet -e '.[test]'
+	{ $(PIP) install --quiet uv && $(UV_INSTALL) torch==2.13.0 && $(UV_INSTALL) -e '.[test]'; } || \
+		{ $(PIP) install --quiet torch==2.13.0 && $(PIP) install --quiet -e '.[test]'; }
 	touch $@
 
 setup: osmesa $(VENV)/.installed

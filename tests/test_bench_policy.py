@@ -54,7 +54,7 @@ def _clips(n: int, tasks: list[str], rng) -> list[dict]:
     return out
 
 
-def test_baselines_and_peak_errors():
+def test_baselines_and_peak_errors(tmp_path):
     rng = np.random.default_rng(0)
     tasks = ["reach-v3", "push-v3"]
     clips = _clips(40, tasks, rng)
@@ -74,6 +74,15 @@ def test_baselines_and_peak_errors():
     # a fit is named by what it reads (the scores' cache key), not by its weights' rounding
     assert bp.Ridge(clips, tasks, history=1).fit_key == seeing.fit_key
     assert len({seeing.fit_key, blind.fit_key, bp.Ridge(clips[1:], tasks).fit_key}) == 3
+    # kept by its key: a second fit of the same inputs reads the first's weights, another fit makes its own file
+    kept = bp.Ridge(clips, tasks, history=1, cache=tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"{seeing.fit_key}.npz"]
+    with np.load(tmp_path / f"{seeing.fit_key}.npz", allow_pickle=False) as saved:
+        saved_w = saved["w"].copy()
+    np.savez(tmp_path / f"{seeing.fit_key}.npz", lam=np.float64(kept.lam), w=saved_w + 1.0)  # marks the file
+    assert np.array_equal(bp.Ridge(clips, tasks, history=1, cache=tmp_path).w, saved_w + 1.0)
+    bp.Ridge(clips, tasks, cache=tmp_path)
+    assert len(list(tmp_path.iterdir())) == 2 and np.allclose(kept.w, seeing.w)
     folds = bp.episode_folds(clips, 3)
     for name in {c["meta"]["episode"] for c in clips}:  # an episode's clips share one fold
         assert len({f for f, c in zip(folds, clips) if c["meta"]["episode"] == name}) == 1
@@ -184,16 +193,47 @@ def test_a_variant_is_scored_again_when_its_checkpoint_or_the_sampler_options_ch
     latest = tmp_path / "full" / "stage2" / "checkpoints" / "latest"
     latest.parent.mkdir(parents=True)
     latest.write_text("step_00000010")
-    result = tmp_path / "full" / "eval.json"
-    result.write_text(json.dumps({"sampler": {"world_steps": 35, "action_noise": 1.0}}))
+    args = bp.parse(["--out", str(tmp_path)])
+    result = bp.task_result(args, "full", "push-v3")
+    result.parent.mkdir(parents=True)
+    result.write_text(json.dumps({"sampler": {"world_steps": 35, "action_noise": 1.0}, "tasks": {"push-v3": {}},
+                                  "seed": 1000, "episodes_per_task": 10, "execute": 4, "max_frames": 60}))
     os.utime(latest, (0, 0))  # the evaluation is newer than the checkpoint
-    assert bp.evaluated(bp.parse(["--out", str(tmp_path)]), "full")
-    assert bp.evaluated(bp.parse(["--out", str(tmp_path), "--action-noise", "1"]), "full")
-    assert not bp.evaluated(bp.parse(["--out", str(tmp_path), "--action-noise", "0"]), "full")
-    assert not bp.evaluated(bp.parse(["--out", str(tmp_path), "--world-steps", "10"]), "full")
+    assert bp.evaluated(args, "full", "push-v3") and not bp.evaluated(args, "full", "reach-v3")
+    assert list(bp.eval_jobs(args, "full")) == ["full-eval-reach-v3", "full-eval-drawer-open-v3",
+                                                 "full-eval-button-press-v3"]
+    assert len(bp.eval_jobs(args, "full", every=True)) == 4  # a Stage II still to train scores every task again
+    assert bp.evaluated(bp.parse(["--out", str(tmp_path), "--action-noise", "1"]), "full", "push-v3")
+    for other in (["--action-noise", "0"], ["--world-steps", "10"], ["--eval-episodes", "6"], ["--eval-seed", "7"],
+                  ["--max-frames", "40"]):
+        assert not bp.evaluated(bp.parse(["--out", str(tmp_path), *other]), "full", "push-v3"), other
     os.utime(result, (0, 0))
     os.utime(latest, None)  # a newer checkpoint
-    assert not bp.evaluated(bp.parse(["--out", str(tmp_path)]), "full")
+    assert not bp.evaluated(args, "full", "push-v3")
+
+
+def test_run_graph_starts_ready_jobs_by_priority_within_the_slots_and_stops_at_a_failure(tmp_path):
+    def job(name: str, seconds: float = 0.0) -> tuple[list[str], dict, Path]:
+        code = (f"import time; open({str(tmp_path / 'order')!r}, 'a').write({name + ' '!r}); time.sleep({seconds}); "
+                f"open({str(tmp_path / 'order')!r}, 'a').write({'/' + name + ' '!r})")
+        return [sys.executable, "-c", code], dict(os.environ), tmp_path / "log.txt"
+
+    # one slot: b waits for a; c is ready first but comes after b in priority, so a, b, c run one after another
+    bp.run_graph({"a": job("a"), "b": job("b"), "c": job("c")}, {"b": ["a"]}, slots=1, poll=0.02)
+    assert (tmp_path / "order").read_text().split() == ["a", "/a", "b", "/b", "c", "/c"]
+    (tmp_path / "order").unlink()
+    # two slots: a long job beside a chain of two short ones; the chain's second waits for its first only
+    bp.run_graph({"long": job("long", 1.0), "s1": job("s1"), "s2": job("s2")}, {"s2": ["s1"]}, slots=2, poll=0.02)
+    order = (tmp_path / "order").read_text().split()
+    assert order.index("/s1") < order.index("s2") < order.index("/long")
+    fail = ([sys.executable, "-c", "raise SystemExit(3)"], dict(os.environ), tmp_path / "fail.txt")
+    with pytest.raises(SystemExit, match="failed \\(3\\)"):
+        bp.run_graph({"fail": fail, "next": job("never")}, {"next": ["fail"]}, slots=2, poll=0.02)
+    assert "never" not in (tmp_path / "order").read_text()
+    with pytest.raises(ValueError, match="unknown"):
+        bp.run_graph({"a": job("a")}, {"a": ["b"]})
+    with pytest.raises(ValueError, match="wait for each other"):
+        bp.run_graph({"a": job("a"), "b": job("b")}, {"a": ["b"], "b": ["a"]})
 
 
 def test_ridge_closed_loops_run_once_per_data_set_and_settings(tmp_path, monkeypatch):
@@ -230,6 +270,11 @@ def test_end_to_end_tiny(tmp_path):
     scores = json.loads((tmp_path / "data" / bp.RIDGE_SCORES).read_text())  # kept for the next run on this data
     assert sorted(bp.rate(r["overall"]) for r in scores.values()) == sorted(saved[n]["success"] for n in bp.RIDGES)
     assert (tmp_path / "logs" / "ridges.log").is_file()  # scored beside the training, the report read them
+    for variant in bp.VARIANTS:  # a closed loop per task, merged
+        assert sorted(p.name for p in (tmp_path / variant / "eval").iterdir()) == ["button-press-v3.json",
+                                                                                  "reach-v3.json"]
+        merged = json.loads((tmp_path / variant / "eval.json").read_text())
+        assert bp.rate(merged["overall"]["policy"]) == saved[variant]["success"]
     for variant in bp.VARIANTS:  # each variant's open loop, scored by its own job after its training
         scored = json.loads((tmp_path / variant / bp.OPEN_LOOP).read_text())
         assert scored["row"]["val"] == saved[variant]["val_mse"] and scored["key"]["clips"] == {"train": 2, "val": 4}

@@ -45,6 +45,17 @@ def test_eval_runs_the_toy_policy_and_the_scripted_baseline(toy_run, tmp_path):
     assert remote["frames"] == report["frames"] == [5, 64, 64] and remote["sampler"] == report["sampler"]
     # the same actions, so the same episodes
     assert remote["episodes"] == [e for e in report["episodes"] if e["task"] == "reach-v3"]
+    # one run per task, merged, is the run over both tasks (what the policy benchmark runs in parallel)
+    from tools.eval_metaworld import merge_reports
+
+    with PolicyServer(policy_handler(policy), metadata=policy.metadata()) as server:
+        other = main(["--server", server.url, "--out", str(tmp_path / "other.json"), *EPISODES[2:],
+                      "--tasks", "button-press-v3"])
+    merged = merge_reports([remote, other])
+    assert {k: merged[k] for k in ("tasks", "overall", "episodes")} == {k: report[k] for k in
+                                                                        ("tasks", "overall", "episodes")}
+    with pytest.raises(ValueError, match="overlapping"):
+        merge_reports([remote, remote])
     with PolicyServer(policy_handler(policy)) as bare, pytest.raises(SystemExit, match="no frames_shape"):
         main(["--server", bare.url, "--out", str(tmp_path / "x.json"), *EPISODES])
     with pytest.raises(SystemExit):

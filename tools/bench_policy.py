@@ -19,10 +19,11 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
    configs/ablations/no_affordance.yaml layered on both, the same batch and the same expert updates (the
    same budget: the ablation has no codec and skips the full model's codec-only calibration updates);
    ``OUT/data_stage{1,2}.yaml`` are the layers that point the configs at ``OUT/data``. The two variants
-   train at the same time, one single-process chain each with ``--threads`` (default ``--jobs // 2``)
-   threads (a variant starts its Stage II when its own Stage I is done, and in a whole run its closed-loop
-   evaluation when its Stage II is done). A finished run (a complete checkpoint of its last step) is not
-   launched again. ``--variants full`` trains one variant (a lever study).
+   train at the same time, one single-process job per stage with ``--threads`` (default ``--jobs // 2``)
+   threads (a variant starts its Stage II when its own Stage I is done, and in a whole run its evaluation
+   jobs when its Stage II is done; at most ``--jobs`` jobs run at a time, the full model's first when several
+   are ready, since its longer training ends the run). A finished run (a complete checkpoint of its last step)
+   is not launched again. ``--variants full`` trains one variant (a lever study).
 3. **Evaluation**: open loop on the training clips (the first ``--open-loop-clips``) and on every
    held-out clip, the paper's sampler (35 + 35 + 8 steps unless ``--world-steps/--action-steps/
    --refine-steps`` say fewer; the defaults come from the config's ``sampler``) from a fixed seed:
@@ -32,18 +33,21 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
    penalty chosen from ``RIDGE_LAMBDAS`` by cross-validation over training episodes), and the afd peak
    error of the predicted World (pixels between the argmax of the predicted and the target field, over
    held-out robot clips' frames with a field) beside the per-task mean training field. Closed loop:
-   tools/eval_metaworld.py per trained variant (after its training, or here if its ``eval.json`` is older
-   than its newest checkpoint or used other sampler options), ``--eval-episodes`` per task from
+   tools/eval_metaworld.py per trained variant and task, single-threaded, ``--jobs`` at a time (after its
+   training, or here if its ``OUT/VARIANT/eval/TASK.json`` is older than its newest checkpoint or used other
+   settings or sampler options; merged into ``OUT/VARIANT/eval.json``), ``--eval-episodes`` per task from
    ``--eval-seed`` (1000: placements and reset seeds disjoint from the builder's seed 0), beside
    MetaWorld's scripted expert on the same episodes (from the same report) and both ridge policies (a
    chunk executed as the model's: ``--execute`` actions, then asked again; ``ridge_latents`` encodes the
    observed frames with the data set's VAE, as the policy does). The ridge policies are deterministic given
    the data set, so their closed loops run once per fit and evaluation settings and are kept in
-   ``OUT/data/ridge_closed_loop.json`` (a lever study on a copy of the data set reuses them). A variant's open
+   ``OUT/data/ridge_closed_loop.json`` (a lever study on a copy of the data set reuses them), their fits in
+   ``OUT/data/ridges/FIT_KEY.npz`` (the side job and the report use the same weights). A variant's open
    loop is kept in ``OUT/VARIANT/open_loop.json`` with the checkpoint, sampler options and clips it scored. A
-   whole run scores each variant's closed and open loop right after its training (``--only open-loop``), and
-   the ridge policies after the cheaper variant's (``--only ridges``), on the core that the other variant's
-   longer training leaves idle; what is left at the end is reading those files and the baselines' open loop.
+   whole run scores each variant's closed loop (a job per task) and open loop (``--only open-loop``) right
+   after its training, and the ridge policies after the cheaper variant's evaluation (``--only ridges``), on
+   the core that the other variant's longer training leaves idle; what is left at the end is reading those
+   files and the baselines' open loop.
 
 Writes ``OUT/report.json`` (the keys of issue 13; MSE on normalised actions of held-out clips, rates in
 [0, 1]; ``closest_cm``: eval_metaworld's mean closest approach of the gripper to the task's point, overall
@@ -150,41 +154,60 @@ def child_env(threads: int) -> dict:
             "MKL_NUM_THREADS": n, "OPENBLAS_NUM_THREADS": n, "PYTHONPATH": str(REPO)}
 
 
-def run_all(jobs: list, progress=None, poll: float = 2.0) -> None:
-    """Run the jobs at once, ``progress()`` polled meanwhile. A job is ``(cmd, env, log)`` or a chain of them
-    (a list), whose commands run one after another (the next when the previous succeeded); output goes to
-    each command's log. The first failure stops everything and raises with the end of its log."""
-    chains = [list(job) if isinstance(job, list) else [job] for job in jobs]
-    running: list = [None] * len(chains)  # (Popen, cmd, log) per chain
+def run_graph(jobs: dict, after: dict | None = None, slots: int | None = None, progress=None,
+              poll: float = 2.0) -> None:
+    """Run the named jobs ``{name: (cmd, env, log)}``, at most ``slots`` at a time (default: all), each once every job
+    it comes ``after`` (``{name: [names]}``) has succeeded; of the jobs ready when a slot frees, the first in
+    ``jobs``' order starts (the order is the priority). ``progress()`` is polled meanwhile; output goes to each job's
+    log. The first failure stops everything and raises with the end of its log."""
+    after = {name: list((after or {}).get(name, ())) for name in jobs}
+    unknown = {d for deps in after.values() for d in deps} - set(jobs)
+    if unknown:
+        raise ValueError(f"jobs wait for unknown jobs {sorted(unknown)}")
+    slots = max(1, slots or len(jobs))
+    waiting, done, running = list(jobs), set(), {}  # running: name -> Popen
 
-    def start(i: int) -> None:
-        cmd, env, log = chains[i].pop(0)
-        log.parent.mkdir(parents=True, exist_ok=True)
-        running[i] = (subprocess.Popen(cmd, env=env, cwd=REPO, stdout=log.open("a"), stderr=subprocess.STDOUT),
-                      cmd, log)
+    def start_ready() -> None:
+        for name in [n for n in waiting if set(after[n]) <= done]:
+            if len(running) >= slots:
+                return
+            cmd, env, log = jobs[name]
+            log.parent.mkdir(parents=True, exist_ok=True)
+            running[name] = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=log.open("a"), stderr=subprocess.STDOUT)
+            waiting.remove(name)
 
     try:
-        for i in range(len(chains)):
-            start(i)
-        while any(r is not None for r in running):
-            for i, r in enumerate(running):
-                if r is None or r[0].poll() is None:
+        start_ready()
+        while running:
+            for name, proc in list(running.items()):
+                if proc.poll() is None:
                     continue
-                proc, cmd, log = r
+                cmd, _, log = jobs[name]
                 if proc.returncode:
                     tail = log.read_text(errors="replace")[-3000:]
                     raise SystemExit(f"failed ({proc.returncode}): {' '.join(map(str, cmd))}\n--- {log} (end) ---\n"
                                      f"{tail}")
-                running[i] = None
-                if chains[i]:
-                    start(i)
+                del running[name]
+                done.add(name)
+            start_ready()
             if progress:
                 progress()
-            time.sleep(poll)
+            if running:
+                time.sleep(poll)
+        if waiting:  # a cycle: nothing runs and something waits
+            raise ValueError(f"jobs {waiting} wait for each other")
     finally:
-        for r in running:
-            if r is not None and r[0].poll() is None:
-                r[0].terminate()
+        for proc in running.values():
+            if proc.poll() is None:
+                proc.terminate()
+
+
+def run_all(jobs: list, progress=None, poll: float = 2.0) -> None:
+    """Run the jobs at once: a job is ``(cmd, env, log)`` or a chain of them (a list), whose commands run one after
+    another (the next when the previous succeeded). :func:`run_graph` with one slot per chain."""
+    chains = [list(job) if isinstance(job, list) else [job] for job in jobs]
+    named = {(i, k): job for i, chain in enumerate(chains) for k, job in enumerate(chain)}
+    run_graph(named, {(i, k): [(i, k - 1)] for (i, k) in named if k}, len(chains), progress, poll)
 
 
 # ----------------------------------------------------------------------------------------------------- data
@@ -311,7 +334,8 @@ def training_threads(args: argparse.Namespace) -> int:
 
 
 def train(args: argparse.Namespace) -> None:
-    """Both variants at once, each its own chain Stage I -> Stage II in one process with ``training_threads``."""
+    """Both variants at once, Stage I -> Stage II each, a process per stage with ``training_threads``; in a whole
+    run, each variant's evaluation jobs after its Stage II."""
     from tqdm import tqdm
 
     threads = training_threads(args)
@@ -325,24 +349,31 @@ def train(args: argparse.Namespace) -> None:
             bar.n = min(last_step(args.out / v / "stage1"), totals[v][0]) + last_step(args.out / v / "stage2")
             bar.refresh()
 
-    # each variant goes on to its Stage II as soon as its own Stage I is done (the ablation's is cheaper), and in a
-    # whole run to its closed-loop evaluation, on the core the other variant's longer training leaves idle
-    jobs = {v: [(cmd, child_env(threads), args.out / "logs" / f"{v}-stage{stage + 1}.log")
-                for stage, cmd in enumerate(chains[v]) if not finished(args.out / v / f"stage{stage + 1}",
-                                                                        totals[v][stage])]
-            for v in args.variants}
+    # each variant goes on to its Stage II as soon as its own Stage I is done (the ablation's is cheaper)
+    jobs, after = {}, {}
+    for v in args.variants:
+        for stage, cmd in enumerate(chains[v]):
+            if not finished(args.out / v / f"stage{stage + 1}", totals[v][stage]):
+                name = f"{v}-stage{stage + 1}"
+                jobs[name] = (cmd, child_env(threads), args.out / "logs" / f"{name}.log")
+                after[name] = [f"{v}-stage1"] if stage and f"{v}-stage1" in jobs else []
     if args.only is None:
-        # and then its open loop; the ridge policies' closed loops follow the variant that trains for the fewest
-        # updates, so that only the other variant's evaluation is left when the training ends
+        # a whole run then evaluates each variant on the cores the other's longer training leaves idle: its closed
+        # loop, one job per task, and its open loop; then the ridge policies' closed loops, after the variant that
+        # trains for the fewest updates. Of the jobs ready, the full model's come first: they end the run.
         for v in args.variants:
-            jobs[v].append((eval_command(args, v), child_env(threads), args.out / "logs" / f"{v}-eval.log"))
-            jobs[v].append((side_command(args, "open-loop", v), child_env(threads),
-                            args.out / "logs" / f"{v}-open-loop.log"))
+            trained = [f"{v}-stage2"] if f"{v}-stage2" in jobs else []
+            for name, job in eval_jobs(args, v, every=bool(trained)).items():
+                jobs[name], after[name] = job, trained
+            name = f"{v}-open-loop"
+            jobs[name] = (side_command(args, "open-loop", v), child_env(1), args.out / "logs" / f"{name}.log")
+            after[name] = trained
         first = min(args.variants, key=lambda v: sum(totals[v]))
-        jobs[first].append((side_command(args, "ridges"), child_env(threads), args.out / "logs" / "ridges.log"))
+        jobs["ridges"] = (side_command(args, "ridges"), child_env(1), args.out / "logs" / "ridges.log")
+        after["ridges"] = [n for n in jobs if n.startswith(f"{first}-") and n != "ridges"]
         print(f"training {', '.join(args.variants)}; each is evaluated after its training, and the ridge policies "
               f"after {first}'s; logs in {args.out / 'logs'}")
-    run_all(list(jobs.values()), progress)
+    run_graph(jobs, after, args.jobs, progress)
     for bar in bars.values():
         bar.close()
 
@@ -409,9 +440,12 @@ class Ridge:
     """Ridge regression of the normalised chunk on :func:`features` (the bias unpenalised): on [state, task], or with
     ``history`` > 0 also on the history RGB latents, the model's own visual input (a linear policy on the same
     inputs). ``lam`` None chooses the penalty from RIDGE_LAMBDAS by cross-validation over the training episodes (with
-    a single episode there is nothing to hold out, and it takes 1)."""
+    a single episode there is nothing to hold out, and it takes 1). With ``cache`` (a folder) the fit is kept there
+    as ``FIT_KEY.npz`` and read back by the next process that fits the same inputs (a whole run's side job and its
+    report), so both use the same weights."""
 
-    def __init__(self, samples: list[dict], tasks: list[str], lam: float | None = None, history: int = 0):
+    def __init__(self, samples: list[dict], tasks: list[str], lam: float | None = None, history: int = 0,
+                 cache: Path | None = None):
         x, y = features(samples, tasks, history), actions(samples)
         self.tasks, self.shape, self.history = tasks, y.shape[1:], history
         y = y.reshape(len(y), -1)
@@ -421,6 +455,11 @@ class Ridge:
                                 folds.tobytes())
         digest.update(json.dumps([tasks, history, lam, RIDGE_LAMBDAS]).encode())
         self.fit_key = digest.hexdigest()[:16]
+        kept = cache / f"{self.fit_key}.npz" if cache is not None else None
+        if kept is not None and kept.is_file():
+            with np.load(kept, allow_pickle=False) as saved:
+                self.lam, self.w = float(saved["lam"]), saved["w"]
+            return
         present = np.unique(folds)  # fewer episodes than folds: the empty folds score nothing
         if lam is None and len(present) < 2:
             lam = 1.0  # one episode: nothing to hold out
@@ -433,6 +472,11 @@ class Ridge:
             lam = min(errors, key=errors.get)
         self.lam = lam
         self.w = self.solve(x, y, lam)
+        if kept is not None:  # a new file, renamed into place: a hard-linked copy of the data set keeps its own
+            kept.parent.mkdir(parents=True, exist_ok=True)
+            tmp = kept.with_name(f"{kept.stem}.{os.getpid()}.tmp.npz")
+            np.savez(tmp, lam=np.float64(lam), w=self.w)
+            os.replace(tmp, kept)
 
     @staticmethod
     def solve(x: np.ndarray, y: np.ndarray, lam: float) -> np.ndarray:
@@ -609,13 +653,20 @@ def open_loop(args: argparse.Namespace, clips: dict, ridges: dict[str, Ridge], m
 
 # ----------------------------------------------------------------------------------------------------- closed loop
 
-def eval_command(args: argparse.Namespace, variant: str) -> list[str]:
+def task_result(args: argparse.Namespace, variant: str, task: str) -> Path:
+    """Where the variant's closed loop on one task lands (OUT/VARIANT/eval.json merges them)."""
+    return args.out / variant / "eval" / f"{task}.json"
+
+
+def eval_command(args: argparse.Namespace, variant: str, task: str) -> list[str]:
+    """tools/eval_metaworld.py on one task: the tasks' episodes run as separate jobs, two at a time on two cores
+    (each episode's placement and sampler seed depend on its task and index only, so the split changes nothing)."""
     from awam_dist.infer.sampler import sampler_overrides  # the options given: --world/action/refine-steps
 
     cmd = [PY, str(REPO / "tools" / "eval_metaworld.py"), "--checkpoint", str(args.out / variant / "stage2"),
-           "--data", str(args.out / "data"), "--tasks", ",".join(args.tasks), "--episodes", str(args.eval_episodes),
+           "--data", str(args.out / "data"), "--tasks", task, "--episodes", str(args.eval_episodes),
            "--seed", str(args.eval_seed), "--execute", str(args.execute), "--max-frames", str(args.max_frames),
-           "--out", str(args.out / variant / "eval.json")]
+           "--out", str(task_result(args, variant, task))]
     for key, value in sampler_overrides(args).items():
         cmd += [f"--{key.replace('_', '-')}", str(value)]
     return cmd
@@ -667,16 +718,28 @@ def written_after_checkpoint(args: argparse.Namespace, variant: str, result: Pat
     return result.is_file() and latest.is_file() and result.stat().st_mtime >= latest.stat().st_mtime
 
 
-def evaluated(args: argparse.Namespace, variant: str) -> bool:
-    """Whether VARIANT/eval.json scores the variant's newest Stage II checkpoint (it was written after it) with the
-    sampler options given here."""
+def evaluated(args: argparse.Namespace, variant: str, task: str) -> bool:
+    """Whether the variant's closed loop on ``task`` scores its newest Stage II checkpoint (it was written after it)
+    with the episodes, settings and sampler options given here."""
     from awam_dist.infer.sampler import sampler_overrides
 
-    result = args.out / variant / "eval.json"
+    result = task_result(args, variant, task)
     if not written_after_checkpoint(args, variant, result):
         return False
-    sampler = json.loads(result.read_text()).get("sampler") or {}
-    return all(sampler.get(key) == value for key, value in sampler_overrides(args).items())
+    report = json.loads(result.read_text())
+    sampler = report.get("sampler") or {}
+    settings = {"seed": args.eval_seed, "episodes_per_task": args.eval_episodes, "execute": args.execute,
+                "max_frames": args.max_frames}
+    return (list(report.get("tasks", {})) == [task] and all(report.get(k) == v for k, v in settings.items())
+            and all(sampler.get(key) == value for key, value in sampler_overrides(args).items()))
+
+
+def eval_jobs(args: argparse.Namespace, variant: str, every: bool = False) -> dict:
+    """The variant's closed-loop jobs still to run (``every``: all, for a checkpoint still to be trained), one per
+    task, single-threaded: ``{name: (cmd, env, log)}``."""
+    return {f"{variant}-eval-{task}": (eval_command(args, variant, task), child_env(1),
+                                       args.out / "logs" / f"{variant}-eval-{task}.log")
+            for task in args.tasks if every or not evaluated(args, variant, task)}
 
 
 RIDGE_SCORES = "ridge_closed_loop.json"  # under OUT/data: the ridge policies' closed loops, by ridge_key
@@ -711,13 +774,21 @@ def scored_ridges(args: argparse.Namespace, ridges: dict[str, Ridge]) -> dict:
 
 
 def closed_loop(args: argparse.Namespace, ridges: dict[str, Ridge]) -> dict:
-    todo = [v for v in args.variants if not evaluated(args, v)]  # a whole run evaluated them after training
-    threads = max(1, args.jobs // max(1, len(todo)))
+    """Each variant's closed loop (the per-task jobs a whole run has not run yet, ``--jobs`` at a time), merged into
+    OUT/VARIANT/eval.json, and the ridge policies'."""
+    from tools.eval_metaworld import merge_reports
+
+    from awam_dist.files import write_text_atomically
+
+    todo = {name: job for v in args.variants for name, job in eval_jobs(args, v).items()}
     print(f"closed loop: {len(args.variants)} policies x {len(args.tasks)} tasks x {args.eval_episodes} episodes "
-          f"(seeds from {args.eval_seed}; {len(args.variants) - len(todo)} already scored); "
-          f"logs in {args.out / 'logs'}")
-    run_all([(eval_command(args, v), child_env(threads), args.out / "logs" / f"{v}-eval.log") for v in todo])
-    out = {v: json.loads((args.out / v / "eval.json").read_text()) for v in args.variants}
+          f"(seeds from {args.eval_seed}; {len(args.variants) * len(args.tasks) - len(todo)} of the policy-task runs "
+          f"already scored); logs in {args.out / 'logs'}")
+    run_graph(todo, slots=args.jobs)
+    out = {}
+    for v in args.variants:
+        out[v] = merge_reports([json.loads(task_result(args, v, t).read_text()) for t in args.tasks])
+        write_text_atomically(args.out / v / "eval.json", json.dumps(out[v], indent=1))
     return {**out, **scored_ridges(args, ridges)}
 
 
@@ -843,8 +914,8 @@ def model_config(args: argparse.Namespace):
 
 
 def fitted_ridges(cfg, args: argparse.Namespace, clips: dict) -> dict[str, Ridge]:
-    return {name: Ridge(clips["fit"], list(args.tasks), history=cfg.model.history_slots if latents else 0)
-            for name, (_, latents) in RIDGES.items()}
+    return {name: Ridge(clips["fit"], list(args.tasks), history=cfg.model.history_slots if latents else 0,
+                        cache=args.out / "data" / "ridges") for name, (_, latents) in RIDGES.items()}
 
 
 def evaluate_side(args: argparse.Namespace) -> None:

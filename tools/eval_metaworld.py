@@ -106,6 +106,20 @@ def rates(episodes: list[dict]) -> dict:
             "closest_cm": round(float(np.mean(closest)), 2) if closest else None}
 
 
+def merge_reports(reports: list[dict]) -> dict:
+    """One report of several runs over disjoint tasks (the same policy, seed and settings, e.g. one run per task in
+    parallel): their tasks and episodes together, the overall rates over all of them, the seconds summed."""
+    tasks = [t for r in reports for t in r["tasks"]]
+    if len(set(tasks)) != len(tasks):
+        raise ValueError(f"reports over overlapping tasks: {tasks}")
+    merged = {**reports[0], "tasks": {t: row for r in reports for t, row in r["tasks"].items()},
+              "episodes": [e for r in reports for e in r["episodes"]]}
+    every = {who: [e for e in merged["episodes"] if e["who"] == who] for who in ("policy", "scripted")}
+    merged["overall"] = {who: rates(episodes) for who, episodes in every.items()}
+    merged["seconds"] = round(sum(r["seconds"] for r in reports), 1)
+    return merged
+
+
 def observation_settings(metadata: dict, url: str) -> tuple[int, RecordSettings]:
     """(observed frames per query, camera settings) from the ``frames_shape`` [P, H, W, 3] a server announces."""
     shape = metadata.get("frames_shape")
