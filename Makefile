@@ -17,11 +17,21 @@ osmesa:
 # build of torch) are handed on; if uv cannot install, pip does the same two steps.
 FIND_LINKS = $(sort $(PIP_FIND_LINKS) $(shell python3 -m pip config get global.find-links 2>/dev/null))
 UV_INSTALL = $(VENV)/bin/uv pip install --quiet --python $(PY) $(addprefix --find-links ,$(FIND_LINKS))
+# uv does not compile bytecode (pip compiles every file: most of its 3.5 min here), and this machine sets
+# PYTHONDONTWRITEBYTECODE, so every process would compile its imports again (import torch: 17 s of CPU instead of
+# 6). One import of what the project uses, with writing allowed, leaves their bytecode in .venv for every later
+# process (about 25 s; compiling everything, uv's --compile-bytecode, took 3.5 min).
+WARM_IMPORTS := torch torch.distributed.checkpoint torch.distributed.fsdp torch._dynamo torch._inductor.compile_fx \
+	diffusers.models.autoencoders.autoencoder_kl_wan diffusers.models.transformers.transformer_wan \
+	transformers.models.umt5.modeling_umt5 metaworld mujoco deepspeed webdataset wandb accelerate safetensors.torch \
+	omegaconf msgpack websockets pyarrow av matplotlib.pyplot PIL.Image fsspec braceexpand tqdm pytest xdist
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
 	# torch first: the CPU build of 2.13.0 on this machine; the package's range then installs nothing more.
 	{ $(PIP) install --quiet uv && $(UV_INSTALL) torch==2.13.0 && $(UV_INSTALL) -e '.[test]'; } || \
 		{ $(PIP) install --quiet torch==2.13.0 && $(PIP) install --quiet -e '.[test]'; }
+	env -u PYTHONDONTWRITEBYTECODE $(PY) -c 'import importlib, sys; [importlib.import_module(m) for m in sys.argv[1:]]' \
+		$(WARM_IMPORTS)
 	touch $@
 
 setup: osmesa $(VENV)/.installed
