@@ -12,15 +12,15 @@ osmesa:
 		SUDO=$$( [ "$$(id -u)" -eq 0 ] || echo sudo ); \
 		$$SUDO apt-get install -y -q libosmesa6 || { $$SUDO apt-get update -q && $$SUDO apt-get install -y -q libosmesa6; }; }
 
-# The installer is uv (astral-sh/uv, from the registry): the same pins as pip in about 25 s instead of 3.5 min, most
-# of CI's set-up. It does not read pip's configuration, so pip's find-links (the folder holding this machine's CPU
-# build of torch) are handed on; if uv cannot install, pip does the same two steps.
+# The installer is uv (astral-sh/uv, from the registry): the same pins as pip in about 25 s, where pip's set-up took
+# 3.5 min. It does not read pip's configuration, so pip's find-links (the folder holding this machine's CPU build
+# of torch) are handed on; if uv cannot install, pip does the same two steps.
 FIND_LINKS = $(sort $(PIP_FIND_LINKS) $(shell python3 -m pip config get global.find-links 2>/dev/null))
 UV_INSTALL = $(VENV)/bin/uv pip install --quiet --python $(PY) $(addprefix --find-links ,$(FIND_LINKS))
 # uv does not compile bytecode (pip compiles every file: most of its 3.5 min here), and this machine sets
 # PYTHONDONTWRITEBYTECODE, so every process would compile its imports again (import torch: 17 s of CPU instead of
 # 6). One import of what the project uses, with writing allowed, leaves their bytecode in .venv for every later
-# process (about 25 s; compiling everything, uv's --compile-bytecode, took 3.5 min).
+# process (about 25 s; compiling everything, uv's --compile-bytecode, made the set-up 4 min again).
 WARM_IMPORTS := torch torch.distributed.checkpoint torch.distributed.fsdp torch._dynamo torch._inductor.compile_fx \
 	diffusers.models.autoencoders.autoencoder_kl_wan diffusers.models.transformers.transformer_wan \
 	transformers.models.umt5.modeling_umt5 metaworld mujoco deepspeed webdataset wandb accelerate safetensors.torch \
