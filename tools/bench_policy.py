@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import io
 import json
 import os
 import subprocess
@@ -473,10 +474,12 @@ class Ridge:
         self.lam = lam
         self.w = self.solve(x, y, lam)
         if kept is not None:  # a new file, renamed into place: a hard-linked copy of the data set keeps its own
+            from awam_dist.files import write_bytes_atomically
+
             kept.parent.mkdir(parents=True, exist_ok=True)
-            tmp = kept.with_name(f"{kept.stem}.{os.getpid()}.tmp.npz")
-            np.savez(tmp, lam=np.float64(lam), w=self.w)
-            os.replace(tmp, kept)
+            buffer = io.BytesIO()
+            np.savez(buffer, lam=np.float64(lam), w=self.w)
+            write_bytes_atomically(kept, buffer.getvalue())
 
     @staticmethod
     def solve(x: np.ndarray, y: np.ndarray, lam: float) -> np.ndarray:

@@ -106,6 +106,11 @@ def rates(episodes: list[dict]) -> dict:
             "closest_cm": round(float(np.mean(closest)), 2) if closest else None}
 
 
+def overall(episodes: list[dict]) -> dict:
+    """:func:`rates` of the policy's and of the scripted expert's episodes, over every task."""
+    return {who: rates([e for e in episodes if e["who"] == who]) for who in ("policy", "scripted")}
+
+
 def merge_reports(reports: list[dict]) -> dict:
     """One report of several runs over disjoint tasks (the same policy, seed and settings, e.g. one run per task in
     parallel): their tasks and episodes together, the overall rates over all of them, the seconds summed."""
@@ -114,8 +119,7 @@ def merge_reports(reports: list[dict]) -> dict:
         raise ValueError(f"reports over overlapping tasks: {tasks}")
     merged = {**reports[0], "tasks": {t: row for r in reports for t, row in r["tasks"].items()},
               "episodes": [e for r in reports for e in r["episodes"]]}
-    every = {who: [e for e in merged["episodes"] if e["who"] == who] for who in ("policy", "scripted")}
-    merged["overall"] = {who: rates(episodes) for who, episodes in every.items()}
+    merged["overall"] = overall(merged["episodes"])
     merged["seconds"] = round(sum(r["seconds"] for r in reports), 1)
     return merged
 
@@ -239,8 +243,7 @@ def main(argv=None) -> dict:
     finally:
         if server is not None:
             server.stop()
-    every = {who: [e for e in report["episodes"] if e["who"] == who] for who in ("policy", "scripted")}
-    report["overall"] = {who: rates(episodes) for who, episodes in every.items()}
+    report["overall"] = overall(report["episodes"])
     report["seconds"] = round(time.perf_counter() - start, 1)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1))
