@@ -269,9 +269,14 @@ class ScheduleConfig:
     p_predicted_world: Ramp = field(default_factory=lambda: Ramp(0.0, 0.0, 0))
     predicted_world_steps: int = 0  # Euler steps of a predicted World; 0 = sampler.world_steps (as inference)
     stage2_predicted_fraction: float = 0.25
+    # Stage II's action flow times: "independent" draws tau_A apart from tau_W; "inference" trains the times the
+    # sampler evaluates: tau_A = tau_W on the noisy-World samples (the joint phase's shared grid) and the
+    # refinement's range (0, sampler.refine_strength] on the predicted-World ones (train/schedule.py)
+    stage2_action_times: str = "independent"
 
 
 TIMESTEPS = ("shared", "separate")
+STAGE2_ACTION_TIMES = ("independent", "inference")
 
 
 @dataclass
@@ -465,6 +470,11 @@ def _validate(cfg: Config) -> None:
         cfg.sampler.check()
     except ValueError as exc:
         raise ConfigError(f"sampler: {exc}") from None
+    if cfg.schedule.stage == "stage2" and cfg.schedule.stage2_action_times == "inference" and (
+            cfg.sampler.timesteps != "shared" or not cfg.sampler.refine_steps):
+        raise ConfigError("schedule.stage2_action_times: inference trains the times of inference's joint phase on "
+                          "the World's grid and of its refinement, so it needs sampler.timesteps: shared and "
+                          "sampler.refine_steps > 0")
     if cfg.schedule.predicted_world_steps > cfg.sampler.world_steps:
         raise ConfigError("schedule.predicted_world_steps exceeds sampler.world_steps: a predicted World in "
                           "training may take fewer steps than inference's (a cost trade-off), not more")
@@ -535,6 +545,9 @@ def _check_schedule(cfg: ScheduleConfig) -> None:
             raise ValueError(f"schedule.{name}.steps and .delay must be >= 0")
     if not 0 <= cfg.stage2_predicted_fraction <= 1:
         raise ValueError("schedule.stage2_predicted_fraction must lie in [0, 1]")
+    if cfg.stage2_action_times not in STAGE2_ACTION_TIMES:
+        raise ValueError(f"schedule.stage2_action_times is {cfg.stage2_action_times!r}; valid values: "
+                         f"{', '.join(STAGE2_ACTION_TIMES)}")
 
 
 def _resolve_freeze(cfg: Config) -> None:

@@ -103,6 +103,35 @@ def test_adaptation_without_predicted_samples_matches_the_joint_action_loss_on_a
     torch.testing.assert_close(stage2["loss_action"], joint["loss_action"], rtol=1e-5, atol=1e-6)
 
 
+def test_stage2_trains_the_action_times_that_inference_evaluates(generator):
+    """``refinement``: noisy-World samples take tau_A = tau_W, predicted-World ones the refinement's range."""
+    model = random_model("model.loss.tau_shift=5.0", "model.loss.action_samples=2")
+    model.requires_grad_(False)
+    batch = model.example_batch(4, generator=generator)
+    noise = model.draw_noise(4, torch.Generator().manual_seed(4))
+    seen, original = [], model.action_velocity
+    model.action_velocity = lambda reads, noisy, tau, *rest: seen.append(tau) or original(reads, noisy, tau, *rest)
+    drawn = model(batch, objective="adaptation", noise=noise, predicted_samples=1, predicted_world_steps=2)
+    matched = model(batch, objective="adaptation", noise=noise, predicted_samples=1, predicted_world_steps=2,
+                    refinement=(0.25, 1.0))
+    independent, inference = seen
+    torch.testing.assert_close(independent, model.action_draws(noise)[0])
+    torch.testing.assert_close(inference[:6], noise["tau_w"][:3].repeat_interleave(2))  # the joint phase's grid
+    uniform = flow.unshift_tau(independent[6:], 5.0)
+    torch.testing.assert_close(inference[6:], 0.25 * uniform)  # the refinement's (0, 0.25] at shift 1
+    assert not torch.equal(drawn["loss_action"], matched["loss_action"])
+
+    # over many draws the predicted-World times spread over the refinement's range as its schedule does
+    tau_a = flow.sample_tau(20000, 5.0, torch.Generator().manual_seed(0))
+    tau_w = torch.full((10000,), 0.5)
+    times = model._inference_action_times(tau_a, tau_w, 0, 0.25, 1.0)
+    assert float(times.max()) <= 0.25 and abs(float(times.mean()) - 0.125) < 0.003
+    shifted = model._inference_action_times(tau_a, tau_w, 0, 0.25, 3.0)  # at shift 3: the schedule's own times
+    schedule = flow.euler_schedule(1000, 3.0, 0.25)[:-1]
+    assert float(shifted.max()) <= 0.25 and abs(float(shifted.mean()) - float(schedule.mean())) < 0.003
+    assert float(model._inference_action_times(tau_a, tau_w, 10000, 0.25, 1.0).sub(0.5).abs().max()) == 0
+
+
 def _record_predictions(model) -> list[tuple[int, float]]:
     """(steps, shift) of every predict_world call from now on."""
     calls, original = [], model.predict_world

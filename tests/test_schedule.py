@@ -82,6 +82,10 @@ def test_each_path_asks_for_its_objective_and_parts():
     stage2 = loss_kwargs(S.MicroPlan(S.STAGE2, predicted_samples=1, lambda_action=1.0), cfg)
     assert stage2["objective"] == "adaptation" and stage2["predicted_samples"] == 1
     assert not stage2["fill_affordance"]  # no source lacks labels
+    assert stage2["refinement"] is None  # schedule.stage2_action_times: independent
+    matched = load_config(REPO / "configs" / "stage2_robocasa.yaml", ["schedule.stage2_action_times=inference",
+                                                                       "sampler.action_shift=2.0"])
+    assert loss_kwargs(S.MicroPlan(S.STAGE2, predicted_samples=1), matched)["refinement"] == (0.25, 2.0)
     assert parts_pending([S.CODEC_ONLY]) == {"codec"} and parts_pending([S.STAGE2]) == {"action"}
     assert parts_pending([HUMAN]) == PARTS_RUN[S.WORLD_ONLY] and parts_pending([ROBOT]) == PARTS_RUN[S.JOINT]
 
@@ -95,6 +99,13 @@ def test_bad_schedules_are_named():
         load_config(TOY, ["model.streams.afd=false", "model.streams.heat=false", "schedule.calibration_steps=2"])
     with pytest.raises(ConfigError, match="valid keys under 'schedule.p_sync'"):
         load_config(TOY, ["schedule.p_sync.finish=1"])
+    with pytest.raises(ConfigError, match="valid values: independent, inference"):
+        load_config(TOY, ["schedule.stage2_action_times=refine"])
+    stage2, inference = REPO / "configs" / "stage2_robocasa.yaml", "schedule.stage2_action_times=inference"
+    for wrong in ("sampler.timesteps=separate", "sampler.refine_steps=0"):
+        with pytest.raises(ConfigError, match="stage2_action_times: inference"):
+            load_config(stage2, [inference, wrong])
+    load_config(TOY, [inference, "sampler.refine_steps=0"])  # a Stage II key: Stage I (a lever's overrides) ignores it
 
 
 def test_predicted_worlds_in_training_are_made_as_inference_makes_them():

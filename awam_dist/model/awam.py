@@ -361,8 +361,8 @@ class AffordanceWAM(nn.Module):
     def adaptation_loss(self, batch: dict, noise: dict, predicted_samples: int = 0,
                         predicted_world_steps: int = SamplerConfig.world_steps,
                         predicted_world_shift: float = SamplerConfig.world_shift,
-                        lambda_action: float | None = None, fill_affordance: bool = False
-                        ) -> dict[str, torch.Tensor]:
+                        lambda_action: float | None = None, fill_affordance: bool = False,
+                        refinement: tuple[float, float] | None = None) -> dict[str, torch.Tensor]:
         """Stage II: the Action loss on a frozen World's detached features (robot batches only).
 
         The World (and codec) run without autograd state. The first ``B - predicted_samples``
@@ -374,6 +374,13 @@ class AffordanceWAM(nn.Module):
         modules: a predicted World is made for every sample of every micro-batch, and a batch without
         'afd' or 'heat' takes those streams' clean values from it (the labels the frozen World would
         itself give). Without it and without predicted samples, no World prediction runs at all.
+
+        ``refinement`` = (strength, shift) of inference's refinement trains the action times that inference
+        evaluates instead of :meth:`draw_noise`'s independent tau_A: a noisy-World sample takes tau_A = tau_W
+        (the joint phase runs the Action on the World's grid), a predicted-World sample a time of the
+        refinement's range (0, strength] at its shift. The same uniform draws are mapped, so nothing else in
+        the draws changes. With the independent pipeline the noisy-World samples keep their drawn tau_A (their
+        World is completed, at tau = 0, and the Action's own schedule starts from noise).
         """
         cfg = self.cfg
         if self.action is None or "action" not in batch:
@@ -408,6 +415,8 @@ class AffordanceWAM(nn.Module):
                 tau_w = torch.cat([tau_w[:keep], torch.zeros_like(tau_w[keep:])])
             reads = self.world_reads(world, tau_w, history, text, text_mask, detach=True)
         tau_a, action_noise = self.action_draws(noise)
+        if refinement is not None:
+            tau_a = self._inference_action_times(tau_a, noise["tau_w"], keep, *refinement)
         action = repeat_samples(batch["action"], cfg.loss.action_samples)
         action_noise = action_noise.to(action.dtype)
         pred = self.action_velocity(reads, flow.interpolate(action, action_noise, tau_a), tau_a, batch["state"], text,
@@ -415,6 +424,15 @@ class AffordanceWAM(nn.Module):
         terms["loss_action"] = flow.flow_loss(pred, flow.velocity_target(action, action_noise))
         lam = cfg.loss.action if lambda_action is None else lambda_action
         return {"loss": lam * terms["loss_action"], **terms}
+
+    def _inference_action_times(self, tau_a: torch.Tensor, tau_w: torch.Tensor, keep: int, strength: float,
+                                shift: float) -> torch.Tensor:
+        """tau_A [B * R] of :meth:`adaptation_loss` with ``refinement``: clips ``keep``.. read a predicted World."""
+        r, uniform = self.cfg.loss.action_samples, flow.unshift_tau(tau_a, self.cfg.loss.tau_shift)
+        refining = flow.shift_tau(uniform * flow.unshift_tau(strength, shift), shift)
+        joint = tau_a if self.cfg.streams.independent_pipeline else repeat_samples(tau_w, r)
+        predicted = repeat_samples(torch.arange(tau_w.shape[0], device=tau_w.device) >= keep, r)
+        return torch.where(predicted, refining, joint)
 
     # ----------------------------------------------------------------------------- examples
     def shapes(self) -> dict[str, tuple[int, ...]]:

@@ -15,6 +15,12 @@ trains the Action Expert; of its samples, a fraction ``stage2_predicted_fraction
 read completed predicted Worlds and the rest frozen World features at random noise levels.
 The count per micro-batch is ``floor(f (m + 1) B) - floor(f m B)`` for global micro-batch
 ``m`` of ``B`` samples, so the fraction is exact over the run and equal on every rank.
+``stage2_action_times`` chooses the action's flow times: ``independent`` draws tau_A apart from
+tau_W (as ``model.loss.tau_shift`` draws both); ``inference`` trains the times the sampler
+evaluates, tau_A = tau_W on the noisy-World samples (the joint phase runs the Action on the
+World's grid) and the refinement's range (0, ``sampler.refine_strength``] at
+``sampler.action_shift`` on the predicted-World ones (the refinement reads the completed World).
+With shift 5 and independent times only 6% of the predicted-World samples fall in that range.
 
 A :class:`Ramp` moves linearly from ``start`` to ``end`` over ``steps`` updates beginning
 ``delay`` updates into the Action phase (``steps: 0`` jumps to ``end``):

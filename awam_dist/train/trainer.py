@@ -150,8 +150,10 @@ def loss_kwargs(plan: curriculum.MicroPlan, cfg: Config) -> dict:
     if plan.path == curriculum.WORLD_ONLY:
         return {}
     if plan.path == curriculum.STAGE2:
+        inference_times = cfg.schedule.stage2_action_times == "inference"
         return {"objective": "adaptation", "predicted_samples": plan.predicted_samples, **predicted_world,
-                "lambda_action": plan.lambda_action, "fill_affordance": fills_affordance(cfg)}
+                "lambda_action": plan.lambda_action, "fill_affordance": fills_affordance(cfg),
+                "refinement": (cfg.sampler.refine_strength, cfg.sampler.action_shift) if inference_times else None}
     return {"action_path": plan.path, "sync_tau": plan.sync_tau, "lambda_action": plan.lambda_action,
             "condition": "predicted" if plan.predicted else "clean", **predicted_world}
 
