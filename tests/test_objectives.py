@@ -130,6 +130,9 @@ def test_stage2_trains_the_action_times_that_inference_evaluates(generator):
     schedule = flow.euler_schedule(1000, 3.0, 0.25)[:-1]
     assert float(shifted.max()) <= 0.25 and abs(float(shifted.mean()) - float(schedule.mean())) < 0.003
     assert float(model._inference_action_times(tau_a, tau_w, 10000, 0.25, 1.0).sub(0.5).abs().max()) == 0
+    pipeline = random_model("model.loss.tau_shift=5.0", "model.loss.action_samples=2",
+                            "model.streams.independent_pipeline=true")
+    assert torch.equal(pipeline._inference_action_times(tau_a, tau_w, 10000, 0.25, 1.0), tau_a)  # completed Worlds
 
 
 def _record_predictions(model) -> list[tuple[int, float]]:
