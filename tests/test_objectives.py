@@ -103,6 +103,20 @@ def test_adaptation_without_predicted_samples_matches_the_joint_action_loss_on_a
     torch.testing.assert_close(stage2["loss_action"], joint["loss_action"], rtol=1e-5, atol=1e-6)
 
 
+def test_stage2_encodes_the_afd_targets_without_the_codec_decoder(generator):
+    model = random_model()
+    model.requires_grad_(False)
+    batch = model.example_batch(2, generator=generator)
+    noise = model.draw_noise(2, torch.Generator().manual_seed(6))
+    decoded = []
+    model.codec.decoder.register_forward_hook(lambda *_: decoded.append(1))
+    model(batch, objective="adaptation", noise=noise)
+    assert decoded == []  # Stage II throws the reconstruction away: it is not computed
+    latent, rec = model.codec(batch["afd"], reconstruct=False)
+    full = model.codec(batch["afd"])
+    assert rec is None and torch.equal(latent, full[0]) and decoded == [1]
+
+
 def test_stage2_trains_the_action_times_that_inference_evaluates(generator):
     """``refinement``: noisy-World samples take tau_A = tau_W, predicted-World ones the refinement's range."""
     model = random_model("model.loss.tau_shift=5.0", "model.loss.action_samples=2")

@@ -405,7 +405,7 @@ class AffordanceWAM(nn.Module):
                                                    predicted_world_steps, predicted_world_shift)
             clean = {"rgb": rgb[:, :, cfg.history_slots:]}
             if self.codec is not None:
-                clean["afd"] = self.codec(batch["afd"])[0] if "afd" in batch else predicted["afd"]
+                clean["afd"] = self.codec(batch["afd"], reconstruct=False)[0] if "afd" in batch else predicted["afd"]
             if "heat" in self.world.streams:
                 clean["heat"] = batch["heat"] if "heat" in batch else predicted["heat"]
             tau_w = torch.zeros_like(noise["tau_w"]) if cfg.streams.independent_pipeline else noise["tau_w"]
