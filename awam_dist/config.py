@@ -276,7 +276,6 @@ class ScheduleConfig:
 
 
 TIMESTEPS = ("shared", "separate")
-STAGE2_ACTION_TIMES = ("independent", "inference")
 
 
 @dataclass
@@ -359,6 +358,7 @@ CHOICES = {
     "data.source": ("synthetic", "shards"),
     "checkpoint.best_mode": ("min", "max"),
     "log.wandb": ("offline", "online", "disabled"),
+    "schedule.stage2_action_times": ("independent", "inference"),
 }
 
 
@@ -545,9 +545,6 @@ def _check_schedule(cfg: ScheduleConfig) -> None:
             raise ValueError(f"schedule.{name}.steps and .delay must be >= 0")
     if not 0 <= cfg.stage2_predicted_fraction <= 1:
         raise ValueError("schedule.stage2_predicted_fraction must lie in [0, 1]")
-    if cfg.stage2_action_times not in STAGE2_ACTION_TIMES:
-        raise ValueError(f"schedule.stage2_action_times is {cfg.stage2_action_times!r}; valid values: "
-                         f"{', '.join(STAGE2_ACTION_TIMES)}")
 
 
 def _resolve_freeze(cfg: Config) -> None:
