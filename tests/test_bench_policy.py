@@ -99,6 +99,13 @@ def test_baselines_and_peak_errors(tmp_path):
     assert bp.peak_error(fields["push-v3"], clips[1]["afd"].numpy(), clips[1]["meta"]["afd_valid"]) == [0.0] * 11
     shifted = np.roll(clips[1]["afd"].numpy(), 4, axis=2)  # 4 px to the right
     assert bp.peak_error(shifted, clips[1]["afd"].numpy(), [True] * 12) == [4.0] * 12
+    # by task: push's fields predicted 4 px off, reach's exactly; the frames without a field are not scored
+    predicted = [np.roll(c["afd"].numpy(), 4 * (bp.task_of(c) == "push-v3"), axis=2) for c in clips]
+    scores = bp.afd_scores(clips, predicted)
+    assert scores["afd_peak_error_tasks_px"] == {"reach-v3": 0.0, "push-v3": 4.0}
+    assert scores["afd_frames_tasks"] == {"reach-v3": 20 * 11, "push-v3": 20 * 11}
+    assert scores["afd_peak_error_px"] == 2.0 and scores["afd_peak_error_median_px"] == 2.0
+    assert bp.afd_scores(clips[:1], predicted[:1])["afd_peak_error_tasks_px"] == {"reach-v3": 0.0}
 
     class ShiftingCodec(torch.nn.Module):  # the fields themselves as latent; decoding moves them by `shift` px
         def __init__(self, shift):
@@ -126,9 +133,12 @@ def test_report_table_and_plot(tmp_path):
     cl["ridge_latents"] = {"tasks": {t: {"rate": 0.75, "closest_cm": 2.0} for t in tasks},
                            "overall": {"rate": 0.75, "closest_cm": 2.0}}
     ol = {"full": {"train": 0.2, "val": 0.3, "afd_peak_error_px": 2.0, "afd_peak_error_median_px": 1.0,
-                   "codec_peak_error_px": 0.5}, "no_affordance": {"train": 0.25, "val": 0.35},
+                   "codec_peak_error_px": 0.5, "afd_peak_error_tasks_px": {"reach-v3": 1.0, "push-v3": 3.0},
+                   "afd_frames_tasks": {"reach-v3": 10, "push-v3": 10}},
+          "no_affordance": {"train": 0.25, "val": 0.35},
           "ridge": {"train": 0.3, "val": 0.4}, "ridge_latents": {"train": 0.1, "val": 0.15, "lambda": 10.0},
-          "task_mean": {"train": 0.5, "val": 0.5, "afd_peak_error_px": 3.0},
+          "task_mean": {"train": 0.5, "val": 0.5, "afd_peak_error_px": 3.0,
+                        "afd_peak_error_tasks_px": {"reach-v3": 2.5, "push-v3": 3.5}},
           "zero": {"train": 1.0, "val": 1.0}}
     args = argparse.Namespace(tasks=tasks, preset="tiny", episodes=1, val_episodes=1, frames=20, clips_per_episode=2,
                               eval_episodes=2, eval_seed=1000, execute=4, max_frames=60, seed=0, overrides=[],
@@ -148,6 +158,9 @@ def test_report_table_and_plot(tmp_path):
     assert report["ridge_latents"]["lambda"] == 10.0 and report["ridge_latents"]["success"] == 0.75
     assert "| ridge_latents " in text and "0.150" in text
     assert report["full"]["codec_peak_error_px"] == 0.5 and "reconstruction of the held-out fields: 0.50 px" in text
+    assert report["full"]["afd_peak_error_tasks_px"]["push-v3"] == 3.0
+    assert report["task_mean"]["afd_peak_error_tasks_px"]["reach-v3"] == 2.5
+    assert "reach-v3 1.0 / 2.5 (10), push-v3 3.0 / 3.5 (10)" in text
     bp.plot(report, tmp_path / "bench.png")
     assert (tmp_path / "bench.png").stat().st_size > 1000
     # a lever study trains one variant (--variants full): its report, table and plot leave the other out
@@ -279,6 +292,8 @@ def test_end_to_end_tiny(tmp_path):
         scored = json.loads((tmp_path / variant / bp.OPEN_LOOP).read_text())
         assert scored["row"]["val"] == saved[variant]["val_mse"] and scored["key"]["clips"] == {"train": 2, "val": 4}
         assert scored["key"]["checkpoint"] == "step_00000002" and scored["key"]["sampler"]["world_steps"] == 2
+        assert scored["key"]["scores"] == bp.OPEN_LOOP_SCORES
+    assert set(saved["full"]["afd_frames_tasks"]) <= set(saved["task_list"])  # scored per task where fields exist
 
 
 def test_run_all_runs_chains_in_order_side_by_side_and_stops_at_a_failure(tmp_path):

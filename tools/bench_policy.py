@@ -554,6 +554,22 @@ def peak_summary(errors: list[float]) -> dict:
     return {"afd_peak_error_px": float(np.mean(errors)), "afd_peak_error_median_px": float(np.median(errors))}
 
 
+def afd_scores(samples: list[dict], predicted) -> dict:
+    """The peak errors of predicted fields (``predicted``: one [T, H, W] array per sample, in order) on the
+    samples' frames with a field: :func:`peak_summary` of them all, and per task the mean error
+    (``afd_peak_error_tasks_px``) and the number of frames scored (``afd_frames_tasks``): a task with few
+    frames with a field and large errors (button-press: the gripper covers the button) moves the mean a lot."""
+    by_task: dict[str, list[float]] = {}
+    for s, f in zip(samples, predicted):
+        if "afd" in s:
+            by_task.setdefault(task_of(s), []).extend(
+                peak_error(f, s["afd"].numpy(), s["meta"].get("afd_valid", [True] * len(f))))
+    summary = peak_summary([e for errors in by_task.values() for e in errors])
+    summary["afd_peak_error_tasks_px"] = {t: float(np.mean(e)) if e else None for t, e in by_task.items()}
+    summary["afd_frames_tasks"] = {t: len(e) for t, e in by_task.items()}
+    return summary
+
+
 def codec_peak_error(codec, samples: list[dict], batch: int = 32) -> float | None:
     """The afd peak error of the trained codec's own reconstruction of the targets: the floor that the predicted
     World's afd (decoded by the same codec) can reach."""
@@ -583,11 +599,7 @@ def baselines_open_loop(clips: dict, ridges: dict[str, Ridge], means: dict, fiel
         out["task_mean"][split] = mse(np.stack([means[task_of(s)] for s in clips[split]]), y)
         for name, ridge in ridges.items():
             out[name][split] = mse(ridge.predict(clips[split]), y)
-    base = []
-    for s in clips["val"]:
-        if "afd" in s:
-            base += peak_error(fields_mean[task_of(s)], s["afd"].numpy(), s["meta"].get("afd_valid", [True] * 12))
-    out["task_mean"].update(peak_summary(base))
+    out["task_mean"].update(afd_scores(clips["val"], [fields_mean[task_of(s)] for s in clips["val"]]))
     return out
 
 
@@ -609,11 +621,7 @@ def variant_open_loop(args: argparse.Namespace, clips: dict, variant: str) -> di
         row[split] = mse(chunks, actions(clips[split]))
         bar.update(len(clips[split]))
         if split == "val" and fields is not None:
-            errors = []
-            for s, f in zip(val, fields):
-                if "afd" in s:
-                    errors += peak_error(f, s["afd"].numpy(), s["meta"].get("afd_valid", [True] * 12))
-            row.update(peak_summary(errors))
+            row.update(afd_scores(val, fields))
     bar.close()
     if policy.model.codec is not None:
         row["codec_peak_error_px"] = codec_peak_error(policy.model.codec, [s for s in val if "afd" in s])
@@ -621,15 +629,18 @@ def variant_open_loop(args: argparse.Namespace, clips: dict, variant: str) -> di
 
 
 OPEN_LOOP = "open_loop.json"  # under OUT/VARIANT: its open loop, with what it scored
+OPEN_LOOP_SCORES = 2  # what variant_open_loop computes (2: afd peak errors by task); a saved row of another is stale
 
 
 def open_loop_key(args: argparse.Namespace, clips: dict, variant: str) -> dict:
-    """What a variant's open loop depends on: its newest Stage II checkpoint, the sampler options, the clips."""
+    """What a variant's open loop depends on: its newest Stage II checkpoint, the sampler options, the clips, and
+    what it scores."""
     from awam_dist.infer.sampler import sampler_overrides
 
     latest = args.out / variant / "stage2" / "checkpoints" / "latest"
     return {"checkpoint": latest.read_text().strip() if latest.is_file() else None,
-            "sampler": sampler_overrides(args), "clips": {k: len(clips[k]) for k in ("train", "val")}}
+            "sampler": sampler_overrides(args), "clips": {k: len(clips[k]) for k in ("train", "val")},
+            "scores": OPEN_LOOP_SCORES}
 
 
 def scored_open_loop(args: argparse.Namespace, clips: dict, variant: str) -> dict:
@@ -814,7 +825,8 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
                "tasks": {t: rate(r["policy"]) for t, r in cl[variant]["tasks"].items()},
                "closest_cm": closest(cl[variant]["overall"]["policy"]),
                "tasks_closest_cm": {t: closest(r["policy"]) for t, r in cl[variant]["tasks"].items()}}
-        for key in ("afd_peak_error_px", "afd_peak_error_median_px", "codec_peak_error_px"):
+        for key in ("afd_peak_error_px", "afd_peak_error_median_px", "afd_peak_error_tasks_px", "afd_frames_tasks",
+                    "codec_peak_error_px"):
             if ol[variant].get(key) is not None:
                 row[key] = ol[variant][key]
         report[variant] = row
@@ -870,6 +882,13 @@ def table(report: dict) -> str:
     if codec is not None:
         lines.append(f"afd codec's own reconstruction of the held-out fields: {codec:.2f} px (the floor for the "
                      "predicted World's afd)")
+    by_task = report.get("full", {}).get("afd_peak_error_tasks_px")
+    if by_task:
+        mean_field = report["task_mean"].get("afd_peak_error_tasks_px", {})
+        frames = report["full"].get("afd_frames_tasks", {})
+        lines.append("afd peak error by task (px), full / per-task mean field (held-out frames with a field): " +
+                     ", ".join(f"{t} {f(by_task.get(t), '{:.1f}')} / {f(mean_field.get(t), '{:.1f}')} "
+                               f"({frames.get(t, 0)})" for t in tasks))
     return "\n".join(lines)
 
 
@@ -882,7 +901,7 @@ def plot(report: dict, path: Path) -> None:
     tasks = report["task_list"]
     who = ([(v, v) for v in VARIANTS if v in report] + [(r, label) for r, (label, _) in RIDGES.items() if r in report]
            + [("scripted", "scripted expert")])
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4), gridspec_kw={"width_ratios": [3, 1.3, 1]})
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4), gridspec_kw={"width_ratios": [3, 1.3, 1.6]})
     x = np.arange(len(tasks) + 1)
     width = 0.8 / len(who)
     for i, (key, label) in enumerate(who):
@@ -896,12 +915,22 @@ def plot(report: dict, path: Path) -> None:
     axes[1].bar(names, [report[n]["val_mse"] for n in names], color="tab:gray")
     axes[1].set_title("held-out action MSE (normalised)", fontsize=9)
     axes[1].tick_params(axis="x", labelrotation=45, labelsize=7)
-    afd = [("full", report.get("full", {}).get("afd_peak_error_px")),
-           ("task-mean field", report["task_mean"]["afd_peak_error_px"]),
-           ("codec recon", report.get("full", {}).get("codec_peak_error_px"))]
-    axes[2].bar([a for a, _ in afd], [b or 0.0 for _, b in afd], color="tab:olive")
-    axes[2].set_title("afd peak error (px)", fontsize=9)
-    axes[2].tick_params(axis="x", labelsize=7)
+    full, mean_field = report.get("full", {}), report["task_mean"]
+    groups = [*tasks, "all"] if full.get("afd_peak_error_tasks_px") else ["all"]
+
+    def afd_of(row: dict) -> list[float]:
+        per_task = row.get("afd_peak_error_tasks_px") or {}
+        return [(per_task.get(g) if g != "all" else row.get("afd_peak_error_px")) or 0.0 for g in groups]
+
+    x = np.arange(len(groups))
+    axes[2].bar(x - 0.2, afd_of(full), 0.4, label="full", color="tab:olive")
+    axes[2].bar(x + 0.2, afd_of(mean_field), 0.4, label="per-task mean field", color="tab:gray")
+    if full.get("codec_peak_error_px") is not None:
+        axes[2].axhline(full["codec_peak_error_px"], color="k", linestyle="--", linewidth=0.8,
+                        label="codec reconstruction")
+    axes[2].set_xticks(x, [g.removesuffix("-v3") for g in groups], fontsize=7, rotation=30)
+    axes[2].set_title("afd peak error (px), held-out", fontsize=9)
+    axes[2].legend(fontsize=6)
     fig.suptitle(f"policy benchmark: {report['settings']['eval_episodes']} episodes per task, "
                  f"{report['seconds'] / 60:.0f} min", fontsize=10)
     fig.tight_layout()
