@@ -559,12 +559,13 @@ def afd_scores(samples: list[dict], predicted) -> dict:
     samples' frames with a field: :func:`peak_summary` of them all, and per task the mean error
     (``afd_peak_error_tasks_px``) and the number of frames scored (``afd_frames_tasks``): a task with few
     frames with a field and large errors (button-press: the gripper covers the button) moves the mean a lot."""
-    by_task: dict[str, list[float]] = {}
+    errors, by_task = [], {}
     for s, f in zip(samples, predicted):
         if "afd" in s:
-            by_task.setdefault(task_of(s), []).extend(
-                peak_error(f, s["afd"].numpy(), s["meta"].get("afd_valid", [True] * len(f))))
-    summary = peak_summary([e for errors in by_task.values() for e in errors])
+            sample_errors = peak_error(f, s["afd"].numpy(), s["meta"].get("afd_valid", [True] * len(f)))
+            errors += sample_errors
+            by_task.setdefault(task_of(s), []).extend(sample_errors)
+    summary = peak_summary(errors)
     summary["afd_peak_error_tasks_px"] = {t: float(np.mean(e)) if e else None for t, e in by_task.items()}
     summary["afd_frames_tasks"] = {t: len(e) for t, e in by_task.items()}
     return summary
@@ -575,14 +576,12 @@ def codec_peak_error(codec, samples: list[dict], batch: int = 32) -> float | Non
     World's afd (decoded by the same codec) can reach."""
     import torch
 
-    errors, dtype = [], next(codec.parameters()).dtype
+    reconstructions, dtype = [], next(codec.parameters()).dtype
     with torch.inference_mode():
         for start in range(0, len(samples), batch):
-            part = samples[start:start + batch]
-            fields = codec.decode(codec.encode(torch.stack([s["afd"] for s in part]).to(dtype))).float().numpy()
-            for s, f in zip(part, fields):
-                errors += peak_error(f, s["afd"].numpy(), s["meta"].get("afd_valid", [True] * len(f)))
-    return float(np.mean(errors)) if errors else None
+            part = torch.stack([s["afd"] for s in samples[start:start + batch]]).to(dtype)
+            reconstructions += list(codec.decode(codec.encode(part)).float().numpy())
+    return afd_scores(samples, reconstructions)["afd_peak_error_px"]
 
 
 def mse(predicted: np.ndarray, target: np.ndarray) -> float:
@@ -825,10 +824,8 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
                "tasks": {t: rate(r["policy"]) for t, r in cl[variant]["tasks"].items()},
                "closest_cm": closest(cl[variant]["overall"]["policy"]),
                "tasks_closest_cm": {t: closest(r["policy"]) for t, r in cl[variant]["tasks"].items()}}
-        for key in ("afd_peak_error_px", "afd_peak_error_median_px", "afd_peak_error_tasks_px", "afd_frames_tasks",
-                    "codec_peak_error_px"):
-            if ol[variant].get(key) is not None:
-                row[key] = ol[variant][key]
+        row.update({k: v for k, v in ol[variant].items()
+                    if (k.startswith("afd_") or k == "codec_peak_error_px") and v is not None})
         report[variant] = row
     scripted = cl[args.variants[0]]  # every eval_metaworld run scores the scripted expert on the same episodes
     report.update({
