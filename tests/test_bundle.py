@@ -96,9 +96,11 @@ def test_a_bundle_is_checked_file_by_file(tmp_path, parts):
     data = bytearray(shard.read_bytes())
     data[-1] ^= 0xFF  # same size, different content: only the hash sees it
     shard.write_bytes(bytes(data))
-    bundles.Bundle.open(out)
+    bundles.Bundle.open(out, verify=False)
     with pytest.raises(bundles.BundleError, match=re.escape(shard.name) + ".*SHA-256"):
         bundles.verify(out)
+    with pytest.raises(bundles.BundleError, match=re.escape(shard.name) + ".*SHA-256"):
+        bundles.Bundle.open(out)  # what a policy loads
     shard.write_bytes(bytes(data[:-10]))
     with pytest.raises(bundles.BundleError, match=re.escape(shard.name) + " has"):
         bundles.Bundle.open(out)
@@ -166,6 +168,19 @@ def test_serve_policy_names_the_data_sets_to_choose_from(tmp_path, parts):
                              "--port", "0"], capture_output=True, text=True, timeout=300)
     assert served.returncode == 2 and "lab_arm, sim_arm" in served.stderr and "--dataset" in served.stderr
     assert "Traceback" not in served.stderr
+
+
+@pytest.mark.slow
+def test_serve_policy_refuses_a_damaged_bundle_at_start_up(tmp_path, parts):
+    out = write(tmp_path / "bundle", parts)
+    weights = out / bundles.WEIGHTS
+    data = bytearray(weights.read_bytes())
+    data[len(data) // 2] ^= 0x01  # one bit in the weights, the size unchanged
+    weights.write_bytes(bytes(data))
+    served = subprocess.run([sys.executable, str(REPO / "tools" / "serve_policy.py"), "--checkpoint", str(out),
+                             "--dataset", "lab_arm", "--port", "0"], capture_output=True, text=True, timeout=300)
+    assert served.returncode == 2 and f"{weights} does not have the SHA-256" in served.stderr
+    assert "Traceback" not in served.stderr and "serving" not in served.stdout
 
 
 def _serve(bundle: Path, cwd: Path) -> tuple[subprocess.Popen, str]:

@@ -5,7 +5,8 @@ import json
 import pytest
 
 from awam_dist.config import CheckpointConfig, OptimConfig
-from awam_dist.distributed.checkpoint import COMPLETE, Checkpointer, completeness_problem
+from awam_dist.distributed.checkpoint import Checkpointer
+from awam_dist.distributed.verify import COMPLETE, completeness_problem
 from awam_dist.distributed.optim import decays, lr_factor, parameter_groups
 from tests.conftest import random_model
 

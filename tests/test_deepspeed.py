@@ -17,7 +17,7 @@ from safetensors.torch import save_file
 
 pytest.importorskip("deepspeed")  # an optional dependency of the package
 
-from awam_dist.distributed.checkpoint import completeness_problem, read_meta  # noqa: E402
+from awam_dist.distributed.verify import completeness_problem, read_meta  # noqa: E402
 from awam_dist.distributed.deepspeed import consolidated_model_state_deepspeed  # noqa: E402
 from awam_dist.model import AffordanceWAM  # noqa: E402
 from tests.conftest import random_model, toy_config  # noqa: E402

@@ -126,6 +126,7 @@ def test_non_finite_steps_are_skipped_then_the_run_stops(tmp_path):
 def test_export_writes_consolidated_safetensors_and_config(reference, tmp_path):
     from safetensors.torch import load_file
 
+    from awam_dist.distributed.verify import export_problems
     from tools.export import export
 
     checkpoint = reference / "checkpoints" / "step_00000008"
@@ -140,6 +141,7 @@ def test_export_writes_consolidated_safetensors_and_config(reference, tmp_path):
             tolerance = 0 if dtype == "fp32" else 1e-2 * float(state[k].abs().max() + 1e-3)
             assert float((v.float() - state[k]).abs().max()) <= tolerance, k
         assert "model:" in out.with_suffix(".yaml").read_text()
+        assert export_problems(out) == [] and len(out.with_suffix(".sha256").read_text().splitlines()) == 2
 
 
 def test_frozen_world_stays_fixed_while_the_action_expert_trains(tmp_path):

@@ -3,7 +3,8 @@
 config is the ground (it imports nothing of the project); model knows nothing of data,
 distribution, training or inference; data knows nothing of the model or what runs it; the
 engine (distributed/) knows nothing of the trainer; inference reads checkpoints through
-``awam_dist.distributed.checkpoint`` and nothing else of the engine or the trainer.
+``awam_dist.distributed.checkpoint`` (and checks them through ``awam_dist.distributed.verify``) and
+nothing else of the engine or the trainer.
 Top-level helper modules (files.py, seeding.py, shapes.py) may be imported by any package.
 Every import counts, including those inside functions and under ``TYPE_CHECKING``.
 """
@@ -24,7 +25,8 @@ FORBIDDEN = {
     "distributed": ("train",),
     "infer": ("train", "distributed"),
 }
-ALLOWED = {("infer", "awam_dist.distributed.checkpoint")}  # policies load checkpoints
+# policies load checkpoints, checked by content
+ALLOWED = {("infer", "awam_dist.distributed.checkpoint"), ("infer", "awam_dist.distributed.verify")}
 
 
 def part_of(path: Path) -> str:

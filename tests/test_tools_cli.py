@@ -26,7 +26,7 @@ def test_no_tool_or_launch_script_edits_sys_path():
 
 def test_console_scripts_name_the_user_facing_tools():
     for name in ("awam-build-metaworld", "awam-build-lerobot", "awam-export", "awam-serve", "awam-sample",
-                 "awam-eval-metaworld", "awam-inspect-shard", "awam-memory-plan"):
+                 "awam-eval-metaworld", "awam-inspect-shard", "awam-memory-plan", "awam-verify-checkpoint"):
         module, function = SCRIPTS[name].split(":")
         assert callable(getattr(importlib.import_module(module), function)), name
 

@@ -312,7 +312,8 @@ def last_step(run_dir: Path) -> int:
 def finished(run_dir: Path, steps: int) -> bool:
     """The run holds a complete checkpoint of its last step: its command is not launched again (so overrides for a
     later stage, such as a Stage II lever's ``model.loss`` key, need not match the config it was trained with)."""
-    from awam_dist.distributed.checkpoint import completeness_problem, step_name
+    from awam_dist.distributed.checkpoint import step_name
+    from awam_dist.distributed.verify import completeness_problem
 
     return completeness_problem(run_dir / "checkpoints" / step_name(steps)) is None
 

@@ -59,3 +59,7 @@ def bench_loader() -> int:
 
 def bench_startup() -> int:
     return _run("bench_startup")
+
+
+def verify_checkpoint() -> int:
+    return _run("verify_checkpoint")

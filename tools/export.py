@@ -15,7 +15,8 @@ named by its files' SHA-256 instead of copied), and a README model card (run dir
 the validation metrics at that step). ``tools/serve_policy.py --checkpoint DIR`` serves it.
 
 ``--out FILE.safetensors`` writes every model parameter under its module name (``world.``,
-``action.``, ``codec.``) and ``FILE.yaml`` beside it (the resolved config); loading that still
+``action.``, ``codec.``), ``FILE.yaml`` beside it (the resolved config) and ``FILE.sha256`` (both
+files' SHA-256, ``sha256sum -c`` format, checked by every loader); loading that still
 needs the training machine's statistics and encoders. ``--verify DIR`` checks every file of a
 bundle against its manifest's SHA-256.
 
@@ -39,8 +40,8 @@ import torch
 from safetensors.torch import save_file
 
 from awam_dist.config import Config, load_config
-from awam_dist.distributed.checkpoint import (completeness_problem, consolidated_model_state,
-                                              model_checkpoint, read_meta)
+from awam_dist.distributed.checkpoint import consolidated_model_state, model_checkpoint
+from awam_dist.distributed.verify import completeness_problem, read_meta, write_export_digests
 from awam_dist.distributed.parallelize import DTYPES
 from awam_dist.infer import bundle as bundles
 from awam_dist.infer.sampler import SamplerConfig, add_sampler_arguments, sampler_overrides
@@ -83,6 +84,7 @@ def export(checkpoint: Path, out: Path, dtype: str = "bf16") -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     save_file(state, str(out), metadata={"format": "pt", "source": str(checkpoint), "dtype": dtype})
     shutil.copyfile(config, out.with_suffix(".yaml"))
+    write_export_digests(out, out.with_suffix(".yaml"))
     return out
 
 
@@ -240,7 +242,7 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{args.verify}: every file matches bundle.json", file=sys.stderr)
         elif args.out:
             out = export(model_checkpoint(args.checkpoint), args.out, args.dtype)
-            print(f"wrote {out} and {out.with_suffix('.yaml')}", file=sys.stderr)
+            print(f"wrote {out}, {out.with_suffix('.yaml')} and {out.with_suffix('.sha256')}", file=sys.stderr)
         else:
             out = export_bundle(args.checkpoint, args.bundle, args.dtype, args.encoders, args.stats,
                                 sampler_overrides(args), args.max_shard_size, args.copy_encoders_below)

@@ -4,7 +4,8 @@ A checkpoint is ``run.dir/checkpoints/step_<8-digit step>/``: a torch.distribute
 directory holding every Stateful object the trainer hands over (model, optimiser, LR
 schedule, the trainer's counters, and one ``rank_<r>`` entry per rank with its data-loader
 position and RNG states), the run's resolved ``config.yaml``, and ``complete.json`` (step,
-world size, and the size of every file), written last. A save goes to ``.tmp-step_<N>``, is renamed into place
+world size, and the size and content digest of every file, :mod:`awam_dist.distributed.verify`),
+written last. A save goes to ``.tmp-step_<N>``, is renamed into place
 once every rank has written, and only then is ``checkpoints/latest`` rewritten (by
 os.replace), so an interrupted save never replaces a usable checkpoint. An async save
 (``checkpoint.async_save``) first stages the state into CPU memory in a background thread
@@ -12,8 +13,11 @@ os.replace), so an interrupted save never replaces a usable checkpoint. An async
 then writes it in another; the trainer only waits for the staging, and only before the next
 optimiser update changes the parameters (:meth:`Checkpointer.wait_staged`). ``run.resume=auto``
 takes the highest step whose files all match ``complete.json`` (``latest`` is for people
-and tools); a truncated or half-written one is skipped with a warning. DCP reshards model and optimiser state to any
-world size; per-rank entries are loaded only when the world size is unchanged.
+and tools); a truncated or half-written one is skipped with a warning, and one whose content
+differs from its digests is set aside in ``checkpoints/bad/`` for the next newest (checked in
+shares by all ranks, the data files while they load: :meth:`Checkpointer.load`). DCP reshards
+model and optimiser state to any world size; per-rank entries are loaded only when the world
+size is unchanged.
 
 A run that freezes modules it took from ``run.init_from`` (Stage II: the World and the codec)
 stores only its trainable parameters and optimiser state, plus ``init.json``: the resolved
@@ -35,11 +39,13 @@ import random
 import shutil
 import warnings
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import torch
 import torch.distributed as dist
 import torch.distributed.checkpoint as dcp
+from torch.distributed.checkpoint.api import CheckpointException
 from torch.distributed.checkpoint.state_dict import (
     StateDictOptions,
     get_model_state_dict,
@@ -52,15 +58,19 @@ from torch.distributed.checkpoint.state_dict_saver import AsyncSaveResponse
 from torch.distributed.checkpoint.stateful import Stateful
 
 from awam_dist.config import CheckpointConfig
+from awam_dist.distributed.digests import DigestingWriter, is_rank_file, recorded_digests, write_rank_digests
+from awam_dist.distributed.verify import (DamagedCheckpoint, agreed_problems, completeness_problem,
+                                          content_problems, read_meta, refuse_damaged,
+                                          refuse_damaged_export, verify_checkpoint, write_complete)
 from awam_dist.files import write_text_atomically
 
 log = logging.getLogger(__name__)
 
-COMPLETE = "complete.json"
 LATEST = "latest"
 BEST = "best"  # the checkpoint with the best checkpoint.best_metric, as JSON
 CONFIG = "config.yaml"
 INIT = "init.json"  # where a checkpoint without its frozen modules finds them
+BAD = "bad"  # checkpoints/bad/: checkpoints that failed verification, set aside (never deleted)
 _OPTIM_OPTIONS = StateDictOptions(flatten_optimizer_state_dict=True)
 
 
@@ -184,13 +194,14 @@ def fingerprint(path: str | Path) -> dict:
 
 def init_source(init_from: str | Path) -> Path:
     """The concrete source of ``run.init_from``: a run directory's newest complete checkpoint, a checkpoint
-    directory, or an exported .safetensors file (ValueError naming the path otherwise)."""
+    directory, or an exported .safetensors file (ValueError naming the path otherwise). Not verified by content:
+    the trainer's ranks share that (:func:`verify_checkpoint`)."""
     source = Path(init_from)
     if source.suffix == ".safetensors":
         if not source.is_file():
             raise ValueError(f"{source} does not exist")
         return source.resolve()
-    return model_checkpoint(source).resolve()
+    return model_checkpoint(source, verify=False).resolve()
 
 
 def init_reference(source: Path) -> dict:
@@ -236,35 +247,6 @@ def agreed(compute: Callable[[], object], rank: int) -> object:
     return value
 
 
-def completeness_problem(path: Path) -> str | None:
-    """Why ``path`` is not a complete checkpoint, or None if it is."""
-    marker = path / COMPLETE
-    if not marker.is_file():
-        return f"{COMPLETE} is missing (the save did not finish)"
-    try:
-        meta = json.loads(marker.read_text())
-        files = meta["files"]
-    except (ValueError, KeyError, TypeError) as exc:
-        return f"{COMPLETE} is unreadable ({exc})"
-    for name, size in files.items():
-        f = path / name
-        if not f.is_file():
-            return f"{name} is missing"
-        if f.stat().st_size != size:
-            return f"{name} has {f.stat().st_size} bytes, {size} were written"
-    return None
-
-
-def dcp_files(path: Path) -> set[str]:
-    """The files a DCP checkpoint's metadata refers to (its .metadata and every rank's data files)."""
-    storage = dcp.FileSystemReader(str(path)).read_metadata().storage_data
-    return {".metadata"} | {info.relative_path for info in storage.values()}
-
-
-def read_meta(path: Path) -> dict:
-    return json.loads((path / COMPLETE).read_text())
-
-
 class Checkpointer:
     """Saves and finds checkpoints of one run directory; every method is called on every rank."""
 
@@ -275,6 +257,7 @@ class Checkpointer:
         self.config_yaml = config_yaml  # the run's resolved config, saved into every checkpoint
         self.init_reference: dict | None = None  # written as init.json when the model state leaves out frozen modules
         self.pending = None  # (future, step, tmp, final) of an async save in flight
+        self.explicit = False  # whether the checkpoint resolve() returned was named by run.resume
         self.staging = None  # the future of its copy into CPU memory
         # Async saves talk over their own gloo group so that they never interleave with training collectives.
         self.async_group = dist.new_group(backend="gloo") if cfg.async_save else None
@@ -296,8 +279,9 @@ class Checkpointer:
         dist.barrier()
         if native_save is not None:
             native_save(tmp)
+        writer = DigestingWriter(tmp, self.rank)  # hashes what it writes, in whichever thread writes
         if self.cfg.async_save and native_save is None:
-            response = dcp.async_save(states, checkpoint_id=str(tmp), process_group=self.async_group,
+            response = dcp.async_save(states, storage_writer=writer, process_group=self.async_group,
                                       async_stager=self.stager)
             if isinstance(response, AsyncSaveResponse):
                 self.staging, future = response.staging_completion, response.upload_completion
@@ -305,7 +289,10 @@ class Checkpointer:
                 future = response
             self.pending = (future, step, tmp, final, score)
             return
-        dcp.save(states, checkpoint_id=str(tmp))
+        dcp.save(states, storage_writer=writer)
+        if native_save is not None:
+            dist.barrier()
+            self._hash_native_files(tmp)
         dist.barrier()
         if self.rank == 0:
             self._publish(step, tmp, final, score)
@@ -346,15 +333,8 @@ class Checkpointer:
             (tmp / CONFIG).write_text(self.config_yaml)
         if self.init_reference is not None:
             (tmp / INIT).write_text(json.dumps(self.init_reference, indent=1))
-        files = {str(p.relative_to(tmp)): p.stat().st_size for p in sorted(tmp.rglob("*")) if p.is_file()}
-        expected = dcp_files(tmp)
-        if not expected <= files.keys():  # another rank's files not visible here: not a shared file system?
-            raise RuntimeError(f"checkpoint {tmp} lacks {sorted(expected - files.keys())} that its metadata names; "
-                               f"run.dir must be on a file system that every rank shares")
-        meta = {"step": step, "world_size": self.world_size, "files": files}
-        if score is not None and self.cfg.best_metric:
-            meta["score"] = {self.cfg.best_metric: score}
-        write_text_atomically(tmp / COMPLETE, json.dumps(meta, indent=1))
+        write_complete(tmp, step, self.world_size,
+                       {self.cfg.best_metric: score} if score is not None and self.cfg.best_metric else None)
         if final.exists():  # the same step saved again after a resume
             shutil.rmtree(final)
         os.replace(tmp, final)
@@ -384,6 +364,14 @@ class Checkpointer:
         write_text_atomically(self.root / BEST, json.dumps({"checkpoint": path.name, "metric": metric,
                                                             "value": value, "mode": self.cfg.best_mode}) + "\n")
 
+    def _hash_native_files(self, tmp: Path) -> None:
+        """Hash the files a backend wrote itself (DeepSpeed's), each rank a share, into the ranks' digest files."""
+        recorded = recorded_digests(tmp)
+        native = sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*")
+                        if p.is_file() and str(p.relative_to(tmp)) not in recorded and not is_rank_file(p))
+        dist.barrier()  # every rank has read the others' records before any adds to its own
+        write_rank_digests(tmp, self.rank, native[self.rank::self.world_size])
+
     def best(self) -> Path | None:
         """The checkpoint ``checkpoints/best`` names, if any."""
         file = self.root / BEST
@@ -405,26 +393,83 @@ class Checkpointer:
 
     # ------------------------------------------------------------------------------------ finding and loading
     def resolve(self, resume: str) -> Path | None:
-        """The checkpoint ``run.resume`` names, as rank 0 sees it (every rank gets the same answer).
+        """The checkpoint ``run.resume`` names; every rank gets the same answer.
 
-        An explicit path applies to the first attempt of a launch only: a launcher restart
-        (TORCHELASTIC_RESTART_COUNT > 0) continues from the newest checkpoint instead of
-        redoing the work since that path.
+        ``auto`` takes the newest complete checkpoint whose shared files (complete.json, ``.metadata``,
+        everything but DCP's data files) match their digests; one that does not is set aside in
+        ``checkpoints/bad/`` (each bad file and its reason logged) and the next newest is tried. The
+        data files are verified while they load (:meth:`load`, :meth:`fall_back`). An explicit path that
+        fails is an error naming its bad files. An explicit path applies to the first attempt of a launch
+        only: a launcher restart (TORCHELASTIC_RESTART_COUNT > 0) continues from the newest checkpoint
+        instead of redoing the work since that path.
         """
         if resume not in ("auto", "never") and os.environ.get("TORCHELASTIC_RESTART_COUNT", "0") != "0":
             resume = "auto"
-
-        def choose() -> str | None:
-            found = self.find(resume)
-            if found is not None and resume != "auto":
-                self._adopt(found)
-            return None if found is None else str(found)
-
+        self.explicit = resume not in ("auto", "never")
+        if resume == "never":
+            return None
         try:
-            value = agreed(choose, self.rank)
+            if resume != "auto":
+                path = Path(agreed(lambda: str(self._explicit(resume)), self.rank))
+                problems = verify_checkpoint(path, self.rank, self.world_size, part="shared")
+                if problems:
+                    raise RuntimeError(f"run.resume={resume} is damaged: " + "; ".join(problems))
+                agreed(lambda: self._adopt(path), self.rank)
+                return path
+            # The highest complete step, not `latest`: a crash between publishing a checkpoint and rewriting `latest`
+            # must not cost the newest one (branches move newer checkpoints aside, see _adopt).
+            candidates = agreed(lambda: [str(p) for p in reversed(self.complete_steps(warn=True))], self.rank)
         except RuntimeError as exc:
             raise RuntimeError(f"cannot resume: {exc}") from None
-        return None if value is None else Path(value)
+        for candidate in map(Path, candidates):
+            problems = verify_checkpoint(candidate, self.rank, self.world_size, part="shared")
+            if not problems:
+                return candidate
+            if self.rank == 0:
+                self._set_aside(candidate, problems)
+        return None
+
+    def fall_back(self, damaged: DamagedCheckpoint) -> Path | None:
+        """After :meth:`load` found ``damaged``: set it aside and return the next checkpoint to load (None: none
+        is left that verifies). A checkpoint named explicitly by ``run.resume`` is an error instead."""
+        if self.explicit:
+            raise RuntimeError(f"cannot resume: run.resume={damaged.path} is damaged: " + "; ".join(damaged.problems))
+        if self.rank == 0:
+            self._set_aside(damaged.path, damaged.problems)
+        return self.resolve("auto")
+
+    def _set_aside(self, path: Path, problems: list[str]) -> None:
+        """Move a checkpoint that failed verification to ``checkpoints/bad/`` (kept for inspection, out of every
+        search: resume, keep-K, ``best``), with the reasons in its ``bad.json``."""
+        for line in problems:
+            log.error("checkpoint %s failed verification: %s", path.name, line)
+        bad = self.root / BAD
+        bad.mkdir(exist_ok=True)
+        target, n = bad / path.name, 1
+        while target.exists():  # the same step damaged again after a rerun
+            target, n = bad / f"{path.name}.{n}", n + 1
+        os.replace(path, target)
+        write_text_atomically(target / "bad.json", json.dumps({"problems": problems}, indent=1))
+        log.error("checkpoint %s set aside as %s; trying the next newest", path.name, target)
+        latest = self.root / LATEST
+        if latest.is_file() and latest.read_text().strip() == path.name:
+            remaining = self.complete_steps()
+            if remaining:
+                write_text_atomically(latest, remaining[-1].name + "\n")
+            else:
+                latest.unlink()
+        self._update_best()
+
+    def complete_steps(self, warn: bool = False) -> list[Path]:
+        """This run's checkpoints whose files all have the sizes complete.json records, oldest first."""
+        complete = []
+        for path in self._steps():
+            problem = completeness_problem(path)
+            if problem is None:
+                complete.append(path)
+            elif warn:
+                log.warning("ignoring incomplete checkpoint %s: %s", path, problem)
+        return complete
 
     def _adopt(self, path: Path) -> None:
         """Resuming this run from an older checkpoint branches it: newer ones move to checkpoints/abandoned/."""
@@ -441,41 +486,50 @@ class Checkpointer:
         write_text_atomically(self.root / LATEST, path.name + "\n")
         self._update_best()
 
-    def find(self, resume: str) -> Path | None:
-        """'auto' (the newest complete checkpoint, if any), 'never', or a checkpoint path."""
-        if resume == "never":
-            return None
-        if resume != "auto":
-            path = Path(resume)
-            problem = completeness_problem(path)
-            if problem:
-                raise FileNotFoundError(f"run.resume={resume} is not a complete checkpoint: {problem}")
-            return path
-        # The highest complete step, not `latest`: a crash between publishing a checkpoint and rewriting `latest`
-        # must not cost the newest one (branches move newer checkpoints aside, see _adopt).
-        for path in reversed(self._steps()):
-            problem = completeness_problem(path)
-            if problem is None:
-                return path
-            log.warning("ignoring incomplete checkpoint %s: %s", path, problem)
-        return None
+    @staticmethod
+    def _explicit(resume: str) -> Path:
+        path = Path(resume)
+        problem = completeness_problem(path)
+        if problem:
+            raise FileNotFoundError(f"run.resume={resume} is not a complete checkpoint: {problem}")
+        return path
 
     def load(self, path: Path, states: dict[str, Stateful], native_load: Callable[[Path], None] | None = None) -> dict:
-        """Load ``states`` (and a backend's native files) from checkpoint ``path``; returns its complete.json."""
+        """Load ``states`` (and a backend's native files) from checkpoint ``path``; returns its complete.json.
+
+        :meth:`resolve` verified the shared files; this rank's share of DCP's data files is verified in a
+        background thread while DCP reads them (the bytes come from storage once; the hashing takes another
+        core), and the ranks agree on the outcome before anything trains: DamagedCheckpoint on every rank
+        when a file differs (the states may then hold damaged values: load another checkpoint over them,
+        :meth:`fall_back`), even if DCP failed on the damaged bytes first.
+        """
         meta = read_meta(path)
-        if native_load is not None:
-            native_load(path)
-        stored = set(dcp.FileSystemReader(str(path)).read_metadata().state_dict_metadata)
-        for name, state in states.items():
-            if isinstance(state, OptimizerState):
-                state.expect(stored, f"{name}.")
-        dcp.load(states, checkpoint_id=str(path))
+        with ThreadPoolExecutor(1, thread_name_prefix="verify") as pool:
+            verification = pool.submit(content_problems, path, self.rank, self.world_size, "data")
+            failure = None
+            try:
+                if native_load is not None:
+                    native_load(path)
+                stored = set(dcp.FileSystemReader(str(path)).read_metadata().state_dict_metadata)
+                for name, state in states.items():
+                    if isinstance(state, OptimizerState):
+                        state.expect(stored, f"{name}.")
+                dcp.load(states, checkpoint_id=str(path))
+            except (Exception, CheckpointException) as exc:  # DCP tells every rank of a rank's read error
+                failure = exc
+            problems = agreed_problems(path, verification.result(), self.rank, self.world_size, warn=False)
+        if problems:
+            raise DamagedCheckpoint(path, problems) from failure
+        if failure is not None:
+            raise failure
         return meta
 
 
-def model_checkpoint(path: str | Path) -> Path:
+def model_checkpoint(path: str | Path, verify: bool = True) -> Path:
     """A checkpoint directory, a run directory's newest complete checkpoint, or the one that a run's
-    ``checkpoints/best`` or ``checkpoints/latest`` names; ValueError naming the path."""
+    ``checkpoints/best`` or ``checkpoints/latest`` names; ValueError naming the path, or with ``verify`` naming
+    the files whose content differs from their digests (a process group's ranks share that work through
+    :func:`verify_checkpoint` instead)."""
     source = Path(path)
     if source.is_file() and source.name in (BEST, LATEST) and source.parent.name == "checkpoints":
         text = source.read_text().strip()
@@ -484,12 +538,14 @@ def model_checkpoint(path: str | Path) -> Path:
         complete = [c for c in sorted((source / "checkpoints").glob("step_*")) if not completeness_problem(c)]
         if not complete:
             raise ValueError(f"{source} is a run directory without a complete checkpoint")
-        return complete[-1]
-    if not source.is_dir():
+        source = complete[-1]
+    elif not source.is_dir():
         raise ValueError(f"{source} is not a checkpoint or run directory")
     problem = completeness_problem(source)
     if problem:
         raise ValueError(f"{source} is not a complete checkpoint: {problem}")
+    if verify:
+        refuse_damaged(source)
     return source
 
 
@@ -516,8 +572,10 @@ def consolidated_model_state(path: str | Path) -> dict[str, torch.Tensor]:
     if source.suffix == ".safetensors":
         from safetensors.torch import load_file
 
+        refuse_damaged_export(source)
         full = load_file(str(source))
     else:
+        refuse_damaged(source)
         full = consolidated_model_state(source)
     unknown = sorted(own.keys() - full.keys())
     if unknown:

@@ -65,7 +65,7 @@ from deepspeed.utils import safe_get_local_fp32_param, safe_set_local_fp32_param
 from deepspeed.utils.zero_to_fp32 import get_fp32_state_dict_from_zero_checkpoint
 
 from awam_dist.config import Config, ConfigError
-from awam_dist.distributed.checkpoint import read_meta
+from awam_dist.distributed.verify import read_meta
 from awam_dist.distributed.engine import StepReport, freeze
 from awam_dist.distributed.env import DistEnv
 from awam_dist.distributed.parallelize import DTYPES, blocks

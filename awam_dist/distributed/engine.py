@@ -149,7 +149,7 @@ class FSDP2Engine:
         source = Path(path)
         if source.suffix != ".safetensors":
             try:
-                source = model_checkpoint(source)
+                source = model_checkpoint(source, verify=False)  # the trainer's ranks verified it together
                 base = verified_init(source)
             except (ValueError, FileNotFoundError) as exc:
                 raise ConfigError(f"run.init_from: {exc}") from None

@@ -15,8 +15,8 @@ copy (real Wan2.2 VAE and umT5-XXL): those are named in the manifest with every 
 SHA-256, and found at load time under a directory given (``--encoders``: a diffusers
 Wan2.2-TI2V-5B checkout has the same ``vae/``, ``text_encoder/``, ``tokenizer/`` layout) or at
 their original path; a file that is missing or differs is an error naming it. Every file of the
-bundle itself has its SHA-256 in the manifest too; loading checks sizes (cheap, catches
-truncated copies), :func:`verify` checks the hashes.
+bundle itself has its SHA-256 in the manifest too, and :meth:`Bundle.open` checks them all
+(``verify=False``: sizes only), so a policy server refuses a damaged bundle at start-up.
 
 :func:`write_bundle` writes into a temporary sibling directory and renames it into place, so an
 interrupted export leaves no half bundle; it refuses to replace a non-empty directory.
@@ -24,7 +24,6 @@ interrupted export leaves no half bundle; it refuses to replace a non-empty dire
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -38,6 +37,7 @@ from safetensors.torch import load_file, save_file
 from awam_dist.config import Config, load_config
 from awam_dist.data.encoders import RANDOM_MARK
 from awam_dist.data.shards import STATS_FORMAT, load_stats
+from awam_dist.files import sha256_digest as sha256
 from awam_dist.infer.sampler import SamplerConfig
 
 FORMAT = "awam_dist.policy_bundle/1"
@@ -60,14 +60,6 @@ class BundleError(ValueError):
 
 def is_bundle(path: str | Path) -> bool:
     return (Path(path) / MANIFEST).is_file()
-
-
-def sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 24):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _file_entries(root: Path) -> dict[str, dict]:
@@ -203,15 +195,24 @@ def write_bundle(out: str | Path, *, config_yaml: str, state: dict[str, torch.Te
 # Reading
 
 
-def _check_files(root: Path, files: dict[str, dict], what: str, hashes: bool) -> None:
+def file_problems(root: Path, files: dict[str, dict], hashes: bool) -> list[str]:
+    """One line per file under ``root`` that is missing or differs from its manifest entry (size, SHA-256)."""
+    problems = []
     for rel, entry in files.items():
         path = root / rel
         if not path.is_file():
-            raise BundleError(f"{what}: {path} is missing")
-        if path.stat().st_size != entry["bytes"]:
-            raise BundleError(f"{what}: {path} has {path.stat().st_size} bytes, the manifest {entry['bytes']}")
-        if hashes and sha256(path) != entry["sha256"]:
-            raise BundleError(f"{what}: {path} does not have the SHA-256 the manifest records ({entry['sha256']})")
+            problems.append(f"{path} is missing")
+        elif path.stat().st_size != entry["bytes"]:
+            problems.append(f"{path} has {path.stat().st_size} bytes, the manifest {entry['bytes']}")
+        elif hashes and sha256(path) != entry["sha256"]:
+            problems.append(f"{path} does not have the SHA-256 the manifest records ({entry['sha256']})")
+    return problems
+
+
+def _check_files(root: Path, files: dict[str, dict], what: str, hashes: bool) -> None:
+    problems = file_problems(root, files, hashes)
+    if problems:
+        raise BundleError(f"{what}: " + "; ".join(problems))
 
 
 @dataclass
@@ -223,7 +224,8 @@ class Bundle:
     cfg: Config
 
     @classmethod
-    def open(cls, root: str | Path) -> Bundle:
+    def open(cls, root: str | Path, verify: bool = True) -> Bundle:
+        """Read a bundle, every file checked against the manifest's SHA-256 (``verify``; sizes only without)."""
         root = Path(root)
         try:
             manifest = json.loads((root / MANIFEST).read_text())
@@ -231,7 +233,7 @@ class Bundle:
             raise BundleError(f"{root / MANIFEST} is not readable: {exc}") from None
         if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
             raise BundleError(f"{root / MANIFEST} is not a policy bundle manifest of format {FORMAT}")
-        _check_files(root, manifest["files"], f"bundle {root}", hashes=False)
+        _check_files(root, manifest["files"], f"bundle {root}", hashes=verify)
         return cls(root, manifest, load_config(root / CONFIG))
 
     def weights(self) -> dict[str, torch.Tensor]:
@@ -278,5 +280,4 @@ class Bundle:
 
 def verify(root: str | Path) -> None:
     """Check every file of a bundle against its SHA-256 in the manifest (BundleError naming the first bad one)."""
-    bundle = Bundle.open(root)
-    _check_files(bundle.root, bundle.manifest["files"], f"bundle {bundle.root}", hashes=True)
+    Bundle.open(root, verify=True)

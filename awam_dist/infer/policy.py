@@ -34,7 +34,8 @@ from safetensors.torch import load_file
 from awam_dist.config import Config, load_config
 from awam_dist.data.encoders import RANDOM_MARK, FrozenEncoders, find_encoders
 from awam_dist.data.shards import DataSourceError, Normalizer, SourceSpec, StatsError, iter_shard, load_stats
-from awam_dist.distributed.checkpoint import CONFIG, consolidated_model_state, model_checkpoint, read_meta
+from awam_dist.distributed.checkpoint import CONFIG, consolidated_model_state, model_checkpoint
+from awam_dist.distributed.verify import read_meta, refuse_damaged_export
 from awam_dist.infer.bundle import Bundle, is_bundle
 from awam_dist.infer.sampler import ActionScale, Generation, SamplerConfig, TextCache, generate
 from awam_dist.model.awam import AffordanceWAM
@@ -51,7 +52,7 @@ def checkpoint_config(path: str | Path) -> Config:
         if not path.is_file() or not config.is_file():
             raise ValueError(f"{path} and its config {config} must both exist (tools/export.py writes them)")
         return load_config(config)
-    checkpoint = model_checkpoint(path)
+    checkpoint = model_checkpoint(path, verify=False)  # read_checkpoint verifies what it loads
     if not (checkpoint / CONFIG).is_file():
         raise ValueError(f"{checkpoint} has no {CONFIG}")
     return load_config(checkpoint / CONFIG)
@@ -61,6 +62,7 @@ def read_checkpoint(path: str | Path) -> tuple[Config, dict[str, torch.Tensor]]:
     """(config, model parameters) of a checkpoint directory, a run directory or an exported .safetensors file."""
     cfg, path = checkpoint_config(path), Path(path)
     if path.suffix == ".safetensors":
+        refuse_damaged_export(path)
         return cfg, load_file(str(path))
     return cfg, consolidated_model_state(model_checkpoint(path))
 
@@ -209,7 +211,7 @@ def load_policy(checkpoint: str | Path, encoders: str | Path | None = None, devi
     log.info("policy from %s on %s, encoders %s", checkpoint, device, directory)
     info = {"source": str(checkpoint)}
     if Path(checkpoint).suffix != ".safetensors":
-        info["step"] = read_meta(model_checkpoint(checkpoint)).get("step")
+        info["step"] = read_meta(model_checkpoint(checkpoint, verify=False)).get("step")
     frozen = FrozenEncoders.from_pretrained(cfg.model, directory / "vae", directory / "text_encoder",
                                             directory / "tokenizer", device, encoder_dtype(device),
                                             random=(directory / RANDOM_MARK).exists())

@@ -42,6 +42,7 @@ from awam_dist.data.sampler import HUMAN, ROBOT, batch_kinds
 from awam_dist.data.shards import ShardSource
 from awam_dist.data.synthetic import SyntheticSource
 from awam_dist.distributed.checkpoint import (
+    BAD,
     CONFIG,
     Checkpointer,
     ObjectState,
@@ -50,13 +51,13 @@ from awam_dist.distributed.checkpoint import (
     init_source,
     rank_key,
     read_init_reference,
-    read_meta,
     rng_state,
     set_rng_state,
     verified_init,
 )
 from awam_dist.distributed.engine import build_engine
 from awam_dist.distributed.env import DistEnv
+from awam_dist.distributed.verify import DamagedCheckpoint, read_meta, refuse_damaged_export, verify_checkpoint
 from awam_dist.train import schedule as curriculum
 from awam_dist.train.flops import device_peak_flops, micro_batch_flops, world_tokens
 from awam_dist.train.metrics import HostReads, MetricsWriter, StepTimer, event_seconds, peak_memory_bytes, read_values
@@ -251,6 +252,20 @@ def check_resumed_config(cfg: Config, checkpoint: Path, env: DistEnv) -> None:
                         "continues exactly)", key, checkpoint.name, before, now)
 
 
+def verify_init(source: Path, env: DistEnv) -> None:
+    """Refuse an init whose content differs from its digests (ConfigError naming the files): a checkpoint is
+    checked by all ranks, each its share; an exported .safetensors by rank 0 against its FILE.sha256."""
+    if source.suffix == ".safetensors":
+        try:
+            agreed(lambda: refuse_damaged_export(source), env.rank)
+        except RuntimeError as exc:
+            raise ConfigError(f"run.init_from: {exc}") from None
+        return
+    problems = verify_checkpoint(source, env.rank, env.world_size)
+    if problems:
+        raise ConfigError(f"run.init_from: checkpoint {source} is damaged: " + "; ".join(problems))
+
+
 def initial_weights(cfg: Config, resume: Path | None, env: DistEnv) -> tuple[Path | None, bool]:
     """(where the model's initial weights come from, whether checkpoints store only the trainable parameters).
 
@@ -266,6 +281,7 @@ def initial_weights(cfg: Config, resume: Path | None, env: DistEnv) -> tuple[Pat
             source = Path(agreed(lambda: str(init_source(cfg.run.init_from)), env.rank))
         except RuntimeError as exc:
             raise ConfigError(f"run.init_from: {exc}") from None
+        verify_init(source, env)
         return source, bool(cfg.train.freeze)
 
     def recorded() -> str | None:
@@ -275,6 +291,7 @@ def initial_weights(cfg: Config, resume: Path | None, env: DistEnv) -> tuple[Pat
     found = agreed(recorded, env.rank)
     if found is None:
         return None, False
+    verify_init(Path(found), env)
     try:
         named = str(init_source(cfg.run.init_from)) if cfg.run.init_from else found
     except ValueError:
@@ -283,6 +300,18 @@ def initial_weights(cfg: Config, resume: Path | None, env: DistEnv) -> tuple[Pat
         log.warning("run.init_from now names %s; the resumed run keeps the frozen modules of %s, which its "
                     "checkpoints were trained on", cfg.run.init_from, found)
     return Path(found), True
+
+
+def next_sound_checkpoint(checkpointer: Checkpointer, damaged: DamagedCheckpoint, cfg: Config, env: DistEnv) -> Path:
+    """The checkpoint to resume from after ``damaged`` failed verification as it loaded (set aside by
+    :meth:`Checkpointer.fall_back`). This launch built its model to be loaded, not initialised: when no sound
+    checkpoint is left it stops, and a relaunch starts the run fresh."""
+    resume = checkpointer.fall_back(damaged)
+    if resume is None:
+        raise RuntimeError(f"no checkpoint of {checkpointer.root} verifies (the damaged ones are in "
+                           f"{checkpointer.root / BAD}); relaunch to start this run fresh")
+    check_resumed_config(cfg, resume, env)  # a run's checkpoints share one init (init.json): no other change
+    return resume
 
 
 def train(cfg: Config, env: DistEnv) -> TrainerState:
@@ -333,11 +362,16 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
     if resume is not None:
         if init is not None:  # the frozen modules the checkpoint leaves out
             engine.load_model_weights(init)
-        saved_world = read_meta(resume)["world_size"]
-        to_load = dict(states)
-        if saved_world != env.world_size:
-            del to_load[rank_key(env.rank)]
-        checkpointer.load(resume, to_load, engine.native_load)
+        while True:
+            saved_world = read_meta(resume)["world_size"]
+            to_load = dict(states)
+            if saved_world != env.world_size:
+                del to_load[rank_key(env.rank)]
+            try:
+                checkpointer.load(resume, to_load, engine.native_load)
+                break
+            except DamagedCheckpoint as damaged:  # found while it loaded: the next newest is loaded over it
+                resume = next_sound_checkpoint(checkpointer, damaged, cfg, env)
         if saved_world != env.world_size:
             source.restart(state.step)
             if env.is_main:
