@@ -73,7 +73,7 @@ class CodecConfig:
 
 @dataclass
 class StreamsConfig:
-    """Which World streams exist, and the ablation switches of DESIGN section 2."""
+    """Which World streams exist, and the ablation switches of docs/design.md#ablations."""
 
     afd: bool = True
     heat: bool = True
@@ -97,7 +97,7 @@ class LossConfig:
 
 @dataclass
 class ModelConfig:
-    """Shapes follow DESIGN section 1: latent slots = history_slots + future_slots."""
+    """Shapes follow docs/design.md#shapes: latent slots = history_slots + future_slots."""
 
     latent_channels: int = MISSING  # video VAE z_dim
     latent_height: int = MISSING
@@ -215,7 +215,7 @@ class DataSourceConfig:
 
 @dataclass
 class DataConfig:
-    """The micro-batch source and the human/robot mix (DESIGN sections 3 and 4)."""
+    """The micro-batch source and the human/robot mix (docs/design.md#the-spmd-rule, docs/design.md#loading)."""
 
     source: str = "synthetic"  # synthetic: deterministic shaped batches; shards: data.sources
     robot_fraction: float = 0.5  # share of robot micro-batches (paper: 1:1)

@@ -1,4 +1,4 @@
-"""Stage I pre-training (DESIGN section 5): codec calibration, World-only warmup, then Action pre-training
+"""Stage I pre-training (docs/design.md#stage-i-curriculum): codec calibration, World-only warmup, then Action pre-training
 with the curriculum of awam_dist/train/schedule.py, on human and robot micro-batches.
 
     accelerate launch --config_file configs/accelerate/cpu_gloo.yaml launch/stage1.py --config configs/stage1_toy.yaml

@@ -1,4 +1,4 @@
-"""Stage II adaptation (DESIGN section 5): the World frozen, the Action Expert trained on robot data,
+"""Stage II adaptation (docs/design.md#stage-ii): the World frozen, the Action Expert trained on robot data,
 initialised from a Stage I run (``run.init_from``) with a fresh optimiser.
 
     accelerate launch --config_file configs/accelerate/cpu_gloo.yaml launch/stage2.py --config configs/stage2_toy.yaml \

@@ -1,4 +1,4 @@
-"""DESIGN section 3's SPMD rule: every rank runs the same micro-batch kinds, and human micro-batches never
+"""The SPMD rule (docs/design.md#the-spmd-rule): every rank runs the same micro-batch kinds, and human micro-batches never
 call the Action Expert."""
 
 import inspect

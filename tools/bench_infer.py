@@ -3,7 +3,7 @@
     .venv/bin/python tools/bench_infer.py [--repeats 3]        # CPU: the toy model and one full-width layer stack
     python tools/bench_infer.py --gpu [--repeats 5]            # GPU: awam_5b (30 + 30 layers), BF16, random weights
 
-Each case builds a random model (DESIGN section 1 widths for ``full``), one clip (batch 1)
+Each case builds a random model (docs/design.md#shapes widths for ``full``), one clip (batch 1)
 with 16 text tokens, and times, in the same process and alternating, the median of
 ``--repeats`` runs of:
 

@@ -32,7 +32,7 @@ Two tables:
    the sum params + grads + adamw of the default pass, its ratio to the first world size's
    sum (ideal 1/N), and what the planner below predicts for the same config, shard count and
    micro-batch kinds (a check of the planner). Each worker ends through
-   ``awam_dist.distributed.env.finish`` (DESIGN section 9).
+   ``awam_dist.distributed.env.finish`` (docs/design.md#the-gloo-exit-crash).
 
 2. **Planned, awam_5b on 64 GPUs** (computed on the meta device, nothing is run).
    ``AffordanceWAM(load_config("configs/model/awam_5b.yaml").model)`` is built under
@@ -117,7 +117,7 @@ from tools.ranks import launch_workers, worker_main  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 TOY = REPO / "configs" / "stage1_toy.yaml"
 FULL = REPO / "configs" / "model" / "awam_5b.yaml"
-STAGE2_FROZEN = ["world", "codec"]  # train.freeze of Stage II (DESIGN section 5)
+STAGE2_FROZEN = ["world", "codec"]  # train.freeze of Stage II (docs/design.md#stage-ii)
 STEP_KINDS = [ROBOT, HUMAN]  # the paper's 1 human + 1 robot micro-batch per step (train.grad_accum default 2)
 PASSES = {"default": ["dist.defer_reduce_scatter=false"], "defer": ["dist.defer_reduce_scatter=true"]}
 GiB = 2**30

@@ -4,7 +4,7 @@ Used by tools/memory_plan.py, tools/bench_train.py, tools/bench_startup.py and t
 :func:`launch_workers` starts the ranks (``python -m torch.distributed.run --standalone``) and
 returns what rank 0 wrote to ``--out``; :func:`worker_main` is a worker's body: process group
 from the config, the work, rank 0's result to ``--out``, and the exit through
-``awam_dist.distributed.env.finish`` (DESIGN section 9).
+``awam_dist.distributed.env.finish`` (docs/design.md#the-gloo-exit-crash).
 """
 
 from __future__ import annotations

@@ -24,7 +24,7 @@ empty field, heat = the RGB frame since R(I, 0) == I), it counts as accepted and
 without any field carries nothing to learn and is still dropped. ``afd.npy`` stores the
 fields as uint8, and ``heat.npy`` is the VAE encoding of
 [history RGB frames; R(I_t, F_t) of the future frames] with only the future latent slots
-kept (DESIGN section 4). An episode without annotations gives clips without afd/heat
+kept (docs/design.md#affordance-targets). An episode without annotations gives clips without afd/heat
 (Stage II robot data) and only the camera-shake filter applies. ``meta.json`` adds to the
 schema's fields ``episode``, ``current_frame``, ``afd_valid`` (per future frame: has a field)
 and whatever the builder put in ``Episode.meta``. With ``keep_frames`` (default: when the

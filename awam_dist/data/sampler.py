@@ -1,6 +1,6 @@
 """The heterogeneous sampler's batch-kind schedule: which micro-batches of a step are human or robot.
 
-FSDP2 hangs when ranks disagree about which sharded modules run (DESIGN section 3), so the
+FSDP2 hangs when ranks disagree about which sharded modules run (docs/design.md#the-spmd-rule), so the
 kind of every micro-batch is a pure function of (seed, step, grad_accum, robot_fraction):
 there is no rank argument and no state, hence every rank computes the same sequence by
 construction. A human micro-batch runs the World-only forward (no Action Expert call), a

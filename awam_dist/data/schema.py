@@ -1,4 +1,4 @@
-"""The shard sample format (DESIGN section 4) in one place, and the check every sample passes on load.
+"""The shard sample format (docs/design.md#shard-format) in one place, and the check every sample passes on load.
 
 A sample is the group of tar members that share a key, named ``<key>.<member>`` as webdataset
 does. Shapes come from :mod:`awam_dist.shapes` (``C`` latent channels,

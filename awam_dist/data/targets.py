@@ -7,7 +7,7 @@ turn per-frame annotations of the task-relevant object / interaction region into
 targets with one call, :func:`build_fields`, and decide whether to keep a clip with the two
 clip filters. Everything is plain numpy; fields are float32.
 
-Pipeline of :func:`build_fields` (DESIGN section 4):
+Pipeline of :func:`build_fields` (docs/design.md#affordance-targets):
 
 1. **Alignment** (:func:`align_annotations`). Each clip frame takes the annotation whose
    time is nearest to its own, if it lies within ``align_tolerance`` median clip-frame

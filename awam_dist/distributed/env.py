@@ -7,7 +7,7 @@ ranks of one node). Without a launcher it runs as a single process (world size 1
 in-memory store, so the same code path serves a laptop, a CPU test and 64 GPUs.
 
 ``finish`` is how every rank must end: on gloo a rank that used FSDP2 can abort at interpreter
-exit (DESIGN section 9), so it destroys the process group, flushes and leaves with os._exit.
+exit (docs/design.md#the-gloo-exit-crash), so it destroys the process group, flushes and leaves with os._exit.
 """
 
 from __future__ import annotations

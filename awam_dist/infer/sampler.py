@@ -1,4 +1,4 @@
-"""The paper's inference (DESIGN section 6): joint World + Action generation, then Action refinement on a cached World.
+"""The paper's inference (docs/design.md#inference): joint World + Action generation, then Action refinement on a cached World.
 
 1. **Joint generation.** The future RGB, afd and heat latents and the action chunk start from
    independent Gaussian noise. Each model evaluation is one joint forward: the World blocks

@@ -1,6 +1,6 @@
 """AffordanceWAM: the World Expert, the Action Expert and the affordance codec, and the objective.
 
-Forward modes (DESIGN section 2):
+Forward modes (docs/design.md#the-model):
 
 - World-only (``velocities`` without ``action``): human batches; the Action Expert is not
   called at all.

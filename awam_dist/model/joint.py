@@ -1,6 +1,6 @@
 """Masked Joint Self-Attention: who attends to whom, and the mask-free way to compute it.
 
-The rule (DESIGN section 2), declared once in :func:`attends`:
+The rule (docs/design.md#masked-joint-self-attention), declared once in :func:`attends`:
 RGB and afd tokens attend to RGB and afd; heat tokens attend to RGB, afd and heat; action
 tokens attend to RGB, afd and action (plus heat with the ``heat_to_action`` ablation). A
 stream the model lacks drops out of every set: without the afd stream (the "w/o Scalar

@@ -5,7 +5,7 @@
 
 Parses the config (errors are printed and exit with status 2 before any process group
 exists), sets up the process group and mesh, trains, and ends every rank through
-``env.finish`` (DESIGN section 9).
+``env.finish`` (docs/design.md#the-gloo-exit-crash).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The training curriculum as pure functions of the step (DESIGN section 5), from ``schedule`` in the run config.
+"""The training curriculum as pure functions of the step (docs/design.md#stage-i-curriculum), from ``schedule`` in the run config.
 
 Stage I runs three phases, counted in optimiser updates from the start of the run:
 
@@ -39,7 +39,7 @@ A :class:`Ramp` moves linearly from ``start`` to ``end`` over ``steps`` updates 
 
 The draws are made **per micro-batch** from ``stable_seed(seed, step, micro)``: the paths run
 different modules (the fixed path calls the World twice, a predicted World several more
-times), and every rank must run the same ones (DESIGN section 3). Everything here is a
+times), and every rank must run the same ones (docs/design.md#the-spmd-rule). Everything here is a
 function of the configuration and the step, so a resumed run continues the curriculum
 exactly; the checkpoint stores the schedule it was trained with and a resume under a
 different one is said aloud.

@@ -204,7 +204,7 @@ def terms_from_values(values: list[float], counts: list[int], env: DistEnv) -> d
     Checks the SPMD rule: a rank that ran other kinds than the rest stops every rank here with an error instead
     of hanging in a later collective."""
     if values[-2] != -values[-1]:
-        raise RuntimeError("ranks ran different micro-batch kinds in one step (the SPMD rule of DESIGN section 3 "
+        raise RuntimeError("ranks ran different micro-batch kinds in one step (the SPMD rule of docs/design.md#the-spmd-rule "
                            "is broken): the kind sequence must come from data/sampler.py alone")
     means = {name: values[i] / (counts[i] * env.world_size) for i, name in enumerate(TERMS) if counts[i]}
     costs = {name: values[len(TERMS) + i] / env.world_size for i, name in enumerate(COSTS) if counts[len(TERMS) + i]}

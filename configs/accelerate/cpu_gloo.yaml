@@ -1,6 +1,6 @@
 # One CPU machine, 2 gloo ranks. accelerate only launches: it starts the ranks through torchrun,
 # and awam_dist sets up gloo and FSDP2 itself (accelerate's MULTI_CPU mode expects mpirun, and its
-# Accelerator never turns FSDP on for a CPU run; see DESIGN section 9).
+# Accelerator never turns FSDP on for a CPU run; see docs/design.md#accelerate-on-cpu).
 #   accelerate launch --config_file configs/accelerate/cpu_gloo.yaml launch/stage1.py --config configs/stage1_toy.yaml
 compute_environment: LOCAL_MACHINE
 distributed_type: MULTI_GPU

@@ -1,4 +1,4 @@
-# AffordanceWAM at the paper's sizes (DESIGN section 1): Wan2.2-TI2V-5B World Expert,
+# AffordanceWAM at the paper's sizes (docs/design.md#shapes): Wan2.2-TI2V-5B World Expert,
 # 30 x 1024 Action Expert, 17 frames of 256 x 320 -> 5 latent slots of 16 x 20.
 model:
   latent_channels: 48        # Wan2.2 VAE z_dim

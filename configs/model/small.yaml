@@ -4,7 +4,7 @@
 # the full model and of the no_affordance ablation train on 2 CPU cores within the benchmark's hour.
 model:
   loss:
-    # flow times drawn as the sampler spends them (sampler.world_shift 5; DESIGN section 5): on the policy
+    # flow times drawn as the sampler spends them (sampler.world_shift 5; docs/design.md#stage-i-curriculum): on the policy
     # benchmark's data, the predicted World's afd peak error fell from 28.7 to 8.9 px against 1.0 (runs/lever-shift5)
     tau_shift: 5.0
   latent_channels: 16
