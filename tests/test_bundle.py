@@ -18,7 +18,7 @@ import torch
 
 from awam_dist.config import load_config, to_yaml
 from awam_dist.data.encoders import FrozenEncoders
-from awam_dist.data.shards import StatsError
+from awam_dist.data.stats import StatsError
 from awam_dist.infer import bundle as bundles
 from awam_dist.infer.policy import load_policy
 from awam_dist.infer.sampler import SamplerConfig

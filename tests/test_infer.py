@@ -101,7 +101,7 @@ def test_bf16_runs_and_stays_close_to_fp32():
 
 
 def test_actions_are_denormalised_with_the_data_set_statistics():
-    from awam_dist.data.shards import Normalizer
+    from awam_dist.data.stats import Normalizer
 
     cfg = random_model().cfg
     moments = {"mean": [1.0] * 7, "std": [2.0] * 6 + [0.0]}

@@ -18,7 +18,8 @@ from PIL import Image
 
 from awam_dist.data.encoders import FrozenEncoders
 from awam_dist.data.sampler import HUMAN, ROBOT
-from awam_dist.data.shards import ShardWriter, compute_stats, write_stats
+from awam_dist.data.shard_format import ShardWriter
+from awam_dist.data.stats import compute_stats, write_stats
 from awam_dist.data.synthetic import random_shard_sample
 from tests.conftest import TOY, toy_config
 from tools import inspect_shard

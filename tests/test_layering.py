@@ -5,8 +5,9 @@ distribution, training or inference; data knows nothing of the model or what run
 engine (distributed/) knows nothing of the trainer; inference reads checkpoints through
 ``awam_dist.distributed.checkpoint`` (and checks them through ``awam_dist.distributed.verify``) and
 nothing else of the engine or the trainer.
-Top-level helper modules (files.py, seeding.py, shapes.py) may be imported by any package.
-Every import counts, including those inside functions and under ``TYPE_CHECKING``.
+the trainer nothing of inference. Top-level helper modules (files.py, seeding.py, shapes.py) may be
+imported by any package. No two modules import each other, directly or through others (no import
+circles). Every import counts, including those inside functions and under ``TYPE_CHECKING``.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ FORBIDDEN = {
     "data": ("model", "train", "distributed", "infer"),
     "distributed": ("train",),
     "infer": ("train", "distributed"),
+    "train": ("infer",),
 }
 # policies load checkpoints, checked by content
 ALLOWED = {("infer", "awam_dist.distributed.checkpoint"), ("infer", "awam_dist.distributed.verify")}
@@ -32,6 +34,14 @@ ALLOWED = {("infer", "awam_dist.distributed.checkpoint"), ("infer", "awam_dist.d
 def part_of(path: Path) -> str:
     """'config' for awam_dist/config.py, 'model' for awam_dist/model/..., and so on."""
     return path.relative_to(PACKAGE).parts[0].removesuffix(".py")
+
+
+def module_file(module: str) -> Path | None:
+    """The file of an awam_dist module name (a package's __init__.py), or None for a name inside a module."""
+    path = PACKAGE.parent.joinpath(*module.split("."))
+    if path.with_suffix(".py").is_file():
+        return path.with_suffix(".py")
+    return path / "__init__.py" if (path / "__init__.py").is_file() else None
 
 
 def project_imports(path: Path) -> list[tuple[int, str]]:
@@ -48,9 +58,12 @@ def project_imports(path: Path) -> list[tuple[int, str]]:
                 module = f"{base}.{node.module}" if node.module else base
             else:
                 module = node.module
-            found.append((node.lineno, module))
-            # 'from awam_dist import model' imports the package awam_dist.model
-            found += [(node.lineno, f"{module}.{alias.name}") for alias in node.names if module == "awam_dist"]
+            # 'from awam_dist.model import flow' imports the module awam_dist.model.flow (and 'from awam_dist
+            # import model' the package awam_dist.model); other names come from the module itself
+            submodules = [f"{module}.{a.name}" for a in node.names if module_file(f"{module}.{a.name}") is not None]
+            if len(submodules) < len(node.names):
+                found.append((node.lineno, module))
+            found += [(node.lineno, m) for m in submodules]
     return [(line, m) for line, m in found if m == "awam_dist" or m.startswith("awam_dist.")]
 
 
@@ -85,3 +98,54 @@ def test_shapes_depend_on_config_only():
 @pytest.mark.parametrize("importer", sorted(FORBIDDEN))
 def test_one_way_dependencies(importer):
     assert violations(importer, FORBIDDEN[importer]) == []
+
+
+def import_graph() -> dict[Path, set[Path]]:
+    """Every awam_dist module and the project modules it imports (at module level or inside functions)."""
+    graph = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        targets = {module_file(m) for _, m in project_imports(path)}
+        graph[path] = {t for t in targets if t is not None and t != path}
+    return graph
+
+
+def cycles(graph: dict[Path, set[Path]]) -> list[list[str]]:
+    """The strongly connected components with more than one module (Tarjan), as sorted module paths."""
+    index, low, stack, on_stack, found, counter = {}, {}, [], set(), [], [0]
+
+    def visit(node):
+        index[node] = low[node] = counter[0]
+        counter[0] += 1
+        stack.append(node)
+        on_stack.add(node)
+        for nxt in graph.get(node, ()):
+            if nxt not in index:
+                visit(nxt)
+                low[node] = min(low[node], low[nxt])
+            elif nxt in on_stack:
+                low[node] = min(low[node], index[nxt])
+        if low[node] == index[node]:
+            component = []
+            while True:
+                member = stack.pop()
+                on_stack.discard(member)
+                component.append(member)
+                if member == node:
+                    break
+            if len(component) > 1:
+                found.append(sorted(str(p.relative_to(PACKAGE.parent)) for p in component))
+
+    for node in graph:
+        if node not in index:
+            visit(node)
+    return found
+
+
+def test_the_cycle_finder_sees_a_cycle():
+    a, b, c = PACKAGE / "a.py", PACKAGE / "b.py", PACKAGE / "c.py"
+    assert cycles({a: {b}, b: {a}, c: {a}}) == [["awam_dist/a.py", "awam_dist/b.py"]]
+    assert cycles({a: {b}, b: {c}, c: set()}) == []
+
+
+def test_no_import_circles():
+    assert cycles(import_graph()) == []

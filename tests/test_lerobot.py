@@ -20,7 +20,8 @@ import pytest
 
 from awam_dist.data.build import SettingsChanged
 from awam_dist.data.schema import clip_frames
-from awam_dist.data.shards import MIN_STD, SampleStream, load_stats
+from awam_dist.data.shards import SampleStream
+from awam_dist.data.stats import MIN_STD, load_stats
 from awam_dist.data.sources.lerobot import LeRobotDataset, LeRobotFormatError, episodes, resize_frames
 from tests.conftest import TOY, toy_config
 from tools.build_lerobot import main as build_main

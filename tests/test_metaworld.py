@@ -21,7 +21,8 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 from awam_dist.config import load_config  # noqa: E402
 from awam_dist.data.build import SettingsChanged  # noqa: E402
-from awam_dist.data.shards import SampleStream, iter_shard  # noqa: E402
+from awam_dist.data.shard_format import iter_shard
+from awam_dist.data.shards import SampleStream  # noqa: E402
 from awam_dist.data.sources import metaworld as mw  # noqa: E402
 from tools import build_metaworld  # noqa: E402
 

@@ -18,8 +18,10 @@ import torch
 
 from awam_dist.data.sampler import HUMAN, ROBOT
 from awam_dist.data.schema import BadSample, validate
-from awam_dist.data.shards import (DataSourceError, SampleStream, ShardSource, ShardWriter, StatsError,
-                                   TooManyBadSamples, compute_stats, encode_sample, load_stats, write_stats)
+from awam_dist.data.shard_format import ShardWriter, encode_sample
+from awam_dist.data.shards import SampleStream, ShardSource, TooManyBadSamples
+from awam_dist.data.specs import DataSourceError
+from awam_dist.data.stats import StatsError, compute_stats, load_stats, write_stats
 from awam_dist.data.synthetic import random_shard_sample, sample_noise
 from tests.conftest import random_model, toy_config
 

@@ -46,7 +46,7 @@ def write_sources(root: Path, model_config: Path, overrides: list[str], shards: 
 
     from awam_dist.config import load_config
     from awam_dist.data.sampler import HUMAN, ROBOT
-    from awam_dist.data.shards import ShardWriter
+    from awam_dist.data.shard_format import ShardWriter
     from awam_dist.data.synthetic import random_shard_sample
 
     m = load_config(model_config, overrides).model

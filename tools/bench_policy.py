@@ -695,7 +695,7 @@ def ridge_closed_loop(args: argparse.Namespace, ridge: Ridge, name: str = "ridge
     from tools import eval_metaworld as ev
 
     from awam_dist.data.encoders import FrozenEncoders
-    from awam_dist.data.shards import Normalizer, resolve_stats
+    from awam_dist.data.stats import Normalizer, resolve_stats
     from awam_dist.data.sources.metaworld import RecordSettings
 
     cfg = model_config(args)

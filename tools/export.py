@@ -176,7 +176,7 @@ def export_bundle(checkpoint: Path, out: Path, dtype: str = "bf16", encoders: Pa
                   max_shard_bytes: int = bundles.DEFAULT_MAX_SHARD_BYTES,
                   copy_encoders_below: int = bundles.DEFAULT_COPY_ENCODERS_BELOW) -> Path:
     """A policy bundle at ``out`` from ``checkpoint`` (a checkpoint or run directory); ``sampler`` overrides fields."""
-    from awam_dist.data.shards import load_stats
+    from awam_dist.data.stats import load_stats
     from awam_dist.infer.policy import control_rates, encoders_of
 
     if out.exists() and (not out.is_dir() or any(out.iterdir())):  # before reading a model of many GB

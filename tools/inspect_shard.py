@@ -58,7 +58,8 @@ from awam_dist.config import Config, ModelConfig, load_config
 from awam_dist.data.encoders import VideoDecoder
 from awam_dist.data.sampler import HUMAN, ROBOT
 from awam_dist.data.schema import KINDS, META, BadSample, clip_frames, extension, validate
-from awam_dist.data.shards import Normalizer, ShardUnreadable, StatsError, iter_shard, load_stats
+from awam_dist.data.shard_format import ShardUnreadable, iter_shard
+from awam_dist.data.stats import Normalizer, StatsError, load_stats
 from awam_dist.data.targets import jet, render_heatmap
 
 REPO = Path(__file__).resolve().parents[1]

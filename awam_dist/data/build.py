@@ -48,7 +48,8 @@ from awam_dist.config import ModelConfig
 from awam_dist.data.clips import ClipMaker, Episode
 from awam_dist.data.encoders import FrozenEncoders
 from awam_dist.data.sampler import HUMAN, ROBOT
-from awam_dist.data.shards import ShardWriter, compute_stats, iter_shard, write_stats
+from awam_dist.data.shard_format import ShardWriter, iter_shard
+from awam_dist.data.stats import compute_stats, write_stats
 from awam_dist.files import write_text_atomically
 
 

@@ -1,27 +1,7 @@
-"""webdataset tar shards: writing them, normalisation statistics, and the per-rank sample streams.
+"""The per-rank sample streams over webdataset tar shards: who reads what, shuffling, mixing, bad data, state.
 
-**Format.** Samples follow :mod:`awam_dist.data.schema`; a shard is a plain (uncompressed)
-tar in webdataset's layout, ``<key>.<member>`` with a sample's members next to each other.
-:class:`ShardWriter` writes through webdataset's ``TarWriter`` with encoding off: this module
-encodes arrays itself with ``np.save(..., allow_pickle=False)`` and dicts as JSON. A shard is
-a local path or a URL (``pipe:``, ``http(s)://``, ``s3://``/``gs://`` through fsspec; see
-:mod:`awam_dist.data.urls`), opened by webdataset's ``gopen`` or fsspec and read once, front
-to back, as a stream by :mod:`tarfile` (with webdataset's key/suffix split) rather than
-webdataset's pipeline: its error handlers get an exception, not the key and shard of the
-sample to skip, it takes a tar cut at a member boundary for a complete one, and its default
-decoders unpickle ``.pyd``/``.pickle`` members. Here the only decoders are numpy without
-pickle and json (:func:`schema.validate`), a shard without its end-of-archive marker counts
-as truncated, and a member's data is kept only by the reader that owns its sample.
-
-**Statistics** (:func:`write_stats` / :func:`load_stats`): one JSON file beside a data set's
-shards, ``{"normalization": "mean_std", "datasets": {name: {"action": {"mean": [d_A],
-"std": [d_A]}, "state": {"mean": [d_s], "std": [d_s]}, "count": n}}}``, per dimension
-(the action's statistics pool all chunk steps). A robot sample is normalised on load as
-``(x - mean) / std`` with the entry named by its ``meta.json`` ``dataset``; a std below
-1e-6 (a constant dimension) is replaced by 1, so that dimension is only centred. Without
-statistics, action and state are used as stored (builders may store normalised values).
-Mean/std rather than min/max because the flow-matching noise is a unit Gaussian and one
-outlier would squash a min/max range.
+The shard format and its writer are in :mod:`awam_dist.data.shard_format`, normalisation statistics in
+:mod:`awam_dist.data.stats`, data set specs in :mod:`awam_dist.data.specs`.
 
 **Who reads what.** The readers of a kind are the slots ``rank * W + worker`` of
 ``world_size * W`` (W = ``num_workers``, at least 1 slot per rank). In each epoch a source's
@@ -63,406 +43,38 @@ world size, workers, rank); samples of the interrupted epoch may be seen again.
 
 from __future__ import annotations
 
-import hashlib
 import io
-import json
 import logging
-import os
 import random
-import tarfile
 import time
-from collections import deque
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
-from webdataset import TarWriter
-from webdataset.tariterators import base_plus_ext
 
 from awam_dist.config import Config, ModelConfig
 from awam_dist.data.batches import DeviceCopy, collate, collate_host  # noqa: F401 (collate: for callers)
 from awam_dist.data.sampler import ROBOT
 from awam_dist.data.schema import KINDS, BadSample, validate
+from awam_dist.data.shard_format import ShardUnreadable, iter_shard, read_groups
+from awam_dist.data.specs import DataSourceError, SourceSpec, fingerprint
+from awam_dist.data.stats import Normalizer, resolve_stats
 from awam_dist.data.synthetic import sample_noise
-from awam_dist.data.urls import close_quietly, open_shard
-from awam_dist.data.urls import expand as expand_pattern
-from awam_dist.files import write_text_atomically
 from awam_dist.seeding import stable_seed
 
 log = logging.getLogger(__name__)
 
 STATE_VERSION = 2  # 2: items may be batches (batch_size in the state)
-STATS_FORMAT = "mean_std"
-MIN_STD = 1e-6
 HASH_RANGE = 2.0 ** 63  # stable_seed returns 63-bit integers
-
-
-class DataSourceError(RuntimeError):
-    """A configured source cannot deliver: its pattern matches nothing, or none of its shards is readable."""
 
 
 class TooManyBadSamples(RuntimeError):
     """``max_bad_in_a_row`` consecutive samples of one reader were bad."""
 
 
-class StatsError(ValueError):
-    """Normalisation statistics are malformed or lack a data set that the shards name."""
-
-
-class ShardUnreadable(RuntimeError):
-    """A shard that cannot be opened as a tar archive at all."""
-
-    def __init__(self, path: str, reason: str):
-        self.path, self.reason = path, reason
-        super().__init__(f"shard {path} cannot be read: {reason}")
-
-    def __reduce__(self):
-        return type(self), (self.path, self.reason)
-
-
-# ----------------------------------------------------------------------------------------------------------- writing
-
-def encode_sample(sample: Mapping) -> dict[str, bytes]:
-    """Tar members of one sample: arrays -> ``.npy`` (no pickle), dicts -> ``.json``, bytes kept as given.
-
-    A name without extension gets one from its value (``rgb`` -> ``rgb.npy``, ``meta`` -> ``meta.json``);
-    bytes need a named extension (that is how tests write deliberately broken members)."""
-    members = {}
-    for name, value in sample.items():
-        if isinstance(value, (bytes, bytearray, memoryview)):
-            if "." not in name:
-                raise ValueError(f"raw member '{name}' needs an extension in its name")
-            members[name] = bytes(value)
-        elif isinstance(value, (np.ndarray, torch.Tensor)):
-            if isinstance(value, torch.Tensor):
-                value = value.detach().cpu().numpy()
-            buffer = io.BytesIO()
-            np.save(buffer, value, allow_pickle=False)
-            members[name if name.endswith(".npy") else f"{name}.npy"] = buffer.getvalue()
-        elif isinstance(value, Mapping):
-            members[name if name.endswith(".json") else f"{name}.json"] = json.dumps(dict(value)).encode("utf-8")
-        else:
-            raise TypeError(f"member '{name}': cannot encode {type(value).__name__} (arrays, dicts or bytes)")
-    return members
-
-
-class ShardWriter:
-    """Writes samples into tar shards of at most ``max_samples`` each, named ``pattern % index``.
-
-    ``pattern`` is e.g. ``"out/robot-%06d.tar"``. Each shard is written under ``<name>.tmp`` and
-    renamed when it is full or the writer closes, so a glob for ``*.tar`` never matches a
-    half-written shard. Keys must be unique within the writer and contain no '.' (webdataset
-    splits a member name at the first dot of its file name).
-    """
-
-    def __init__(self, pattern: str | Path, max_samples: int = 1000, start_index: int = 0):
-        pattern = str(pattern)
-        if max_samples < 1:
-            raise ValueError("max_samples must be at least 1")
-        try:
-            pattern % start_index
-        except TypeError:
-            raise ValueError(f"shard pattern {pattern!r} needs one integer placeholder such as %06d") from None
-        self.pattern, self.max_samples, self.index = pattern, max_samples, start_index
-        self.paths: list[str] = []
-        self._keys: set[str] = set()
-        self._file, self._tar, self._count = None, None, 0
-
-    def write(self, key: str, sample: Mapping) -> str:
-        """Add one sample (see :func:`encode_sample`); returns the shard it went into."""
-        if not key or "." in key or key.startswith("_"):
-            raise ValueError(f"sample key {key!r} must be non-empty, without '.', and not start with '_'")
-        if key in self._keys:
-            raise ValueError(f"sample key {key!r} was written before")
-        members = encode_sample(sample)
-        if self._tar is None:
-            self._open()
-        self._tar.write({"__key__": key, **members})
-        self._keys.add(key)
-        self._count += 1
-        path = self.pattern % self.index
-        if self._count >= self.max_samples:
-            self._finish()
-        return path
-
-    def _open(self) -> None:
-        path = self.pattern % self.index
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(f"{path}.tmp", "wb")
-        self._tar = TarWriter(self._file, encoder=False, mtime=0)  # mtime 0: identical input gives identical shards
-        self._count = 0
-
-    def _finish(self) -> None:
-        path = self.pattern % self.index
-        self._tar.close()
-        self._file.close()
-        os.replace(f"{path}.tmp", path)
-        self.paths.append(path)
-        self._file, self._tar = None, None
-        self.index += 1
-
-    def close(self) -> list[str]:
-        """Finish the open shard; returns every shard written."""
-        if self._tar is not None:
-            self._finish()
-        return list(self.paths)
-
-    def __enter__(self) -> ShardWriter:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-
-# -------------------------------------------------------------------------------------------------------- statistics
-
-def compute_stats(action: np.ndarray, state: np.ndarray) -> dict:
-    """One data set's entry from its raw actions ``[N, chunk, d_A]`` (or ``[N, d_A]``) and states ``[N, d_s]``."""
-    def moments(x: np.ndarray) -> dict:
-        x = np.asarray(x, dtype=np.float64)
-        x = x.reshape(-1, x.shape[-1])
-        return {"mean": x.mean(0).tolist(), "std": x.std(0).tolist()}
-
-    return {"action": moments(action), "state": moments(state), "count": int(np.asarray(state).shape[0])}
-
-
-def write_stats(path: str | Path, stats: Mapping[str, Mapping]) -> None:
-    """Write ``{data set name: entry}`` (entries as from :func:`compute_stats`) to ``path``, atomically."""
-    datasets = {}
-    for name, entry in stats.items():
-        datasets[str(name)] = {part: {"mean": [float(v) for v in entry[part]["mean"]],
-                                      "std": [float(v) for v in entry[part]["std"]]} for part in ("action", "state")}
-        if "count" in entry:
-            datasets[str(name)]["count"] = int(entry["count"])
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomically(path, json.dumps({"normalization": STATS_FORMAT, "datasets": datasets}, indent=1))
-
-
-def load_stats(paths: str | Path | Sequence[str | Path]) -> dict[str, dict]:
-    """``{data set name: entry}`` from one statistics file or several (a name may appear in only one)."""
-    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
-    merged: dict[str, dict] = {}
-    for path in paths:
-        try:
-            raw = json.loads(Path(path).read_text())
-        except (OSError, ValueError) as exc:
-            raise StatsError(f"cannot read normalisation statistics {path}: {exc}") from None
-        if not isinstance(raw, dict) or raw.get("normalization") != STATS_FORMAT or not isinstance(
-                raw.get("datasets"), dict):
-            raise StatsError(f"{path} is not a statistics file (expected normalization '{STATS_FORMAT}' and "
-                             "a 'datasets' mapping)")
-        for name, entry in raw["datasets"].items():
-            if name in merged:
-                raise StatsError(f"data set '{name}' has statistics in more than one file ({path})")
-            merged[name] = entry
-    return merged
-
-
-class Normalizer:
-    """Applies per-data-set mean/std to a robot sample's action and state (see the module docstring)."""
-
-    def __init__(self, stats: Mapping[str, Mapping], cfg: ModelConfig):
-        self.tables = {}
-        dims = {"action": cfg.action.action_dim, "state": cfg.action.state_dim}
-        for name, entry in stats.items():
-            table = {}
-            for part, dim in dims.items():
-                try:
-                    mean = torch.tensor(entry[part]["mean"], dtype=torch.float32)
-                    std = torch.tensor(entry[part]["std"], dtype=torch.float32)
-                except (KeyError, TypeError, ValueError) as exc:
-                    raise StatsError(f"statistics of data set '{name}' lack {part} mean/std ({exc})") from None
-                if mean.shape != (dim,) or std.shape != (dim,):
-                    raise StatsError(f"statistics of data set '{name}': {part} mean/std must have {dim} entries, "
-                                     f"got {list(mean.shape)} and {list(std.shape)}")
-                if not (torch.isfinite(mean).all() and torch.isfinite(std).all()) or (std < 0).any():
-                    raise StatsError(f"statistics of data set '{name}': {part} mean/std must be finite, std >= 0")
-                table[part] = (mean, torch.where(std < MIN_STD, torch.ones_like(std), std))
-            self.tables[name] = table
-
-    def moments(self, dataset: str | None = None) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
-        """``{'action' | 'state': (mean, std)}`` of ``dataset``, which may be left out when there is only one."""
-        if dataset is None:
-            if len(self.tables) != 1:
-                raise StatsError(f"the statistics cover {len(self.tables)} data sets "
-                                 f"({', '.join(sorted(self.tables)) or 'none'}); name one")
-            dataset = next(iter(self.tables))
-        if dataset not in self.tables:
-            raise StatsError(f"no normalisation statistics for data set '{dataset}' (statistics cover: "
-                             f"{', '.join(sorted(self.tables)) or 'nothing'})")
-        return self.tables[dataset]
-
-    def __call__(self, sample: dict) -> dict:
-        for part, (mean, std) in self.moments(sample["meta"]["dataset"]).items():
-            if part in sample:
-                sample[part] = (sample[part] - mean) / std
-        return sample
-
-
-def resolve_stats(stats) -> dict | None:
-    """None, a statistics file, a list of them, or an already loaded mapping."""
-    if stats is None or isinstance(stats, Mapping):
-        return None if stats is None else dict(stats)
-    if isinstance(stats, (str, Path)) and not str(stats):
-        return None
-    return load_stats(stats)
-
-
 # ----------------------------------------------------------------------------------------------------------- reading
-
-class _Tail:
-    """A stream read through, counting its bytes and keeping the last ``KEEP`` of them (to check a tar's end)."""
-
-    KEEP = 64 * 1024
-
-    def __init__(self, stream):
-        self.stream, self.count, self.kept, self.chunks = stream, 0, 0, deque()
-
-    def read(self, size: int = -1) -> bytes:
-        data = self.stream.read(size)
-        if data:
-            self.count += len(data)
-            self.chunks.append(data)
-            self.kept += len(data)
-            while self.kept - len(self.chunks[0]) >= self.KEEP:
-                self.kept -= len(self.chunks.popleft())
-        return data
-
-    def has_end_marker(self, offset: int) -> bool:
-        """Whether the two zero blocks of a tar end-of-archive marker start at ``offset`` (reading on to them)."""
-        while self.count < offset + 2 * tarfile.BLOCKSIZE and self.read(offset + 2 * tarfile.BLOCKSIZE - self.count):
-            pass
-        data = b"".join(self.chunks)
-        first = self.count - len(data)
-        if offset < first:
-            raise RuntimeError(f"tar offset {offset} lies before the kept tail ({first}..{self.count})")
-        tail = data[offset - first: offset - first + 2 * tarfile.BLOCKSIZE]
-        return len(tail) == 2 * tarfile.BLOCKSIZE and not tail.strip(b"\0")
-
-
-def iter_shard(path: str, start: int = 0,
-               keep: Callable[[int], bool] | None = None) -> Iterator[tuple[int, str | None, dict | None, str | None]]:
-    """The sample groups of one shard in order, as ``(ordinal, key, members, error)``, from ordinal ``start`` on.
-
-    ``path`` is a local path or a URL (:mod:`awam_dist.data.urls`); the shard is read once, front to
-    back, as a stream. ``members`` maps a member suffix (``rgb.npy``) to its bytes; it is None, and no
-    data is kept, for a group that ``keep(ordinal)`` rejects. ``error`` is set for a group the shard's
-    truncation or corruption cut off or made doubtful (the last group before the damage). Raises
-    :class:`ShardUnreadable` (on the first ``next``) when the shard does not open as a tar archive.
-    """
-    try:
-        stream = open_shard(path)
-    except Exception as exc:  # OSError, ValueError (no handler for the scheme), fsspec's own errors
-        raise ShardUnreadable(path, f"{type(exc).__name__}: {exc}") from None
-    try:
-        f = _Tail(stream)
-        try:
-            tar = tarfile.open(fileobj=f, mode="r|")
-        except (tarfile.TarError, OSError, EOFError) as exc:
-            raise ShardUnreadable(path, f"not a tar archive ({exc})") from None
-        ordinal, key, members, error, take = -1, None, None, None, False
-        damage = None
-        try:
-            for info in tar:
-                if not info.isreg():
-                    continue
-                prefix, suffix = base_plus_ext(info.name)
-                if prefix is None:
-                    continue
-                if prefix != key:
-                    if key is not None and ordinal >= start:
-                        yield ordinal, key, members if take else None, error if take else None
-                    ordinal += 1
-                    key, members, error = prefix, {}, None
-                    take = ordinal >= start and (keep is None or keep(ordinal))
-                if take:
-                    suffix = suffix.lower()
-                    if suffix in members:
-                        error = f"member '{suffix}' appears twice"
-                    else:
-                        members[suffix] = tar.extractfile(info).read()
-            if not f.has_end_marker(tar.offset):
-                damage = "the shard ends without a tar end-of-archive marker (truncated)"
-        except (tarfile.TarError, OSError, EOFError) as exc:
-            damage = f"the shard is truncated or corrupt here ({type(exc).__name__}: {exc})"
-        if key is None:  # not one sample: the damage is reported against ordinal 0
-            if damage is not None and start == 0 and (keep is None or keep(0)):
-                yield 0, "(start of shard)", None, damage
-            return
-        if ordinal >= start:
-            if damage is not None:
-                error = damage
-            yield ordinal, key, members if take else None, error if take else None
-    finally:
-        close_quietly(stream, path)
-
-
-def read_groups(path: str, ordinals: set[int]) -> dict[int, tuple[str | None, dict | None, str | None]]:
-    """Re-read the groups at ``ordinals`` of one shard (to restore a shuffle buffer)."""
-    found = {}
-    if not ordinals:
-        return found
-    last = max(ordinals)
-    try:
-        for ordinal, key, members, error in iter_shard(path, min(ordinals), lambda o: o in ordinals):
-            if ordinal in ordinals:
-                found[ordinal] = (key, members, error)
-            if ordinal >= last:
-                break
-    except ShardUnreadable as exc:
-        reason = str(exc)
-        return {o: (None, None, reason) for o in ordinals}
-    return found
-
-
-@dataclass(frozen=True)
-class SourceSpec:
-    """One data set: a name, the kind of its samples, shard patterns (globs and/or {a..b} ranges), a weight."""
-
-    name: str
-    kind: str
-    shards: tuple[str, ...]
-    weight: float = 1.0
-
-    @classmethod
-    def parse(cls, entry) -> SourceSpec:
-        """From a mapping or an object with attributes ``name``, ``kind``, ``shards`` and optional ``weight``."""
-        if isinstance(entry, SourceSpec):
-            return entry
-        get = (lambda k, d=None: entry.get(k, d)) if isinstance(entry, Mapping) else (
-            lambda k, d=None: getattr(entry, k, d))
-        name, kind, shards, weight = get("name"), get("kind"), get("shards"), get("weight", 1.0)
-        if not name or not isinstance(name, str):
-            raise ValueError(f"data source {entry!r} needs a 'name'")
-        if kind not in KINDS:
-            raise ValueError(f"data source '{name}': kind must be one of {KINDS}, got {kind!r}")
-        if isinstance(shards, (str, Path)):
-            shards = [shards]
-        if not shards:
-            raise ValueError(f"data source '{name}' needs 'shards' (a glob pattern or a list of them)")
-        weight = float(weight)
-        if not weight > 0:
-            raise ValueError(f"data source '{name}': weight must be positive, got {weight}")
-        return cls(name, kind, tuple(str(s) for s in shards), weight)
-
-    def expand(self) -> list[str]:
-        """The sorted shards (paths or URLs, see :mod:`awam_dist.data.urls`); :class:`DataSourceError` for a
-        pattern that names none."""
-        paths = set()
-        for pattern in self.shards:
-            matched = expand_pattern(pattern)
-            if not matched:
-                raise DataSourceError(f"data source '{self.name}': shard pattern {pattern} matches no file")
-            paths.update(matched)
-        return sorted(paths)
-
-
-def fingerprint(paths: Sequence[str]) -> str:
-    return hashlib.sha256("\n".join(os.path.basename(p) for p in paths).encode()).hexdigest()[:16]
-
 
 @dataclass
 class _Raw:

@@ -24,7 +24,7 @@ import glob
 import os
 from collections.abc import Sequence
 
-from awam_dist.data.shards import SourceSpec
+from awam_dist.data.specs import SourceSpec
 from awam_dist.seeding import stable_seed
 
 

@@ -65,10 +65,10 @@ from deepspeed.utils import safe_get_local_fp32_param, safe_set_local_fp32_param
 from deepspeed.utils.zero_to_fp32 import get_fp32_state_dict_from_zero_checkpoint
 
 from awam_dist.config import Config, ConfigError
-from awam_dist.distributed.verify import read_meta
-from awam_dist.distributed.engine import StepReport, freeze
 from awam_dist.distributed.env import DistEnv
+from awam_dist.distributed.interface import StepReport, freeze
 from awam_dist.distributed.parallelize import DTYPES, blocks
+from awam_dist.distributed.verify import read_meta
 from awam_dist.model.awam import AffordanceWAM
 from awam_dist.model.weights import StoredTensor, load_wan_weights
 from awam_dist.distributed.optim import build_schedule, implementation_flags, parameter_groups

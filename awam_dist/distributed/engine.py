@@ -1,6 +1,6 @@
-"""The FSDP2 backend behind the trainer interface (DeepSpeed's twin lives in deepspeed.py).
+"""The FSDP2 backend behind the trainer interface (DeepSpeed's twin lives in deepspeed.py), and the choice of backend.
 
-The trainer talks to an engine (the ``Engine`` protocol) through these calls:
+The trainer talks to an engine (the ``Engine`` protocol, interface.py) through these calls:
 
 - ``micro_step(batch, scale, pending, runs, **loss_kwargs)``: forward (the model's loss) and
   backward of one micro-batch; ``pending`` names the parts of the model ('world', 'action',
@@ -32,10 +32,7 @@ it, which matters for the Action Expert when the step's last micro-batch is a hu
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
 
 import torch
 import torch.distributed.checkpoint as dcp
@@ -44,6 +41,7 @@ from safetensors import safe_open
 from awam_dist.config import Config, ConfigError
 from awam_dist.distributed.checkpoint import ModelState, OptimizerState, model_checkpoint, verified_init
 from awam_dist.distributed.env import DistEnv
+from awam_dist.distributed.interface import Engine, StepReport, freeze
 from awam_dist.distributed.parallelize import (DTYPES, copy_into_shard, fsdp_groups, fsdp_units, load_pretrained,
                                                materialise, parallelize)
 from awam_dist.distributed.optim import build_optimizer, build_schedule, fused_step_local, local_shard
@@ -51,43 +49,6 @@ from awam_dist.model.awam import AffordanceWAM
 from awam_dist.model.weights import backbone_names
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class StepReport:
-    grad_norm: float | torch.Tensor  # global L2 norm before clipping (nan/inf when the step was skipped for it)
-    skipped: bool | torch.Tensor  # a 0-dim device tensor when decided on the device (not read here)
-    lr: float  # the learning rate this step used
-
-
-class Engine(Protocol):
-    """What the trainer needs from a backend: FSDP2Engine below, DeepSpeedEngine in deepspeed.py."""
-
-    model: torch.nn.Module  # called as model(batch, **loss_kwargs) -> dict of loss terms
-    module: AffordanceWAM  # the model itself, for shapes and calls other than the loss
-    native_save: Callable[[Path], None] | None  # a backend's own checkpoint files, beside the DCP entries
-    native_load: Callable[[Path], None] | None
-
-    def load_model_weights(self, path: str) -> None: ...
-
-    def micro_step(self, batch: dict, scale: float, pending: frozenset[str] = frozenset(),
-                   runs: frozenset[str] = frozenset({"world", "action", "codec"}),
-                   **loss_kwargs) -> dict[str, torch.Tensor]: ...
-
-    def optimizer_step(self, skip: bool | torch.Tensor = False) -> StepReport: ...
-
-    def checkpoint_states(self, trainable_only: bool = False) -> dict: ...
-
-
-def freeze(model: torch.nn.Module, prefixes: list[str]) -> None:
-    """Turn off gradients for every parameter under the given module names (Stage II: 'world', 'codec')."""
-    names = dict(model.named_modules())
-    for prefix in prefixes:
-        if prefix not in names:
-            raise ConfigError(f"train.freeze names '{prefix}', which is not a module of the model; "
-                              f"top-level modules: {', '.join(n for n, _ in model.named_children())}")
-        for p in names[prefix].parameters():
-            p.requires_grad_(False)
 
 
 def global_grad_norm(params: list[torch.Tensor], device: torch.device | None = None) -> torch.Tensor:

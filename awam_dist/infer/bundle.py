@@ -36,7 +36,7 @@ from safetensors.torch import load_file, save_file
 
 from awam_dist.config import Config, load_config
 from awam_dist.data.encoders import RANDOM_MARK
-from awam_dist.data.shards import STATS_FORMAT, load_stats
+from awam_dist.data.stats import STATS_FORMAT, load_stats
 from awam_dist.files import sha256_digest as sha256
 from awam_dist.infer.sampler import SamplerConfig
 
@@ -138,7 +138,7 @@ def write_bundle(out: str | Path, *, config_yaml: str, state: dict[str, torch.Te
                  copy_encoders_below: int = DEFAULT_COPY_ENCODERS_BELOW) -> Path:
     """Write a bundle at ``out`` (see the module docstring); returns ``out``.
 
-    ``stats`` is ``{data set: entry}`` as :func:`awam_dist.data.shards.load_stats` returns it,
+    ``stats`` is ``{data set: entry}`` as :func:`awam_dist.data.stats.load_stats` returns it,
     ``encoders`` the directory with ``vae/``, ``text_encoder/``, ``tokenizer/``, ``source`` what
     the manifest records of the checkpoint (run dir, step, dtype, ...), ``control_hz`` the data
     sets' frame rates, ``card`` the README text.

@@ -33,7 +33,9 @@ from safetensors.torch import load_file
 
 from awam_dist.config import Config, load_config
 from awam_dist.data.encoders import RANDOM_MARK, FrozenEncoders, find_encoders
-from awam_dist.data.shards import DataSourceError, Normalizer, SourceSpec, StatsError, iter_shard, load_stats
+from awam_dist.data.shard_format import iter_shard
+from awam_dist.data.specs import DataSourceError, SourceSpec
+from awam_dist.data.stats import Normalizer, StatsError, load_stats
 from awam_dist.distributed.checkpoint import CONFIG, consolidated_model_state, model_checkpoint
 from awam_dist.distributed.verify import read_meta, refuse_damaged_export
 from awam_dist.infer.bundle import Bundle, is_bundle

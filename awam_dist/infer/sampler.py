@@ -89,7 +89,7 @@ class Generation:
 
 class ActionScale:
     """Normalised actions back to a data set's units: ``a * std + mean``, the (mean, std) that
-    :meth:`awam_dist.data.shards.Normalizer.moments` gives (what normalised them on load)."""
+    :meth:`awam_dist.data.stats.Normalizer.moments` gives (what normalised them on load)."""
 
     def __init__(self, mean, std):
         self.mean = torch.as_tensor(mean, dtype=torch.float32)

@@ -31,7 +31,9 @@ from PIL import Image, ImageDraw
 from awam_dist.config import Config, ModelConfig
 from awam_dist.data.encoders import VideoDecoder, find_vae
 from awam_dist.data.sampler import HUMAN, ROBOT
-from awam_dist.data.shards import SourceSpec, collate, read_samples, resolve_stats
+from awam_dist.data.shards import collate, read_samples
+from awam_dist.data.specs import SourceSpec
+from awam_dist.data.stats import resolve_stats
 from awam_dist.data.subset import holdout_split
 from awam_dist.data.synthetic import sample_noise
 from awam_dist.data.targets import jet

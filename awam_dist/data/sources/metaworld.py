@@ -18,7 +18,7 @@ Choices (MetaWorld 3.x, MuJoCo; rendering needs ``MUJOCO_GL=osmesa`` without a d
   orientation is fixed, so it is stored as ``(dx, dy, dz, 0, 0, 0, grip)``. The state is
   ``(x, y, z, 0, 0, 0, gripper opening)`` from the observation's hand position and finger
   distance. The zero dimensions have std 0 in the statistics, so normalisation only
-  centres them (see shards.py).
+  centres them (see awam_dist/data/stats.py).
 - **Affordance annotation** per frame: the task-relevant point, the first object's position
   (MetaWorld's observation ``obs[4:7]``: puck, drawer handle, button, door handle) or, for
   reach, the goal; plus the gripper's contact region (the tool centre point) while it is
