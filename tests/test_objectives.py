@@ -197,7 +197,7 @@ def test_the_independent_pipeline_in_stage2_reads_completed_worlds_only(generato
 def test_stage2_without_predicted_samples_on_labelled_data_predicts_no_world(generator):
     from awam_dist.config import load_config
     from awam_dist.train import schedule as S
-    from awam_dist.train.trainer import loss_kwargs
+    from awam_dist.train.step import loss_kwargs
     from tests.launch import REPO
 
     cfg = load_config([REPO / "configs" / "stage2_toy.yaml", REPO / "configs" / "ablations" /

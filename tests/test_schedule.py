@@ -8,7 +8,7 @@ import pytest
 from awam_dist.config import ConfigError, SamplerConfig, load_config
 from awam_dist.data.sampler import HUMAN, ROBOT, batch_kinds
 from awam_dist.train import schedule as S
-from awam_dist.train.trainer import PARTS_RUN, loss_kwargs, parts_pending
+from awam_dist.train.step import PARTS_RUN, loss_kwargs, parts_pending
 from tests.launch import REPO, TOY
 
 PAPER = REPO / "configs" / "stage1_paper.yaml"

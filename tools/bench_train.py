@@ -43,8 +43,6 @@ import torch
 
 
 from awam_dist.config import load_config  # noqa: E402
-from awam_dist.data.sampler import batch_kinds  # noqa: E402
-from awam_dist.train import schedule as curriculum  # noqa: E402
 from tools.ranks import launch_workers, worker_main  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -89,12 +87,13 @@ class PartTimer:
 
 
 def run_steps(cfg, env, steps: int, warmup: int, start_step: int) -> dict:
-    """The trainer's step, ``warmup`` + ``steps`` times from ``start_step``; mean seconds per part and step."""
+    """The trainer's step (awam_dist.train.step.TrainStep), ``warmup`` + ``steps`` times from ``start_step``; mean
+    seconds per part and step, and the last step's summed loss (``loss``: the trainer's step gives the same)."""
     from awam_dist.data.shards import ShardSource
     from awam_dist.data.synthetic import SyntheticSource
     from awam_dist.distributed.engine import build_engine
-    from awam_dist.train.flops import device_peak_flops, world_tokens
-    from awam_dist.train.trainer import loss_kwargs, micro_flops, micro_inputs, parts_pending
+    from awam_dist.train.flops import device_peak_flops
+    from awam_dist.train.step import TERMS, TrainStep
 
     torch.manual_seed(cfg.run.seed)
     engine = build_engine(cfg, env)
@@ -102,49 +101,32 @@ def run_steps(cfg, env, steps: int, warmup: int, start_step: int) -> dict:
     source = (ShardSource.from_config(cfg, engine.module, env.rank, env.world_size) if cfg.data.source == "shards"
               else SyntheticSource(cfg, engine.module, env.rank, env.world_size))
     timer = PartTimer({"root": engine.module, "world": model.world, "action": model.action}, env.device)
+    train_step = TrainStep(cfg, env, engine, source, end=start_step + warmup + steps, clock=timer.now)
     totals = dict.fromkeys(PARTS + ("step",), 0.0)
     flops = samples = tokens = 0.0
     for i in range(warmup + steps):
-        step = start_step + i
-        timed = i >= warmup
-        plan = curriculum.step_plan(cfg.schedule, step)
-        kinds = batch_kinds(cfg.run.seed, step, cfg.train.grad_accum, cfg.data.robot_fraction)
-        plans = [curriculum.micro_plan(cfg.schedule, plan, cfg.run.seed, step, micro, kind,
-                                       cfg.train.micro_batch_size, cfg.train.grad_accum, cfg.model.loss.action)
-                 for micro, kind in enumerate(kinds)]
-        part = dict.fromkeys(PARTS, 0.0)
         begin = timer.now()
-        for micro, (kind, micro_plan) in enumerate(zip(kinds, plans)):
-            t0 = timer.now()
-            batch, noise = micro_inputs(source.batch(step, micro, kind, env.device), micro_plan)
-            t1 = timer.now()
-            timer.take()
-            terms = engine.micro_step(batch, 1 / len(kinds), parts_pending([p.path for p in plans[micro + 1:]]),
-                                      noise=noise, **loss_kwargs(micro_plan, cfg))
-            t2 = timer.now()
-            forward = timer.take()
-            part["data"] += t1 - t0
-            part["world_forward"] += forward["world"]
-            part["action_forward"] += forward["action"]
-            part["other_forward"] += forward["root"] - forward["world"] - forward["action"]
-            part["backward"] += (t2 - t1) - forward["root"]
-            if timed:
-                flops += micro_flops(cfg, micro_plan, batch, terms)
-                samples += batch["rgb"].shape[0]
-                tokens += batch["rgb"].shape[0] * world_tokens(cfg.model)[0] * (micro_plan.path != "codec")
-        t3 = timer.now()
-        engine.optimizer_step()
-        part["optimiser"] = timer.now() - t3
-        if timed:
-            for name in PARTS:
-                totals[name] += part[name]
-            totals["step"] += timer.now() - begin
+        timer.take()
+        done = train_step(start_step + i)
+        forward = timer.take()  # inside the micro-batches' forward calls
+        if i < warmup:
+            continue
+        part = {"data": done.seconds["batch"], "world_forward": forward["world"], "action_forward": forward["action"],
+                "other_forward": forward["root"] - forward["world"] - forward["action"],
+                "backward": done.seconds["compute"] - forward["root"], "optimiser": done.seconds["update"]}
+        for name in PARTS:
+            totals[name] += part[name]
+        totals["step"] += timer.now() - begin
+        flops += done.flops
+        samples += cfg.train.micro_batch_size * len(done.kinds)
+        tokens += done.tokens
+    loss = float(done.sums[TERMS.index("loss")]) / (done.counts[TERMS.index("loss")] * env.world_size)
     source.close()
     mean = {name: value / steps for name, value in totals.items()}
     peak = device_peak_flops(env.device)
     mean.update(samples_per_s=samples * env.world_size / totals["step"], tokens_per_s=tokens * env.world_size
-                / totals["step"], mfu=flops / totals["step"] / peak if peak else None,
-                paths=[p.name for p in plans], world_size=env.world_size,
+                / totals["step"], mfu=flops / totals["step"] / peak if peak else None, loss=loss,
+                paths=[p.name for p in done.plans], world_size=env.world_size,
                 device=torch.cuda.get_device_name(env.device) if env.device.type == "cuda" else "cpu",
                 mem_peak_gib=torch.cuda.max_memory_allocated(env.device) / 2 ** 30 if env.device.type == "cuda"
                 else None)

@@ -126,59 +126,56 @@ def count_syncs(device: torch.device, fn) -> int:
     return sum("synchroniz" in str(w.message) for w in caught)
 
 
+class MadeAhead:
+    """A data source whose batches were made before the timing (data is not what this measures): the synthetic
+    source's batches for ``steps`` steps, served as the trainer's step asks for them."""
+
+    wait_s, bad_samples = 0.0, 0
+
+    def __init__(self, source, train_step, steps: int, device: torch.device):
+        self.batches = {}
+        for step in range(steps):
+            for micro, kind in enumerate(train_step.plans(step)[1]):
+                self.batches[step, micro] = source.batch(step, micro, kind, device)
+
+    def batch(self, step: int, micro: int, kind: str, device: torch.device) -> dict:
+        return dict(self.batches[step, micro])  # a copy: the step takes the noise out of it
+
+    def prefetch(self, step: int, micro: int, kind: str, device: torch.device) -> None:
+        pass
+
+
 def train_steps(cfg, env, steps: int, warmup: int = 2, losses: bool = False) -> dict:
-    """The trainer's step ``warmup + steps`` times (then one more, its syncs counted); tokens/s, MFU, peak memory."""
-    from awam_dist.data.sampler import batch_kinds
+    """The trainer's step (awam_dist.train.step.TrainStep) ``warmup + steps`` times, then once more with its syncs
+    counted; tokens/s, MFU, peak memory."""
     from awam_dist.data.synthetic import SyntheticSource
     from awam_dist.distributed.engine import build_engine
-    from awam_dist.train import schedule as curriculum
-    from awam_dist.train.flops import device_peak_flops, world_tokens
+    from awam_dist.train.flops import device_peak_flops
     from awam_dist.train.metrics import read_values
-    from awam_dist.train.trainer import (PARTS_RUN, finite_terms, loss_kwargs, micro_flops, micro_inputs,
-                                         parts_pending, reduce_terms_on_device)
+    from awam_dist.train.step import TERMS, TrainStep
 
     torch.manual_seed(0)
     engine = build_engine(cfg, env, initialise=False)
     random_weights(engine)
-    source = SyntheticSource(cfg, engine.module, env.rank, env.world_size)
     total = warmup + steps + 1
-    batches, flops, tokens = [], 0.0, 0
-    for step in range(total):  # made before the timing: data is not what this measures
-        kinds = batch_kinds(cfg.run.seed, step, cfg.train.grad_accum, cfg.data.robot_fraction)
-        plan = curriculum.step_plan(cfg.schedule, step)
-        plans = [curriculum.micro_plan(cfg.schedule, plan, cfg.run.seed, step, micro, kind,
-                                       cfg.train.micro_batch_size, cfg.train.grad_accum, cfg.model.loss.action)
-                 for micro, kind in enumerate(kinds)]
-        batches.append([(kind, p, *micro_inputs(source.batch(step, micro, kind, env.device), p))
-                        for micro, (kind, p) in enumerate(zip(kinds, plans))])
-    per_sample = world_tokens(cfg.model)[0]
-    history = []
-
-    def one_step(micros) -> tuple:
-        terms = []
-        for i, (kind, p, batch, noise) in enumerate(micros):
-            pending = parts_pending([m[1].path for m in micros[i + 1:]])
-            terms.append((kind, engine.micro_step(batch, 1 / len(micros), pending, PARTS_RUN[p.path], noise=noise,
-                                                  **loss_kwargs(p, cfg))))
-        sums, _ = reduce_terms_on_device(terms, env, 0)
-        report = engine.optimizer_step(skip=~finite_terms(sums))
-        return terms, sums, report
-
-    for micros in batches[:warmup]:
-        one_step(micros)
+    train_step = TrainStep(cfg, env, engine, None, end=total)
+    train_step.source = MadeAhead(SyntheticSource(cfg, engine.module, env.rank, env.world_size), train_step, total,
+                                  env.device)
+    for step in range(warmup):
+        train_step(step)
     sync(env.device)
     if env.device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(env.device)
+    history, flops, tokens = [], 0.0, 0
     start = time.perf_counter()
-    for micros in batches[warmup:warmup + steps]:
-        terms, sums, _ = one_step(micros)
-        history.append(sums[0])
-        for (_, p, batch, _), (_, t) in zip(micros, terms):
-            flops += micro_flops(cfg, p, batch, t)
-            tokens += batch["rgb"].shape[0] * per_sample
+    for step in range(warmup, warmup + steps):
+        done = train_step(step)
+        history.append(done.sums[TERMS.index("loss")])
+        flops += done.flops
+        tokens += done.tokens
     sync(env.device)
     elapsed = time.perf_counter() - start
-    syncs = count_syncs(env.device, lambda: one_step(batches[-1]))
+    syncs = count_syncs(env.device, lambda: train_step(total - 1))
     peak = device_peak_flops(env.device)
     out = {"tokens_per_s": tokens / elapsed, "mfu": flops / elapsed / peak if peak else None,
            "step_s": elapsed / steps, "syncs_per_step": syncs,

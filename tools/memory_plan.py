@@ -111,7 +111,7 @@ from awam_dist.config import load_config  # noqa: E402
 from awam_dist.data.sampler import HUMAN, ROBOT  # noqa: E402
 from awam_dist.distributed.parallelize import fsdp_groups  # noqa: E402
 from awam_dist.model.awam import AffordanceWAM  # noqa: E402
-from awam_dist.train.trainer import PARTS_RUN, parts_pending  # noqa: E402
+from awam_dist.train.step import PARTS_RUN, parts_pending  # noqa: E402
 from tools.ranks import launch_workers, worker_main  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]

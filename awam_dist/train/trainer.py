@@ -1,14 +1,12 @@
-"""The training loop, in one file: resume, then per step the SPMD micro-batch sequence, update, log, save.
+"""The training loop: resume, then per step the optimiser step, the log, validation and checkpoints.
 
-Per optimiser step the sampler names the kind of every micro-batch from (seed, step) alone
-(data/sampler.py) and the curriculum its path from (seed, step, micro) (schedule.py), so
-all ranks run the same modules in the same order: a human micro-batch calls the World
-only, a robot micro-batch the World and the Action Expert (World-only during the warmup;
-the codec alone during calibration; Stage II runs the frozen World without autograd), and
-every step checks that the ranks agreed. How gradients are reduced across
-micro-batches is the engine's business (engine.py). Loss terms are averaged over all ranks
-for the log; a non-finite loss or gradient norm skips the update (counted), and
-``train.max_skipped_in_row`` such steps in a row stop the run.
+The step itself is :class:`awam_dist.train.step.TrainStep` (the SPMD micro-batch sequence and
+the update): a human micro-batch calls the World only, a robot micro-batch the World and the
+Action Expert (World-only during the warmup; the codec alone during calibration; Stage II runs
+the frozen World without autograd), and every step's log read checks that the ranks agreed. How
+gradients are reduced across micro-batches is the engine's business (engine.py). Loss terms are
+averaged over all ranks for the log; a non-finite loss or gradient norm skips the update
+(counted), and ``train.max_skipped_in_row`` such steps in a row stop the run.
 
 No host syncs inside a step: loss terms are reduced on the device, the skip is decided there
 (engine.optimizer_step with a device flag), and the host reads the step's values (terms, norm,
@@ -29,16 +27,12 @@ import json
 import logging
 import os
 import signal
-from contextlib import nullcontext
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
-import torch.distributed as dist
 
 from awam_dist.config import Config, ConfigError, load_config, to_yaml
-from awam_dist.data.batches import bucket_text, text_buckets
-from awam_dist.data.sampler import HUMAN, ROBOT, batch_kinds
 from awam_dist.data.shards import ShardSource
 from awam_dist.data.synthetic import SyntheticSource
 from awam_dist.distributed.checkpoint import (
@@ -59,15 +53,15 @@ from awam_dist.distributed.engine import build_engine
 from awam_dist.distributed.env import DistEnv
 from awam_dist.distributed.verify import DamagedCheckpoint, read_meta, refuse_damaged_export, verify_checkpoint
 from awam_dist.train import schedule as curriculum
-from awam_dist.train.flops import device_peak_flops, micro_batch_flops, world_tokens
+from awam_dist.train.flops import device_peak_flops
 from awam_dist.train.metrics import HostReads, MetricsWriter, StepTimer, event_seconds, peak_memory_bytes, read_values
+from awam_dist.train.step import TrainStep, terms_from_values
 from awam_dist.train.validation import Validator, validation_sources
 
 log = logging.getLogger(__name__)
 
-TERMS = ("loss", "loss_rgb", "loss_afd", "loss_heat", "loss_rec", "loss_action", "rec_zero", "afd_latent_rms")
+__all__ = ["TooManySkippedSteps", "TrainerState", "train"]
 CALIBRATED = 0.5  # a calibrated codec's reconstruction MSE is below this fraction of an all-zero output's
-COSTS = ("predicted_world_s",)  # summed over a step's micro-batches (then averaged over ranks)
 
 
 def check_calibration(row: dict) -> None:
@@ -112,103 +106,6 @@ def inject_fault(step: int, env: DistEnv) -> None:
     if env.rank == int(os.environ.get("AWAM_FAULT_RANK", env.world_size - 1)):
         log.warning("AWAM_FAULT_AT_STEP=%s: rank %d kills itself", at, env.rank)
         os.kill(os.getpid(), signal.SIGKILL)
-
-
-# The model parts that hold gradients after a micro-batch of each path (schedule.py) or kind (its default path).
-# The SPMD rule: human micro-batches never call the Action Expert. Stage II's World runs without gradients.
-_WORLD, _JOINT = frozenset({"world", "codec"}), frozenset({"world", "action", "codec"})
-PARTS_RUN = {curriculum.CODEC_ONLY: frozenset({"codec"}), curriculum.WORLD_ONLY: _WORLD, curriculum.JOINT: _JOINT,
-             curriculum.FIXED: _JOINT, curriculum.STAGE2: frozenset({"action"}), HUMAN: _WORLD, ROBOT: _JOINT}
-
-
-def parts_pending(later: list[str]) -> frozenset[str]:
-    """Model parts that a later micro-batch of the step (given by its path or kind) runs."""
-    return frozenset().union(*(PARTS_RUN[name] for name in later))
-
-
-def next_micro(cfg: Config, step: int, micro: int, kinds: list[str], end: int) -> tuple[int, int, str] | None:
-    """(step, micro, kind) of the micro-batch after ``micro`` of ``step`` (whose kinds are ``kinds``), None at the end:
-    what the data source prefetches while this one computes."""
-    if micro + 1 < len(kinds):
-        return step, micro + 1, kinds[micro + 1]
-    if step + 1 < end:
-        return step + 1, 0, batch_kinds(cfg.run.seed, step + 1, cfg.train.grad_accum, cfg.data.robot_fraction)[0]
-    return None
-
-
-def fills_affordance(cfg: Config) -> bool:
-    """Stage II makes afd/heat labels from a predicted World for every micro-batch: decided from the config
-    (a robot source with ``has_affordance: false``), never from a batch, so every rank runs the same modules."""
-    return any(s.kind == ROBOT and not s.has_affordance for s in cfg.data.sources)
-
-
-def loss_kwargs(plan: curriculum.MicroPlan, cfg: Config) -> dict:
-    """The model objective and options for one micro-batch's path."""
-    steps, shift = curriculum.predicted_world_schedule(cfg.schedule, cfg.sampler)
-    predicted_world = {"predicted_world_steps": steps, "predicted_world_shift": shift}
-    if plan.path == curriculum.CODEC_ONLY:
-        return {"objective": "calibration"}
-    if plan.path == curriculum.WORLD_ONLY:
-        return {}
-    if plan.path == curriculum.STAGE2:
-        inference_times = cfg.schedule.stage2_action_times == "inference"
-        return {"objective": "adaptation", "predicted_samples": plan.predicted_samples, **predicted_world,
-                "lambda_action": plan.lambda_action, "fill_affordance": fills_affordance(cfg),
-                "refinement": (cfg.sampler.refine_strength, cfg.sampler.action_shift) if inference_times else None}
-    return {"action_path": plan.path, "sync_tau": plan.sync_tau, "lambda_action": plan.lambda_action,
-            "condition": "predicted" if plan.predicted else "clean", **predicted_world}
-
-
-def micro_inputs(batch: dict, plan: curriculum.MicroPlan) -> tuple[dict, dict]:
-    """(model inputs, noise draws) of one micro-batch; a path without the Action Expert drops action and state."""
-    noise = batch.pop("noise")
-    if plan.path in (curriculum.WORLD_ONLY, curriculum.CODEC_ONLY):
-        batch.pop("action", None)
-        batch.pop("state", None)
-    return batch, noise
-
-
-def micro_flops(cfg: Config, plan: curriculum.MicroPlan, batch: dict, terms: dict) -> float:
-    """Model FLOPs of one micro-batch on this rank (flops.py), with the predicted Worlds it made."""
-    return micro_batch_flops(cfg.model, plan.name, batch["text"].shape[1], batch["rgb"].shape[0],
-                             int(terms.get("predicted_world_samples", 0)),
-                             curriculum.predicted_world_schedule(cfg.schedule, cfg.sampler)[0],
-                             world_trained="world" not in cfg.train.freeze)
-
-
-def reduce_terms_on_device(terms: list[tuple[str, dict[str, torch.Tensor]]], env: DistEnv, bad_samples: int
-                           ) -> tuple[torch.Tensor, list[int]]:
-    """Sums over all ranks and micro-batches of every term, then 'bad_samples', then the SPMD guard (2 values), as
-    one float64 device tensor (nothing read by the host), and each term's micro-batch count (known on the host)."""
-    zero = torch.zeros((), dtype=torch.float64, device=env.device)
-    names = TERMS + COSTS
-    sums = torch.stack([sum((micro[name].double() for _, micro in terms if name in micro), zero) for name in names]
-                       + [zero + bad_samples])
-    counts = [sum(name in micro for _, micro in terms) for name in names]
-    code = float(sum(2 ** i for i, (kind, _) in enumerate(terms) if kind == ROBOT))
-    guard = torch.stack([zero + code, zero - code])  # made on the device: no host-to-device copy (a sync on CUDA)
-    dist.all_reduce(sums)
-    dist.all_reduce(guard, op=dist.ReduceOp.MAX)
-    return torch.cat([sums, guard]), counts
-
-
-def finite_terms(sums: torch.Tensor) -> torch.Tensor:
-    """Device bool: every loss term this step computed is finite (decides the skip without a host read). A term
-    no micro-batch computed sums to 0, so all terms are checked at once (no index tensor to copy over)."""
-    return torch.isfinite(sums[:len(TERMS)]).all()
-
-
-def terms_from_values(values: list[float], counts: list[int], env: DistEnv) -> dict:
-    """The logged means of :func:`reduce_terms_on_device`'s values, read on the host: over all ranks and
-    micro-batches, loss_action over robot micro-batches only (absent if none), 'bad_samples' summed over ranks.
-    Checks the SPMD rule: a rank that ran other kinds than the rest stops every rank here with an error instead
-    of hanging in a later collective."""
-    if values[-2] != -values[-1]:
-        raise RuntimeError("ranks ran different micro-batch kinds in one step (the SPMD rule of docs/design.md#the-spmd-rule "
-                           "is broken): the kind sequence must come from data/sampler.py alone")
-    means = {name: values[i] / (counts[i] * env.world_size) for i, name in enumerate(TERMS) if counts[i]}
-    costs = {name: values[len(TERMS) + i] / env.world_size for i, name in enumerate(COSTS) if counts[len(TERMS) + i]}
-    return {**means, **costs, "bad_samples": int(values[len(TERMS) + len(COSTS)])}
 
 
 @dataclass
@@ -392,12 +289,10 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
         log.warning("checkpoint.best_metric=%s, but this run validates nothing (log.val_every, data.validation, "
                     "data.holdout): no checkpoints/best", best)
     grad_accum, batch_size = cfg.train.grad_accum, cfg.train.micro_batch_size
-    tokens_per_sample = world_tokens(cfg.model)[0]
     peak = device_peak_flops(env.device)
     end = cfg.train.stop_at or cfg.train.steps
-    buckets = text_buckets(cfg)  # static text shapes for compiled blocks
     host_reads = HostReads() if os.environ.get("AWAM_COUNT_HOST_READS") == "1" else None
-    counting = host_reads if host_reads is not None else nullcontext()
+    train_step = TrainStep(cfg, env, engine, source, end, watch=host_reads)
     pending: list[PendingStep] = []
 
     def read_pending() -> list[dict]:
@@ -429,41 +324,19 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
     while state.step < end:
         inject_fault(state.step, env)
         timer = StepTimer(env.device)
-        plan = curriculum.step_plan(cfg.schedule, state.step)
-        kinds = batch_kinds(cfg.run.seed, state.step, grad_accum, cfg.data.robot_fraction)
-        plans = [curriculum.micro_plan(cfg.schedule, plan, cfg.run.seed, state.step, micro, kind, batch_size,
-                                       grad_accum, cfg.model.loss.action, cfg.model.streams.independent_pipeline)
-                 for micro, kind in enumerate(kinds)]
-        terms, flops, tokens = [], 0.0, 0
         reads_before = host_reads.count if host_reads is not None else 0
-        waited = source.wait_s  # data wait: time blocked on the loader only
-        for micro, (kind, micro_plan) in enumerate(zip(kinds, plans)):
-            batch, noise = micro_inputs(bucket_text(source.batch(state.step, micro, kind, env.device), buckets),
-                                        micro_plan)
-            upcoming = next_micro(cfg, state.step, micro, kinds, end)
-            if upcoming is not None:  # its copy to the device overlaps this micro-batch's compute
-                source.prefetch(*upcoming, env.device)
-            pending_parts = parts_pending([p.path for p in plans[micro + 1:]])
-            with counting:
-                terms.append((kind, engine.micro_step(batch, 1 / grad_accum, pending_parts, PARTS_RUN[micro_plan.path],
-                                                      noise=noise, **loss_kwargs(micro_plan, cfg))))
-            flops += micro_flops(cfg, micro_plan, batch, terms[-1][1])
-            tokens += batch_size * tokens_per_sample * (micro_plan.path != curriculum.CODEC_ONLY)
-        data_s = source.wait_s - waited
-        with counting:
-            sums, counts = reduce_terms_on_device(terms, env, source.bad_samples)
-            checkpointer.wait_staged()  # an async save copies the parameters before they change
-            report = engine.optimizer_step(skip=~finite_terms(sums))
+        done = train_step(state.step, before_update=checkpointer.wait_staged)  # an async save copies first
         timer.stop()
         state.step += 1
+        plan, plans = done.plan, done.plans
         record = PendingStep(
-            row={"step": state.step, "stage": plan.stage, "phase": plan.phase, "kind": kinds,
+            row={"step": state.step, "stage": plan.stage, "phase": plan.phase, "kind": done.kinds,
                  "path": [p.name for p in plans]},
-            sums=sums, counts=counts, report=report, timer=timer, flops=flops, tokens=tokens, data_s=data_s,
-            prediction_events=engine.module.take_prediction_events(),
+            sums=done.sums, counts=done.counts, report=done.report, timer=timer, flops=done.flops,
+            tokens=done.tokens, data_s=done.data_s, prediction_events=engine.module.take_prediction_events(),
             host_reads=host_reads.count - reads_before if host_reads is not None else None,
             row_tail={"lambda_action": plan.lambda_action, "p_joint": plan.p_joint, "p_sync": plan.p_sync,
-                      "p_predicted_world": plan.p_predicted_world, "lr": report.lr})
+                      "p_predicted_world": plan.p_predicted_world, "lr": done.report.lr})
         if plan.phase == curriculum.ADAPTATION:
             record.row_tail["predicted_samples"] = sum(p.predicted_samples for p in plans) * env.world_size
             record.row_tail["adaptation_samples"] = grad_accum * batch_size * env.world_size

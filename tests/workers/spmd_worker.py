@@ -19,7 +19,7 @@ from awam_dist.data.synthetic import SyntheticSource
 from awam_dist.distributed.engine import FSDP2Engine
 from awam_dist.distributed.env import finish, setup
 from awam_dist.train.metrics import read_values
-from awam_dist.train.trainer import parts_pending, reduce_terms_on_device, terms_from_values
+from awam_dist.train.step import parts_pending, reduce_terms_on_device, terms_from_values
 
 
 def main() -> None:
