@@ -13,18 +13,11 @@ import pytest
 from awam_dist.distributed.checkpoint import BAD
 from awam_dist.distributed.verify import COMPLETE
 from tests.launch import STAGE1_TOY, assert_same_run, launch, metrics
+from tests.test_digests import damage
 
 pytestmark = pytest.mark.slow
 
 RUN = ("train.steps=8", "checkpoint.every=4")
-
-
-def overwrite(file, size=4096, at=None):
-    """Overwrite ``size`` bytes of ``file`` at ``at`` (its middle by default): the same size, other content."""
-    data = bytearray(file.read_bytes())
-    middle = len(data) // 2 if at is None else at
-    data[middle:middle + size] = bytes(b ^ 0x5A for b in data[middle:middle + size])
-    file.write_bytes(bytes(data))
 
 
 def largest_distcp(checkpoint):
@@ -44,13 +37,13 @@ def damaged_copy(straight, tmp_path, what):
     newest = run / "checkpoints" / "step_00000008"
     if what == "data":  # tensor bytes: DCP would load them without a word
         target = largest_distcp(newest)
-        overwrite(target)
+        damage(target)
     elif what == "data-header":  # the first item's zip header: DCP fails on it (the crash of issue 34)
         target = largest_distcp(newest)
-        overwrite(target, size=64, at=0)
+        damage(target, at=0, size=64)
     elif what == "metadata":
         target = newest / ".metadata"
-        overwrite(target)
+        damage(target)
     else:  # complete.json, still valid JSON: a digest it records changed by one character
         target = newest / COMPLETE
         meta = json.loads(target.read_text())
@@ -91,7 +84,7 @@ def test_the_toy_stage1_run_resumes_from_step_4_after_its_step_8_is_damaged(toy_
     straight, damaged = tmp_path / "straight", tmp_path / "damaged"
     launch(2, straight, *toy, config=STAGE1_TOY)
     shutil.copytree(straight, damaged)
-    overwrite(largest_distcp(damaged / "checkpoints" / "step_00000008"))
+    damage(largest_distcp(damaged / "checkpoints" / "step_00000008"))
     proc = launch(2, damaged, *toy, "run.resume=auto", config=STAGE1_TOY)
     assert "step_00000004 at step 4" in proc.stderr and "failed verification" in proc.stderr
     assert_same_run(damaged, straight)

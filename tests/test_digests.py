@@ -45,7 +45,7 @@ def save(run, step, score=None, **cfg):
 
 
 def damage(file, at=None, size=4096):
-    """Overwrite ``size`` bytes in the middle of ``file`` (the same size, other content)."""
+    """Overwrite ``size`` bytes of ``file`` at ``at`` (its middle by default): the same size, other content."""
     data = bytearray(file.read_bytes())
     at = len(data) // 2 if at is None else at
     data[at:at + size] = bytes(b ^ 0xA5 for b in data[at:at + size])

@@ -132,10 +132,12 @@ class MadeAhead:
 
     wait_s, bad_samples = 0.0, 0
 
-    def __init__(self, source, train_step, steps: int, device: torch.device):
+    def __init__(self, source, cfg, steps: int, device: torch.device):
+        from awam_dist.train.step import step_plans
+
         self.batches = {}
         for step in range(steps):
-            for micro, kind in enumerate(train_step.plans(step)[1]):
+            for micro, kind in enumerate(step_plans(cfg, step)[1]):
                 self.batches[step, micro] = source.batch(step, micro, kind, device)
 
     def batch(self, step: int, micro: int, kind: str, device: torch.device) -> dict:
@@ -158,9 +160,8 @@ def train_steps(cfg, env, steps: int, warmup: int = 2, losses: bool = False) -> 
     engine = build_engine(cfg, env, initialise=False)
     random_weights(engine)
     total = warmup + steps + 1
-    train_step = TrainStep(cfg, env, engine, None, end=total)
-    train_step.source = MadeAhead(SyntheticSource(cfg, engine.module, env.rank, env.world_size), train_step, total,
-                                  env.device)
+    made = MadeAhead(SyntheticSource(cfg, engine.module, env.rank, env.world_size), cfg, total, env.device)
+    train_step = TrainStep(cfg, env, engine, made, end=total)
     for step in range(warmup):
         train_step(step)
     sync(env.device)

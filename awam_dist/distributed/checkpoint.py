@@ -353,8 +353,8 @@ class Checkpointer:
         metric = self.cfg.best_metric
         if not metric:
             return
-        scored = [(read_meta(p)["score"][metric], p) for p in self._steps()
-                  if completeness_problem(p) is None and metric in read_meta(p).get("score", {})]
+        scored = [(read_meta(p)["score"][metric], p) for p in self.complete_steps()
+                  if metric in read_meta(p).get("score", {})]
         scored = [(value, p) for value, p in scored if value is not None and value == value]  # not NaN
         if not scored:
             (self.root / BEST).unlink(missing_ok=True)
@@ -378,7 +378,7 @@ class Checkpointer:
         return self.root / json.loads(file.read_text())["checkpoint"] if file.is_file() else None
 
     def _prune(self) -> None:
-        recent = [p for p in self._steps() if completeness_problem(p) is None][-self.cfg.keep:]
+        recent = self.complete_steps()[-self.cfg.keep:]
         keep = set(recent) | {p for p in (self.best(),) if p is not None}
         oldest_kept = min(recent) if recent else None
         for p in self._steps():
@@ -541,8 +541,7 @@ def model_checkpoint(path: str | Path, verify: bool = True) -> Path:
         source = complete[-1]
     elif not source.is_dir():
         raise ValueError(f"{source} is not a checkpoint or run directory")
-    problem = completeness_problem(source)
-    if problem:
+    elif problem := completeness_problem(source):
         raise ValueError(f"{source} is not a complete checkpoint: {problem}")
     if verify:
         refuse_damaged(source)

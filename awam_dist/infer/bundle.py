@@ -222,6 +222,7 @@ class Bundle:
     root: Path
     manifest: dict
     cfg: Config
+    hashed: bool = False  # every file of the manifest, the copied encoders' too, was checked by its SHA-256
 
     @classmethod
     def open(cls, root: str | Path, verify: bool = True) -> Bundle:
@@ -234,7 +235,7 @@ class Bundle:
         if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
             raise BundleError(f"{root / MANIFEST} is not a policy bundle manifest of format {FORMAT}")
         _check_files(root, manifest["files"], f"bundle {root}", hashes=verify)
-        return cls(root, manifest, load_config(root / CONFIG))
+        return cls(root, manifest, load_config(root / CONFIG), hashed=verify)
 
     def weights(self) -> dict[str, torch.Tensor]:
         return load_weights(self.root)
@@ -264,8 +265,8 @@ class Bundle:
                 candidates.append(Path(entry["source"]))
             problems = []
             for path in candidates:
-                try:
-                    _check_files(path, entry["files"], f"encoder {name}", hashes=True)
+                try:  # a copied component's files are the bundle's own: hashed already when it opened
+                    _check_files(path, entry["files"], f"encoder {name}", hashes=not (entry["copied"] and self.hashed))
                 except BundleError as exc:
                     problems.append(str(exc))
                     continue

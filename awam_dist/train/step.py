@@ -28,8 +28,8 @@ from awam_dist.distributed.env import DistEnv
 from awam_dist.train import schedule as curriculum
 from awam_dist.train.flops import micro_batch_flops, world_tokens
 
-# What tools may use: the step itself, and which model parts a micro-batch runs (tools/memory_plan.py).
-__all__ = ["PARTS_RUN", "TERMS", "StepResult", "TrainStep", "parts_pending"]
+# What tools may use: the step itself, its plans, and which model parts a micro-batch runs (tools/memory_plan.py).
+__all__ = ["PARTS_RUN", "TERMS", "StepResult", "TrainStep", "parts_pending", "step_plans"]
 
 TERMS = ("loss", "loss_rgb", "loss_afd", "loss_heat", "loss_rec", "loss_action", "rec_zero", "afd_latent_rms")
 
@@ -134,6 +134,17 @@ def terms_from_values(values: list[float], counts: list[int], env: DistEnv) -> d
     return {**means, **costs, "bad_samples": int(values[len(TERMS) + len(COSTS)])}
 
 
+def step_plans(cfg: Config, step: int) -> tuple[curriculum.StepPlan, list[str], list[curriculum.MicroPlan]]:
+    """Step ``step``'s plan, its micro-batch kinds and their paths: functions of (config, seed, step) alone."""
+    plan = curriculum.step_plan(cfg.schedule, step)
+    kinds = batch_kinds(cfg.run.seed, step, cfg.train.grad_accum, cfg.data.robot_fraction)
+    plans = [curriculum.micro_plan(cfg.schedule, plan, cfg.run.seed, step, micro, kind,
+                                   cfg.train.micro_batch_size, cfg.train.grad_accum, cfg.model.loss.action,
+                                   cfg.model.streams.independent_pipeline)
+             for micro, kind in enumerate(kinds)]
+    return plan, kinds, plans
+
+
 @dataclass
 class StepResult:
     """What one step did: its plans on the host, its loss sums and engine report on the device."""
@@ -170,21 +181,10 @@ class TrainStep:
         self.buckets = text_buckets(cfg)  # static text shapes for compiled blocks
         self.tokens_per_sample = world_tokens(cfg.model)[0]
 
-    def plans(self, step: int) -> tuple[curriculum.StepPlan, list[str], list[curriculum.MicroPlan]]:
-        """The step's plan, its micro-batch kinds and their paths: functions of (config, seed, step) alone."""
-        cfg = self.cfg
-        plan = curriculum.step_plan(cfg.schedule, step)
-        kinds = batch_kinds(cfg.run.seed, step, cfg.train.grad_accum, cfg.data.robot_fraction)
-        plans = [curriculum.micro_plan(cfg.schedule, plan, cfg.run.seed, step, micro, kind,
-                                       cfg.train.micro_batch_size, cfg.train.grad_accum, cfg.model.loss.action,
-                                       cfg.model.streams.independent_pipeline)
-                 for micro, kind in enumerate(kinds)]
-        return plan, kinds, plans
-
     def __call__(self, step: int, before_update: Callable[[], None] | None = None) -> StepResult:
         """Step ``step``; ``before_update`` runs right before the parameters change (an async save's staging)."""
         cfg, env, engine, source = self.cfg, self.env, self.engine, self.source
-        plan, kinds, plans = self.plans(step)
+        plan, kinds, plans = step_plans(cfg, step)
         clock = self.clock or (lambda: 0.0)
         seconds = dict.fromkeys(("batch", "compute", "update"), 0.0)
         terms, flops, tokens = [], 0.0, 0
