@@ -20,6 +20,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tools"))
 import eval_metaworld as ev  # noqa: E402
 
+from awam_dist.data.sources.metaworld import RecordSettings  # noqa: E402
+from awam_dist.eval.metaworld_loop import find_build, recorded_settings  # noqa: E402
+
 STAGE2_TOY = REPO / "configs" / "stage2_toy.yaml"
 NO_AFFORDANCE_LAYER = REPO / "configs" / "ablations" / "no_affordance.yaml"
 
@@ -80,12 +83,12 @@ def test_eval_reads_the_recorded_steps_per_frame_and_camera(tmp_path):
     (data / "val" / "robot").mkdir(parents=True)
     (data / "build.json").write_text(json.dumps({"steps_per_frame": 2, "robot_camera": "corner2",
                                                  "model": {"image": [64, 64]}}))
-    build = ev.find_build(data / "val" / "robot")
+    build = find_build(data / "val" / "robot")
     assert build == data / "build.json"
-    settings = ev.recorded_settings(ev.RecordSettings(height=64, width=64), build)
+    settings = recorded_settings(RecordSettings(height=64, width=64), build)
     assert (settings.steps_per_frame, settings.robot_camera) == (2, "corner2")
     with pytest.raises(SystemExit, match="128 x 128"):
-        ev.recorded_settings(ev.RecordSettings(height=128, width=128), build)
+        recorded_settings(RecordSettings(height=128, width=128), build)
     args = ev.parse(["--checkpoint", "x", "--data", str(data), "--out", str(tmp_path / "e.json")])
     assert args.data == data
 

@@ -1,4 +1,5 @@
-"""The policy benchmark's pieces (tools/bench_policy.py): parallel builds, baselines, report, table, plot.
+"""The policy benchmark's pieces (awam_dist/eval/, run by tools/bench_policy.py): parallel builds, baselines,
+report, table, plot.
 
 The whole pipeline at its tiny preset (data with parallel builder parts, both variants through Stage I + II,
 open- and closed-loop evaluation) takes about 1.5 minutes on 2 cores and runs in CI (marked slow), so that the
@@ -19,24 +20,27 @@ import pytest
 import torch
 
 from awam_dist.config import load_config
+from awam_dist.data.targets import peak_distances
+from awam_dist.eval import baselines, benchmark, jobs, metrics
+from awam_dist.eval import benchmark_runs as runs
+from awam_dist.eval import report as bench_report
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tools"))
 import bench_policy as bp  # noqa: E402
 
-
 # ------------------------------------------------------------------ (d) parallel builds, one thread each
 
 def test_the_benchmark_builds_in_parts_with_one_thread_each(tmp_path):
     args = bp.parse(["--out", str(tmp_path), "--jobs", "3"])
-    commands = bp.build_commands(args)
+    commands = runs.build_commands(args)
     assert [c[c.index("--part") + 1] for c, _, _ in commands] == ["0/3", "1/3", "2/3"]
     for cmd, env, log in commands:
         assert env["OMP_NUM_THREADS"] == env["MKL_NUM_THREADS"] == "1" and "--toy" in cmd
         assert cmd[cmd.index("--out") + 1] == str(tmp_path / "data")
         # episodes long enough that clips' current frames reach the scripted expert's successes (frame 23)
         assert cmd[cmd.index("--frames") + 1] == "40"
-    assert bp.units_total(args) == 4 * (args.episodes // 2 + 1)  # 2 episodes a shard, 1 held-out unit per task
+    assert runs.units_total(args) == 4 * (args.episodes // 2 + 1)  # 2 episodes a shard, 1 held-out unit per task
 
 
 # ------------------------------------------------------------------ the benchmark's pieces
@@ -58,54 +62,55 @@ def test_baselines_and_peak_errors(tmp_path):
     rng = np.random.default_rng(0)
     tasks = ["reach-v3", "push-v3"]
     clips = _clips(40, tasks, rng)
-    ridge = bp.Ridge(clips, tasks, lam=1e-6)
-    assert bp.mse(ridge.predict(clips), bp.actions(clips)) < 1e-6  # the target is linear in (state, task)
-    assert np.allclose(ridge.predict_one(clips[0]["state"].numpy(), "reach-v3"), bp.actions(clips[:1])[0], atol=1e-4)
+    ridge = baselines.Ridge(clips, tasks, lam=1e-6)
+    assert metrics.mse(ridge.predict(clips), baselines.actions(clips)) < 1e-6  # the target is linear in (state, task)
+    assert np.allclose(ridge.predict_one(clips[0]["state"].numpy(), "reach-v3"), baselines.actions(clips[:1])[0],
+                       atol=1e-4)
     # on latents: the target also moves with the history latent's first entry, which the state-only ridge cannot see
     for c in clips:
         c["rgb"] = torch.tensor(rng.normal(size=(2, 3, 2, 2)), dtype=torch.float32)  # [C, slots, h, w]
         c["action"] = c["action"] + 2.0 * c["rgb"][0, 0, 0, 0]
         c["meta"]["episode"] = f"{c['meta']['task']}-{rng.integers(8)}"
-    seeing, blind = bp.Ridge(clips, tasks, history=1), bp.Ridge(clips, tasks)
-    assert seeing.lam in bp.RIDGE_LAMBDAS and bp.mse(seeing.predict(clips), bp.actions(clips)) < 0.05
-    assert bp.mse(blind.predict(clips), bp.actions(clips)) > 1.0
+    seeing, blind = baselines.Ridge(clips, tasks, history=1), baselines.Ridge(clips, tasks)
+    assert seeing.lam in baselines.RIDGE_LAMBDAS and metrics.mse(seeing.predict(clips), baselines.actions(clips)) < 0.05
+    assert metrics.mse(blind.predict(clips), baselines.actions(clips)) > 1.0
     one = seeing.predict_one(clips[0]["state"].numpy(), clips[0]["meta"]["task"], clips[0]["rgb"].numpy())
     assert np.allclose(one, seeing.predict(clips[:1])[0])
     # a fit is named by what it reads (the scores' cache key), not by its weights' rounding
-    assert bp.Ridge(clips, tasks, history=1).fit_key == seeing.fit_key
-    assert len({seeing.fit_key, blind.fit_key, bp.Ridge(clips[1:], tasks).fit_key}) == 3
+    assert baselines.Ridge(clips, tasks, history=1).fit_key == seeing.fit_key
+    assert len({seeing.fit_key, blind.fit_key, baselines.Ridge(clips[1:], tasks).fit_key}) == 3
     # kept by its key: a second fit of the same inputs reads the first's weights, another fit makes its own file
-    kept = bp.Ridge(clips, tasks, history=1, cache=tmp_path)
+    kept = baselines.Ridge(clips, tasks, history=1, cache=tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == [f"{seeing.fit_key}.npz"]
     with np.load(tmp_path / f"{seeing.fit_key}.npz", allow_pickle=False) as saved:
         saved_w = saved["w"].copy()
     np.savez(tmp_path / f"{seeing.fit_key}.npz", lam=np.float64(kept.lam), w=saved_w + 1.0)  # marks the file
-    assert np.array_equal(bp.Ridge(clips, tasks, history=1, cache=tmp_path).w, saved_w + 1.0)
-    bp.Ridge(clips, tasks, cache=tmp_path)
+    assert np.array_equal(baselines.Ridge(clips, tasks, history=1, cache=tmp_path).w, saved_w + 1.0)
+    baselines.Ridge(clips, tasks, cache=tmp_path)
     assert len(list(tmp_path.iterdir())) == 2 and np.allclose(kept.w, seeing.w)
-    folds = bp.episode_folds(clips, 3)
+    folds = baselines.episode_folds(clips, 3)
     for name in {c["meta"]["episode"] for c in clips}:  # an episode's clips share one fold
         assert len({f for f, c in zip(folds, clips) if c["meta"]["episode"] == name}) == 1
     # fewer episodes than folds (the tiny preset): the empty folds score nothing, and no penalty is NaN-chosen
     for c in clips:
         c["meta"]["episode"] = f"{c['meta']['task']}-0"
     with np.errstate(all="raise"):
-        assert bp.Ridge(clips, tasks, history=1).lam in bp.RIDGE_LAMBDAS
-        assert bp.Ridge(clips[:1], tasks[:1]).lam == 1.0  # one episode: nothing to hold out
-    means = bp.task_means(clips, tasks)
+        assert baselines.Ridge(clips, tasks, history=1).lam in baselines.RIDGE_LAMBDAS
+        assert baselines.Ridge(clips[:1], tasks[:1]).lam == 1.0  # one episode: nothing to hold out
+    means = baselines.task_means(clips, tasks)
     assert means["push-v3"].shape == (12, 7)
-    assert bp.mse(np.stack([means[bp.task_of(c)] for c in clips]), bp.actions(clips)) > 0.5
-    fields = bp.mean_fields(clips, tasks)
-    assert bp.peak_error(fields["push-v3"], clips[1]["afd"].numpy(), clips[1]["meta"]["afd_valid"]) == [0.0] * 11
+    assert metrics.mse(np.stack([means[metrics.task_of(c)] for c in clips]), baselines.actions(clips)) > 0.5
+    fields = baselines.mean_fields(clips, tasks)
+    assert peak_distances(fields["push-v3"], clips[1]["afd"].numpy(), clips[1]["meta"]["afd_valid"]) == [0.0] * 11
     shifted = np.roll(clips[1]["afd"].numpy(), 4, axis=2)  # 4 px to the right
-    assert bp.peak_error(shifted, clips[1]["afd"].numpy(), [True] * 12) == [4.0] * 12
+    assert peak_distances(shifted, clips[1]["afd"].numpy(), [True] * 12) == [4.0] * 12
     # by task: push's fields predicted 4 px off, reach's exactly; the frames without a field are not scored
-    predicted = [np.roll(c["afd"].numpy(), 4 * (bp.task_of(c) == "push-v3"), axis=2) for c in clips]
-    scores = bp.afd_scores(clips, predicted)
+    predicted = [np.roll(c["afd"].numpy(), 4 * (metrics.task_of(c) == "push-v3"), axis=2) for c in clips]
+    scores = metrics.afd_scores(clips, predicted)
     assert scores["afd_peak_error_tasks_px"] == {"reach-v3": 0.0, "push-v3": 4.0}
     assert scores["afd_frames_tasks"] == {"reach-v3": 20 * 11, "push-v3": 20 * 11}
     assert scores["afd_peak_error_px"] == 2.0 and scores["afd_peak_error_median_px"] == 2.0
-    assert bp.afd_scores(clips[:1], predicted[:1])["afd_peak_error_tasks_px"] == {"reach-v3": 0.0}
+    assert metrics.afd_scores(clips[:1], predicted[:1])["afd_peak_error_tasks_px"] == {"reach-v3": 0.0}
 
     class ShiftingCodec(torch.nn.Module):  # the fields themselves as latent; decoding moves them by `shift` px
         def __init__(self, shift):
@@ -118,8 +123,8 @@ def test_baselines_and_peak_errors(tmp_path):
         def decode(self, latent):
             return torch.roll(latent, self.shift, dims=-1)
 
-    assert bp.codec_peak_error(ShiftingCodec(0), clips[:3], batch=2) == 0.0
-    assert bp.codec_peak_error(ShiftingCodec(3), clips[:3], batch=2) == 3.0
+    assert metrics.codec_peak_error(ShiftingCodec(0), clips[:3], batch=2) == 0.0
+    assert metrics.codec_peak_error(ShiftingCodec(3), clips[:3], batch=2) == 3.0
 
 
 def test_report_table_and_plot(tmp_path):
@@ -128,7 +133,7 @@ def test_report_table_and_plot(tmp_path):
                     "scripted": {"rate": 1.0, "successes": 2, "episodes": 2, "closest_cm": 1.0}} for t in tasks}
     overall = {"policy": {"rate": 0.5, "successes": 2, "episodes": 4, "closest_cm": 4.0},
                "scripted": {"rate": 1.0, "successes": 4, "episodes": 4, "closest_cm": 1.0}}
-    cl = {v: {"tasks": cl_tasks, "overall": overall, "sampler": {}} for v in bp.VARIANTS}
+    cl = {v: {"tasks": cl_tasks, "overall": overall, "sampler": {}} for v in runs.VARIANTS}
     cl["ridge"] = {"tasks": {t: {"rate": 0.25} for t in tasks}, "overall": {"rate": 0.25}}
     cl["ridge_latents"] = {"tasks": {t: {"rate": 0.75, "closest_cm": 2.0} for t in tasks},
                            "overall": {"rate": 0.75, "closest_cm": 2.0}}
@@ -142,17 +147,19 @@ def test_report_table_and_plot(tmp_path):
           "zero": {"train": 1.0, "val": 1.0}}
     args = argparse.Namespace(tasks=tasks, preset="tiny", episodes=1, val_episodes=1, frames=20, clips_per_episode=2,
                               eval_episodes=2, eval_seed=1000, execute=4, max_frames=60, seed=0, overrides=[],
-                              variants=list(bp.VARIANTS), jobs=2, threads=None)
-    report = bp.make_report(args, ol, cl, 12.0)
+                              variants=list(runs.VARIANTS), jobs=2, threads=None)
+    report = bench_report.make_report(args, ol, cl, 12.0)
     for key, names in {"full": ["val_mse", "afd_peak_error_px", "success", "tasks"],
                        "no_affordance": ["val_mse", "success", "tasks"], "ridge": ["val_mse", "success"],
                        "task_mean": ["val_mse", "afd_peak_error_px"], "scripted": ["success"]}.items():
         assert set(names) <= set(report[key]), key
     assert report["task_list"] == tasks and report["seconds"] == 12.0 and report["full"]["tasks"]["push-v3"] == 0.5
-    text = bp.table(report)
+    assert report["full"]["success_ci"] == metrics.success_interval(2, 4) and report["ridge"]["success_ci"] is None
+    text = bench_report.table(report)
+    assert "| 0.50 [0.15, 0.85] " in text and "| 1.00 [0.51, 1.00] " in text  # full, scripted: 2/4 and 4/4
     assert "no_affordance" in text and "0.300" in text and "scripted" in text
     assert "| 2.00 (median 1.0) " in text and "| 3.00 " in text  # the mean field's row has no median here
-    assert bp.peak_summary([1.0, 2.0, 9.0]) == {"afd_peak_error_px": 4.0, "afd_peak_error_median_px": 2.0}
+    assert metrics.peak_summary([1.0, 2.0, 9.0]) == {"afd_peak_error_px": 4.0, "afd_peak_error_median_px": 2.0}
     assert report["full"]["closest_cm"] == 4.0 and report["scripted"]["tasks_closest_cm"]["push-v3"] == 1.0
     assert report["ridge"]["closest_cm"] is None and "closest (cm)" in text  # a ridge row from before the measure
     assert report["ridge_latents"]["lambda"] == 10.0 and report["ridge_latents"]["success"] == 0.75
@@ -161,29 +168,32 @@ def test_report_table_and_plot(tmp_path):
     assert report["full"]["afd_peak_error_tasks_px"]["push-v3"] == 3.0
     assert report["task_mean"]["afd_peak_error_tasks_px"]["reach-v3"] == 2.5
     assert "reach-v3 1.0 / 2.5 (10), push-v3 3.0 / 3.5 (10)" in text
-    bp.plot(report, tmp_path / "bench.png")
+    bench_report.plot(report, tmp_path / "bench.png")
     assert (tmp_path / "bench.png").stat().st_size > 1000
     # a lever study trains one variant (--variants full): its report, table and plot leave the other out
-    one = bp.make_report(argparse.Namespace(**{**vars(args), "variants": ["full"]}), ol, cl, 12.0)
-    assert "no_affordance" not in one and "no_affordance" not in bp.table(one) and one["full"]["val_mse"] == 0.3
+    one = bench_report.make_report(argparse.Namespace(**{**vars(args), "variants": ["full"]}), ol, cl, 12.0)
+    assert "no_affordance" not in one and "no_affordance" not in bench_report.table(one)
+    assert one["full"]["val_mse"] == 0.3
     # the thread count changes a run's rounding, so the report records it: jobs // variants unless --threads says
     assert report["settings"]["training_threads"] == 1 and one["settings"]["training_threads"] == 2
-    pinned = bp.make_report(argparse.Namespace(**{**vars(args), "variants": ["full"], "threads": 1}), ol, cl, 12.0)
+    pinned = bench_report.make_report(argparse.Namespace(**{**vars(args), "variants": ["full"], "threads": 1}), ol, cl,
+                                      12.0)
     assert pinned["settings"]["training_threads"] == 1
-    bp.plot(one, tmp_path / "one.png")
+    bench_report.plot(one, tmp_path / "one.png")
     with pytest.raises(SystemExit):
         bp.parse(["--variants", "full,rgb_only"])
 
 
 def test_training_commands_give_both_variants_the_same_budget(tmp_path):
-    args = bp.parse(["--out", str(tmp_path), "--stage1-steps", "7", "--stage2-steps", "5", "schedule.calibration_steps=3"])
-    full, ablated = bp.train_commands(args, "full"), bp.train_commands(args, "no_affordance")
-    assert str(bp.ABLATION) in ablated[0] and str(bp.ABLATION) in ablated[1] and str(bp.ABLATION) not in full[0]
+    args = bp.parse(["--out", str(tmp_path), "--stage1-steps", "7", "--stage2-steps", "5",
+                     "schedule.calibration_steps=3"])
+    full, ablated = runs.train_commands(args, "full"), runs.train_commands(args, "no_affordance")
+    assert str(runs.ABLATION) in ablated[0] and str(runs.ABLATION) in ablated[1] and str(runs.ABLATION) not in full[0]
     # the ablation skips the 3 codec-only updates: both train 4 expert updates in Stage I and 5 in Stage II
-    assert bp.steps_of(full[0]) == 7 and bp.config_of(full[0]).schedule.calibration_steps == 3
-    assert bp.steps_of(ablated[0]) == 4 and bp.config_of(ablated[0]).schedule.calibration_steps == 0
+    assert runs.steps_of(full[0]) == 7 and runs.config_of(full[0]).schedule.calibration_steps == 3
+    assert runs.steps_of(ablated[0]) == 4 and runs.config_of(ablated[0]).schedule.calibration_steps == 0
     for cmds in (full, ablated):
-        assert bp.steps_of(cmds[1]) == 5
+        assert runs.steps_of(cmds[1]) == 5
         assert any(a.startswith("run.init_from=") and a.endswith("stage1") for a in cmds[1])
     layers = [c for i, c in enumerate(ablated[1]) if ablated[1][i - 1] == "--config"]
     assert load_config(layers).train.freeze == ["world"]
@@ -193,13 +203,13 @@ def test_a_finished_stage_is_not_launched_again(tmp_path):
     """A lever study copies a finished Stage I and overrides a key of Stage II only (``model.loss.action_samples``);
     relaunching Stage I would refuse to resume with the changed model config, so a finished stage is skipped."""
     run = tmp_path / "stage1"
-    assert not bp.finished(run, 5)
+    assert not runs.finished(run, 5)
     final = run / "checkpoints" / "step_00000005"
     final.mkdir(parents=True)
     (final / "model.distcp").write_bytes(b"12345")
-    assert not bp.finished(run, 5)  # no complete.json: the save did not finish
+    assert not runs.finished(run, 5)  # no complete.json: the save did not finish
     (final / "complete.json").write_text(json.dumps({"files": {"model.distcp": 5}}))
-    assert bp.finished(run, 5) and not bp.finished(run, 6)  # a longer run (more steps) is not finished
+    assert runs.finished(run, 5) and not runs.finished(run, 6)  # a longer run (more steps) is not finished
 
 
 def test_a_variant_is_scored_again_when_its_checkpoint_or_the_sampler_options_change(tmp_path):
@@ -207,22 +217,22 @@ def test_a_variant_is_scored_again_when_its_checkpoint_or_the_sampler_options_ch
     latest.parent.mkdir(parents=True)
     latest.write_text("step_00000010")
     args = bp.parse(["--out", str(tmp_path)])
-    result = bp.task_result(args, "full", "push-v3")
+    result = runs.task_result(args, "full", "push-v3")
     result.parent.mkdir(parents=True)
     result.write_text(json.dumps({"sampler": {"world_steps": 35, "action_noise": 1.0}, "tasks": {"push-v3": {}},
                                   "seed": 1000, "episodes_per_task": 10, "execute": 4, "max_frames": 60}))
     os.utime(latest, (0, 0))  # the evaluation is newer than the checkpoint
-    assert bp.evaluated(args, "full", "push-v3") and not bp.evaluated(args, "full", "reach-v3")
-    assert list(bp.eval_jobs(args, "full")) == ["full-eval-reach-v3", "full-eval-drawer-open-v3",
+    assert runs.evaluated(args, "full", "push-v3") and not runs.evaluated(args, "full", "reach-v3")
+    assert list(runs.eval_jobs(args, "full")) == ["full-eval-reach-v3", "full-eval-drawer-open-v3",
                                                  "full-eval-button-press-v3"]
-    assert len(bp.eval_jobs(args, "full", every=True)) == 4  # a Stage II still to train scores every task again
-    assert bp.evaluated(bp.parse(["--out", str(tmp_path), "--action-noise", "1"]), "full", "push-v3")
+    assert len(runs.eval_jobs(args, "full", every=True)) == 4  # a Stage II still to train scores every task again
+    assert runs.evaluated(bp.parse(["--out", str(tmp_path), "--action-noise", "1"]), "full", "push-v3")
     for other in (["--action-noise", "0"], ["--world-steps", "10"], ["--eval-episodes", "6"], ["--eval-seed", "7"],
                   ["--max-frames", "40"]):
-        assert not bp.evaluated(bp.parse(["--out", str(tmp_path), *other]), "full", "push-v3"), other
+        assert not runs.evaluated(bp.parse(["--out", str(tmp_path), *other]), "full", "push-v3"), other
     os.utime(result, (0, 0))
     os.utime(latest, None)  # a newer checkpoint
-    assert not bp.evaluated(args, "full", "push-v3")
+    assert not runs.evaluated(args, "full", "push-v3")
 
 
 def test_run_graph_starts_ready_jobs_by_priority_within_the_slots_and_stops_at_a_failure(tmp_path):
@@ -232,21 +242,21 @@ def test_run_graph_starts_ready_jobs_by_priority_within_the_slots_and_stops_at_a
         return [sys.executable, "-c", code], dict(os.environ), tmp_path / "log.txt"
 
     # one slot: b waits for a; c is ready first but comes after b in priority, so a, b, c run one after another
-    bp.run_graph({"a": job("a"), "b": job("b"), "c": job("c")}, {"b": ["a"]}, slots=1, poll=0.02)
+    jobs.run_graph({"a": job("a"), "b": job("b"), "c": job("c")}, {"b": ["a"]}, slots=1, poll=0.02)
     assert (tmp_path / "order").read_text().split() == ["a", "/a", "b", "/b", "c", "/c"]
     (tmp_path / "order").unlink()
     # two slots: a long job beside a chain of two short ones; the chain's second waits for its first only
-    bp.run_graph({"long": job("long", 1.0), "s1": job("s1"), "s2": job("s2")}, {"s2": ["s1"]}, slots=2, poll=0.02)
+    jobs.run_graph({"long": job("long", 1.0), "s1": job("s1"), "s2": job("s2")}, {"s2": ["s1"]}, slots=2, poll=0.02)
     order = (tmp_path / "order").read_text().split()
     assert order.index("/s1") < order.index("s2") < order.index("/long")
     fail = ([sys.executable, "-c", "raise SystemExit(3)"], dict(os.environ), tmp_path / "fail.txt")
     with pytest.raises(SystemExit, match="failed \\(3\\)"):
-        bp.run_graph({"fail": fail, "next": job("never")}, {"next": ["fail"]}, slots=2, poll=0.02)
+        jobs.run_graph({"fail": fail, "next": job("never")}, {"next": ["fail"]}, slots=2, poll=0.02)
     assert "never" not in (tmp_path / "order").read_text()
     with pytest.raises(ValueError, match="unknown"):
-        bp.run_graph({"a": job("a")}, {"a": ["b"]})
+        jobs.run_graph({"a": job("a")}, {"a": ["b"]})
     with pytest.raises(ValueError, match="wait for each other"):
-        bp.run_graph({"a": job("a"), "b": job("b")}, {"a": ["b"], "b": ["a"]})
+        jobs.run_graph({"a": job("a"), "b": job("b")}, {"a": ["b"], "b": ["a"]})
 
 
 def test_ridge_closed_loops_run_once_per_data_set_and_settings(tmp_path, monkeypatch):
@@ -256,20 +266,20 @@ def test_ridge_closed_loops_run_once_per_data_set_and_settings(tmp_path, monkeyp
         calls.append((name, args.eval_seed))
         return {"overall": {"successes": len(calls)}}
 
-    monkeypatch.setattr(bp, "ridge_closed_loop", score)
-    ridges = {name: argparse.Namespace(fit_key=f"fit{i}") for i, name in enumerate(bp.RIDGES)}
+    monkeypatch.setattr(benchmark, "ridge_closed_loop", score)
+    ridges = {name: argparse.Namespace(fit_key=f"fit{i}") for i, name in enumerate(baselines.RIDGES)}
     (tmp_path / "data").mkdir()
     args = bp.parse(["--out", str(tmp_path)])
-    first = bp.scored_ridges(args, ridges)
+    first = benchmark.scored_ridges(args, ridges)
     copy = tmp_path / "copy" / "data"  # a lever study's hard-linked copy of the data set keeps its own scores
     copy.parent.mkdir()
-    os.link(tmp_path / "data" / bp.RIDGE_SCORES, copy.parent / bp.RIDGE_SCORES)
-    assert bp.scored_ridges(args, ridges) == first and len(calls) == 2  # scored before: not run again
-    assert bp.scored_ridges(bp.parse(["--out", str(tmp_path), "--eval-seed", "7"]), ridges) != first
+    os.link(tmp_path / "data" / benchmark.RIDGE_SCORES, copy.parent / benchmark.RIDGE_SCORES)
+    assert benchmark.scored_ridges(args, ridges) == first and len(calls) == 2  # scored before: not run again
+    assert benchmark.scored_ridges(bp.parse(["--out", str(tmp_path), "--eval-seed", "7"]), ridges) != first
     ridges["ridge"].fit_key = "another fit"
-    bp.scored_ridges(args, ridges)
+    benchmark.scored_ridges(args, ridges)
     assert calls == [("ridge", 1000), ("ridge_latents", 1000), ("ridge", 7), ("ridge_latents", 7), ("ridge", 1000)]
-    assert len(json.loads((copy.parent / bp.RIDGE_SCORES).read_text())) == 2
+    assert len(json.loads((copy.parent / benchmark.RIDGE_SCORES).read_text())) == 2
 
 
 @pytest.mark.slow
@@ -280,19 +290,20 @@ def test_end_to_end_tiny(tmp_path):
     assert report["full"]["val_mse"] >= 0 and 0 <= saved["scripted"]["success"] <= 1
     assert (tmp_path / "full" / "stage2" / "metrics.jsonl").is_file()
     assert json.loads((tmp_path / "data" / "build.json").read_text())["frames"] == saved["settings"]["frames"] == 20
-    scores = json.loads((tmp_path / "data" / bp.RIDGE_SCORES).read_text())  # kept for the next run on this data
-    assert sorted(bp.rate(r["overall"]) for r in scores.values()) == sorted(saved[n]["success"] for n in bp.RIDGES)
+    scores = json.loads((tmp_path / "data" / benchmark.RIDGE_SCORES).read_text())  # kept for the next run on this data
+    assert (sorted(bench_report.rate(r["overall"]) for r in scores.values())
+            == sorted(saved[n]["success"] for n in baselines.RIDGES))
     assert (tmp_path / "logs" / "ridges.log").is_file()  # scored beside the training, the report read them
-    for variant in bp.VARIANTS:  # a closed loop per task, merged
+    for variant in runs.VARIANTS:  # a closed loop per task, merged
         assert sorted(p.name for p in (tmp_path / variant / "eval").iterdir()) == ["button-press-v3.json",
                                                                                   "reach-v3.json"]
         merged = json.loads((tmp_path / variant / "eval.json").read_text())
-        assert bp.rate(merged["overall"]["policy"]) == saved[variant]["success"]
-    for variant in bp.VARIANTS:  # each variant's open loop, scored by its own job after its training
-        scored = json.loads((tmp_path / variant / bp.OPEN_LOOP).read_text())
+        assert bench_report.rate(merged["overall"]["policy"]) == saved[variant]["success"]
+    for variant in runs.VARIANTS:  # each variant's open loop, scored by its own job after its training
+        scored = json.loads((tmp_path / variant / benchmark.OPEN_LOOP).read_text())
         assert scored["row"]["val"] == saved[variant]["val_mse"] and scored["key"]["clips"] == {"train": 2, "val": 4}
         assert scored["key"]["checkpoint"] == "step_00000002" and scored["key"]["sampler"]["world_steps"] == 2
-        assert scored["key"]["scores"] == bp.OPEN_LOOP_SCORES
+        assert scored["key"]["scores"] == benchmark.OPEN_LOOP_SCORES
     assert set(saved["full"]["afd_frames_tasks"]) <= set(saved["task_list"])  # scored per task where fields exist
 
 
@@ -301,9 +312,27 @@ def test_run_all_runs_chains_in_order_side_by_side_and_stops_at_a_failure(tmp_pa
         code = f"open({str(tmp_path / name)!r}, 'a').write({text!r})"
         return [sys.executable, "-c", code], dict(os.environ), tmp_path / "log.txt"
 
-    bp.run_all([[append("a", "1"), append("a", "2")], append("b", "x")], poll=0.05)
+    jobs.run_all([[append("a", "1"), append("a", "2")], append("b", "x")], poll=0.05)
     assert (tmp_path / "a").read_text() == "12" and (tmp_path / "b").read_text() == "x"
     fail = ([sys.executable, "-c", "raise SystemExit(3)"], dict(os.environ), tmp_path / "fail.txt")
     with pytest.raises(SystemExit, match="failed \\(3\\)"):
-        bp.run_all([[fail, append("c", "never")]], poll=0.05)
+        jobs.run_all([[fail, append("c", "never")]], poll=0.05)
     assert not (tmp_path / "c").exists()
+
+
+def test_baselines_open_loop_scores_the_trivial_answers_on_each_split():
+    from awam_dist.eval.open_loop import baselines_open_loop
+
+    rng = np.random.default_rng(1)
+    tasks = ["reach-v3", "push-v3"]
+    fit, val = _clips(20, tasks, rng), _clips(6, tasks, rng)
+    ridge = baselines.Ridge(fit, tasks, lam=1e-6)
+    means, fields = baselines.task_means(fit, tasks), baselines.mean_fields(fit, tasks)
+    out = baselines_open_loop({"train": fit, "val": val}, {"ridge": ridge}, means, fields)
+    y = baselines.actions(val)
+    assert out["zero"]["val"] == pytest.approx(float(np.mean(y ** 2)))
+    assert out["task_mean"]["val"] == pytest.approx(metrics.mse(np.stack([means[metrics.task_of(c)] for c in val]), y))
+    assert out["ridge"]["val"] < 1e-6 < out["task_mean"]["val"] and out["ridge"]["lambda"] == 1e-6
+    # the per-task mean field has each task's peak where every clip of that task has it: no error
+    assert out["task_mean"]["afd_peak_error_px"] == 0.0 and out["task_mean"]["afd_frames_tasks"] == {"reach-v3": 33,
+                                                                                                      "push-v3": 33}

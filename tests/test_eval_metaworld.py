@@ -46,7 +46,7 @@ def test_eval_runs_the_toy_policy_and_the_scripted_baseline(toy_run, tmp_path):
     # the same actions, so the same episodes
     assert remote["episodes"] == [e for e in report["episodes"] if e["task"] == "reach-v3"]
     # one run per task, merged, is the run over both tasks (what the policy benchmark runs in parallel)
-    from tools.eval_metaworld import merge_reports
+    from awam_dist.eval.metaworld_loop import merge_reports
 
     with PolicyServer(policy_handler(policy), metadata=policy.metadata()) as server:
         other = main(["--server", server.url, "--out", str(tmp_path / "other.json"), *EPISODES[2:],
@@ -66,7 +66,7 @@ def test_closest_approach_tells_a_policy_that_reaches_from_one_that_stays():
     import numpy as np
 
     from awam_dist.data.sources.metaworld import RecordSettings
-    from tools.eval_metaworld import rates, run_episode
+    from awam_dist.eval.metaworld_loop import rates, run_episode
 
     settings = RecordSettings(height=32, width=32)
     expert = run_episode("reach-v3", 0, 1000, None, settings, 5, 40, 4)

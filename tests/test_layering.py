@@ -4,9 +4,9 @@ config is the ground (it imports nothing of the project); model knows nothing of
 distribution, training or inference; data knows nothing of the model or what runs it; the
 engine (distributed/) knows nothing of the trainer; inference reads checkpoints through
 ``awam_dist.distributed.checkpoint`` (and checks them through ``awam_dist.distributed.verify``) and
-nothing else of the engine or the trainer.
-the trainer nothing of inference. Top-level helper modules (files.py, seeding.py, shapes.py) may be
-imported by any package. No two modules import each other, directly or through others (no import
+nothing else of the engine or the trainer; the trainer nothing of inference. Evaluation (eval/) reads
+data, the model and inference (checkpoints as inference does) and nothing of the trainer; nothing imports
+eval. Top-level helper modules (files.py, seeding.py, shapes.py) may be imported by any package. No two modules import each other, directly or through others (no import
 circles). Every import counts, including those inside functions and under ``TYPE_CHECKING``.
 """
 
@@ -21,14 +21,16 @@ PACKAGE = Path(__file__).resolve().parents[1] / "awam_dist"
 
 # importer -> the parts of the project it must not import
 FORBIDDEN = {
-    "model": ("distributed", "train", "data", "infer"),
-    "data": ("model", "train", "distributed", "infer"),
-    "distributed": ("train",),
-    "infer": ("train", "distributed"),
-    "train": ("infer",),
+    "model": ("distributed", "train", "data", "infer", "eval"),
+    "data": ("model", "train", "distributed", "infer", "eval"),
+    "distributed": ("train", "eval"),
+    "infer": ("train", "distributed", "eval"),
+    "train": ("infer", "eval"),
+    "eval": ("train", "distributed"),
 }
-# policies load checkpoints, checked by content
-ALLOWED = {("infer", "awam_dist.distributed.checkpoint"), ("infer", "awam_dist.distributed.verify")}
+# policies load checkpoints, checked by content; the benchmark asks whether a run's checkpoint is complete
+ALLOWED = {("infer", "awam_dist.distributed.checkpoint"), ("infer", "awam_dist.distributed.verify"),
+           ("eval", "awam_dist.distributed.checkpoint"), ("eval", "awam_dist.distributed.verify")}
 
 
 def part_of(path: Path) -> str:

@@ -521,6 +521,19 @@ def peak_positions(fields: np.ndarray) -> np.ndarray:
     return np.stack([flat % w, flat // w], axis=1)
 
 
+def peak_distances(predicted: np.ndarray, target: np.ndarray, valid=None) -> list[float]:
+    """The afd peak error: per frame whose target has a field (``valid`` and a positive maximum), the pixel
+    distance between the peaks (:func:`peak_positions`) of the predicted and the target field. [T, H, W] each."""
+    predicted, target = np.asarray(predicted), np.asarray(target)
+    keep = target.reshape(len(target), -1).max(axis=1) > 0
+    if valid is not None:
+        keep &= np.asarray(valid, dtype=bool)
+    if not keep.any():
+        return []
+    offsets = peak_positions(predicted[keep]) - peak_positions(target[keep])
+    return [float(d) for d in np.hypot(offsets[:, 0], offsets[:, 1])]
+
+
 def central_region_filter(fields: np.ndarray, valid: np.ndarray, cfg: TargetConfig | None = None) -> FilterResult:
     """Reject a clip whose affordance peaks outside the central region in too many valid frames.
 

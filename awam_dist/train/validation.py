@@ -36,7 +36,7 @@ from awam_dist.data.specs import SourceSpec
 from awam_dist.data.stats import resolve_stats
 from awam_dist.data.subset import holdout_split
 from awam_dist.data.synthetic import sample_noise
-from awam_dist.data.targets import jet
+from awam_dist.data.targets import jet, peak_distances
 
 log = logging.getLogger(__name__)
 
@@ -44,15 +44,10 @@ VAL_STEP = -1  # the noise of validation sample i is sample_noise(seed, VAL_STEP
 
 
 def peak_errors(predicted: np.ndarray, target: np.ndarray, frames_per_slot: int) -> list[float | None]:
-    """Per slot of ``frames_per_slot`` frames: mean pixel distance between the fields' peaks (None: no target)."""
+    """Per slot of ``frames_per_slot`` frames: the mean afd peak error (:func:`peak_distances`; None: no target)."""
     errors = []
     for start in range(0, len(target), frames_per_slot):
-        distances = []
-        for p, t in zip(predicted[start:start + frames_per_slot], target[start:start + frames_per_slot]):
-            if t.max() > 0:
-                pr, pc = np.unravel_index(np.argmax(p), p.shape)
-                tr, tc = np.unravel_index(np.argmax(t), t.shape)
-                distances.append(float(np.hypot(pr - tr, pc - tc)))
+        distances = peak_distances(predicted[start:start + frames_per_slot], target[start:start + frames_per_slot])
         errors.append(float(np.mean(distances)) if distances else None)
     return errors
 

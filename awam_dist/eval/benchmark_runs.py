@@ -1,0 +1,258 @@
+"""The policy benchmark's processes (tools/bench_policy.py): the MetaWorld builders, the trainings of each variant
+(Stage I then Stage II through the project's launchers) and the closed-loop evaluations, as commands, whether each
+is already done, and the graph that runs them.
+
+``args`` is the benchmark's settings: the namespace that tools/bench_policy.py's parser makes (``out``, ``tasks``,
+``variants``, ``jobs``, the data set's and the evaluation's sizes, the sampler options, ``overrides``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from awam_dist.config import load_config
+from awam_dist.distributed.checkpoint import step_name
+from awam_dist.distributed.verify import completeness_problem
+from awam_dist.eval.jobs import REPO, child_env, run_all, run_graph
+from awam_dist.infer.sampler import sampler_overrides
+
+PY = sys.executable
+TASKS = ("reach-v3", "push-v3", "drawer-open-v3", "button-press-v3")
+VARIANTS = ("full", "no_affordance")
+STAGE1, STAGE2 = REPO / "configs" / "stage1_small.yaml", REPO / "configs" / "stage2_small.yaml"
+ABLATION = REPO / "configs" / "ablations" / "no_affordance.yaml"
+TOOL = REPO / "tools" / "bench_policy.py"  # the command line, run again for a whole run's side jobs
+
+# settings of a whole run; the command line overrides each
+PRESETS = {
+    # 40 frames per episode: a clip's current frame can be any of 0-27 (its 12 future frames must be recorded), which
+    # covers the whole task (the scripted expert succeeds by frame 23) and the closed loop's queries until then; 15
+    # clips per episode: a current frame about every 2nd of those, where closed loop asks every 4th
+    "bench": {"episodes": 20, "val_episodes": 2, "frames": 40, "clips_per_episode": 15, "stage1_steps": None,
+              "stage2_steps": None, "open_loop_clips": 48, "eval_episodes": 10, "jobs": 2},
+    # the same pipeline at a toy size, for tests: minutes become seconds, numbers mean nothing
+    "tiny": {"episodes": 1, "val_episodes": 1, "frames": 20, "clips_per_episode": 2, "stage1_steps": 3,
+             "stage2_steps": 2, "open_loop_clips": 2, "eval_episodes": 1, "jobs": 2,
+             "tasks": "reach-v3,button-press-v3", "world_steps": 2, "action_steps": 2, "refine_steps": 1,
+             "max_frames": 4,
+             "overrides": ["schedule.calibration_steps=1", "schedule.world_warmup_steps=1", "log.val_every=0",
+                           "model.world.num_layers=1", "model.action.num_layers=1", "checkpoint.every=2"]},
+}
+
+
+# ----------------------------------------------------------------------------------------------------- data
+
+def build_args(args: argparse.Namespace) -> list[str]:
+    return [str(REPO / "tools" / "build_metaworld.py"), "--toy", "--out", str(args.out / "data"),
+            "--config", str(STAGE1), "--episodes", str(args.episodes), "--val-episodes", str(args.val_episodes),
+            "--tasks", ",".join(args.tasks), "--frames", str(args.frames),
+            "--clips-per-episode", str(args.clips_per_episode), "--episodes-per-shard", "2"]
+
+
+def build_commands(args: argparse.Namespace) -> list[tuple[list[str], dict, Path]]:
+    """One builder per part (``--part i/n``, n = ``--jobs``), each single-threaded."""
+    n = max(1, args.jobs)
+    return [([PY, *build_args(args), "--part", f"{i}/{n}"], child_env(1), args.out / "logs" / f"build-{i}.log")
+            for i in range(n)]
+
+
+def units_total(args: argparse.Namespace) -> int:
+    per_task = (args.episodes + 1) // 2 + (1 if args.val_episodes else 0)
+    return per_task * len(args.tasks)
+
+
+def build_data(args: argparse.Namespace) -> dict:
+    data = args.out / "data"
+    if not (data / "stats.json").is_file() or not (data / "report.json").is_file():
+        bar = tqdm(total=units_total(args), desc="data (units)", unit="unit")
+        def progress():
+            bar.n = len(list((data / "reports").glob("*.json"))) if (data / "reports").is_dir() else 0
+            bar.refresh()
+        run_all(build_commands(args), progress)
+        bar.close()
+        if not (data / "stats.json").is_file():  # a finishing pass: every unit is done, it writes the totals
+            run_all([([PY, *build_args(args)], child_env(args.jobs), args.out / "logs" / "build.log")])
+    report = json.loads((data / "report.json").read_text())
+    print(f"data: {report['samples']} clips from {report['episodes']} episodes, filters {report['filters']}")
+    return report
+
+
+def data_layers(args: argparse.Namespace) -> dict[str, Path]:
+    """Config layers pointing Stage I (robot + human) and Stage II (robot) at OUT/data."""
+    data = args.out / "data"
+    robot = {"name": "metaworld_robot", "kind": "robot", "shards": [str(data / "robot" / "*.tar")]}
+    human = {"name": "metaworld_human", "kind": "human", "shards": [str(data / "human" / "*.tar")]}
+    val_robot = {"name": "metaworld_robot_val", "kind": "robot", "shards": [str(data / "val" / "robot" / "*.tar")]}
+    val_human = {"name": "metaworld_human_val", "kind": "human", "shards": [str(data / "val" / "human" / "*.tar")]}
+    layers = {"stage1": {"data": {"sources": [robot, human], "validation": [val_robot, val_human],
+                                  "stats": [str(data / "stats.json")]}},
+              "stage2": {"data": {"sources": [robot], "validation": [val_robot], "stats": [str(data / "stats.json")]}}}
+    paths = {}
+    for stage, layer in layers.items():
+        paths[stage] = args.out / f"data_{stage}.yaml"
+        paths[stage].parent.mkdir(parents=True, exist_ok=True)
+        paths[stage].write_text(json.dumps(layer, indent=1))  # JSON is YAML
+    return paths
+
+
+# ----------------------------------------------------------------------------------------------------- training
+
+def train_commands(args: argparse.Namespace, variant: str) -> list[list[str]]:
+    """Stage I then Stage II of one variant, through the project's launchers (single process each)."""
+    layers = data_layers(args)
+    ablation = ["--config", str(ABLATION)] if variant == "no_affordance" else []
+    common = [f"run.seed={args.seed}", *args.overrides]
+    stage1 = args.out / variant / "stage1"
+    stage2 = args.out / variant / "stage2"
+    cmd1 = [PY, str(REPO / "launch" / "stage1.py"), "--config", str(STAGE1), "--config", str(layers["stage1"]),
+            *ablation, f"run.dir={stage1}", *common]
+    cmd2 = [PY, str(REPO / "launch" / "stage2.py"), "--config", str(STAGE2), "--config", str(layers["stage2"]),
+            *ablation, f"run.dir={stage2}", f"run.init_from={stage1}", *common]
+    if args.stage1_steps:
+        cmd1.append(f"train.steps={args.stage1_steps}")
+    if args.stage2_steps:
+        cmd2.append(f"train.steps={args.stage2_steps}")
+    if variant == "no_affordance":
+        # after any override: the ablation has no codec to calibrate, and skips the full model's codec-only
+        # updates, so that both train the same World warmup and Action phase (the same expert budget)
+        full = config_of(train_commands(args, "full")[0])
+        expert_updates = max(1, full.train.steps - full.schedule.calibration_steps)
+        cmd1 += ["schedule.calibration_steps=0", f"train.steps={expert_updates}"]
+        cmd2.append("schedule.calibration_steps=0")
+    return [cmd1, cmd2]
+
+
+def last_step(run_dir: Path) -> int:
+    path = run_dir / "metrics.jsonl"
+    if not path.is_file():
+        return 0
+    step = 0
+    with path.open() as f:
+        for line in f:
+            try:
+                step = max(step, int(json.loads(line).get("step", 0)))
+            except (ValueError, AttributeError):
+                continue
+    return step
+
+
+def finished(run_dir: Path, steps: int) -> bool:
+    """The run holds a complete checkpoint of its last step: its command is not launched again (so overrides for a
+    later stage, such as a Stage II lever's ``model.loss`` key, need not match the config it was trained with)."""
+    return completeness_problem(run_dir / "checkpoints" / step_name(steps)) is None
+
+
+def config_of(cmd: list[str]):
+    """The config that a launcher command trains with (its --config layers and overrides)."""
+    configs = [cmd[i + 1] for i, a in enumerate(cmd) if a == "--config"]
+    overrides = [a for a in cmd if "=" in a and not a.startswith("-")]
+    return load_config(configs, overrides)
+
+
+def steps_of(cmd: list[str]) -> int:
+    return config_of(cmd).train.steps
+
+
+def training_threads(args: argparse.Namespace) -> int:
+    return args.threads or max(1, args.jobs // len(args.variants))
+
+
+def train(args: argparse.Namespace) -> None:
+    """Both variants at once, Stage I -> Stage II each, a process per stage with ``training_threads``; in a whole
+    run, each variant's evaluation jobs after its Stage II."""
+    threads = training_threads(args)
+    chains = {v: train_commands(args, v) for v in args.variants}
+    totals = {v: [steps_of(c) for c in cmds] for v, cmds in chains.items()}
+    bars = {v: tqdm(total=sum(totals[v]), desc=f"train {v}", unit="step", position=i)
+            for i, v in enumerate(args.variants)}
+
+    def progress():
+        for v, bar in bars.items():
+            bar.n = min(last_step(args.out / v / "stage1"), totals[v][0]) + last_step(args.out / v / "stage2")
+            bar.refresh()
+
+    # each variant goes on to its Stage II as soon as its own Stage I is done (the ablation's is cheaper)
+    jobs, after = {}, {}
+    for v in args.variants:
+        for stage, cmd in enumerate(chains[v]):
+            if not finished(args.out / v / f"stage{stage + 1}", totals[v][stage]):
+                name = f"{v}-stage{stage + 1}"
+                jobs[name] = (cmd, child_env(threads), args.out / "logs" / f"{name}.log")
+                after[name] = [f"{v}-stage1"] if stage and f"{v}-stage1" in jobs else []
+    if args.only is None:
+        # a whole run then evaluates each variant on the cores the other's longer training leaves idle: its closed
+        # loop, one job per task, and its open loop; then the ridge policies' closed loops, after the variant that
+        # trains for the fewest updates. Of the jobs ready, the full model's come first: they end the run.
+        for v in args.variants:
+            trained = [f"{v}-stage2"] if f"{v}-stage2" in jobs else []
+            for name, job in eval_jobs(args, v, every=bool(trained)).items():
+                jobs[name], after[name] = job, trained
+            name = f"{v}-open-loop"
+            jobs[name] = (side_command(args, "open-loop", v), child_env(1), args.out / "logs" / f"{name}.log")
+            after[name] = trained
+        first = min(args.variants, key=lambda v: sum(totals[v]))
+        jobs["ridges"] = (side_command(args, "ridges"), child_env(1), args.out / "logs" / "ridges.log")
+        after["ridges"] = [n for n in jobs if n.startswith(f"{first}-") and n != "ridges"]
+        print(f"training {', '.join(args.variants)}; each is evaluated after its training, and the ridge policies "
+              f"after {first}'s; logs in {args.out / 'logs'}")
+    run_graph(jobs, after, args.jobs, progress)
+    for bar in bars.values():
+        bar.close()
+
+
+def side_command(args: argparse.Namespace, step: str, variant: str | None = None) -> list[str]:
+    """This benchmark's command line again for one evaluation step (``--only ridges`` or ``--only open-loop``)."""
+    return [PY, str(TOOL), *args.argv, "--out", str(args.out), "--only", step,
+            *(["--variants", variant] if variant else [])]  # the later flags win; the job runs in the repository
+
+
+# ----------------------------------------------------------------------------------------------------- closed loop
+
+def task_result(args: argparse.Namespace, variant: str, task: str) -> Path:
+    """Where the variant's closed loop on one task lands (OUT/VARIANT/eval.json merges them)."""
+    return args.out / variant / "eval" / f"{task}.json"
+
+
+def eval_command(args: argparse.Namespace, variant: str, task: str) -> list[str]:
+    """tools/eval_metaworld.py on one task: the tasks' episodes run as separate jobs, two at a time on two cores
+    (each episode's placement and sampler seed depend on its task and index only, so the split changes nothing)."""
+    cmd = [PY, str(REPO / "tools" / "eval_metaworld.py"), "--checkpoint", str(args.out / variant / "stage2"),
+           "--data", str(args.out / "data"), "--tasks", task, "--episodes", str(args.eval_episodes),
+           "--seed", str(args.eval_seed), "--execute", str(args.execute), "--max-frames", str(args.max_frames),
+           "--out", str(task_result(args, variant, task))]
+    for key, value in sampler_overrides(args).items():
+        cmd += [f"--{key.replace('_', '-')}", str(value)]
+    return cmd
+
+
+def written_after_checkpoint(args: argparse.Namespace, variant: str, result: Path) -> bool:
+    """Whether ``result`` exists and was written after the variant's newest Stage II checkpoint."""
+    latest = args.out / variant / "stage2" / "checkpoints" / "latest"
+    return result.is_file() and latest.is_file() and result.stat().st_mtime >= latest.stat().st_mtime
+
+
+def evaluated(args: argparse.Namespace, variant: str, task: str) -> bool:
+    """Whether the variant's closed loop on ``task`` scores its newest Stage II checkpoint (it was written after it)
+    with the episodes, settings and sampler options given here."""
+    result = task_result(args, variant, task)
+    if not written_after_checkpoint(args, variant, result):
+        return False
+    report = json.loads(result.read_text())
+    sampler = report.get("sampler") or {}
+    settings = {"seed": args.eval_seed, "episodes_per_task": args.eval_episodes, "execute": args.execute,
+                "max_frames": args.max_frames}
+    return (list(report.get("tasks", {})) == [task] and all(report.get(k) == v for k, v in settings.items())
+            and all(sampler.get(key) == value for key, value in sampler_overrides(args).items()))
+
+
+def eval_jobs(args: argparse.Namespace, variant: str, every: bool = False) -> dict:
+    """The variant's closed-loop jobs still to run (``every``: all, for a checkpoint still to be trained), one per
+    task, single-threaded: ``{name: (cmd, env, log)}``."""
+    return {f"{variant}-eval-{task}": (eval_command(args, variant, task), child_env(1),
+                                       args.out / "logs" / f"{variant}-eval-{task}.log")
+            for task in args.tasks if every or not evaluated(args, variant, task)}

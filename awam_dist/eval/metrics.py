@@ -1,0 +1,87 @@
+"""What the benchmark measures: action MSE, the afd peak error of predicted fields, success rates with their 95%
+Wilson intervals, and the exact McNemar test of two policies on the same episodes (scipy.stats)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import stats
+
+from awam_dist.data.targets import peak_distances
+
+
+def task_of(sample: dict) -> str:
+    return str(sample["meta"]["task"])
+
+
+def mse(predicted: np.ndarray, target: np.ndarray) -> float:
+    return float(np.mean((np.asarray(predicted) - target) ** 2))
+
+
+def peak_summary(errors: list[float]) -> dict:
+    """The mean peak error (the issue's figure) and the median: a flat predicted field puts its argmax anywhere,
+    often on the border, and such frames dominate the mean while the median shows where the peaks usually land."""
+    if not errors:
+        return {"afd_peak_error_px": None}
+    return {"afd_peak_error_px": float(np.mean(errors)), "afd_peak_error_median_px": float(np.median(errors))}
+
+
+def afd_scores(samples: list[dict], predicted) -> dict:
+    """The peak errors (:func:`~awam_dist.data.targets.peak_distances`) of predicted fields (``predicted``: one
+    [T, H, W] array per sample, in order) on the samples' frames with a field: :func:`peak_summary` of them all,
+    and per task the mean error (``afd_peak_error_tasks_px``) and the number of frames scored
+    (``afd_frames_tasks``): a task with few frames with a field and large errors (button-press: the gripper covers
+    the button) moves the mean a lot."""
+    errors, by_task = [], {}
+    for s, f in zip(samples, predicted):
+        if "afd" in s:
+            sample_errors = peak_distances(f, s["afd"].numpy(), s["meta"].get("afd_valid"))
+            errors += sample_errors
+            by_task.setdefault(task_of(s), []).extend(sample_errors)
+    summary = peak_summary(errors)
+    summary["afd_peak_error_tasks_px"] = {t: float(np.mean(e)) if e else None for t, e in by_task.items()}
+    summary["afd_frames_tasks"] = {t: len(e) for t, e in by_task.items()}
+    return summary
+
+
+def codec_peak_error(codec, samples: list[dict], batch: int = 32) -> float | None:
+    """The afd peak error of the trained codec's own reconstruction of the targets: the floor that the predicted
+    World's afd (decoded by the same codec) can reach."""
+    import torch
+
+    reconstructions, dtype = [], next(codec.parameters()).dtype
+    with torch.inference_mode():
+        for start in range(0, len(samples), batch):
+            part = torch.stack([s["afd"] for s in samples[start:start + batch]]).to(dtype)
+            reconstructions += list(codec.decode(codec.encode(part)).float().numpy())
+    return afd_scores(samples, reconstructions)["afd_peak_error_px"]
+
+
+def success_interval(successes: int, episodes: int, confidence: float = 0.95) -> list[float] | None:
+    """The Wilson score interval of a success rate (scipy's ``binomtest(...).proportion_ci``); None for no
+    episodes."""
+    if episodes <= 0:
+        return None
+    ci = stats.binomtest(int(successes), int(episodes)).proportion_ci(confidence_level=confidence, method="wilson")
+    return [float(ci.low), float(ci.high)]
+
+
+def mcnemar_exact(a, b) -> dict:
+    """The exact McNemar test of two policies' paired outcomes (``a[i]``, ``b[i]``: success of each on episode i,
+    the same placement and seeds): a two-sided binomial test of the discordant pairs at p = 1/2. ``a_only``: the
+    episodes that only ``a`` solved; ``p`` is 1 when no episode tells them apart."""
+    a, b = np.asarray(a, dtype=bool), np.asarray(b, dtype=bool)
+    if a.shape != b.shape:
+        raise ValueError(f"paired outcomes of different lengths: {a.shape} and {b.shape}")
+    a_only, b_only = int((a & ~b).sum()), int((~a & b).sum())
+    p = stats.binomtest(a_only, a_only + b_only, 0.5).pvalue if a_only + b_only else 1.0
+    return {"n": int(a.size), "a_only": a_only, "b_only": b_only, "p": float(p)}
+
+
+def paired_outcomes(a: list[dict], b: list[dict]) -> tuple[list[bool], list[bool]]:
+    """The success of two policies on the episodes they share, matched by (task, episode index), in a's order;
+    refuses two lists that do not hold the same episodes (a comparison of other placements is not paired)."""
+    key = lambda e: (e["task"], int(e["episode"]))  # noqa: E731
+    by_key = {key(e): bool(e["success"]) for e in b}
+    if sorted(by_key) != sorted(key(e) for e in a):
+        raise ValueError("the two policies ran different episodes: a paired test needs the same ones")
+    return [bool(e["success"]) for e in a], [by_key[key(e)] for e in a]

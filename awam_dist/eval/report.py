@@ -1,0 +1,209 @@
+"""The policy benchmark's report: one row per policy and baseline (open-loop MSE, afd peak error, closed-loop
+success with its 95% Wilson interval, closest approach), the paired tests of the full model against every other
+policy on the same episodes, the table printed at the end, and the picture (PNG); also the closed-loop
+evaluator's table."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from awam_dist.eval.baselines import RIDGES
+from awam_dist.eval.benchmark_runs import VARIANTS, training_threads
+from awam_dist.eval.metrics import mcnemar_exact, paired_outcomes, success_interval
+
+ALPHA = 0.05  # a comparison is reported as a difference only below this p
+
+
+def rate(row: dict) -> float:
+    return float(row["rate"])
+
+
+def interval(row: dict) -> list[float] | None:
+    """The 95% Wilson interval of a closed-loop row's rate (from its counts: also for rows written before the
+    interval was stored)."""
+    return success_interval(row["successes"], row["episodes"]) if "successes" in row else None
+
+
+def closed_loop_episodes(cl: dict, name: str) -> list[dict] | None:
+    """A policy's closed-loop episodes: a variant's and the scripted expert's from the variants' evaluations
+    (``who``), a ridge policy's from its own; None where they were not kept."""
+    if name == "scripted":
+        source = next((cl[v] for v in VARIANTS if v in cl), {})
+        return [e for e in source.get("episodes", []) if e.get("who") == "scripted"] or None
+    episodes = cl.get(name, {}).get("episodes")
+    if episodes is None:
+        return None
+    return [e for e in episodes if e.get("who", "policy") == "policy"]
+
+
+def paired_tests(cl: dict, first: str = "full") -> dict:
+    """The exact McNemar test of ``first`` against every other policy with kept episodes, on the same episodes."""
+    mine = closed_loop_episodes(cl, first)
+    if mine is None:
+        return {}
+    out = {}
+    for other in [*VARIANTS, *RIDGES, "scripted"]:
+        theirs = closed_loop_episodes(cl, other) if other != first else None
+        if theirs is not None:
+            out[other] = mcnemar_exact(*paired_outcomes(mine, theirs))
+    return out
+
+
+def verdict(first: str, other: str, test: dict) -> str:
+    """The words a comparison may use: a difference only at p < ALPHA, otherwise that the two cannot be told
+    apart at this n."""
+    if test["p"] >= ALPHA:
+        return (f"{first} and {other} are not distinguishable at n = {test['n']} (exact McNemar p = {test['p']:.3g}; "
+                f"{test['a_only']} episodes only {first} solved, {test['b_only']} only {other})")
+    winner, loser = (first, other) if test["a_only"] > test["b_only"] else (other, first)
+    return (f"{winner} beats {loser} at n = {test['n']} (exact McNemar p = {test['p']:.3g}; {test['a_only']} "
+            f"episodes only {first} solved, {test['b_only']} only {other})")
+
+
+def closest(row: dict) -> float | None:
+    """The mean closest approach (cm) of a closed-loop row (None in an eval.json from before it was measured)."""
+    return row.get("closest_cm")
+
+
+def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) -> dict:
+    report = {}
+    for variant in args.variants:
+        row = {"val_mse": ol[variant]["val"], "train_mse": ol[variant]["train"],
+               "success": rate(cl[variant]["overall"]["policy"]),
+               "success_ci": interval(cl[variant]["overall"]["policy"]),
+               "tasks": {t: rate(r["policy"]) for t, r in cl[variant]["tasks"].items()},
+               "closest_cm": closest(cl[variant]["overall"]["policy"]),
+               "tasks_closest_cm": {t: closest(r["policy"]) for t, r in cl[variant]["tasks"].items()}}
+        row.update({k: v for k, v in ol[variant].items()
+                    if (k.startswith("afd_") or k == "codec_peak_error_px") and v is not None})
+        report[variant] = row
+    scripted = cl[args.variants[0]]  # every eval_metaworld run scores the scripted expert on the same episodes
+    report.update({
+        **{name: {"val_mse": ol[name]["val"], "train_mse": ol[name]["train"], "lambda": ol[name].get("lambda"),
+                  "success": rate(cl[name]["overall"]), "success_ci": interval(cl[name]["overall"]),
+                  "tasks": {t: rate(r) for t, r in cl[name]["tasks"].items()},
+                  "closest_cm": closest(cl[name]["overall"]),
+                  "tasks_closest_cm": {t: closest(r) for t, r in cl[name]["tasks"].items()}}
+           for name in RIDGES},
+        "task_mean": {"val_mse": ol["task_mean"]["val"], "train_mse": ol["task_mean"]["train"],
+                      **{k: v for k, v in ol["task_mean"].items() if k.startswith("afd_")}},
+        "zero": {"val_mse": ol["zero"]["val"], "train_mse": ol["zero"]["train"]},
+        "scripted": {"success": rate(scripted["overall"]["scripted"]),
+                     "success_ci": interval(scripted["overall"]["scripted"]),
+                     "tasks": {t: rate(r["scripted"]) for t, r in scripted["tasks"].items()},
+                     "closest_cm": closest(scripted["overall"]["scripted"]),
+                     "tasks_closest_cm": {t: closest(r["scripted"]) for t, r in scripted["tasks"].items()}},
+        "paired": paired_tests(cl), "task_list": list(args.tasks), "seconds": round(seconds, 1),
+        "settings": {"preset": args.preset, "episodes": args.episodes, "val_episodes": args.val_episodes,
+                     "frames": args.frames, "clips_per_episode": args.clips_per_episode,
+                     "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed, "execute": args.execute,
+                     "max_frames": args.max_frames, "sampler": scripted.get("sampler"), "training_seeds": [args.seed],
+                     "variants": list(args.variants), "training_threads": training_threads(args),
+                     "overrides": args.overrides,
+                     "clips": {k: len(v) for k, v in ol.get("clips", {}).items()}},
+    })
+    return report
+
+
+def table(report: dict) -> str:
+    def f(v, fmt="{:.3f}"):
+        return "-" if v is None else fmt.format(v)
+
+    def afd(r):
+        median = r.get("afd_peak_error_median_px")
+        return f(r.get("afd_peak_error_px"), "{:.2f}") + ("" if median is None else f" (median {median:.1f})")
+
+    tasks = report["task_list"]
+    head = ["", "train MSE", "held-out MSE", "afd peak err (px): mean (median)", "success [95% CI]", *tasks,
+            "closest (cm)"]
+    rows = []
+    for name in (*[v for v in VARIANTS if v in report], *[r for r in RIDGES if r in report], "task_mean", "zero",
+                 "scripted"):
+        r = report[name]
+        ci = r.get("success_ci")
+        rows.append([name, f(r.get("train_mse")), f(r.get("val_mse")), afd(r),
+                     f(r.get("success"), "{:.2f}") + ("" if ci is None else f" [{ci[0]:.2f}, {ci[1]:.2f}]"),
+                     *[f(r.get("tasks", {}).get(t), "{:.2f}") for t in tasks],
+                     f(r.get("closest_cm"), "{:.1f}")])
+    widths = [max(len(str(row[i])) for row in [head, *rows]) for i in range(len(head))]
+    lines = ["| " + " | ".join(str(c).ljust(w) for c, w in zip(head, widths)) + " |",
+             "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
+    lines += ["| " + " | ".join(str(c).ljust(w) for c, w in zip(row, widths)) + " |" for row in rows]
+    codec = report.get("full", {}).get("codec_peak_error_px")
+    if codec is not None:
+        lines.append(f"afd codec's own reconstruction of the held-out fields: {codec:.2f} px (the floor for the "
+                     "predicted World's afd)")
+    by_task = report.get("full", {}).get("afd_peak_error_tasks_px")
+    if by_task:
+        mean_field = report["task_mean"].get("afd_peak_error_tasks_px", {})
+        frames = report["full"].get("afd_frames_tasks", {})
+        lines.append("afd peak error by task (px), full / per-task mean field (held-out frames with a field): " +
+                     ", ".join(f"{t} {f(by_task.get(t), '{:.1f}')} / {f(mean_field.get(t), '{:.1f}')} "
+                               f"({frames.get(t, 0)})" for t in tasks))
+    lines += [verdict("full", other, test) for other, test in report.get("paired", {}).items()]
+    return "\n".join(lines)
+
+
+def plot(report: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = report["task_list"]
+    who = ([(v, v) for v in VARIANTS if v in report] + [(r, label) for r, (label, _) in RIDGES.items() if r in report]
+           + [("scripted", "scripted expert")])
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4), gridspec_kw={"width_ratios": [3, 1.3, 1.6]})
+    x = np.arange(len(tasks) + 1)
+    width = 0.8 / len(who)
+    for i, (key, label) in enumerate(who):
+        values = [report[key]["tasks"].get(t, 0.0) for t in tasks] + [report[key]["success"]]
+        axes[0].bar(x + (i - (len(who) - 1) / 2) * width, values, width, label=label)
+    axes[0].set_xticks(x, [*tasks, "mean"], fontsize=8)
+    axes[0].set_ylim(0, 1.05)
+    axes[0].set_ylabel("closed-loop success")
+    axes[0].legend(fontsize=7)
+    names = [v for v in VARIANTS if v in report] + [r for r in RIDGES if r in report] + ["task_mean", "zero"]
+    axes[1].bar(names, [report[n]["val_mse"] for n in names], color="tab:gray")
+    axes[1].set_title("held-out action MSE (normalised)", fontsize=9)
+    axes[1].tick_params(axis="x", labelrotation=45, labelsize=7)
+    full, mean_field = report.get("full", {}), report["task_mean"]
+    groups = [*tasks, "all"] if full.get("afd_peak_error_tasks_px") else ["all"]
+
+    def afd_of(row: dict) -> list[float]:
+        per_task = row.get("afd_peak_error_tasks_px") or {}
+        return [(per_task.get(g) if g != "all" else row.get("afd_peak_error_px")) or 0.0 for g in groups]
+
+    x = np.arange(len(groups))
+    axes[2].bar(x - 0.2, afd_of(full), 0.4, label="full", color="tab:olive")
+    axes[2].bar(x + 0.2, afd_of(mean_field), 0.4, label="per-task mean field", color="tab:gray")
+    if full.get("codec_peak_error_px") is not None:
+        axes[2].axhline(full["codec_peak_error_px"], color="k", linestyle="--", linewidth=0.8,
+                        label="codec reconstruction")
+    axes[2].set_xticks(x, [g.removesuffix("-v3") for g in groups], fontsize=7, rotation=30)
+    axes[2].set_title("afd peak error (px), held-out", fontsize=9)
+    axes[2].legend(fontsize=6)
+    fig.suptitle(f"policy benchmark: {report['settings']['eval_episodes']} episodes per task, "
+                 f"{report['seconds'] / 60:.0f} min", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def episodes_table(report: dict) -> str:
+    """The closed-loop evaluator's table: per task and overall, the policy's and the scripted expert's successes
+    with their 95% Wilson intervals and mean closest approach."""
+    def cell(r: dict) -> str:
+        ci = success_interval(r["successes"], r["episodes"])
+        return f"{r['rate']:.2f} ({r['successes']}/{r['episodes']}) [{ci[0]:.2f}, {ci[1]:.2f}]"
+
+    lines = [f"{'task':<18} {'policy [95% CI]':>28} {'scripted expert [95% CI]':>28}   closest approach (cm): "
+             "policy / scripted"]
+    for task, row in [*report["tasks"].items(), ("overall", report["overall"])]:
+        closest = " / ".join("-" if r.get("closest_cm") is None else f"{r['closest_cm']:.1f}"
+                             for r in (row["policy"], row["scripted"]))
+        lines.append(f"{task:<18} {cell(row['policy']):>28} {cell(row['scripted']):>28}   {closest}")
+    return "\n".join(lines)

@@ -1,0 +1,80 @@
+"""awam_dist/eval/metrics.py and the report's statistics: the afd peak error (one definition, shared with training's
+validation), Wilson intervals and the exact McNemar test against known values, and the words the report may use."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from awam_dist.data.targets import peak_distances
+from awam_dist.eval import metrics
+from awam_dist.eval import report as bench_report
+from awam_dist.train.validation import peak_errors
+
+
+def test_peak_distances_score_frames_with_a_field_only_and_validation_uses_them():
+    target = np.zeros((4, 8, 8))
+    target[0, 2, 3] = target[1, 5, 5] = target[3, 0, 0] = 1.0  # frame 2 has no field
+    predicted = np.zeros_like(target)
+    predicted[0, 2, 6] = predicted[1, 1, 2] = predicted[2, 4, 4] = predicted[3, 0, 0] = 1.0
+    assert peak_distances(predicted, target) == [3.0, 5.0, 0.0]  # (0, 3) px, (4, 3) px, exact
+    assert peak_distances(predicted, target, [True, False, True, True]) == [3.0, 0.0]
+    assert peak_distances(predicted, np.zeros_like(target)) == []
+    assert peak_errors(predicted, target, 2) == [4.0, 0.0]  # per slot of 2 frames: means of (3, 5) and (0)
+
+
+def test_wilson_intervals_match_the_textbook_values():
+    low, high = metrics.success_interval(12, 40)
+    assert low == pytest.approx(0.1806, abs=1e-3) and high == pytest.approx(0.4537, abs=1e-3)  # the issue's 12/40
+    # the closed form of the Wilson score interval
+    n, k, z = 25, 20, stats.norm.ppf(0.975)
+    p = k / n
+    centre, half = (p + z * z / (2 * n)) / (1 + z * z / n), z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (
+        1 + z * z / n)
+    assert metrics.success_interval(k, n) == pytest.approx([centre - half, centre + half], abs=1e-9)
+    assert metrics.success_interval(0, 10)[0] == 0.0 and metrics.success_interval(10, 10)[1] == 1.0
+    assert metrics.success_interval(0, 0) is None
+
+
+def test_exact_mcnemar_counts_discordant_pairs_only():
+    a = [True] * 10 + [False] * 5 + [True] * 3
+    b = [False] * 10 + [False] * 5 + [True] * 3  # a alone solved 10, b alone none: p = 2 / 2^10
+    test = metrics.mcnemar_exact(a, b)
+    assert test == {"n": 18, "a_only": 10, "b_only": 0, "p": pytest.approx(2 / 2 ** 10)}
+    assert metrics.mcnemar_exact(b, a)["p"] == test["p"]
+    # concordant pairs change nothing; 6 against 2 is not significant (p = 0.289)
+    six_two = metrics.mcnemar_exact([True] * 6 + [False] * 2 + [True] * 30, [False] * 6 + [True] * 2 + [True] * 30)
+    assert six_two["p"] == pytest.approx(0.2890625)
+    assert metrics.mcnemar_exact([True, False], [True, False])["p"] == 1.0
+    with pytest.raises(ValueError, match="different lengths"):
+        metrics.mcnemar_exact([True], [True, False])
+
+
+def test_paired_outcomes_match_episodes_and_refuse_other_placements():
+    a = [{"task": "t", "episode": i, "success": i % 2 == 0} for i in range(4)]
+    b = [{"task": "t", "episode": i, "success": i < 2} for i in reversed(range(4))]
+    assert metrics.paired_outcomes(a, b) == ([True, False, True, False], [True, True, False, False])
+    with pytest.raises(ValueError, match="different episodes"):
+        metrics.paired_outcomes(a, b[:3])
+
+
+def _loop(outcomes: list[bool], who: str | None = None) -> dict:
+    episodes = [{"task": "reach-v3", "episode": i, "success": ok, **({"who": who} if who else {})}
+                for i, ok in enumerate(outcomes)]
+    return {"episodes": episodes}
+
+
+def test_the_report_pairs_full_with_every_policy_and_words_follow_the_p_value():
+    full = _loop([True] * 12 + [False] * 8, "policy")
+    full["episodes"] += _loop([True] * 20, "scripted")["episodes"]
+    cl = {"full": full, "no_affordance": _loop([True] * 10 + [False] * 10, "policy"),
+          "ridge": _loop([False] * 20), "ridge_latents": {"tasks": {}}}  # an old ridge row without episodes
+    tests = bench_report.paired_tests(cl)
+    assert set(tests) == {"no_affordance", "ridge", "scripted"}
+    assert (tests["ridge"]["a_only"], tests["ridge"]["b_only"]) == (12, 0) and tests["ridge"]["p"] < 0.05
+    assert tests["scripted"]["b_only"] == 8
+    assert bench_report.verdict("full", "ridge", tests["ridge"]).startswith("full beats ridge at n = 20")
+    assert bench_report.verdict("full", "scripted", tests["scripted"]).startswith("scripted beats full")
+    said = bench_report.verdict("full", "no_affordance", tests["no_affordance"])
+    assert said.startswith("full and no_affordance are not distinguishable at n = 20") and "beats" not in said
