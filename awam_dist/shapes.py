@@ -26,6 +26,15 @@ def clip_frames(cfg: ModelConfig) -> int:
     return (cfg.history_slots + cfg.future_slots - 1) * cfg.frames_per_slot + 1
 
 
+def world_stream_tokens(cfg: ModelConfig) -> dict[str, int]:
+    """Tokens of each World stream of one sample, in the World's order: RGB (history and future slots), then afd
+    and heat (future slots), 0 for a stream the model lacks."""
+    per_slot = (cfg.latent_height // cfg.patch_size[1]) * (cfg.latent_width // cfg.patch_size[2])
+    future = cfg.future_slots * per_slot
+    return {"rgb": cfg.history_slots * per_slot + future, "afd": future * cfg.streams.afd,
+            "heat": future * cfg.streams.heat}
+
+
 def sample_shapes(cfg: ModelConfig) -> dict[str, tuple[int, ...]]:
     """The shapes above (no batch dimension) for the streams and experts ``cfg`` enables."""
     grid = (cfg.latent_height, cfg.latent_width)

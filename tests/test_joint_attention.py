@@ -10,6 +10,7 @@ import torch
 
 from awam_dist.config import load_config
 from awam_dist.model import AffordanceWAM
+from awam_dist.model import joint
 from awam_dist.model.joint import attends, dense_masked_attention, joint_attention_mask, joint_layer
 from awam_dist.model.wan import DiTBlock, TimeSegments, grid_positions, rope_angles
 from tests.conftest import random_model
@@ -195,7 +196,7 @@ def test_late_fusion_matches_the_full_model_in_parameters_and_tokens(size):
         late = AffordanceWAM(load_config(path, ["model.streams.late_fusion=true"]).model)
     print(f"{size}: trainable parameters full {_trainable(full):,}, late fusion {_trainable(late):,}")
     assert abs(_trainable(late) - _trainable(full)) <= 0.01 * _trainable(full)
-    assert late.world.visible_tokens == full.world.visible_tokens  # the fusion reads the same 640 World tokens
+    assert late.world.layout.action_keys == full.world.layout.action_keys  # the fusion reads the same 640 World tokens
 
 
 def test_late_fusion_communicates_only_through_the_final_fusion_block(generator):
@@ -203,7 +204,7 @@ def test_late_fusion_communicates_only_through_the_final_fusion_block(generator)
     inputs = model.example_inputs(2, generator)
     _, kv = model.world(inputs["world"], inputs["tau_w"], inputs["history"], inputs["text"], None)
     reads = model.action_reads(kv)
-    n = model.world.visible_tokens
+    n = model.world.layout.action_keys
     assert reads[:-1] == [None] * (len(model.action.blocks) - 1)
     assert torch.equal(reads[-1][0], kv[-1][0][:, :, :n]) and torch.equal(reads[-1][1], kv[-1][1][:, :, :n])
     outputs = []
@@ -217,3 +218,58 @@ def test_late_fusion_communicates_only_through_the_final_fusion_block(generator)
         hook.remove()
     assert all(torch.equal(a, b) for a, b in zip(before[:-1], outputs[:-1]))  # no World before the fusion block
     assert _changed(before[-1], outputs[-1]) > 1e-4 and _changed(moved["action"], base["action"]) > 1e-4
+
+
+def _rgb_afd_and_action_also_read_heat(original):
+    def changed(heat_to_action=False, streams=joint.ORDER):
+        rules = original(heat_to_action, streams)
+        return {q: keys | ({"heat"} & set(streams)) if q in ("rgb", "afd", "action") else keys
+                for q, keys in rules.items()}
+    return changed
+
+
+def test_a_rule_changed_in_attends_alone_reaches_every_consumer(monkeypatch, generator):
+    """attends() is the one place the mask is stated: change it there (RGB, afd and the action also read heat) and
+    the World's attention runs, the Action Expert's reads, the FLOP count and the dense reference all follow, and
+    the model still equals the dense masked reference."""
+    from awam_dist.shapes import world_stream_tokens
+    from awam_dist.train import flops
+    from tests.conftest import toy_config
+
+    cfg = toy_config().model
+    lengths = world_stream_tokens(cfg)
+    n, v, heat = sum(lengths.values()), lengths["rgb"] + lengths["afd"], lengths["heat"]
+    before = joint.attention_layout(lengths)
+    assert before.world_groups == ((0, v, v), (v, n, n)) and before.action_keys == v
+    world_before, action_before = flops.world_block_flops(cfg, 8), flops.action_block_flops(cfg, 8)
+    inputs = random_model().example_inputs(2, generator)
+    base = _run(random_model(), inputs)
+    assert torch.equal(_run(random_model(), _perturbed(inputs, "world", "heat"))["rgb"], base["rgb"])
+
+    monkeypatch.setattr(joint, "attends", _rgb_afd_and_action_also_read_heat(joint.attends))
+    after = joint.attention_layout(lengths)
+    assert after.world_groups == ((0, n, n),) and after.action_keys == n  # one run: every World query reads all
+    d, tokens = cfg.world.dim, cfg.action.chunk + 1
+    assert flops.world_block_flops(cfg, 8) - world_before == 4 * d * (n * n - (v * v + heat * n))
+    assert flops.action_block_flops(cfg, 8) - action_before == 4 * tokens * heat * d
+    mask = joint.joint_attention_mask({**lengths, "action": 1})
+    assert mask[:v, v:n].all() and mask[-1, :n].all()
+    model = random_model()
+    assert model.world.layout == after
+    _, kv = model.world(inputs["world"], inputs["tau_w"], inputs["history"], inputs["text"], None)
+    assert model.action_reads(kv)[0][0].shape[2] == n
+    changed = _run(model, inputs)
+    assert _changed(_run(model, _perturbed(inputs, "world", "heat"))["rgb"], changed["rgb"]) > 1e-4  # RGB reads heat
+    # the mask-free decomposition still equals one dense masked SDPA over all tokens, under the new rule
+    test_decomposition_equals_dense_reference(generator, False, True, True)
+
+
+def test_a_rule_the_mask_free_attention_cannot_compute_is_refused(monkeypatch):
+    original = joint.attends
+    lengths = {"rgb": 4, "afd": 2, "heat": 2}
+    monkeypatch.setattr(joint, "attends", lambda h=False, s=joint.ORDER: {**original(h, s), "heat": {"rgb", "heat"}})
+    with pytest.raises(ValueError, match="not a prefix"):
+        joint.attention_layout(lengths)
+    monkeypatch.setattr(joint, "attends", lambda h=False, s=joint.ORDER: {**original(h, s), "rgb": {"rgb", "action"}})
+    with pytest.raises(ValueError, match="must not depend on it"):
+        joint.attention_layout(lengths)

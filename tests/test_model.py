@@ -118,7 +118,8 @@ def test_ablation_heat_to_action_reads_heat_keys(generator):
     inputs = model.example_inputs(2, generator)
     _, kv = model.world(inputs["world"], inputs["tau_w"], inputs["history"], inputs["text"], None)
     assert model.action_reads(kv)[0][0].shape[2] == model.world.num_tokens
-    assert random_model().action_reads(kv)[0][0].shape[2] == model.world.visible_tokens
+    default = random_model()
+    assert default.action_reads(kv)[0][0].shape[2] == default.world.layout.action_keys < model.world.num_tokens
     _trains(model, generator)
 
 
@@ -262,7 +263,7 @@ def test_full_size_builds_on_meta():
         model = AffordanceWAM(cfg)
     backbone = sum(p.numel() for n, p in model.world.named_parameters() if not n.startswith(("afd_", "heat_")))
     assert backbone == WAN_TI2V_5B_PARAMETERS
-    assert model.world.num_tokens == 880 and model.world.visible_tokens == 640
+    assert model.world.num_tokens == 880 and model.world.layout.action_keys == 640
     assert sum(p.numel() for p in model.action.parameters()) == 768_930_823
     assert all(p.is_meta for p in model.parameters())
 
@@ -363,12 +364,12 @@ def _per_token_time(tau, clean, total, embedding, projection):
     return e[:, group], e0[:, group]
 
 
-def _per_token_block(block, x, e0, context, mask, rope, visible=None, world_kv=None):
+def _per_token_block(block, x, e0, context, mask, rope, groups=None, world_kv=None):
     """Reference DiTBlock with per-token adaLN vectors (the implementation before per-segment modulation)."""
     mod = (block.modulation.float().unsqueeze(0) + e0).unbind(2)  # 6 x [B, L, C]
     dtype = block.self_attn.q.weight.dtype
     q, k, v = block.self_attn((block.norm1(x.float()).float() * (1 + mod[1]) + mod[0]).to(dtype), rope=rope)
-    attn = world_attention(q, k, v, visible) if world_kv is None else action_attention(q, k, v, *world_kv)
+    attn = world_attention(q, k, v, groups) if world_kv is None else action_attention(q, k, v, *world_kv)
     x = x.float() + block.self_attn.o(merge_heads(attn)).float() * mod[2]
     x = x + block.cross_attn(block.norm3(x).to(dtype), context, mask).float()
     y = block.ffn((block.norm2(x).float() * (1 + mod[4]) + mod[3]).to(dtype))
@@ -392,7 +393,7 @@ def _reference_velocities(model, world, tau_w, history, text, text_mask, action,
     e, e0 = _per_token_time(tau_w, w.history_tokens, w.num_tokens, w.time_embedding, w.time_projection)
     context, rope, kv = w.text_embedding(text), rope_angles(w.positions(), w.head_dim, 10000.0), []
     for block in w.blocks:
-        x, block_kv = _per_token_block(block, x, e0, context, mask, rope, visible=w.visible_tokens)
+        x, block_kv = _per_token_block(block, x, e0, context, mask, rope, groups=w.layout.world_groups)
         kv.append(block_kv)
     out, start = {}, w.history_tokens
     for stream in w.streams:

@@ -20,6 +20,7 @@ import torch
 from awam_dist.model.action import frame_time
 from awam_dist.model.joint import (
     action_attention,
+    attention_layout,
     dense_masked_attention,
     joint_attention_mask,
     joint_layer,
@@ -77,7 +78,8 @@ def main() -> None:
     world_qkv = [torch.randn(1, HEADS, n_world, HEAD_DIM, requires_grad=True) for _ in range(3)]
     action_qkv = [torch.randn(1, HEADS, ACTION_TOKENS, HEAD_DIM, requires_grad=True) for _ in range(3)]
     mask = joint_attention_mask({**LENGTHS, "action": ACTION_TOKENS})
-    visible = LENGTHS["rgb"] + LENGTHS["afd"]
+    layout = attention_layout(LENGTHS)
+    visible = layout.action_keys
 
     def core(dense):
         def run():
@@ -87,7 +89,7 @@ def main() -> None:
                                              mask)
                 loss = out.square().mean()
             else:
-                w = world_attention(wq, wk, wv, visible)
+                w = world_attention(wq, wk, wv, layout.world_groups)
                 a = action_attention(aq, ak, av, wk[:, :, :visible], wv[:, :, :visible])
                 loss = (w.square().sum() + a.square().sum()) / (w.numel() + a.numel())
             loss.backward()

@@ -188,10 +188,12 @@ def train_steps(cfg, env, steps: int, warmup: int = 2, losses: bool = False) -> 
 
 def attention_core(device: torch.device, dtype: torch.dtype, repeats: int) -> dict:
     """Forward + backward of the attention core, dense mask vs decomposition, median seconds of each."""
-    from awam_dist.model.joint import action_attention, dense_masked_attention, joint_attention_mask, world_attention
+    from awam_dist.model.joint import (action_attention, attention_layout, dense_masked_attention,
+                                       joint_attention_mask, world_attention)
 
     lengths, action, heads, head_dim = {"rgb": 400, "afd": 240, "heat": 240}, 13, 24, 128
-    n, visible = sum(lengths.values()), 640
+    n, layout = sum(lengths.values()), attention_layout(lengths)
+    visible = layout.action_keys
     g = torch.Generator(device).manual_seed(0)
 
     def leaf(tokens):
@@ -205,7 +207,7 @@ def attention_core(device: torch.device, dtype: torch.dtype, repeats: int) -> di
         out.float().square().mean().backward()
 
     def decomposition():
-        w = world_attention(wq, wk, wv, visible)
+        w = world_attention(wq, wk, wv, layout.world_groups)
         a = action_attention(aq, ak, av, wk[:, :, :visible], wv[:, :, :visible])
         ((w.float().square().sum() + a.float().square().sum()) / (w.numel() + a.numel())).backward()
 

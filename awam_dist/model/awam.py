@@ -113,7 +113,7 @@ class AffordanceWAM(nn.Module):
     def action_reads(self, world_kv: KV, detach: bool = False) -> KV:
         """Per Action block, the World keys/values it attends to (masking rule (c), ablations)."""
         s = self.cfg.streams
-        n = self.world.num_tokens if s.heat_to_action else self.world.visible_tokens
+        n = self.world.layout.action_keys
         if s.late_fusion:  # one fusion point: the last Action block reads the last World layer, the others none
             world_kv = [None] * (len(self.action.blocks) - 1) + [world_kv[-1]]
         reads = [None if kv is None else (kv[0][:, :, :n], kv[1][:, :, :n]) for kv in world_kv]

@@ -343,8 +343,8 @@ class SelfAttention(QKVProjection):
 class DiTBlock(nn.Module):
     """One Wan2.2 block: adaLN self-attention, text cross-attention, adaLN FFN.
 
-    The World Expert's blocks attend within the World (``visible`` = number of RGB+afd
-    tokens, the rest are heat); the Action Expert's blocks pass ``world_kv`` and attend over
+    The World Expert's blocks attend within the World (``groups``: the query runs and key
+    counts of joint.attention_layout); the Action Expert's blocks pass ``world_kv`` and attend over
     [World keys, own keys]. Both return their own post-RoPE keys/values for the readers.
     Official names: ``norm3`` is the (affine) cross-attention norm, ``norm2`` the FFN norm.
     """
@@ -383,12 +383,12 @@ class DiTBlock(nn.Module):
         normed = ada_layer_norm(x, mod[3], mod[4], lengths, self.norm2.eps, dtype)
         return per_segment(gated_residual, lengths, x, self.ffn(normed), vectors=mod[5:6])
 
-    def forward(self, x, time: TimeSegments, context, text_mask, rope, visible: int | None = None, world_kv=None,
+    def forward(self, x, time: TimeSegments, context, text_mask, rope, groups=None, world_kv=None,
                 text_kv=None):
         # x [B, L, C] fp32 residual stream; context [B, L_text, C]; rope: cos/sin [L, D/2]; text_kv: see finish
         (q, k, v), state = self.attention_inputs(x, time, rope)
         if world_kv is None:
-            attn = world_attention(q, k, v, visible)
+            attn = world_attention(q, k, v, groups)
         else:
             attn = action_attention(q, k, v, *world_kv)
         return self.finish(x, attn, state, context, text_mask, text_kv), (k, v)

@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from awam_dist.config import ModelConfig
+from awam_dist.model.joint import attention_layout
 from awam_dist.model.wan import (
     EMBEDDING_LINEARS,
     DiTBlock,
@@ -38,6 +39,7 @@ from awam_dist.model.wan import (
     text_inputs,
     time_embedding_layers,
 )
+from awam_dist.shapes import world_stream_tokens
 
 
 class WorldExpert(nn.Module):
@@ -74,9 +76,9 @@ class WorldExpert(nn.Module):
         per_slot = self.grid[0] * self.grid[1]
         self.history_tokens = cfg.history_slots * per_slot
         self.future_tokens = cfg.future_slots * per_slot  # per stream
-        # Tokens the Action Expert reads by default: RGB (history + future) and afd.
-        self.visible_tokens = self.history_tokens + self.future_tokens * (1 + cfg.streams.afd)
         self.num_tokens = self.history_tokens + self.future_tokens * len(self.streams)
+        # which queries read which keys, and how many World tokens the Action Expert reads: from joint.attends()
+        self.layout = attention_layout(world_stream_tokens(cfg), cfg.streams.heat_to_action)
         self.rope = RopeTables(self.positions, self.head_dim, w.rope_theta)  # cos/sin [num_tokens, D/2] per device
 
     def stream_modules(self, stream: str) -> tuple[PatchEmbedding, Head]:
@@ -143,7 +145,7 @@ class WorldExpert(nn.Module):
         rope = self.rope(x.device)
         kv = []
         for block, block_text in zip(self.blocks, text_kv, strict=True):
-            x, block_kv = block(x, time, context, mask, rope, visible=self.visible_tokens, text_kv=block_text)
+            x, block_kv = block(x, time, context, mask, rope, groups=self.layout.world_groups, text_kv=block_text)
             if keep_kv:
                 kv.append(block_kv)
         if not heads:

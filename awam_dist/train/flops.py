@@ -4,7 +4,8 @@ Counts the matrix multiplications (2 FLOPs per multiply-add) of one sample's for
 
 - World block (width d, FFN f, N World tokens of which V are RGB + afd, text of L tokens):
   q/k/v/o projections 8 N d^2; masked joint attention 4 d (V V + H N) with H = N - V heat
-  queries over all World keys (the mask-free decomposition computes nothing else); text
+  queries over all World keys (the mask-free decomposition computes nothing else; the pairs come
+  from the rule's layout, model/joint.py attention_layout, so they follow the rule); text
   cross-attention 4 N d^2 + 4 L d^2 + 4 N L d (keys and values from the d-wide text
   embedding); FFN 4 N d f.
 - Action block (width a, FFN g, A = chunk + 1 tokens): q/k/v into the joint space and the
@@ -25,33 +26,31 @@ from __future__ import annotations
 import torch
 
 from awam_dist.config import ModelConfig
+from awam_dist.model.joint import attention_layout
+from awam_dist.shapes import world_stream_tokens
 
 # Dense BF16 tensor-core peaks (FLOP/s) by device-name substring, most specific first.
 PEAK_BF16 = (("H100 PCIe", 756e12), ("H100", 989e12), ("H200", 989e12), ("GH200", 989e12), ("B200", 2250e12),
              ("A100", 312e12), ("L40S", 362e12), ("A10G", 125e12), ("L4", 121e12))
 
 
-def world_tokens(cfg: ModelConfig) -> tuple[int, int]:
-    """(all World tokens N, RGB + afd tokens V) of one sample."""
-    per_slot = (cfg.latent_height // cfg.patch_size[1]) * (cfg.latent_width // cfg.patch_size[2])
-    rgb = (cfg.history_slots + cfg.future_slots) * per_slot
-    afd = cfg.future_slots * per_slot if cfg.streams.afd else 0
-    heat = cfg.future_slots * per_slot if cfg.streams.heat else 0
-    return rgb + afd + heat, rgb + afd
+def attention_pairs(cfg: ModelConfig) -> tuple[int, int, int]:
+    """(World tokens N, query-key pairs of the World's attention, World keys each action token reads) of one
+    sample, from the rule's layout (model/joint.py attention_layout): V V + H N at the defaults."""
+    layout = attention_layout(world_stream_tokens(cfg), cfg.streams.heat_to_action)
+    pairs = sum((end - start) * keys for start, end, keys in layout.world_groups)
+    return layout.world_tokens, pairs, layout.action_keys
 
 
 def world_block_flops(cfg: ModelConfig, text_tokens: int) -> float:
     d, f, L = cfg.world.dim, cfg.world.ffn_dim, text_tokens
-    n, v = world_tokens(cfg)
-    heat = n - v
-    return float(8 * n * d * d + 4 * d * (v * v + heat * n) + 4 * n * d * d + 4 * L * d * d + 4 * n * L * d
-                 + 4 * n * d * f)
+    n, pairs, _ = attention_pairs(cfg)
+    return float(8 * n * d * d + 4 * d * pairs + 4 * n * d * d + 4 * L * d * d + 4 * n * L * d + 4 * n * d * f)
 
 
 def action_block_flops(cfg: ModelConfig, text_tokens: int, reads_world: bool = True) -> float:
     a, g, d, L = cfg.action.dim, cfg.action.ffn_dim, cfg.world.dim, text_tokens
-    n, v = world_tokens(cfg)
-    keys = 0 if not reads_world else n if cfg.streams.heat_to_action else v
+    keys = attention_pairs(cfg)[2] if reads_world else 0
     tokens = cfg.action.chunk + 1
     return float(8 * tokens * a * d + 4 * tokens * (keys + tokens) * d + 4 * tokens * a * a + 4 * L * a * a
                  + 4 * tokens * L * a + 4 * tokens * a * g)

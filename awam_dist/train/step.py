@@ -25,8 +25,9 @@ from awam_dist.config import Config
 from awam_dist.data.batches import bucket_text, text_buckets
 from awam_dist.data.sampler import HUMAN, ROBOT, batch_kinds
 from awam_dist.distributed.env import DistEnv
+from awam_dist.shapes import world_stream_tokens
 from awam_dist.train import schedule as curriculum
-from awam_dist.train.flops import micro_batch_flops, world_tokens
+from awam_dist.train.flops import micro_batch_flops
 
 # What tools may use: the step itself, its plans, and which model parts a micro-batch runs (tools/memory_plan.py).
 __all__ = ["PARTS_RUN", "TERMS", "StepResult", "TrainStep", "parts_pending", "step_plans"]
@@ -179,7 +180,7 @@ class TrainStep:
         self.watch = watch if watch is not None else nullcontext()
         self.clock = clock
         self.buckets = text_buckets(cfg)  # static text shapes for compiled blocks
-        self.tokens_per_sample = world_tokens(cfg.model)[0]
+        self.tokens_per_sample = sum(world_stream_tokens(cfg.model).values())
 
     def __call__(self, step: int, before_update: Callable[[], None] | None = None) -> StepResult:
         """Step ``step``; ``before_update`` runs right before the parameters change (an async save's staging)."""
