@@ -1,7 +1,12 @@
-"""Multi-process test runs: the real entry point under torchrun (or accelerate launch) with gloo ranks.
+"""Multi-process test runs: the real entry point (launch/stage1.py, launch/stage2.py) on gloo ranks.
 
-Every distributed test goes through here, so the tests exercise the same code path as a
-GPU run: separate processes, a real process group, FSDP2 and DCP.
+Every distributed test goes through here, so the tests exercise the same code path as a GPU run: separate
+processes, a real process group (env:// rendezvous), FSDP2 and DCP. By default the ranks are started as torchrun
+starts them (RANK, LOCAL_RANK, WORLD_SIZE, LOCAL_WORLD_SIZE, MASTER_ADDR, MASTER_PORT) by :func:`spawn_ranks`, a
+spawner that imports nothing heavy: torchrun's own process imports torch and costs 1.5 s of wall and 1.7 s of CPU
+per launch, a sixth of a toy launch and about 100 s of the suite on 2 cores (docs/tests.md). torchrun and
+accelerate launch themselves still start the runs whose claim is about them (``launcher=``: restarts, the
+accelerate path, the DeepSpeed launches' torchrun, tests/test_spmd.py, tests/test_training.py's launcher checks).
 """
 
 from __future__ import annotations
@@ -9,8 +14,11 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
+import tempfile
+import time
 from pathlib import Path
 
 from awam_dist.distributed.checkpoint import consolidated_model_state
@@ -24,20 +32,35 @@ STAGE1_TOY = REPO / "configs" / "stage1_toy.yaml"  # the user-facing toy run (da
 FAST = ("train.micro_batch_size=1", "optim.warmup_steps=0", "dist.param_dtype=fp32")
 
 
+TORCHRUN = (sys.executable, "-m", "torch.distributed.run", "--standalone")
+
+
 def launch(nproc: int, run_dir: Path, *overrides: str, config: Path | tuple[Path, ...] = TOY, env: dict | None = None,
            launcher: tuple[str, ...] | None = None, timeout: float | None = None, check: bool = True,
            script: Path = STAGE1) -> subprocess.CompletedProcess:
-    """Run launch/stage1.py (or ``script``) on ``nproc`` CPU ranks (torchrun --standalone unless ``launcher``)."""
-    launcher = launcher or (sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}")
+    """Run launch/stage1.py (or ``script``) on ``nproc`` CPU ranks: started by :func:`spawn_ranks`, or by
+    ``launcher`` (a command that takes the script, e.g. ``TORCHRUN`` + ``--nproc_per_node=N``)."""
     # Synthetic data unless a test asks for shards: its samples are a function of the global sample
     # index, so runs at different world sizes see the same data and can be compared parameter by parameter.
     # No W&B unless a test asks for it (it starts a service process per run).
     configs = [a for c in (config if isinstance(config, tuple) else (config,)) for a in ("--config", str(c))]
-    cmd = [*launcher, str(script), *configs, f"run.dir={run_dir}", "dist.device=cpu", "data.source=synthetic",
-           "log.wandb=disabled", *overrides]
+    args = [str(script), *configs, f"run.dir={run_dir}", "dist.device=cpu", "data.source=synthetic",
+            "log.wandb=disabled", *overrides]
     full_env = {**os.environ, "OMP_NUM_THREADS": "1", **(env or {})}
     timeout = timeout or 200 + 100 * nproc  # ranks share 2 cores in CI
-    with subprocess.Popen(cmd, cwd=REPO, env=full_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    if launcher is None:
+        proc = spawn_ranks(nproc, args, full_env, timeout)
+    else:
+        proc = run_launcher([*launcher, *args], full_env, timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{' '.join(proc.args)} failed with {proc.returncode}:\n{proc.stdout[-4000:]}\n"
+                             f"{proc.stderr[-8000:]}")
+    return proc
+
+
+def run_launcher(cmd: list[str], env: dict, timeout: float) -> subprocess.CompletedProcess:
+    """A launcher command (torchrun, accelerate launch) to its end, its output captured."""
+    with subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                           text=True) as child:
         try:
             stdout, stderr = child.communicate(timeout=timeout)
@@ -51,11 +74,57 @@ def launch(nproc: int, run_dir: Path, *overrides: str, config: Path | tuple[Path
                 child.kill()
                 stdout, stderr = child.communicate()
             raise AssertionError(f"{' '.join(cmd)} timed out after {timeout} s:\n{stdout[-4000:]}\n{stderr[-8000:]}")
-    proc = subprocess.CompletedProcess(cmd, child.returncode, stdout, stderr)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"{' '.join(cmd)} failed with {proc.returncode}:\n{proc.stdout[-4000:]}\n"
-                             f"{proc.stderr[-8000:]}")
-    return proc
+    return subprocess.CompletedProcess(cmd, child.returncode, stdout, stderr)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def spawn_ranks(nproc: int, args: list[str], env: dict, timeout: float) -> subprocess.CompletedProcess:
+    """``python ARGS`` on ``nproc`` ranks with the environment torchrun gives them, as torchrun runs them: when a
+    rank fails the others are stopped (SIGTERM, then SIGKILL), and the result is the first failure's exit status
+    (0 when all succeed) with every rank's stdout and stderr, rank by rank."""
+    port, ranks, outputs = free_port(), [], []
+    for rank in range(nproc):
+        out, err = tempfile.TemporaryFile("w+"), tempfile.TemporaryFile("w+")
+        rank_env = {**env, "RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": str(nproc),
+                    "LOCAL_WORLD_SIZE": str(nproc), "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
+        ranks.append(subprocess.Popen([sys.executable, *args], cwd=REPO, env=rank_env, stdout=out, stderr=err,
+                                      start_new_session=True))
+        outputs.append((out, err))
+    deadline, failed, timed_out = time.monotonic() + timeout, None, False
+    try:
+        while any(p.poll() is None for p in ranks):
+            failed = next((p.returncode for p in ranks if p.returncode not in (None, 0)), None)
+            if failed is not None or time.monotonic() > deadline:
+                timed_out = failed is None
+                break
+            time.sleep(0.05)
+    finally:
+        for p in ranks:
+            if p.poll() is None:
+                p.terminate()
+        for p in ranks:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+    if failed is None:
+        failed = next((p.returncode for p in ranks if p.returncode != 0), 0)
+    texts = []
+    for out, err in outputs:
+        out.seek(0), err.seek(0)
+        texts.append((out.read(), err.read()))
+        out.close(), err.close()
+    stdout, stderr = "".join(o for o, _ in texts), "".join(e for _, e in texts)
+    cmd = [f"spawn_ranks({nproc})", sys.executable, *args]
+    if timed_out:
+        raise AssertionError(f"{' '.join(cmd)} timed out after {timeout} s:\n{stdout[-4000:]}\n{stderr[-8000:]}")
+    return subprocess.CompletedProcess(cmd, failed, stdout, stderr)
 
 
 def metrics(run_dir: Path) -> list[dict]:

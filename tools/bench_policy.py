@@ -45,8 +45,8 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
    ``OUT/data/ridges/FIT_KEY.npz`` (the side job and the report use the same weights). A variant's open
    loop is kept in ``OUT/VARIANT/open_loop.json`` with the checkpoint, sampler options and clips it scored. A
    whole run scores each variant's closed loop (a job per task) and open loop (``--only open-loop``) right
-   after its training, and the ridge policies after the cheaper variant's evaluation (``--only ridges``), on
-   the core that the other variant's longer training leaves idle; what is left at the end is reading those
+   after its training, and the ridge policies once the cheaper variant is trained (``--only ridges``, last in
+   priority), on the core that the other variant's longer training leaves idle; what is left at the end is reading those
    files and the baselines' open loop.
 
 The stages, baselines, metrics and report are awam_dist/eval/'s; this file is their command line.

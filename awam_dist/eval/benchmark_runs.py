@@ -186,8 +186,9 @@ def train(args: argparse.Namespace) -> None:
                 after[name] = [f"{v}-stage1"] if stage and f"{v}-stage1" in jobs else []
     if args.only is None:
         # a whole run then evaluates each variant on the cores the other's longer training leaves idle: its closed
-        # loop, one job per task, and its open loop; then the ridge policies' closed loops, after the variant that
-        # trains for the fewest updates. Of the jobs ready, the full model's come first: they end the run.
+        # loop, one job per task, and its open loop; and the ridge policies' closed loops once the variant that
+        # trains for the fewest updates is trained, last in priority (on a core that nothing else needs). Of the jobs
+        # ready, the full model's come first: they end the run.
         for v in args.variants:
             trained = [f"{v}-stage2"] if f"{v}-stage2" in jobs else []
             for name, job in eval_jobs(args, v, every=bool(trained)).items():
@@ -197,9 +198,9 @@ def train(args: argparse.Namespace) -> None:
             after[name] = trained
         first = min(args.variants, key=lambda v: sum(totals[v]))
         jobs["ridges"] = (side_command(args, "ridges"), child_env(1), args.out / "logs" / "ridges.log")
-        after["ridges"] = [n for n in jobs if n.startswith(f"{first}-") and n != "ridges"]
+        after["ridges"] = [n for n in (f"{first}-stage1", f"{first}-stage2") if n in jobs]
         print(f"training {', '.join(args.variants)}; each is evaluated after its training, and the ridge policies "
-              f"after {first}'s; logs in {args.out / 'logs'}")
+              f"after {first}'s training; logs in {args.out / 'logs'}")
     run_graph(jobs, after, args.jobs, progress)
     for bar in bars.values():
         bar.close()
