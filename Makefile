@@ -1,10 +1,10 @@
-# Set-up and the entry points of the README: `make demo`, `make data` and `make test`.
+# Set-up and the entry points of the README: `make demo`, `make data`, `make test` and `make test-fast`.
 VENV := .venv
 PY := $(VENV)/bin/python
 PIP := $(VENV)/bin/pip
 export MUJOCO_GL := osmesa
 
-.PHONY: setup osmesa data demo test clean bench-policy
+.PHONY: setup osmesa data demo test test-fast clean bench-policy
 
 # MetaWorld renders offline through OSMesa (Debian package libosmesa6).
 osmesa:
@@ -63,8 +63,14 @@ bench-policy: setup
 
 # One pytest-xdist worker per core, each test file on one worker (its module fixtures, such as a reference run, are
 # computed once); the suite's gloo ranks are single-threaded and leave a core partly idle while they start up.
+# `make test` is every test, the slow ones included (CI runs it: .ci/run); `make test-fast` leaves out the tests
+# marked slow (the runs on real gloo ranks and the end-to-end benchmark, listed in docs/tests.md).
+PYTEST := $(PY) -m pytest -q -n auto --dist loadfile --durations=15
 test: setup
-	$(PY) -m pytest -q -n auto --dist loadfile --durations=15
+	$(PYTEST)
+
+test-fast: setup
+	$(PYTEST) -m "not slow"
 
 clean:
 	rm -rf $(VENV) .pytest_cache

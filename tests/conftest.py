@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -47,12 +49,24 @@ def toy_data() -> Path:
 
 @pytest.fixture(scope="session")
 def toy_run(toy_data, tmp_path_factory) -> Path:
-    """A 2-step Stage I run of configs/stage1_toy.yaml on the toy shards (2 gloo ranks): a checkpoint to infer with."""
+    """A 2-step Stage I run of configs/stage1_toy.yaml on the toy shards (2 gloo ranks): a checkpoint to infer with,
+    read only. Made once per session: under pytest-xdist by the first worker that needs it, in the directory the
+    workers share (their base temporary directory's parent), while the others wait on a lock."""
+    import fcntl
+
     from tests.launch import STAGE1_TOY, launch
 
-    run = tmp_path_factory.mktemp("toy_run")
-    launch(2, run, "data.source=shards", "train.steps=2", "checkpoint.every=2", "log.val_every=0",
-           "log.preview_every=0", config=STAGE1_TOY)
+    shared = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        shared = shared.parent
+    run, done = shared / "toy_run", shared / "toy_run.done"
+    with open(shared / "toy_run.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.exists():
+            shutil.rmtree(run, ignore_errors=True)  # a worker that died while making it
+            launch(2, run, "data.source=shards", "train.steps=2", "checkpoint.every=2", "log.val_every=0",
+                   "log.preview_every=0", config=STAGE1_TOY)
+            done.touch()
     return run
 
 

@@ -2,7 +2,7 @@
 report, table, plot.
 
 The whole pipeline at its tiny preset (data with parallel builder parts, both variants through Stage I + II,
-open- and closed-loop evaluation) takes about 1.5 minutes on 2 cores and runs in CI (marked slow), so that the
+open- and closed-loop evaluation, one task) takes about 1.3 minutes on 2 cores and runs in CI (marked slow), so that the
 benchmark keeps working between its long runs:
     .venv/bin/python -m pytest -q tests/test_bench_policy.py -k end_to_end
 """
@@ -286,7 +286,9 @@ def test_ridge_closed_loops_run_once_per_data_set_and_settings(tmp_path, monkeyp
 def test_end_to_end_tiny(tmp_path):
     report = bp.main(["--out", str(tmp_path), "--preset", "tiny"])
     saved = json.loads((tmp_path / "report.json").read_text())
-    assert saved["task_list"] == ["reach-v3", "button-press-v3"] and (tmp_path / "bench.png").is_file()
+    # one task: the per-task jobs and their merge are the unit tests' (test_a_variant_is_scored_again..., and
+    # tests/test_eval_metaworld.py's merge of reports over tasks); here they run once each, end to end
+    assert saved["task_list"] == ["reach-v3"] and (tmp_path / "bench.png").is_file()
     assert report["full"]["val_mse"] >= 0 and 0 <= saved["scripted"]["success"] <= 1
     assert (tmp_path / "full" / "stage2" / "metrics.jsonl").is_file()
     assert json.loads((tmp_path / "data" / "build.json").read_text())["frames"] == saved["settings"]["frames"] == 20
@@ -295,13 +297,12 @@ def test_end_to_end_tiny(tmp_path):
             == sorted(saved[n]["success"] for n in baselines.RIDGES))
     assert (tmp_path / "logs" / "ridges.log").is_file()  # scored beside the training, the report read them
     for variant in runs.VARIANTS:  # a closed loop per task, merged
-        assert sorted(p.name for p in (tmp_path / variant / "eval").iterdir()) == ["button-press-v3.json",
-                                                                                  "reach-v3.json"]
+        assert sorted(p.name for p in (tmp_path / variant / "eval").iterdir()) == ["reach-v3.json"]
         merged = json.loads((tmp_path / variant / "eval.json").read_text())
         assert bench_report.rate(merged["overall"]["policy"]) == saved[variant]["success"]
     for variant in runs.VARIANTS:  # each variant's open loop, scored by its own job after its training
         scored = json.loads((tmp_path / variant / benchmark.OPEN_LOOP).read_text())
-        assert scored["row"]["val"] == saved[variant]["val_mse"] and scored["key"]["clips"] == {"train": 2, "val": 4}
+        assert scored["row"]["val"] == saved[variant]["val_mse"] and scored["key"]["clips"] == {"train": 2, "val": 2}
         assert scored["key"]["checkpoint"] == "step_00000002" and scored["key"]["sampler"]["world_steps"] == 2
         assert scored["key"]["scores"] == benchmark.OPEN_LOOP_SCORES
     assert set(saved["full"]["afd_frames_tasks"]) <= set(saved["task_list"])  # scored per task where fields exist

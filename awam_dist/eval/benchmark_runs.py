@@ -38,7 +38,7 @@ PRESETS = {
     # the same pipeline at a toy size, for tests: minutes become seconds, numbers mean nothing
     "tiny": {"episodes": 1, "val_episodes": 1, "frames": 20, "clips_per_episode": 2, "stage1_steps": 3,
              "stage2_steps": 2, "open_loop_clips": 2, "eval_episodes": 1, "jobs": 2,
-             "tasks": "reach-v3,button-press-v3", "world_steps": 2, "action_steps": 2, "refine_steps": 1,
+             "tasks": "reach-v3", "world_steps": 2, "action_steps": 2, "refine_steps": 1,
              "max_frames": 4,
              "overrides": ["schedule.calibration_steps=1", "schedule.world_warmup_steps=1", "log.val_every=0",
                            "model.world.num_layers=1", "model.action.num_layers=1", "checkpoint.every=2"]},
