@@ -65,7 +65,8 @@ bench-policy: setup
 # computed once); the suite's gloo ranks are single-threaded and leave a core partly idle while they start up.
 # `make test` is every test, the slow ones included (CI runs it: .ci/run); `make test-fast` leaves out the tests
 # marked slow (the runs on real gloo ranks and the end-to-end benchmark, listed in docs/tests.md).
-PYTEST := $(PY) -m pytest -q -n auto --dist loadfile --durations=15
+# --no-loadscope-reorder: the files go out heaviest first (tests/conftest.py HEAVY_FIRST), not most tests first.
+PYTEST := $(PY) -m pytest -q -n auto --dist loadfile --no-loadscope-reorder --durations=15
 test: setup
 	$(PYTEST)
 

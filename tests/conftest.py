@@ -31,6 +31,20 @@ def random_model(*overrides: str, seed: int = 0) -> AffordanceWAM:
     return model
 
 
+# The files that take longest on the 2-core machine (fresh-clone CI, seconds of one worker each: 330, 250, 180, 150,
+# 130, 130, 120, 100, 70, 60, 60), heaviest first. `make test` passes --no-loadscope-reorder, so pytest-xdist hands
+# the files out in this order (its default, most tests first, left test_resume.py to start last, and one worker idle
+# for its last minutes); the other files follow in collection order.
+HEAVY_FIRST = ("test_resume.py", "test_engine.py", "test_training.py", "test_deepspeed.py", "test_compile.py",
+               "test_bench_policy.py", "test_checkpoint_damage.py", "test_bundle.py", "test_shards.py",
+               "test_host_syncs.py", "test_human_sources.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(Path(str(item.fspath)).name, len(rank)))  # stable for the others
+
+
 @pytest.fixture(scope="session")
 def toy_data() -> Path:
     """The embedded MetaWorld toy data set at data/toy (what configs/stage1_toy.yaml reads), built if missing (by one
