@@ -72,8 +72,16 @@ data:
   robot_fraction: 0.5
   num_workers: 4
   shuffle_buffer: 1000
-  sources:  # built by tools/build_lerobot.py / tools/build_metaworld.py with the real encoders
-    - {name: human_video, kind: human, shards: ["/data/awam/human/*.tar"]}
+  # The paper's five human sources (awam-build-human --source S; docs/data.md#human-video), each its own data set
+  # directory, and the robot trajectories (awam-build-lerobot). Paths are placeholders: set them to your builds.
+  # robot_fraction 0.5 is the paper's 1:1 human:robot mix; within the human kind the sources are drawn by weight,
+  # equal here (set them to the hours of each source in your download to sample by duration).
+  sources:
+    - {name: epic_visor, kind: human, shards: ["/data/awam/epic_visor/human/*.tar"]}
+    - {name: ego4d_fho, kind: human, shards: ["/data/awam/ego4d_fho/human/*.tar"]}
+    - {name: hoi4d, kind: human, shards: ["/data/awam/hoi4d/human/*.tar"]}
+    - {name: h2o, kind: human, shards: ["/data/awam/h2o/human/*.tar"]}
+    - {name: meccano, kind: human, shards: ["/data/awam/meccano/human/*.tar"]}
     - {name: robot_pretrain, kind: robot, shards: ["/data/awam/robot/*.tar"]}
   holdout: 0.01  # and 1% of every training source's shards, never trained on (stratified by source)
   validation:

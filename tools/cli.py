@@ -25,6 +25,10 @@ def build_lerobot() -> int:
     return _run("build_lerobot")
 
 
+def build_human() -> int:
+    return _run("build_human")
+
+
 def inspect_shard() -> int:
     return _run("inspect_shard")
 

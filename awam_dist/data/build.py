@@ -196,6 +196,7 @@ def build(out: str | Path, units: list[Unit], episodes: Callable[[Unit], Iterabl
     bar = tqdm(total=len(mine), initial=len(mine) - len(todo), desc=desc, unit="unit")
     for unit in todo:
         before_counts, before_invalid = maker.counts.as_dict(), maker.invalid_fields
+        before_shake = dict(maker.shake_from)
         writers = {kind: ShardWriter(unit.directory(out, kind) / f"{unit.prefix}-%06d.tar", max_samples=10 ** 9,
                                      start_index=unit.index) for kind in (ROBOT, HUMAN)}
         report = {"episodes": 0, "samples": {ROBOT: 0, HUMAN: 0}, "meta": []}
@@ -211,6 +212,7 @@ def build(out: str | Path, units: list[Unit], episodes: Callable[[Unit], Iterabl
         after = maker.counts.as_dict()
         report["filters"] = {k: after[k] - before_counts.get(k, 0) for k in after}
         report["invalid_fields"] = maker.invalid_fields - before_invalid
+        report["shake_from"] = {k: v - before_shake[k] for k, v in maker.shake_from.items()}
         write_text_atomically(out / "reports" / f"{unit.name}.json", json.dumps(report, indent=1))
         bar.update(1)
         bar.set_postfix(robot=report["samples"][ROBOT], human=report["samples"][HUMAN])
@@ -237,7 +239,8 @@ def robot_stats(shards: list[Path]) -> dict[str, dict]:
 
 
 def write_report(out: Path, units: list[Unit]) -> dict:
-    total = {"units": len(units), "episodes": 0, "samples": {ROBOT: 0, HUMAN: 0}, "filters": {}, "invalid_fields": 0}
+    total = {"units": len(units), "episodes": 0, "samples": {ROBOT: 0, HUMAN: 0}, "filters": {}, "invalid_fields": 0,
+             "shake_from": {"camera": 0, "frames": 0}}
     for unit in units:
         report = json.loads((out / "reports" / f"{unit.name}.json").read_text())
         total["episodes"] += report["episodes"]
@@ -246,5 +249,7 @@ def write_report(out: Path, units: list[Unit]) -> dict:
             total["samples"][kind] += report["samples"][kind]
         for k, v in report["filters"].items():
             total["filters"][k] = total["filters"].get(k, 0) + v
+        for k, v in report.get("shake_from", {}).items():  # a unit report from before it was counted has none
+            total["shake_from"][k] = total["shake_from"].get(k, 0) + v
     write_text_atomically(out / "report.json", json.dumps(total, indent=1))
     return total

@@ -47,13 +47,22 @@ from awam_dist.data.targets import (ACCEPTED, NO_AFFORDANCE, FilterCounts, Filte
                                     TargetConfig, apply_filters, build_fields, camera_shake_filter, render_heatmap)
 
 
+# the meta.json fields that ClipMaker writes itself; an episode's meta may not redefine them
+CLIP_META = {"source", "dataset", "embodiment", "instruction", "fps", "frames", "episode", "current_frame",
+             "afd_valid"}
+
+
 @dataclass
 class Episode:
     """One recorded episode at the model's frame size.
 
     frames [N, H, W, 3] uint8; states [N, d_s] and actions [N, d_A] (robot only; actions[n]
     is taken at frame n); annotations: one per frame with ``time`` = frame index, or None.
-    ``name`` is unique within a data set and contains no '.' (it prefixes the sample keys).
+    ``name`` is unique within a data set and contains no '.' (it prefixes the sample keys). Human video may be
+    annotated on some frames only: its annotations are those frames' (``time`` = frame index), the others are
+    filled or flagged by data/targets.py. ``camera_motion`` [N - 1]: the image motion in pixels between
+    consecutive frames measured from the camera (data/sources/human.py), for the shake filter; None: estimated from
+    the frames.
     """
 
     name: str
@@ -67,6 +76,7 @@ class Episode:
     actions: np.ndarray | None = None
     annotations: list[FrameAnnotation] | None = None
     meta: dict = field(default_factory=dict)
+    camera_motion: np.ndarray | None = None
 
     def __post_init__(self):
         if self.kind not in (HUMAN, ROBOT):
@@ -76,9 +86,16 @@ class Episode:
         n = len(self.frames)
         if self.kind == ROBOT and (self.states is None or self.actions is None):
             raise ValueError(f"robot episode {self.name} needs states and actions")
-        for what, array in (("states", self.states), ("actions", self.actions), ("annotations", self.annotations)):
+        for what, array in (("states", self.states), ("actions", self.actions)):
             if array is not None and len(array) != n:
                 raise ValueError(f"episode {self.name}: {len(array)} {what} for {n} frames")
+        if self.kind == ROBOT and self.annotations is not None and len(self.annotations) != n:
+            raise ValueError(f"episode {self.name}: {len(self.annotations)} annotations for {n} frames")
+        taken = set(self.meta) & CLIP_META
+        if taken:
+            raise ValueError(f"episode {self.name}: meta keys {sorted(taken)} are the clip's own (meta.json)")
+        if self.camera_motion is not None and len(self.camera_motion) != max(0, n - 1):
+            raise ValueError(f"episode {self.name}: {len(self.camera_motion)} camera motions for {n} frames")
 
 
 def clip_window(current: int, cfg: ModelConfig) -> list[int]:
@@ -90,6 +107,12 @@ def clip_window(current: int, cfg: ModelConfig) -> list[int]:
 def last_current(num_frames: int, cfg: ModelConfig) -> int:
     """The latest current frame whose clip still ends inside an episode of ``num_frames`` frames."""
     return num_frames - (clip_frames(cfg) - cfg.history_frames) - 1
+
+
+def window_motion(motion: np.ndarray, window: list[int]) -> np.ndarray:
+    """The per-pair camera motion along a clip's window of episode frame indices (a repeated frame moves nothing)."""
+    cumulative = np.concatenate([[0.0], np.cumsum(np.asarray(motion, dtype=np.float64))])
+    return np.array([abs(cumulative[b] - cumulative[a]) for a, b in zip(window[:-1], window[1:], strict=True)])
 
 
 def spread_currents(num_frames: int, cfg: ModelConfig, clips: int) -> list[int]:
@@ -110,6 +133,7 @@ class ClipMaker:
         self.counts = FilterCounts()
         self.invalid_fields = 0  # future frames left without a field (long gaps, occlusion)
         self.affordance_absent = 0  # robot clips kept although no future frame has a field
+        self.shake_from = {"camera": 0, "frames": 0}  # clips whose shake filter read the camera's motion / the frames
 
     def samples(self, episode: Episode, currents: list[int]) -> list[tuple[str, dict]]:
         cfg, frames = self.cfg, episode.frames
@@ -124,10 +148,12 @@ class ClipMaker:
             window = clip_window(c, cfg)
             clip = frames[window]
             entry = {"current": c, "window": window}
+            motion = None if episode.camera_motion is None else window_motion(episode.camera_motion, window)
+            self.shake_from["frames" if motion is None else "camera"] += 1
             if episode.annotations is not None:
                 fields = build_fields(episode.annotations, window[P:], cfg.image_height, cfg.image_width,
                                       self.targets)
-                result = apply_filters(clip, fields.fields, fields.valid, self.targets)
+                result = apply_filters(clip, fields.fields, fields.valid, self.targets, motion=motion)
                 if result.reason == NO_AFFORDANCE and episode.kind == ROBOT:
                     result = FilterResult(True, result.value, ACCEPTED)  # kept for its actions, afd absent
                     self.affordance_absent += 1
@@ -137,7 +163,7 @@ class ClipMaker:
                 heat_video = np.concatenate([clip[:P], render_heatmap(clip[P:], fields.fields,
                                                                       self.targets.alpha_max)])
                 videos.append(heat_video)
-            elif not self.counts.record(camera_shake_filter(clip, self.targets)):
+            elif not self.counts.record(camera_shake_filter(clip, self.targets, motion)):
                 continue
             videos.append(clip)
             kept.append(entry)

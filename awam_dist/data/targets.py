@@ -493,14 +493,20 @@ def camera_motion(frames: np.ndarray, downsample: int = 1) -> np.ndarray:
     return np.asarray(shifts, dtype=np.float64).reshape(-1, 2) * max(downsample, 1)
 
 
-def camera_shake_filter(frames: np.ndarray, cfg: TargetConfig | None = None) -> FilterResult:
+def camera_shake_filter(frames: np.ndarray, cfg: TargetConfig | None = None,
+                        motion: np.ndarray | None = None) -> FilterResult:
     """Reject a clip whose largest per-frame camera translation exceeds ``max_camera_motion_px``.
 
-    frames: [T, H, W, 3] or [T, H, W]. value: max over frame pairs of |(dx, dy)| in pixels.
+    frames: [T, H, W, 3] or [T, H, W]. value: max over frame pairs of |(dx, dy)| in pixels. ``motion``: that
+    per-pair magnitude [T - 1] measured otherwise (from camera poses or a gyroscope, data/sources/human.py),
+    used instead of the frames' estimate.
     """
     cfg = cfg or TargetConfig()
-    motion = camera_motion(frames, cfg.motion_downsample)
-    value = float(np.hypot(motion[:, 0], motion[:, 1]).max()) if len(motion) else 0.0
+    if motion is not None:
+        value = float(np.max(motion)) if len(motion) else 0.0
+    else:
+        shifts = camera_motion(frames, cfg.motion_downsample)
+        value = float(np.hypot(shifts[:, 0], shifts[:, 1]).max()) if len(shifts) else 0.0
     if value > cfg.max_camera_motion_px:
         return FilterResult(False, value, CAMERA_SHAKE)
     return FilterResult(True, value, ACCEPTED)
@@ -554,12 +560,11 @@ def central_region_filter(fields: np.ndarray, valid: np.ndarray, cfg: TargetConf
 
 
 def apply_filters(frames: np.ndarray, fields: np.ndarray, valid: np.ndarray, cfg: TargetConfig | None = None,
-                  counts: FilterCounts | None = None) -> FilterResult:
-    """Both filters on one clip (camera shake first); the first rejection, else the last result.
-
-    Records the clip's outcome once in ``counts`` when given.
+                  counts: FilterCounts | None = None, motion: np.ndarray | None = None) -> FilterResult:
+    """Both filters on one clip (camera shake first, from ``motion`` when given); the first rejection, else the
+    last result. Records the clip's outcome once in ``counts`` when given.
     """
-    result = camera_shake_filter(frames, cfg)
+    result = camera_shake_filter(frames, cfg, motion)
     if result.accepted:
         result = central_region_filter(fields, valid, cfg)
     if counts is not None:
