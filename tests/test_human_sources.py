@@ -139,9 +139,18 @@ def test_a_malformed_file_names_the_file_and_the_key(source, tmp_path):
     assert str(path) in str(error.value) and key in str(error.value), str(error.value)
 
 
-def test_meccano_reads_action_files_with_and_without_a_header(tmp_path):
+def test_meccano_reads_action_files_with_and_without_a_header_and_hands_by_any_name(tmp_path):
     assert read("meccano", fx.meccano(tmp_path / "a", header=True)).instruction == "take screwdriver"
-    assert read("meccano", fx.meccano(tmp_path / "b")).instruction == "take screwdriver"
+    root = fx.meccano(tmp_path / "b")
+    (root / "hands_train.csv").rename(root / "MECCANO_Hands_boxes_train.csv")
+    episode = read("meccano", root)
+    assert episode.instruction == "take screwdriver"
+    # of the frame's two active-object boxes, the one beside the hand (centred on POINT), not the first
+    chosen = episode.annotations[0].points[0]
+    assert np.hypot(*(chosen - fx.expected_peak(SIZE))) < 0.5
+    (root / "MECCANO_Hands_boxes_train.csv").unlink()
+    far = read("meccano", root).annotations[0].points[0]  # without hands: the first box by annotation id
+    assert np.hypot(*(far - fx.expected_peak(SIZE))) > 10
 
 
 def build(source: str, root: Path, out: Path) -> dict:

@@ -2,10 +2,11 @@
 
     ROOT/frames/<video_id>/00001.jpg                       5-digit frame numbers, 12 fps
     ROOT/MECCANO_{train,val,test}_actions.csv              video_id, action_id, action_name, start_frame, end_frame
+                                                           (any CSV whose name holds "action" and the split)
                                                            (with a header, or without one as PySlowFast writes it;
                                                            frames written as 00010.jpg or 10)
     ROOT/instances_meccano_{train,val,test}.json           COCO: images, annotations[].bbox [x, y, w, h] (active objects)
-    ROOT/hands_{train,val,test}.csv                        VGG Image Annotator hands, when present: filename,
+    ROOT/*hand*.csv                                        VGG Image Annotator hands, when present: filename,
                                                            region_count, region_shape_attributes, region_attributes
 
 An image's frame is read from its ``file_name`` (``<video>_<frame>.jpg`` or ``<video>/<frame>.jpg``, both accepted:
@@ -60,11 +61,23 @@ def actions(path: Path) -> list[dict]:
     return out
 
 
-def clips(root: Path) -> list[str]:
-    files = sorted(Path(root).glob("MECCANO_*_actions.csv"))
+SPLITS = ("train", "val", "test")
+
+
+def split_of(path: Path) -> str | None:
+    return next((s for s in SPLITS if s in path.stem.lower()), None)
+
+
+def action_files(root: Path) -> dict[str, Path]:
+    """split -> its actions CSV (a CSV whose name holds 'action' and the split, e.g. MECCANO_train_actions.csv)."""
+    files = {split_of(f): f for f in sorted(Path(root).glob("*.csv")) if "action" in f.stem.lower() and split_of(f)}
     if not files:
         raise AnnotationFormatError(root, "MECCANO_{split}_actions.csv", "none found")
-    return [f"{f.stem.split('_')[1]}/{i}" for f in files for i in range(len(actions(f)))]
+    return files
+
+
+def clips(root: Path) -> list[str]:
+    return [f"{split}/{i}" for split, f in action_files(root).items() for i in range(len(actions(f)))]
 
 
 @lru_cache(maxsize=2)
@@ -119,10 +132,15 @@ def chosen_point(boxes: list[list[float]], hand_centres: list[np.ndarray]) -> np
 def episode(root: Path, clip: str, size: tuple[int, int]) -> Episode:
     split, index = clip.split("/")
     root = Path(root)
-    action = actions(root / f"MECCANO_{split}_actions.csv")[int(index)]
-    objects = active_objects(root / f"instances_meccano_{split}.json")
-    hand_file = root / f"hands_{split}.csv"
-    hand_boxes = hands(hand_file) if hand_file.is_file() else {}
+    action = actions(action_files(root)[split])[int(index)]
+    coco = [f for f in sorted(root.glob("instances*.json")) if split_of(f) == split]
+    if not coco:
+        raise AnnotationFormatError(root, f"instances_meccano_{split}.json", "missing")
+    objects = active_objects(coco[0])
+    hand_boxes: dict = {}
+    for hand_file in sorted(root.glob("*[Hh]and*.csv")):  # (video, frame) keys: the files of every split together
+        for key, centres in hands(hand_file).items():
+            hand_boxes.setdefault(key, []).extend(centres)
     video, numbers = action["video"], list(range(action["start"], action["end"] + 1))
     paths = [root / "frames" / video / f"{n:05d}.jpg" for n in numbers]
     missing = [p for p in paths if not p.is_file()]
