@@ -101,6 +101,19 @@ def epic_visor(root: Path, not_in_contact: tuple[int, ...] = ()) -> Path:
     return root
 
 
+def epic_fields(root: Path, degrees_per_frame: float, as_dict: bool = False) -> None:
+    """EPIC-Fields poses of P01_101's annotated frames, turning about the vertical axis."""
+    rows = []
+    for i in range(FRAMES):
+        a = np.radians(degrees_per_frame * i) / 2
+        rows.append([float(np.cos(a)), 0.0, float(np.sin(a)), 0.0, 0.1, 0.0, 0.0, f"frame_{10 * i + 1:010d}.jpg"])
+    images = {r[-1]: r[:-1] for r in rows} if as_dict else rows
+    (root / "EPIC-Fields").mkdir(parents=True, exist_ok=True)
+    (root / "EPIC-Fields" / "P01_101.json").write_text(json.dumps(
+        {"camera": {"id": 1, "model": "OPENCV", "width": 456, "height": 256, "params": [228, 228, 228, 128, 0, 0, 0, 0]},
+         "images": images, "points": []}))
+
+
 VISOR_POINT = (87.0, 40.0)  # the centre of the object's part that the hand touches (see epic_visor)
 
 

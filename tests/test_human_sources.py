@@ -84,6 +84,16 @@ def test_a_shaky_camera_is_rejected_from_its_poses(tmp_path):
     assert "reach, then grasp" == read("hoi4d", tmp_path / "False").instruction
 
 
+@pytest.mark.parametrize("as_dict", [False, True])
+def test_epic_fields_poses_give_visor_its_camera_motion(tmp_path, as_dict):
+    root = fx.epic_visor(tmp_path)
+    assert read("epic_visor", root).camera_motion is None  # no EPIC-Fields file: from the frames
+    fx.epic_fields(root, 10.0, as_dict=as_dict)
+    motion = read("epic_visor", root).camera_motion
+    # 10 degrees a frame, fx 228 of 456 px, frames 64 px wide: 32 px x 0.1745 rad
+    assert motion == pytest.approx(np.full(fx.FRAMES - 1, 32.0 * np.radians(10.0)), rel=1e-6)
+
+
 def test_camera_motion_from_poses_and_gyro_is_focal_times_angle():
     angles = np.radians([0.0, 2.0, 5.0])
     poses = np.stack([np.array([[np.cos(a), 0, np.sin(a), 0], [0, 1, 0, 0], [-np.sin(a), 0, np.cos(a), 0],

@@ -15,8 +15,13 @@ inside the hand mask dilated by ``CONTACT_DILATION`` of the frame diagonal (a fe
 of touching objects meet at the hand's edge). A frame where no hand is in contact with an object (every hand
 ``hand-not-in-contact`` or one of the other codes, or no hand) is annotated as occluded: an empty field. The
 instruction names the contacted object ("interact with the <name>"): VISOR has no narrations (EPIC-KITCHENS'
-narrations are separate files). VISOR has no camera: the shake filter estimates motion from the frames (where
-EPIC-Fields poses exist for a video, a generic clip can carry them).
+narrations are separate files).
+
+**Camera motion**: VISOR has no camera. Where EPIC-Fields covers the video (``ROOT/EPIC-Fields/PXX_YY.json``, or
+``epic_fields/``; whether it covers every VISOR video is unconfirmed), its per-frame world-to-camera rotations
+(``images``: a list of ``[qw, qx, qy, qz, tx, ty, tz, frame_name]`` or a dict of ``frame_name: [qw, ..., tz]``;
+both README versions are read) and its ``camera`` focal length give the shake filter the camera's rotation, when
+every frame of the episode has a pose; otherwise motion is estimated from the frames.
 """
 
 from __future__ import annotations
@@ -31,8 +36,8 @@ import numpy as np
 
 from awam_dist.data.clips import Episode
 from awam_dist.data.sampler import HUMAN
-from awam_dist.data.sources.human import (AnnotationFormatError, Rescale, dilate, need, polygon_mask, read_json,
-                                          safe_name)
+from awam_dist.data.sources.human import (AnnotationFormatError, Rescale, dilate, motion_from_poses, need,
+                                          polygon_mask, read_json, safe_name)
 from awam_dist.data.targets import FrameAnnotation
 
 NAME = "epic_visor"
@@ -104,6 +109,41 @@ def interaction(item: dict, height: int, width: int, path: Path) -> np.ndarray |
     return region
 
 
+def quaternion_rotation(q) -> np.ndarray:
+    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def fields_motion(root: Path, video: str, numbers: list[int], width: int) -> np.ndarray | None:
+    """The camera's motion in pixels of a ``width``-wide frame between consecutive episode frames, from EPIC-Fields;
+    None without a file or with a frame it has no pose for."""
+    path = next((Path(root) / d / f"{video}.json" for d in ("EPIC-Fields", "epic_fields")
+                 if (Path(root) / d / f"{video}.json").is_file()), None)
+    if path is None:
+        return None
+    data = read_json(path)
+    camera = need(data, "camera", path, dict)
+    params, fields_width = need(camera, "params", path, list), need(camera, "width", path, (int, float))
+    images = need(data, "images", path, (list, dict))
+    rows = images.items() if isinstance(images, dict) else ((r[-1], r[:-1]) for r in images)
+    poses = {}
+    for name, values in rows:
+        if len(values) != 7:
+            raise AnnotationFormatError(path, f"images/{name}", "expected qw, qx, qy, qz, tx, ty, tz")
+        poses[frame_number_of(str(name))] = values[:4]
+    if any(n not in poses for n in numbers):
+        return None
+    rotations = np.stack([quaternion_rotation(poses[n]) for n in numbers])
+    return motion_from_poses(rotations, float(params[0]) * width / float(fields_width))
+
+
+def frame_number_of(name: str) -> int | None:
+    match = re.search(r"frame_(\d{10})", name)
+    return int(match.group(1)) if match else None
+
+
 def episode(root: Path, clip: str, size: tuple[int, int]) -> Episode:
     from PIL import Image
 
@@ -140,4 +180,5 @@ def episode(root: Path, clip: str, size: tuple[int, int]) -> Episode:
     target = max(set(objects), key=objects.count) if objects else "object"
     return Episode(name=safe_name(f"{video}-{sub}"), kind=HUMAN, frames=np.stack(frames),
                    instruction=f"interact with the {target}", fps=video_fps(video) / max(gap, 1.0), dataset=NAME,
-                   embodiment="human", annotations=annotations, meta={"clip": clip, "frame_numbers": numbers})
+                   embodiment="human", annotations=annotations, meta={"clip": clip, "frame_numbers": numbers},
+                   camera_motion=fields_motion(root, video, numbers, size[1]))
