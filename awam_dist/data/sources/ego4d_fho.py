@@ -5,7 +5,8 @@
                                                     structured_noun, bbox: {x, y, width, height}}]}
     ROOT/[v2/]annotations/fho_hands_{split}.json    (optional) clips: clip_uid, frames: [{contact_frame: {frame,
                                                     boxes: [{"left_hand": [...]}, {"right_hand": [...]}]}, ...}]
-    ROOT/[v2/]full_scale/<video_uid>.mp4            the canonical video (30 fps; frame_number counts in it)
+    ROOT/[v2/]full_scale/<video_uid>.mp4            the canonical video (30 fps; frame_number counts in it; or
+                                                    video_540ss/ or videos/)
     ROOT/[v2/]imu/<video_uid>.csv                   (optional) component_timestamp_ms, canonical_timestamp_ms,
                                                     gyro_x, gyro_y, gyro_z, accl_x, ...
 
@@ -39,6 +40,7 @@ from awam_dist.data.targets import FrameAnnotation
 NAME = "ego4d_fho"
 FPS = 30.0
 MOMENTS = ("pre_frame", "pnr_frame", "post_frame")
+VIDEO_DIRS = ("full_scale", "video_540ss", "videos")  # the Ego4D CLI's canonical-video folders (full and 540p)
 
 
 def first_existing(root: Path, *relative: str) -> Path | None:
@@ -145,7 +147,7 @@ def episode(root: Path, clip: str, size: tuple[int, int]) -> Episode:
     stride = max(1, math.ceil((post - pre) / 11))
     start = max(0, pre - 8 * stride)
     numbers = list(range(start, post + 4 * stride + 1, stride))
-    video = first_existing(root, f"full_scale/{item['video_uid']}.mp4")
+    video = first_existing(root, *(f"{d}/{item['video_uid']}.mp4" for d in VIDEO_DIRS))
     if video is None:
         raise AnnotationFormatError(root, f"[v2/]full_scale/{item['video_uid']}.mp4", "video missing")
     try:
