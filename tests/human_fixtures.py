@@ -110,7 +110,8 @@ def epic_fields(root: Path, degrees_per_frame: float, as_dict: bool = False) -> 
     images = {r[-1]: r[:-1] for r in rows} if as_dict else rows
     (root / "EPIC-Fields").mkdir(parents=True, exist_ok=True)
     (root / "EPIC-Fields" / "P01_101.json").write_text(json.dumps(
-        {"camera": {"id": 1, "model": "OPENCV", "width": 456, "height": 256, "params": [228, 228, 228, 128, 0, 0, 0, 0]},
+        {"camera": {"id": 1, "model": "OPENCV", "width": 456, "height": 256,
+                    "params": [228, 228, 228, 128, 0, 0, 0, 0]},
          "images": images, "points": []}))
 
 

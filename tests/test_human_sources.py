@@ -20,7 +20,7 @@ from awam_dist.data.encoders import FrozenEncoders
 from awam_dist.data.sources.human import AnnotationFormatError, motion_from_gyro, motion_from_poses, rotation_angles
 from awam_dist.data.targets import build_fields, peak_positions
 from tests import human_fixtures as fx
-from tests.launch import REPO, STAGE1_TOY, launch, metrics
+from tests.launch import STAGE1_TOY, launch, metrics
 
 SOURCES = tuple(fx.WRITERS)
 CFG = load_config(STAGE1_TOY)

@@ -49,13 +49,13 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
    priority), on the core that the other variant's longer training leaves idle; what is left at the end is reading those
    files and the baselines' open loop.
 
-The stages, baselines, metrics and report are awam_dist/eval/'s; this file is their command line.
-Writes ``OUT/report.json`` (the keys of issue 13; MSE on normalised actions of held-out clips, rates in
-[0, 1] with their 95% Wilson intervals (``success_ci``), ``paired``: the exact McNemar test of the full model
-against every other policy on the same episodes; ``closest_cm``: the mean closest approach of the gripper to the
-task's point, overall and per task), ``OUT/bench.png`` (success per task and policy, beside the MSE and afd panels) and prints one
-table. One training seed (``--seed``) per run; a second seed is a second run (``--seed 1``, another
-``--out``; a copy of ``OUT/data`` skips the build).
+The stages, baselines, metrics and report are awam_dist/eval/'s; this file is their command line. Writes
+``OUT/report.json`` (the keys of issue 13; MSE on normalised actions of held-out clips; rates in [0, 1] with their
+95% Wilson intervals, ``success_ci``; ``paired``: the exact McNemar test of the full model against every other
+policy on the same episodes; ``closest_cm``: the mean closest approach of the gripper to the task's point, overall
+and per task), ``OUT/bench.png`` (success per task and policy, beside the MSE and afd panels) and prints one table.
+One training seed (``--seed``) per run; a second seed is a second run (``--seed 1``, another ``--out``; a copy of
+``OUT/data`` skips the build).
 """
 
 from __future__ import annotations

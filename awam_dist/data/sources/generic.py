@@ -101,5 +101,6 @@ def episode(root: Path, clip: str, size: tuple[int, int]) -> Episode:
         focal = data.get("focal_px", focal_px(source[1])) * rescale.sx
         motion = motion_from_poses(poses, focal)
     return Episode(name=safe_name(clip), kind=HUMAN, frames=frames, instruction=data["instruction"],
-                   fps=float(data["fps"]), dataset=data.get("dataset", NAME), embodiment=data.get("embodiment", "human"),
+                   fps=float(data["fps"]), dataset=data.get("dataset", NAME),
+                   embodiment=data.get("embodiment", "human"),
                    annotations=[annotation(e, rescale) for e in entries], meta={"clip": clip}, camera_motion=motion)

@@ -5,7 +5,7 @@
                                                            (any CSV whose name holds "action" and the split)
                                                            (with a header, or without one as PySlowFast writes it;
                                                            frames written as 00010.jpg or 10)
-    ROOT/instances_meccano_{train,val,test}.json           COCO: images, annotations[].bbox [x, y, w, h] (active objects)
+    ROOT/instances_meccano_{train,val,test}.json           COCO active objects: images, annotations[].bbox [x, y, w, h]
     ROOT/*hand*.csv                                        VGG Image Annotator hands, when present: filename,
                                                            region_count, region_shape_attributes, region_attributes
 
