@@ -1,7 +1,9 @@
-"""Damaged checkpoints on 2 gloo ranks, through the real entry point: a run trained to step 8 with checkpoints at 4
-and 8 has bytes of its step-8 checkpoint overwritten (the same size, as bit rot or a bad copy leaves it) and is
-relaunched with run.resume=auto. It sets step 8 aside, resumes from step 4 and continues exactly as the run that
-was never damaged. An explicit run.resume or run.init_from of a damaged checkpoint is refused, naming the file."""
+"""Damaged checkpoints on 2 gloo ranks, through the real entry point: the toy Stage I run on its shards
+(configs/stage1_toy.yaml on data/toy), trained to step 8 with checkpoints at 4 and 8, has bytes of its step-8
+checkpoint overwritten (the same size, as bit rot or a bad copy leaves it) and is relaunched with run.resume=auto.
+It sets step 8 aside, resumes from step 4 and continues exactly as the run that was never damaged. The ``data``
+case is issue 34's repro as written (4,096 bytes in the middle of the newest checkpoint's largest .distcp). An
+explicit run.resume or run.init_from of a damaged checkpoint is refused, naming the file."""
 
 from __future__ import annotations
 
@@ -17,7 +19,8 @@ from tests.test_digests import damage
 
 pytestmark = pytest.mark.slow
 
-RUN = ("train.steps=8", "checkpoint.every=4")
+# the user's toy run (its first 8 updates: codec calibration), without validation
+RUN = ("data.source=shards", "train.steps=8", "checkpoint.every=4", "log.val_every=0", "log.preview_every=0")
 
 
 def largest_distcp(checkpoint):
@@ -25,9 +28,9 @@ def largest_distcp(checkpoint):
 
 
 @pytest.fixture(scope="module")
-def straight(tmp_path_factory):
+def straight(toy_data, tmp_path_factory):
     run = tmp_path_factory.mktemp("straight")
-    launch(2, run, *RUN)
+    launch(2, run, *RUN, config=STAGE1_TOY)
     return run
 
 
@@ -57,7 +60,7 @@ def damaged_copy(straight, tmp_path, what):
 @pytest.mark.parametrize("what", ["data", "data-header", "metadata", "complete"])
 def test_resume_falls_back_past_a_damaged_checkpoint_and_continues_exactly(straight, tmp_path, what):
     run, damaged = damaged_copy(straight, tmp_path, what)
-    proc = launch(2, run, *RUN)
+    proc = launch(2, run, *RUN, "run.resume=auto", config=STAGE1_TOY)
     assert f"checkpoint step_00000008 failed verification: {run}/checkpoints/step_00000008/{damaged}" in proc.stderr
     assert "resumed from" in proc.stderr and "step_00000004 at step 4" in proc.stderr
     aside = run / "checkpoints" / BAD / "step_00000008"
@@ -69,22 +72,10 @@ def test_resume_falls_back_past_a_damaged_checkpoint_and_continues_exactly(strai
 def test_explicit_paths_to_a_damaged_checkpoint_are_refused(straight, tmp_path):
     run, damaged = damaged_copy(straight, tmp_path, "data")
     checkpoint = run / "checkpoints" / "step_00000008"
-    proc = launch(2, run, *RUN, f"run.resume={checkpoint}", check=False)
+    proc = launch(2, run, *RUN, f"run.resume={checkpoint}", config=STAGE1_TOY, check=False)
     assert proc.returncode != 0 and f"is damaged: {checkpoint}/{damaged}: its content differs" in proc.stderr
-    proc = launch(2, tmp_path / "other", *RUN, f"run.init_from={checkpoint}", check=False)
+    proc = launch(2, tmp_path / "other", *RUN, f"run.init_from={checkpoint}", config=STAGE1_TOY, check=False)
     assert proc.returncode != 0 and f"run.init_from: checkpoint {checkpoint.resolve()} is damaged" in proc.stderr
     assert damaged in proc.stderr
     assert checkpoint.is_dir() and not (run / "checkpoints" / BAD).exists()  # refused, nothing moved
 
-
-def test_the_toy_stage1_run_resumes_from_step_4_after_its_step_8_is_damaged(toy_data, tmp_path):
-    """The damage as a user meets it: the toy Stage I run on its shards, 4,096 bytes in the middle of the newest
-    checkpoint's largest .distcp overwritten, relaunched with run.resume=auto."""
-    toy = ("data.source=shards", *RUN, "log.val_every=0", "log.preview_every=0")
-    straight, damaged = tmp_path / "straight", tmp_path / "damaged"
-    launch(2, straight, *toy, config=STAGE1_TOY)
-    shutil.copytree(straight, damaged)
-    damage(largest_distcp(damaged / "checkpoints" / "step_00000008"))
-    proc = launch(2, damaged, *toy, "run.resume=auto", config=STAGE1_TOY)
-    assert "step_00000004 at step 4" in proc.stderr and "failed verification" in proc.stderr
-    assert_same_run(damaged, straight)
