@@ -32,9 +32,16 @@ import numpy as np
 
 from awam_dist.data.clips import Episode
 from awam_dist.data.sampler import HUMAN
-from awam_dist.data.sources.human import (AnnotationFormatError, Rescale, box_from_xywh, focal_px,
-                                          motion_from_gyro, need, read_json, safe_name)
-from awam_dist.data.sources.lerobot import LeRobotFormatError, decode_at
+from awam_dist.data.sources.human import (
+    AnnotationFormatError,
+    Rescale,
+    box_from_xywh,
+    focal_px,
+    motion_from_gyro,
+    need,
+    read_json,
+)
+from awam_dist.data.sources.lerobot import LeRobotFormatError, decode_at, safe_name
 from awam_dist.data.targets import FrameAnnotation
 
 NAME = "ego4d_fho"

@@ -36,8 +36,16 @@ import numpy as np
 
 from awam_dist.data.clips import Episode
 from awam_dist.data.sampler import HUMAN
-from awam_dist.data.sources.human import (AnnotationFormatError, Rescale, dilate, motion_from_poses, need,
-                                          polygon_mask, read_json, safe_name)
+from awam_dist.data.sources.human import (
+    AnnotationFormatError,
+    Rescale,
+    dilate,
+    motion_from_poses,
+    need,
+    polygon_mask,
+    read_json,
+)
+from awam_dist.data.sources.lerobot import safe_name
 from awam_dist.data.targets import FrameAnnotation
 
 NAME = "epic_visor"

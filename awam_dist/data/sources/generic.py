@@ -21,8 +21,17 @@ import numpy as np
 
 from awam_dist.data.clips import Episode
 from awam_dist.data.sampler import HUMAN
-from awam_dist.data.sources.human import (AnnotationFormatError, Rescale, focal_px, image_frames, motion_from_poses,
-                                          polygon_mask, read_json, safe_name, video_frames)
+from awam_dist.data.sources.human import (
+    AnnotationFormatError,
+    Rescale,
+    focal_px,
+    image_frames,
+    motion_from_poses,
+    polygon_mask,
+    read_json,
+    video_frames,
+)
+from awam_dist.data.sources.lerobot import safe_name
 from awam_dist.data.targets import FrameAnnotation
 
 SCHEMA = Path(__file__).with_name("generic_annotations.schema.json")

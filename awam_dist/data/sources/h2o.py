@@ -23,8 +23,8 @@ import numpy as np
 
 from awam_dist.data.clips import Episode
 from awam_dist.data.sampler import HUMAN
-from awam_dist.data.sources.human import (AnnotationFormatError, Rescale, image_frames, motion_from_poses, numbers,
-                                          safe_name)
+from awam_dist.data.sources.human import AnnotationFormatError, Rescale, image_frames, motion_from_poses, numbers
+from awam_dist.data.sources.lerobot import safe_name
 from awam_dist.data.targets import FrameAnnotation
 
 NAME = "h2o"

@@ -23,8 +23,16 @@ import numpy as np
 
 from awam_dist.data.clips import Episode
 from awam_dist.data.sampler import HUMAN
-from awam_dist.data.sources.human import (AnnotationFormatError, Rescale, dilate, focal_px, motion_from_poses,
-                                          read_json, safe_name, video_frames)
+from awam_dist.data.sources.human import (
+    AnnotationFormatError,
+    Rescale,
+    dilate,
+    focal_px,
+    motion_from_poses,
+    read_json,
+    video_frames,
+)
+from awam_dist.data.sources.lerobot import safe_name
 from awam_dist.data.targets import FrameAnnotation
 
 NAME = "hoi4d"

@@ -204,7 +204,3 @@ def image_frames(paths: list[Path], size: tuple[int, int]) -> tuple[np.ndarray, 
         raise AnnotationFormatError(paths[0].parent if paths else "<frames>", "<frames>", "no frames")
     return np.stack(out), source
 
-
-def safe_name(text: str) -> str:
-    """A clip id as an episode name: no '.' and no path separators."""
-    return "".join(c if c.isalnum() or c in "-_" else "_" for c in text)

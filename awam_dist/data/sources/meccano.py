@@ -28,8 +28,8 @@ import numpy as np
 
 from awam_dist.data.clips import Episode
 from awam_dist.data.sampler import HUMAN
-from awam_dist.data.sources.human import (AnnotationFormatError, Rescale, box_from_xywh, image_frames, need,
-                                          read_json, safe_name)
+from awam_dist.data.sources.human import AnnotationFormatError, Rescale, box_from_xywh, image_frames, need, read_json
+from awam_dist.data.sources.lerobot import safe_name
 from awam_dist.data.targets import FrameAnnotation
 
 NAME = "meccano"
