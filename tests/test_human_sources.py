@@ -105,19 +105,21 @@ def test_camera_motion_from_poses_and_gyro_is_focal_times_angle():
     assert motion_from_gyro(times, gyro, np.array([0.0, 0.1, 0.3]), 10.0) == pytest.approx([0.5, 1.0])
 
 
+def _edit_json(path: Path, change) -> Path:
+    data = json.loads(path.read_text())
+    change(data)
+    path.write_text(json.dumps(data))
+    return path
+
+
 def _break(source: str, root: Path) -> tuple[Path, str]:
     """Damage one key of the fixture: (the file, the key the error must name)."""
     if source == "generic":
-        path = root / "clip_a" / "annotations.json"
-        data = json.loads(path.read_text())
-        data["frames"][2]["points"][0].pop("y")
-        path.write_text(json.dumps(data))
+        path = _edit_json(root / "clip_a" / "annotations.json", lambda d: d["frames"][2]["points"][0].pop("y"))
         return path, "frames/2/points/0"
     if source == "epic_visor":
-        path = next(root.rglob("P01_101.json"))
-        data = json.loads(path.read_text())
-        data["video_annotations"][1]["annotations"][0].pop("segments")
-        path.write_text(json.dumps(data))
+        path = _edit_json(next(root.rglob("P01_101.json")),
+                          lambda d: d["video_annotations"][1]["annotations"][0].pop("segments"))
         return path, "segments"
     if source == "hoi4d":
         path = next(root.rglob("color.json"))
@@ -128,15 +130,9 @@ def _break(source: str, root: Path) -> tuple[Path, str]:
         path.write_text("1 2 3")
         return path, "21 x 3"
     if source == "meccano":
-        path = root / "instances_meccano_train.json"
-        data = json.loads(path.read_text())
-        data["images"][0]["file_name"] = "frame.jpg"
-        path.write_text(json.dumps(data))
+        path = _edit_json(root / "instances_meccano_train.json", lambda d: d["images"][0].update(file_name="frame.jpg"))
         return path, "images/0/file_name"
-    path = next(root.rglob("fho_scod_train.json"))
-    data = json.loads(path.read_text())
-    data["clips"][0]["pnr_frame"].pop("frame_number")
-    path.write_text(json.dumps(data))
+    path = _edit_json(next(root.rglob("fho_scod_train.json")), lambda d: d["clips"][0]["pnr_frame"].pop("frame_number"))
     return path, "frame_number"
 
 

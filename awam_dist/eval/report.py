@@ -197,7 +197,7 @@ def episodes_table(report: dict) -> str:
     """The closed-loop evaluator's table: per task and overall, the policy's and the scripted expert's successes
     with their 95% Wilson intervals and mean closest approach."""
     def cell(r: dict) -> str:
-        ci = success_interval(r["successes"], r["episodes"])
+        ci = interval(r)
         return f"{r['rate']:.2f} ({r['successes']}/{r['episodes']}) [{ci[0]:.2f}, {ci[1]:.2f}]"
 
     lines = [f"{'task':<18} {'policy [95% CI]':>28} {'scripted expert [95% CI]':>28}   closest approach (cm): "
