@@ -181,8 +181,8 @@ def episode(root: Path, clip: str, size: tuple[int, int]) -> Episode:
                 annotations.append(FrameAnnotation(time=float(t), visible=False))
             else:
                 annotations.append(FrameAnnotation(time=float(t), mask=rescale.mask(region)))
-                objects += [a["name"] for a in item["annotations"]
-                            if str(a["id"]) in {str(h.get("in_contact_object")) for h in item["annotations"]}]
+                contacted = {str(h.get("in_contact_object")) for h in item["annotations"]}
+                objects += [a["name"] for a in item["annotations"] if str(a["id"]) in contacted]
     numbers = [frame_number(e["image"]["name"], path) for e in items]
     gap = float(np.median(np.diff(numbers))) if len(numbers) > 1 else 1.0
     target = max(set(objects), key=objects.count) if objects else "object"
