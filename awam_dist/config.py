@@ -232,6 +232,10 @@ class DataConfig:
     human_subset: float = 1.0  # fraction of every human source's shards read (a fixed, nested subset; data/subset.py)
     validation: list[DataSourceConfig] = field(default_factory=list)  # held-out sources (log.val_every)
     holdout: float = 0.0  # fraction of every training source's shards held out for validation (data/subset.py)
+    # A robot clip with no annotated future field (no valid interaction annotation): "filter" drops it at build time
+    # (the paper's quality control, counted in the build report), "mask" keeps it for its actions with no affordance
+    # loss (data/clips.py, data/batches.py). Training masks such a clip either way.
+    invalid_affordance: str = "filter"
     targets: TargetConfig = field(default_factory=TargetConfig)  # affordance target construction (builders)
 
 
@@ -356,6 +360,7 @@ CHOICES = {
     "dist.frozen_dtype": ("bf16", "fp32"),
     "dist.activation_checkpointing": ("off", "full", "selective"),
     "data.source": ("synthetic", "shards"),
+    "data.invalid_affordance": ("filter", "mask"),
     "checkpoint.best_mode": ("min", "max"),
     "log.wandb": ("offline", "online", "disabled"),
     "schedule.stage2_action_times": ("independent", "inference"),

@@ -10,8 +10,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from awam_dist.config import ConfigError, load_config
+from awam_dist.data.batches import collate_host
 from awam_dist.data.clips import ClipMaker, Episode
 from awam_dist.data.encoders import FrozenEncoders
 from awam_dist.data.targets import NO_AFFORDANCE, FrameAnnotation
@@ -63,17 +65,29 @@ def _episode(kind: str, cfg) -> Episode:
                    actions=np.ones((n, 7), np.float32) if robot else None, annotations=annotations)
 
 
-def test_robot_clips_without_any_field_are_kept_for_the_action_loss_with_the_affordance_absent():
-    cfg = load_config(REPO / "configs" / "stage1_toy.yaml").model
-    maker = ClipMaker(cfg, FrozenEncoders.tiny(cfg))
-    robot = maker.samples(_episode("robot", cfg), [4])
+def test_robot_clips_without_any_field_are_kept_under_mask_and_filtered_by_default():
+    """data.invalid_affordance: mask keeps such a robot clip for the action loss (affordance absent, afd_weight 0
+    when collated); filter, the paper's quality control and the default, drops and counts it."""
+    cfg = load_config(REPO / "configs" / "stage1_toy.yaml")
+    assert cfg.data.invalid_affordance == "filter"
+    maker = ClipMaker(cfg.model, FrozenEncoders.tiny(cfg.model), invalid_affordance="mask")
+    robot = maker.samples(_episode("robot", cfg.model), [4])
     assert len(robot) == 1, "the robot clip must be kept for its actions"
     sample = robot[0][1]
     assert sample["meta"]["afd_valid"] == [False] * 12 and not sample["afd"].any()  # absent: empty fields
     assert sample["action"].shape == (12, 7) and "heat" in sample
     assert maker.affordance_absent == 1 and maker.counts.accepted == 1
-    human = maker.samples(_episode("human", cfg), [4])
+    human = maker.samples(_episode("human", cfg.model), [4])
     assert human == [] and maker.counts.rejected == {NO_AFFORDANCE: 1}  # nothing to learn from: still dropped
+    collated = collate_host([{k: torch.as_tensor(v) if isinstance(v, np.ndarray) else v
+                              for k, v in sample.items()}])
+    assert collated["afd_weight"].tolist() == [0.0]
+
+    filtering = ClipMaker(cfg.model, FrozenEncoders.tiny(cfg.model))
+    assert filtering.samples(_episode("robot", cfg.model), [4]) == []
+    assert filtering.counts.rejected == {NO_AFFORDANCE: 1} and filtering.affordance_absent == 0
+    with pytest.raises(ValueError, match="filter, mask"):
+        ClipMaker(cfg.model, FrozenEncoders.tiny(cfg.model), invalid_affordance="drop")
 
 
 # ------------------------------------------------------------------ (c) evaluation follows the data set's recording

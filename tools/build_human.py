@@ -67,7 +67,8 @@ def main(argv: list[str] | None = None) -> dict:
                 **shape_settings(cfg)}
     check_settings(args.out, settings)
     encoders = frozen_encoders(args.out, model, args.seed, args.vae, args.text_encoder, args.tokenizer, args.device)
-    maker = ClipMaker(model, encoders, cfg.data.targets)
+    maker = ClipMaker(model, encoders, cfg.data.targets,
+                      invalid_affordance=cfg.data.invalid_affordance)
     per = args.clips_per_shard
     units = [Unit(args.source, i, tuple(clips[i * per:(i + 1) * per])) for i in range((len(clips) + per - 1) // per)]
     size = (model.image_height, model.image_width)

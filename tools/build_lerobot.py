@@ -90,7 +90,8 @@ def main(argv: list[str] | None = None) -> dict:
     out = args.out
     check_settings(out, settings)
     encoders = frozen_encoders(out, model, args.seed, args.vae, args.text_encoder, args.tokenizer, args.device)
-    maker = ClipMaker(model, encoders, cfg.data.targets)
+    maker = ClipMaker(model, encoders, cfg.data.targets,
+                      invalid_affordance=cfg.data.invalid_affordance)
     per = args.episodes_per_shard
     units = [Unit(safe_name(dataset), i, tuple(indices[i * per:(i + 1) * per]))
              for i in range((len(indices) + per - 1) // per)]

@@ -93,7 +93,8 @@ def main(argv=None) -> dict:
                             human_camera=args.human_camera)
     encoders = frozen_encoders(args.out, cfg.model, args.seed, args.vae, args.text_encoder, args.tokenizer,
                                args.device)
-    maker = ClipMaker(cfg.model, encoders, cfg.data.targets)
+    maker = ClipMaker(cfg.model, encoders, cfg.data.targets,
+                      invalid_affordance=cfg.data.invalid_affordance)
     currents = spread_currents(args.frames, cfg.model, args.clips_per_episode)
     if not currents:
         raise SystemExit(f"--frames {args.frames} is too short for one clip")

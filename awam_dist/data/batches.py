@@ -8,6 +8,17 @@ float16 fields) that entry is made float32 on the host. Text is padded to the lo
 batch, with ``text_mask`` (False on padding); :func:`bucket_text` then pads it further to one of a few
 lengths (``data.text_buckets``) so that compiled blocks see static shapes.
 
+**Per-sample labels survive.** A micro-batch may mix sources, and samples of one batch may differ in
+what they carry, so nothing a sample has is dropped: ``meta`` (its source, instruction, episode,
+``afd_valid``, ...) and ``__key__`` become per-sample lists; a tensor that only some samples have
+(``afd``/``heat`` under ``data.affordance_optional``) is stacked with zeros in the others' rows and a
+bool ``has_<name>`` [B] says which rows are real. Where the batch has fields, ``afd_valid`` [B, T]
+(bool, per future frame: the frame has an annotated field; a sample whose meta does not say is taken
+as annotated where it has fields) and ``afd_weight`` [B] (float: 1 where the clip has at least one
+annotated frame, else 0) are derived from them: the model's afd, heat and reconstruction losses weigh
+each sample by ``afd_weight`` (docs/data.md#interaction-annotations), so a clip without a valid
+interaction annotation, or without fields at all, trains no affordance stream.
+
 :class:`DeviceCopy` issues the copy to the device at once (``non_blocking``; on CUDA on a side
 stream, so the next micro-batch moves while the current one computes) and :meth:`DeviceCopy.take`
 waits for it and converts on the device: uint8 fields to ``x / 255`` and every other floating
@@ -34,15 +45,20 @@ def as_float32(name: str, tensor: torch.Tensor) -> torch.Tensor:
     return tensor.float()
 
 
-def collate_host(samples: list[dict]) -> dict[str, torch.Tensor]:
-    """Stack the tensors that every sample has (see the module docstring); other entries are left out."""
-    names = [k for k, v in samples[0].items() if isinstance(v, torch.Tensor) and all(k in s for s in samples)]
+def collate_host(samples: list[dict]) -> dict:
+    """One micro-batch of ``samples`` (see the module docstring): stacked tensors, padded text with its mask,
+    per-sample label lists and the affordance validity entries."""
+    names = list(dict.fromkeys(k for s in samples for k, v in s.items() if isinstance(v, torch.Tensor)))
     batch = {}
     for name in names:
-        parts = [s[name] for s in samples]
+        present = [name in s for s in samples]
+        template = next(s[name] for s in samples if name in s)
+        parts = [s[name] if name in s else torch.zeros_like(template) for s in samples]
         if len({p.dtype for p in parts}) > 1:
             parts = [as_float32(name, p) for p in parts]
         if name == "text":
+            if not all(present):
+                raise ValueError("every sample needs 'text'")
             longest = max(p.shape[0] for p in parts)
             text = parts[0].new_zeros(len(parts), longest, parts[0].shape[1])
             mask = torch.zeros(len(parts), longest, dtype=torch.bool)
@@ -50,9 +66,37 @@ def collate_host(samples: list[dict]) -> dict[str, torch.Tensor]:
                 text[i, : p.shape[0]] = p
                 mask[i, : p.shape[0]] = True
             batch["text"], batch["text_mask"] = text, mask
-        else:
-            batch[name] = torch.stack(parts)
+            continue
+        batch[name] = torch.stack(parts)
+        if not all(present):
+            batch[f"has_{name}"] = torch.tensor(present)
+    for label in LABELS:
+        if any(label in s for s in samples):
+            batch[label] = [s.get(label) for s in samples]
+    if "afd" in batch:
+        batch["afd_valid"] = afd_valid(samples, batch["afd"].shape[1])
+        batch["afd_weight"] = batch["afd_valid"].any(dim=1).float()
     return batch
+
+
+LABELS = ("meta", "__key__")  # per-sample entries that are not tensors, kept as lists
+
+
+def afd_valid(samples: list[dict], frames: int) -> torch.Tensor:
+    """[B, T] bool: per sample and future frame, whether that frame's field is annotated (see the module docstring)."""
+    rows = []
+    for s in samples:
+        declared = (s.get("meta") or {}).get("afd_valid")
+        if "afd" not in s:
+            rows.append([False] * frames)
+        elif declared is None:
+            rows.append([True] * frames)
+        elif len(declared) != frames:
+            raise ValueError(f"sample {s.get('__key__')}: meta afd_valid has {len(declared)} entries for {frames} "
+                             f"fields")
+        else:
+            rows.append([bool(v) for v in declared])
+    return torch.tensor(rows, dtype=torch.bool)
 
 
 class DeviceCopy:
@@ -65,15 +109,17 @@ class DeviceCopy:
             key = self.device.index if self.device.index is not None else torch.cuda.current_device()
             self.stream = _copy_streams.setdefault(key, torch.cuda.Stream(self.device))
         with torch.cuda.stream(self.stream) if self.stream is not None else nullcontext():
-            self.moved = {k: v.to(self.device, non_blocking=True) for k, v in host.items()}
+            self.moved = {k: v.to(self.device, non_blocking=True) if isinstance(v, torch.Tensor) else v
+                          for k, v in host.items()}
 
     def take(self) -> dict[str, torch.Tensor]:
         if self.stream is not None:  # the compute stream waits for the copy; the memory stays valid for it
             current = torch.cuda.current_stream(self.device)
             current.wait_stream(self.stream)
             for tensor in self.moved.values():
-                tensor.record_stream(current)
-        return {k: as_float32(k, v) for k, v in self.moved.items()}
+                if isinstance(tensor, torch.Tensor):
+                    tensor.record_stream(current)
+        return {k: as_float32(k, v) if isinstance(v, torch.Tensor) else v for k, v in self.moved.items()}
 
 
 DEFAULT_TEXT_BUCKETS = (32, 64, 128, 256, 512)

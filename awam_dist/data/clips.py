@@ -15,13 +15,15 @@ taken at frames ``c .. c + 11`` (the action at frame n moves the scene to frame 
 Per clip: the afd fields of the 12 future frames come from
 :func:`targets.build_fields` (annotation times are episode frame indices), the two clip
 filters run on the whole clip (rejections are counted in ``ClipMaker.counts`` and the clip
-is dropped), except that a **robot** clip whose future frames all lack a field (reason
-``affordance_empty``: e.g. the gripper hides the button during a press) is kept for its
-actions: its fields are empty with ``afd_valid`` all false, exactly as the absent frames of a
-partly occluded clip already are (the targets' "no visible support" under occlusion: an
-empty field, heat = the RGB frame since R(I, 0) == I), it counts as accepted and in
-``ClipMaker.affordance_absent`` (and its 12 frames in ``invalid_fields``); a human clip
-without any field carries nothing to learn and is still dropped. ``afd.npy`` stores the
+is dropped). A clip whose future frames all lack a field (reason ``affordance_empty``: e.g. the
+gripper hides the button during a press) has no valid interaction annotation. A human one is
+dropped. A robot one is dropped too under ``data.invalid_affordance: filter`` (the default, the
+paper's quality control: counted under its reason in the build report); under ``mask`` it is kept
+for its actions, its fields empty with ``afd_valid`` all false, exactly as the absent frames of a
+partly occluded clip already are (the targets' "no visible support" under occlusion: an empty
+field, heat = the RGB frame since R(I, 0) == I), counted as accepted and in
+``ClipMaker.affordance_absent`` (and its 12 frames in ``invalid_fields``), and training gives it
+no afd, heat or reconstruction loss (``afd_weight`` 0, data/batches.py). ``afd.npy`` stores the
 fields as uint8, and ``heat.npy`` is the VAE encoding of
 [history RGB frames; R(I_t, F_t) of the future frames] with only the future latent slots
 kept (docs/design.md#affordance-targets). An episode without annotations gives clips without afd/heat
@@ -46,6 +48,8 @@ from awam_dist.data.schema import clip_frames
 from awam_dist.data.targets import (ACCEPTED, NO_AFFORDANCE, FilterCounts, FilterResult, FrameAnnotation,
                                     TargetConfig, apply_filters, build_fields, camera_shake_filter, render_heatmap)
 
+
+INVALID_AFFORDANCE = ("filter", "mask")  # data.invalid_affordance: what a robot clip without any field becomes
 
 # the meta.json fields that ClipMaker writes itself; an episode's meta may not redefine them
 CLIP_META = {"source", "dataset", "embodiment", "instruction", "fps", "frames", "episode", "current_frame",
@@ -127,12 +131,16 @@ class ClipMaker:
     """Turns episodes into samples with one set of frozen encoders; counts the filters' outcomes."""
 
     def __init__(self, cfg: ModelConfig, encoders: FrozenEncoders, targets: TargetConfig | None = None,
-                 keep_frames: bool | None = None):
+                 keep_frames: bool | None = None, invalid_affordance: str = "filter"):
+        if invalid_affordance not in INVALID_AFFORDANCE:
+            raise ValueError(f"invalid_affordance must be one of {', '.join(INVALID_AFFORDANCE)}, "
+                             f"got {invalid_affordance!r}")
         self.cfg, self.encoders, self.targets = cfg, encoders, targets or TargetConfig()
+        self.keep_invalid = invalid_affordance == "mask"
         self.keep_frames = encoders.random if keep_frames is None else keep_frames
         self.counts = FilterCounts()
         self.invalid_fields = 0  # future frames left without a field (long gaps, occlusion)
-        self.affordance_absent = 0  # robot clips kept although no future frame has a field
+        self.affordance_absent = 0  # robot clips kept (mask) although no future frame has a field
         self.shake_from = {"camera": 0, "frames": 0}  # clips whose shake filter read the camera's motion / the frames
 
     def samples(self, episode: Episode, currents: list[int]) -> list[tuple[str, dict]]:
@@ -154,7 +162,7 @@ class ClipMaker:
                 fields = build_fields(episode.annotations, window[P:], cfg.image_height, cfg.image_width,
                                       self.targets)
                 result = apply_filters(clip, fields.fields, fields.valid, self.targets, motion=motion)
-                if result.reason == NO_AFFORDANCE and episode.kind == ROBOT:
+                if result.reason == NO_AFFORDANCE and episode.kind == ROBOT and self.keep_invalid:
                     result = FilterResult(True, result.value, ACCEPTED)  # kept for its actions, afd absent
                     self.affordance_absent += 1
                 if not self.counts.record(result):

@@ -192,16 +192,29 @@ def fingerprint(path: str | Path) -> dict:
     return {"bytes": sum(sizes.values()), "files": len(sizes), "sha256_sampled": digest.hexdigest()}
 
 
-def init_source(init_from: str | Path) -> Path:
-    """The concrete source of ``run.init_from``: a run directory's newest complete checkpoint, a checkpoint
-    directory, or an exported .safetensors file (ValueError naming the path otherwise). Not verified by content:
-    the trainer's ranks share that (:func:`verify_checkpoint`)."""
+def init_source(init_from: str | Path, warn: bool = True) -> Path:
+    """The concrete source of ``run.init_from``: a run directory's selected checkpoint (the one its
+    ``checkpoints/best`` names; without one, its newest complete checkpoint, with a warning), a checkpoint
+    directory (or a ``best``/``latest`` file), or an exported .safetensors file (ValueError naming the path
+    otherwise). Not verified by content: the trainer's ranks share that (:func:`verify_checkpoint`)."""
     source = Path(init_from)
     if source.suffix == ".safetensors":
         if not source.is_file():
             raise ValueError(f"{source} does not exist")
         return source.resolve()
-    return model_checkpoint(source, verify=False).resolve()
+    best = source / "checkpoints" / BEST
+    if best.is_file():
+        try:
+            return model_checkpoint(best, verify=False).resolve()
+        except (ValueError, KeyError, json.JSONDecodeError) as exc:
+            why = f"its checkpoints/best is unusable ({exc})"
+    else:
+        why = "it has no checkpoints/best (it validated no checkpoint: checkpoint.best_metric, log.val_every)"
+    newest = model_checkpoint(source, verify=False).resolve()
+    if warn and (source / "checkpoints").is_dir():
+        log.warning("run.init_from %s: %s; starting from its newest complete checkpoint, %s", source, why,
+                    newest.name)
+    return newest
 
 
 def init_reference(source: Path) -> dict:

@@ -251,7 +251,7 @@ class AffordanceWAM(nn.Module):
         if self.codec is None:
             raise ValueError("codec calibration needs the afd stream (model.streams.afd); set "
                              "schedule.calibration_steps: 0 for a model without it")
-        _, rec, structure = self.codec(batch["afd"], structure=True)
+        _, rec, structure = self.codec(batch["afd"], structure=True, weight=self.weights(batch)[1])
         return {"loss": rec, "loss_rec": rec, "rec_zero": batch["afd"].float().square().mean(),
                 "afd_latent_rms": structure}
 
@@ -286,6 +286,14 @@ class AffordanceWAM(nn.Module):
             tau = repeat_samples(sync_with, r)
         return tau, noise
 
+    @staticmethod
+    def weights(batch: dict) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """(every term's per-sample weight, the afd/heat/reconstruction terms' one) [B] of a batch, None: 1.
+        'sample_weight' (validation's padding rows: 0) weighs every term; 'afd_weight' (data/batches.py: 0 for a
+        clip without an annotated field) the affordance terms too."""
+        sample = batch.get("sample_weight")
+        return sample, flow.sample_weights(sample, batch.get("afd_weight"))
+
     def loss(self, batch: dict, generator: torch.Generator | None = None, action_path: str = "joint",
              sync_tau: bool = False, lambda_action: float | None = None, detach_fixed_world: bool = True,
              condition_world: dict | None = None, noise: dict | None = None, condition: str = "clean",
@@ -295,7 +303,8 @@ class AffordanceWAM(nn.Module):
 
         batch: 'rgb' [B, C, history+future slots, h, w] clean latents; 'afd' fields
         [B, T, H, W] in [0, 1]; 'heat' [B, C, future slots, h, w]; 'text' [B, L, text_dim];
-        optional 'text_mask' [B, L]; robot batches add 'action' [B, T_A, d_A] and 'state'.
+        optional 'text_mask' [B, L]; robot batches add 'action' [B, T_A, d_A] and 'state'; optional per-sample
+        weights 'sample_weight' and 'afd_weight' [B] (:meth:`weights`).
         ``action_path`` is 'joint' or 'fixed' (fixed-World: World at tau = 0 on
         ``condition_world``, default the clean targets, detached if ``detach_fixed_world``;
         ``condition='predicted'`` makes it the model's own :meth:`predict_world` of
@@ -309,8 +318,9 @@ class AffordanceWAM(nn.Module):
         b, device = rgb.shape[0], rgb.device
         history, clean = rgb[:, :, : cfg.history_slots], {"rgb": rgb[:, :, cfg.history_slots:]}
         terms: dict[str, torch.Tensor] = {}
+        weight, afd_weight = self.weights(batch)
         if self.codec is not None:
-            latent, terms["loss_rec"] = self.codec(batch["afd"])
+            latent, terms["loss_rec"] = self.codec(batch["afd"], weight=afd_weight)
             clean["afd"] = latent.detach()
         if "heat" in self.world.streams:
             clean["heat"] = batch["heat"]
@@ -348,12 +358,14 @@ class AffordanceWAM(nn.Module):
 
         total = torch.zeros((), device=device)
         for stream in self.world.streams:
-            terms[f"loss_{stream}"] = flow.flow_loss(pred[stream], flow.velocity_target(clean[stream], noise[stream]))
+            terms[f"loss_{stream}"] = flow.flow_loss(pred[stream], flow.velocity_target(clean[stream], noise[stream]),
+                                                     weight if stream == "rgb" else afd_weight)
             total = total + getattr(weights, stream) * terms[f"loss_{stream}"]
         if "loss_rec" in terms:
             total = total + weights.rec * terms["loss_rec"]
         if robot:
-            terms["loss_action"] = flow.flow_loss(pred["action"], flow.velocity_target(clean_action, action_noise))
+            terms["loss_action"] = flow.flow_loss(pred["action"], flow.velocity_target(clean_action, action_noise),
+                                                  repeat_samples(weight, cfg.loss.action_samples))
             lam = weights.action if lambda_action is None else lambda_action
             total = total + lam * terms["loss_action"]
         return {"loss": total, **terms}
@@ -391,7 +403,8 @@ class AffordanceWAM(nn.Module):
             raise ValueError(f"predicted_samples must lie in [0, {b}], got {predicted_samples}")
         history, text, text_mask = rgb[:, :, : cfg.history_slots], batch["text"], batch.get("text_mask")
         terms: dict[str, torch.Tensor] = {}
-        if not fill_affordance and not {"afd", "heat"} & set(self.world.streams) <= set(batch):
+        labels = {"afd", "heat"} & set(self.world.streams)
+        if not fill_affordance and (not labels <= set(batch) or any(f"has_{k}" in batch for k in labels)):
             raise ValueError("a robot batch without afd/heat labels needs fill_affordance (a data source with "
                              "has_affordance: false)")
         keep = b - predicted_samples
@@ -405,9 +418,15 @@ class AffordanceWAM(nn.Module):
                                                    predicted_world_steps, predicted_world_shift)
             clean = {"rgb": rgb[:, :, cfg.history_slots:]}
             if self.codec is not None:
-                clean["afd"] = self.codec(batch["afd"], reconstruct=False)[0] if "afd" in batch else predicted["afd"]
+                clean["afd"] = self.codec(batch["afd"], reconstruct=False)[0] if "afd" in batch else None
             if "heat" in self.world.streams:
-                clean["heat"] = batch["heat"] if "heat" in batch else predicted["heat"]
+                clean["heat"] = batch.get("heat")
+            for name in labels:  # a sample without labels takes the predicted World's (fill_affordance)
+                if clean[name] is None:
+                    clean[name] = predicted[name]
+                elif f"has_{name}" in batch:
+                    has = batch[f"has_{name}"].view(-1, *[1] * (clean[name].dim() - 1))
+                    clean[name] = torch.where(has, clean[name], predicted[name].to(clean[name].dtype))
             tau_w = torch.zeros_like(noise["tau_w"]) if cfg.streams.independent_pipeline else noise["tau_w"]
             world = {k: flow.interpolate(v, noise[k].to(v.dtype), tau_w) for k, v in clean.items()}
             if predicted_samples:

@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from awam_dist.config import ModelConfig
+from awam_dist.model.flow import flow_loss
 
 
 class AffordanceCodec(nn.Module):
@@ -101,16 +102,20 @@ class AffordanceCodec(nn.Module):
         """latent [B, C_afd, slots, h, w] -> fields [B, T, H, W] in [0, 1]."""
         return self._decode_linear(latent).clamp(0, 1)
 
-    def forward(self, fields: torch.Tensor, structure: bool = False,
-                reconstruct: bool = True) -> tuple[torch.Tensor, ...]:
+    def forward(self, fields: torch.Tensor, structure: bool = False, reconstruct: bool = True,
+                weight: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
         """(latent, reconstruction MSE) of a batch of fields; called as a module so FSDP hooks run. With ``structure``
         a third value, detached: the RMS of the RMS-normalised latent's deviation from the empty field's code
         (before any ``latent_scale``), the value that ``model.codec.latent_scale`` takes (codec calibration logs
         it). The encoder runs once, the empty field's slot included. ``reconstruct=False`` skips the decoder (a
-        frozen codec's targets in Stage II) and returns None for the MSE."""
+        frozen codec's targets in Stage II) and returns None for the MSE. ``weight`` [B] weighs each sample's
+        MSE and its share of the structure (flow.flow_loss): 0 for a clip without an annotated field."""
         normalised, empty = self._encode(fields, with_empty=structure or self.latent_scale is not None)
         latent = self._target(normalised, empty)
-        rec = F.mse_loss(self._decode_linear(latent, empty).float(), fields.float()) if reconstruct else None
+        rec = flow_loss(self._decode_linear(latent, empty), fields, weight) if reconstruct else None
         if not structure:
             return latent, rec
-        return latent, rec, (normalised - empty).detach().float().pow(2).mean().sqrt()
+        deviation = (normalised - empty).detach().float().pow(2).flatten(1).mean(1)
+        if weight is not None:
+            deviation = deviation * weight / weight.float().mean().clamp(min=1e-12)
+        return latent, rec, deviation.mean().sqrt()

@@ -46,9 +46,25 @@ def velocity_target(y0: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
     return noise - y0
 
 
-def flow_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """MSE normalised per entry (mean over every element), in fp32."""
-    return (pred.float() - target.float()).pow(2).mean()
+def flow_loss(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """MSE normalised per entry (mean over every element), in fp32. With ``weight`` [B] (per sample, the first
+    dimension): each sample's mean times its weight, averaged over B, so a weight-0 sample adds nothing (no
+    gradient) and weights of one give the plain mean up to rounding."""
+    error = (pred.float() - target.float()).pow(2)
+    if weight is None:
+        return error.mean()
+    return (error.flatten(1).mean(1) * weight.float()).sum() / error.shape[0]
+
+
+def sample_weights(*weights: torch.Tensor | None) -> torch.Tensor | None:
+    """The product of the per-sample weights given (None: no weighting)."""
+    given = [w for w in weights if w is not None]
+    if not given:
+        return None
+    out = given[0]
+    for w in given[1:]:
+        out = out * w
+    return out
 
 
 def euler_schedule(steps: int, shift: float = 1.0, start: float = 1.0, device=None) -> torch.Tensor:

@@ -166,9 +166,9 @@ def verify_init(source: Path, env: DistEnv) -> None:
 def initial_weights(cfg: Config, resume: Path | None, env: DistEnv) -> tuple[Path | None, bool]:
     """(where the model's initial weights come from, whether checkpoints store only the trainable parameters).
 
-    A fresh run with ``run.init_from`` reads that source (a run directory means its newest
-    complete checkpoint, fixed now); if it also freezes modules, its checkpoints leave them to
-    that source. A resumed run takes the source its checkpoint recorded, checked against its
+    A fresh run with ``run.init_from`` reads that source (a run directory means the checkpoint its
+    ``checkpoints/best`` names, else its newest complete one; fixed now); if it also freezes
+    modules, its checkpoints leave them to that source. A resumed run takes the source its checkpoint recorded, checked against its
     fingerprint, whatever ``run.init_from`` says now.
     """
     if resume is None:
@@ -190,7 +190,7 @@ def initial_weights(cfg: Config, resume: Path | None, env: DistEnv) -> tuple[Pat
         return None, False
     verify_init(Path(found), env)
     try:
-        named = str(init_source(cfg.run.init_from)) if cfg.run.init_from else found
+        named = str(init_source(cfg.run.init_from, warn=False)) if cfg.run.init_from else found
     except ValueError:
         named = None
     if named != found and env.is_main:
@@ -231,6 +231,7 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
     else:
         source = SyntheticSource(cfg, engine.module, env.rank, env.world_size)
     state = TrainerState()
+    init_row = {}  # what a fresh run was initialised from, written into its first metrics row
 
     # The data position goes in as one JSON string: DCP loads into the structure of the current state, and a
     # reader's state (buffers, positions) changes its shape as it runs.
@@ -279,6 +280,9 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
             log.info("resumed from %s at step %d", resume, state.step)
     elif init is not None:
         engine.load_model_weights(init)
+        init_row = {"init_from": str(init), "init_step": read_meta(init)["step"] if init.is_dir() else None}
+        if env.is_main:
+            log.info("initialised from %s (step %s)", init, init_row["init_step"])
 
     metrics = MetricsWriter(run_dir, env.is_main, state.step, cfg.train.steps, cfg.log.wandb, cfg.log.wandb_project,
                             config=asdict(cfg))
@@ -354,7 +358,8 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
             if preview:
                 rows[-1][0].update(validator.preview(engine.module, state.step))
             for row, skipped_in_row in rows:
-                metrics.write(row)
+                metrics.write({**row, **init_row})
+                init_row = {}
                 if env.is_main and row["phase"] == curriculum.CALIBRATION and (
                         row["step"] == cfg.schedule.calibration_steps):
                     check_calibration(row)
