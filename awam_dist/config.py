@@ -158,7 +158,9 @@ class CheckpointConfig:
     every: int = 500  # optimiser steps between saves (the last step is always saved)
     keep: int = 3  # complete checkpoints kept; older ones are deleted
     async_save: bool = False  # FSDP2 only: write in the background while training goes on
-    best_metric: str = ""  # metrics.jsonl key that picks checkpoints/best (e.g. val_loss_action); "" = none
+    # metrics.jsonl key that picks checkpoints/best: val/<part>/<source or kind>/<term> (train/validation.py), by
+    # default the paper's, the held-out action loss over the whole validation set; "" = none
+    best_metric: str = "val/all/robot/loss_action"
     best_mode: str = "min"  # min | max: which value of best_metric is best
 
 
@@ -231,6 +233,7 @@ class DataConfig:
     affordance_optional: bool = False  # robot samples may lack afd/heat (Stage II)
     human_subset: float = 1.0  # fraction of every human source's shards read (a fixed, nested subset; data/subset.py)
     validation: list[DataSourceConfig] = field(default_factory=list)  # held-out sources (log.val_every)
+    val_clips: int = 2000  # the fixed validation set: clips of data.validation, stratified by source; 0 = every clip
     holdout: float = 0.0  # fraction of every training source's shards held out for validation (data/subset.py)
     # A robot clip with no annotated future field (no valid interaction annotation): "filter" drops it at build time
     # (the paper's quality control, counted in the build report), "mask" keeps it for its actions with no affordance
@@ -325,8 +328,9 @@ class LogConfig:
     wandb: str = "offline"  # offline (no network; `wandb sync` later) | online | disabled
     wandb_project: str = "affordance-wam"
     every: int = 1  # optimiser steps between host reads of the step metrics (rows for every step; GPU: 10-50)
-    val_every: int = 0  # optimiser steps between validation losses on data.validation (0: never)
-    val_samples: int = 4  # validation clips per kind, the same on every rank and step
+    val_every: int = 0  # optimiser steps between validations (data.validation's fixed set and the holdout; 0: never)
+    val_batch_size: int = 0  # clips per validation forward on each rank; 0 = train.micro_batch_size
+    val_time_budget: float = 0.05  # warn when a validation takes more than this share of the training time before it
     preview_every: int = 0  # optimiser steps between preview PNGs of a validation clip (0: never)
     preview_world_steps: int = 8  # Euler steps of the preview's predicted World
     encoders: str = ""  # saved encoders (with vae/) to decode previews; "" = found beside the validation shards
@@ -467,6 +471,10 @@ def _validate(cfg: Config) -> None:
         raise ConfigError("log.val_every / log.preview_every need held-out data: data.validation or data.holdout")
     if not 0 <= cfg.data.holdout < 1:
         raise ConfigError("config key 'data.holdout' must lie in [0, 1)")
+    if cfg.data.val_clips < 0 or cfg.log.val_batch_size < 0 or not cfg.log.val_time_budget > 0:
+        raise ConfigError("data.val_clips and log.val_batch_size must be >= 0 (0: every clip; the micro-batch "
+                          "size) and log.val_time_budget > 0")
+    _check_best_metric(cfg)
     try:
         _check_schedule(cfg.schedule)
     except ValueError as exc:
@@ -575,12 +583,36 @@ def _resolve_freeze(cfg: Config) -> None:
     cfg.train.freeze = freeze
 
 
+VAL_TERMS = ("loss_rgb", "loss_afd", "loss_heat", "loss_rec", "loss_action")  # scored by train/validation.py
+VAL_PARTS = ("fixed", "holdout", "all")  # data/validation_set.py's parts, and both together
+
+
+def _check_best_metric(cfg: Config) -> None:
+    """A validation metric must be one the run can report: val/<part>/<source or kind>/<term>."""
+    metric = cfg.checkpoint.best_metric
+    if not metric.startswith("val"):
+        return
+    names = {"fixed": [s.name for s in cfg.data.validation], "holdout": [s.name for s in cfg.data.sources],
+             "all": []}
+    parts = metric.split("/")
+    ok = len(parts) == 4 and parts[0] == "val" and parts[1] in VAL_PARTS and parts[3] in VAL_TERMS and (
+        parts[2] in ("human", "robot", *names[parts[1]]))
+    if not ok:
+        raise ConfigError(f"checkpoint.best_metric is {metric!r}; a validation metric is val/<part>/<name>/<term> "
+                          f"with part one of {', '.join(VAL_PARTS)}, name a kind (human, robot) or, for fixed and "
+                          f"holdout, one of that part's sources, and term one of {', '.join(VAL_TERMS)} "
+                          f"(the paper's: val/all/robot/loss_action)")
+
+
 def _validate_sources(data: DataConfig) -> None:
     for i, source in enumerate(data.sources):
         if source.kind not in ("human", "robot"):
             raise ConfigError(f"data.sources[{i}] ({source.name}): kind is {source.kind!r}; valid values: human, robot")
         if source.weight <= 0:
             raise ConfigError(f"data.sources[{i}] ({source.name}): weight must be positive")
+        if source.name in ("human", "robot", "all") or "/" in source.name:
+            raise ConfigError(f"data.sources[{i}]: the name {source.name!r} would be read as a validation metric's "
+                              f"kind or part (val/<part>/<source>/<term>); choose another")
         if not source.has_affordance and not (source.kind == "robot" and data.affordance_optional):
             raise ConfigError(f"data.sources[{i}] ({source.name}): has_affordance: false is for robot sources "
                               "read with data.affordance_optional: true (Stage II)")

@@ -33,7 +33,7 @@ optim:
   min_lr_ratio: 0.1
 checkpoint:
   every: 500
-  best_metric: val_loss_action  # checkpoints/best: lowest held-out action loss (validated at every save)
+  best_metric: val/all/robot/loss_action  # checkpoints/best: lowest action loss on the whole validation set
   keep: 3
   async_save: true
 dist:
@@ -63,12 +63,12 @@ schedule:
 log:
   wandb: offline                  # log.wandb=online where the nodes reach the W&B server
   val_every: 250
-  val_samples: 8
   preview_every: 1000
   preview_world_steps: 35
   encoders: /data/awam/encoders   # the frozen encoders the shards were built with (vae/ decodes previews)
 data:
   source: shards
+  val_clips: 2000  # the paper's fixed validation set (stratified by source), beside the holdout
   robot_fraction: 0.5
   num_workers: 4
   shuffle_buffer: 1000

@@ -36,10 +36,10 @@ schedule:  # phases scaled to the run: calibration, World-only warmup, then Acti
 log:
   wandb: disabled
   val_every: 250
-  val_samples: 8
   preview_every: 0
 data:
   source: shards
+  val_clips: 0  # every clip of data.validation (the paper configs: 2,000)
   sources:
     - {name: metaworld_robot, kind: robot, shards: ["data/small/robot/*.tar"]}
     - {name: metaworld_human, kind: human, shards: ["data/small/human/*.tar"]}

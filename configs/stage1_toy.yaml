@@ -16,7 +16,7 @@ optim:
   min_lr_ratio: 0.1
 checkpoint:
   every: 40
-  best_metric: val_loss_action  # checkpoints/best: lowest held-out action loss (validated at every save)
+  best_metric: val/all/robot/loss_action  # checkpoints/best: lowest action loss on the whole validation set
   keep: 2
 dist:
   device: cpu
@@ -30,11 +30,12 @@ schedule:  # paper: 500 / 7,000 / 22,500 updates; here the phases are 10 / 30 / 
 log:
   wandb: offline
   val_every: 10
-  val_samples: 4
   preview_every: 40
   preview_world_steps: 8
 data:
   source: shards  # paths are relative to the working directory (the repository root)
+  val_clips: 0  # every clip of data.validation (the paper configs: 2,000)
+  holdout: 0.1  # and one of the 12 shards of each training source (one episode), never trained on
   sources:
     - {name: metaworld_robot, kind: robot, shards: ["data/toy/robot/*.tar"]}
     - {name: metaworld_human, kind: human, shards: ["data/toy/human/*.tar"]}

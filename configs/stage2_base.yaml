@@ -19,7 +19,7 @@ optim:
   min_lr_ratio: 0.1
 checkpoint:
   every: 500
-  best_metric: val_loss_action  # checkpoints/best: lowest held-out action loss (validated at every save)
+  best_metric: val/all/robot/loss_action  # checkpoints/best: lowest action loss on the whole validation set
   keep: 3
   async_save: true
 dist:
@@ -41,10 +41,11 @@ schedule:
 log:
   wandb: offline
   val_every: 250
-  val_samples: 8
   preview_every: 0
 data:
   source: shards
+  val_clips: 2000  # the paper's fixed validation set (stratified by source), beside the holdout
+  holdout: 0.01  # and 1% of every training source's shards, never trained on (stratified by source)
   robot_fraction: 1.0
   affordance_optional: true  # the benchmark files' sources set has_affordance: false where clips lack labels
   num_workers: 4

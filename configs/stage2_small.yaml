@@ -29,10 +29,10 @@ schedule:
 log:
   wandb: disabled
   val_every: 250
-  val_samples: 8
   preview_every: 0
 data:
   source: shards
+  val_clips: 0  # every clip of data.validation (the paper configs: 2,000)
   robot_fraction: 1.0
   sources:
     - {name: metaworld_robot, kind: robot, shards: ["data/small/robot/*.tar"]}

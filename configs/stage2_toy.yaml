@@ -16,7 +16,7 @@ optim:
   warmup_steps: 0
 checkpoint:
   every: 60
-  best_metric: val_loss_action  # checkpoints/best: lowest held-out action loss (validated at every save)
+  best_metric: val/all/robot/loss_action  # checkpoints/best: lowest action loss on the whole validation set
   keep: 2
 dist:
   device: cpu
@@ -26,10 +26,11 @@ schedule:
 log:
   wandb: offline
   val_every: 10
-  val_samples: 4
   preview_every: 0
 data:
   source: shards
+  val_clips: 0  # every clip of data.validation (the paper configs: 2,000)
+  holdout: 0.1  # the Stage I run's held-out robot shard (the same hash ranks the same files), never trained on
   robot_fraction: 1.0
   affordance_optional: true  # LeRobot-style robot data without afd/heat labels is accepted
   sources:

@@ -243,8 +243,9 @@ def test_a_bundle_serves_from_another_directory_with_the_run_and_the_data_gone(t
 def test_the_model_card_reports_the_metrics_at_the_checkpoints_step(tmp_path):
     from tools.export import metrics_at, model_card, parse_size
 
-    rows = [{"step": 1, "loss": 2.0}, {"step": 2, "loss": 1.5, "val_loss_rgb": 0.75, "val_loss_action": 0.5},
-            {"step": 3, "loss": 1.25, "loss_action": 0.4}, {"step": 5, "loss": 1.0, "val_loss_rgb": 0.25}]
+    rows = [{"step": 1, "loss": 2.0},
+            {"step": 2, "loss": 1.5, "val/all/robot/loss_rgb": 0.75, "val/all/robot/loss_action": 0.5},
+            {"step": 3, "loss": 1.25, "loss_action": 0.4}, {"step": 5, "loss": 1.0, "val/all/robot/loss_rgb": 0.25}]
     lines = [json.dumps(r) for r in rows]
     (tmp_path / "metrics.jsonl").write_text("\n".join(lines[:3] + ['{"step": 4, "lo'] + lines[3:]) + "\n")
     train, validation = metrics_at(tmp_path, 4)  # the cut-off line is skipped, step 5 is after the checkpoint
@@ -254,7 +255,7 @@ def test_the_model_card_reports_the_metrics_at_the_checkpoints_step(tmp_path):
     card = model_card(cfg, {"checkpoint": "ck", "step": 4, "stage": "stage1", "run_dir": "runs/x"}, 1234, "bf16",
                       ["metaworld"], {"metaworld": 20.0}, FAST, train, validation, {"vae": "copied (9 bytes)"})
     assert "step 4 of 160, stage1) of the run `runs/x`" in card and "1,234 parameters, bf16" in card
-    assert "At step 2 (metrics.jsonl):\n\n- val_loss_action: 0.5\n- val_loss_rgb: 0.75" in card
+    assert "At step 2 (metrics.jsonl):\n\n- val/all/robot/loss_action: 0.5\n- val/all/robot/loss_rgb: 0.75" in card
     assert "training losses at step 3: loss 1.25, loss_action 0.4" in card and "metaworld 20 Hz" in card
     assert [parse_size(t) for t in ("5GB", "300kB", "2MiB", "1000")] == [5 * 10**9, 300_000, 2 * 2**20, 1000]
     for bad in ("5 parsecs", "-1GB", "", "GB"):

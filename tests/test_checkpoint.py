@@ -168,7 +168,7 @@ def test_a_checkpoint_without_state_for_untrained_parameters_still_loads(tmp_pat
         assert float(eager.state[p]["step"]) == 0 and not eager.state[p]["exp_avg"].any()
 
 
-def scored_checkpoint(root, step, value, metric="val_loss_action"):
+def scored_checkpoint(root, step, value, metric="val/all/robot/loss_action"):
     path = fake_checkpoint(root, step)
     meta = json.loads((path / COMPLETE).read_text())
     (path / COMPLETE).write_text(json.dumps({**meta, "score": {metric: value}}))
@@ -178,7 +178,7 @@ def scored_checkpoint(root, step, value, metric="val_loss_action"):
 def test_best_names_the_best_scored_checkpoint_and_survives_pruning(tmp_path):
     from awam_dist.distributed.checkpoint import BEST, model_checkpoint
 
-    cfg = CheckpointConfig(keep=2, best_metric="val_loss_action", best_mode="min")
+    cfg = CheckpointConfig(keep=2, best_metric="val/all/robot/loss_action", best_mode="min")
     checkpointer = Checkpointer(tmp_path, cfg, 0, 1)
     for step, value in ((2, 0.9), (4, 0.5), (6, 0.7), (8, 0.8)):
         scored_checkpoint(tmp_path, step, value)
@@ -187,7 +187,7 @@ def test_best_names_the_best_scored_checkpoint_and_survives_pruning(tmp_path):
     root = tmp_path / "checkpoints"
     assert sorted(p.name for p in root.glob("step_*")) == ["step_00000004", "step_00000006", "step_00000008"]
     best = json.loads((root / BEST).read_text())
-    assert best == {"checkpoint": "step_00000004", "metric": "val_loss_action", "value": 0.5, "mode": "min"}
+    assert best == {"checkpoint": "step_00000004", "metric": "val/all/robot/loss_action", "value": 0.5, "mode": "min"}
     assert model_checkpoint(root / BEST) == root / "step_00000004"  # what run.init_from, export and policies take
     # Branching back to step 6 moves step 8 aside; branching to step 4 (the best) keeps it best.
     checkpointer._adopt(root / "step_00000006")

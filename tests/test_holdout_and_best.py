@@ -38,17 +38,18 @@ def test_holdout_fraction_is_checked_at_load():
 
 @pytest.mark.slow
 def test_checkpoints_best_follows_the_holdout_loss_and_is_a_model_source(tmp_path):
-    human, _ = write_source(tmp_path / "data", "human", "human", shards=4, per_shard=4, seed=1)
-    robot, _ = write_source(tmp_path / "data", "robot", "robot", shards=4, per_shard=4, seed=2)
+    human, _ = write_source(tmp_path / "data", "people", "human", shards=4, per_shard=4, seed=1)
+    robot, _ = write_source(tmp_path / "data", "arms", "robot", shards=4, per_shard=4, seed=2)
     sources = "[" + ", ".join(f"{{name: {s['name']}, kind: {s['kind']}, shards: ['{s['shards']}']}}"
                               for s in (human, robot)) + "]"
     run = tmp_path / "run"
     launch(2, run, "data.source=shards", f"data.sources={sources}", "data.stats=[]", "data.holdout=0.25",
            "train.steps=6", "train.micro_batch_size=1", "checkpoint.every=2", "checkpoint.keep=1",
-           "checkpoint.best_metric=val_loss_action", "log.val_every=3", "log.val_samples=2", "optim.lr=3e-3")
+           "checkpoint.best_metric=val/holdout/arms/loss_action", "log.val_every=3", "optim.lr=3e-3")
     rows = {r["step"]: r for r in metrics(run)}
-    scores = {step: rows[step]["val_loss_action"] for step in (2, 4, 6)}  # every checkpoint was validated
-    assert "val_loss_action" in rows[3] and "val_loss_action" not in rows[5]
+    metric = "val/holdout/arms/loss_action"
+    scores = {step: rows[step][metric] for step in (2, 4, 6)}  # every checkpoint was validated
+    assert metric in rows[3] and metric not in rows[5] and rows[2]["val/holdout/arms/clips"] == 4  # 1 of 4 shards
     best_step = min(scores, key=scores.get)
     root = run / "checkpoints"
     best = json.loads((root / BEST).read_text())

@@ -182,9 +182,25 @@ def test_toy_config_trains_on_the_embedded_metaworld_data(toy_data, tmp_path):
     rows = metrics(tmp_path)
     assert [r["step"] for r in rows] == [1, 2, 3]
     assert all(np.isfinite(r["loss"]) and r["bad_samples"] == 0 for r in rows)
-    # step 1, then every 2, and at the checkpoint (step 3), which checkpoints/best scores by val_loss_action
-    assert [("val_loss_rgb" in r, "val_loss_action" in r) for r in rows] == [(True, True)] * 3
-    assert json.loads((tmp_path / "checkpoints" / "best").read_text())["checkpoint"] == "step_00000003"
+    # step 1, then every 2, and at the checkpoint (step 3), which checkpoints/best scores: both parts of the
+    # validation set (data.validation's clips and the training sources' holdout), per source, per kind and in all
+    per_source = {f"val/{part}/{source}/{term}" for part, sources in
+                  (("fixed", ("metaworld_robot_val", "metaworld_human_val")),
+                   ("holdout", ("metaworld_robot", "metaworld_human"))) for source in sources
+                  for term in ("loss_rgb", "loss_afd", "loss_heat", "loss_rec", "clips")}
+    robot_action = {f"val/{part}/{name}/loss_action" for part, name in
+                    (("fixed", "metaworld_robot_val"), ("holdout", "metaworld_robot"), ("fixed", "robot"),
+                     ("holdout", "robot"), ("all", "robot"))}
+    for r in rows:
+        assert per_source | robot_action <= r.keys(), sorted(per_source | robot_action - r.keys())
+        assert not any(k.endswith("/loss_action") and "human" in k for k in r) and r["val/bad_samples"] == 0
+        fixed, held = r["val/fixed/robot/clips"], r["val/holdout/robot/clips"]
+        assert fixed == r["val/fixed/metaworld_robot_val/clips"] and held == r["val/holdout/metaworld_robot/clips"] > 0
+        assert r["val/all/robot/loss_action"] == pytest.approx(  # the whole set: the clip-weighted mean of its parts
+            (fixed * r["val/fixed/robot/loss_action"] + held * r["val/holdout/robot/loss_action"]) / (fixed + held))
+    best = json.loads((tmp_path / "checkpoints" / "best").read_text())
+    assert best["checkpoint"] == "step_00000003" and best["metric"] == "val/all/robot/loss_action"
+    assert best["value"] == pytest.approx(rows[2]["val/all/robot/loss_action"])
     preview = tmp_path / "previews" / "step_00000003.png"
     assert rows[2]["preview"] == str(preview) and preview.stat().st_size > 0
     assert len(rows[2]["afd_peak_error_px"]) == CFG.model.future_slots

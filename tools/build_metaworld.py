@@ -38,8 +38,9 @@ from awam_dist.data.sources.metaworld import DEFAULT_TASKS, RecordSettings, reco
 
 REPO = Path(__file__).resolve().parents[1]
 TOY_DATA = REPO / "data" / "toy"
-# 4 tasks x 3 episodes (36 robot + 36 human clips before filtering), 1 held-out episode per task
-TOY_ARGS = ["--out", str(TOY_DATA), "--episodes", "3", "--val-episodes", "1"]
+# 4 tasks x 3 episodes (36 robot + 36 human clips before filtering), 1 held-out episode per task; one episode per
+# shard, so that the toy configs' data.holdout can keep one episode of each source out of training
+TOY_ARGS = ["--out", str(TOY_DATA), "--episodes", "3", "--val-episodes", "1", "--episodes-per-shard", "1"]
 
 
 def parse(argv=None) -> argparse.Namespace:

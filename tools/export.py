@@ -121,7 +121,7 @@ def metrics_at(run_dir: Path | None, step: int) -> tuple[dict, dict]:
         if not isinstance(row, dict) or not isinstance(row.get("step"), int) or row["step"] > step:
             continue
         train = row
-        if any(k.startswith("val_") for k in row):
+        if any(k.startswith("val/") for k in row):
             validation = row
     return train, validation
 
@@ -153,7 +153,7 @@ def model_card(cfg: Config, source: dict, parameters: int, dtype: str, datasets:
         lines.append(f"- training losses at step {train['step']}: "
                      + ", ".join(f"{k} {v:.4g}" for k, v in sorted(losses.items())))
     lines += ["", "## Validation", ""]
-    scores = {k: v for k, v in validation.items() if k.startswith("val_") and isinstance(v, (int, float))}
+    scores = {k: v for k, v in validation.items() if k.startswith("val/") and "/loss_" in k and isinstance(v, (int, float))}
     if scores:
         lines += [f"At step {validation['step']} (metrics.jsonl):", ""]
         lines += [f"- {k}: {v:.4g}" for k, v in sorted(scores.items())]

@@ -3,8 +3,9 @@
     python tools/plot_metrics.py runs/demo/stage1 runs/demo/stage2 --out runs/demo/curves.png
 
 Each run directory becomes one column of panels: the World flow losses (train, thin; and
-validation, thick with markers: ``val_loss_rgb``, ``val_loss_afd``, ``val_loss_heat``), the
-Action loss (train ``loss_action`` where a robot micro-batch ran, and ``val_loss_action``),
+validation over the whole validation set, thick with markers: ``val/all/robot/loss_*`` solid,
+``val/all/human/loss_*`` dashed), the Action loss (train ``loss_action`` where a robot micro-batch
+ran, and ``val/all/robot/loss_action``),
 the codec reconstruction loss (beside an all-zero output's during calibration: a codec
 still at that line has not learned the peaks), and the curriculum (``lambda_action``, ``p_joint``, ``p_sync``,
 ``p_predicted_world``) with the phases shaded. The summary prints, per run and validation
@@ -64,12 +65,15 @@ def plot(runs: list[tuple[Path, list[dict]]], out: Path) -> None:
         world, action, rec, curriculum = axes[:, col]
         for term, colour in zip(WORLD_TERMS, ("tab:blue", "tab:orange", "tab:red")):
             world.plot(*series(rows, term), color=colour, alpha=0.35, lw=0.8, label=f"train {term}")
-            world.plot(*series(rows, f"val_{term}"), color=colour, lw=2, marker="o", ms=3, label=f"val {term}")
+            for kind, style in (("robot", "-"), ("human", "--")):
+                world.plot(*series(rows, f"val/all/{kind}/{term}"), color=colour, lw=2, ls=style, marker="o", ms=3,
+                           label=f"val {kind} {term}")
         action.plot(*series(rows, "loss_action"), color="tab:green", alpha=0.35, lw=0.8, label="train loss_action")
-        action.plot(*series(rows, "val_loss_action"), color="tab:green", lw=2, marker="o", ms=3,
+        action.plot(*series(rows, "val/all/robot/loss_action"), color="tab:green", lw=2, marker="o", ms=3,
                     label="val loss_action")
         rec.plot(*series(rows, "loss_rec"), color="tab:purple", alpha=0.35, lw=0.8, label="train loss_rec")
-        rec.plot(*series(rows, "val_loss_rec"), color="tab:purple", lw=2, marker="o", ms=3, label="val loss_rec")
+        rec.plot(*series(rows, "val/all/robot/loss_rec"), color="tab:purple", lw=2, marker="o", ms=3,
+                 label="val robot loss_rec")
         rec.plot(*series(rows, "rec_zero"), color="tab:gray", ls="--", lw=0.8, label="all-zero output (calibration)")
         for term in CURRICULUM:
             curriculum.plot(*series(rows, term), lw=1.5, label=term)
@@ -90,10 +94,10 @@ def plot(runs: list[tuple[Path, list[dict]]], out: Path) -> None:
 
 def summary(run_dir: Path, rows: list[dict]) -> list[str]:
     lines = [f"{run_dir}: {len(rows)} steps, phases {' -> '.join(dict.fromkeys(r.get('phase', '?') for r in rows))}"]
-    for key in sorted({k for r in rows for k in r if k.startswith("val_loss")}):
+    for key in sorted({k for r in rows for k in r if k.startswith("val/") and "/loss_" in k}):
         steps, values = series(rows, key)
         if len(values) >= 2 and values[-1] > 0:
-            lines.append(f"  {key:>16}: {values[0]:.4f} (step {steps[0]}) -> {values[-1]:.4f} (step {steps[-1]}), "
+            lines.append(f"  {key:>36}: {values[0]:.4f} (step {steps[0]}) -> {values[-1]:.4f} (step {steps[-1]}), "
                          f"fell {values[0] / values[-1]:.2f}x")
     previews = sorted((run_dir / "previews").glob("*.png"))
     checkpoints = sorted((run_dir / "checkpoints").glob("step_*"))

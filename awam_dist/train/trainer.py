@@ -27,6 +27,7 @@ import json
 import logging
 import os
 import signal
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -286,10 +287,11 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
 
     metrics = MetricsWriter(run_dir, env.is_main, state.step, cfg.train.steps, cfg.log.wandb, cfg.log.wandb_project,
                             config=asdict(cfg))
-    validator = (Validator(cfg, engine.module, env.device, run_dir, env.is_main)
-                 if validation_sources(cfg) and (cfg.log.val_every or cfg.log.preview_every) else None)
     best = cfg.checkpoint.best_metric  # each checkpoint's value of it picks checkpoints/best
-    if best.startswith("val_") and validator is None and env.is_main:
+    validator = (Validator(cfg, engine.module, env.device, run_dir, env.rank, env.world_size)
+                 if validation_sources(cfg) and (cfg.log.val_every or cfg.log.preview_every or best.startswith("val/"))
+                 else None)
+    if best.startswith("val/") and validator is None and env.is_main:
         log.warning("checkpoint.best_metric=%s, but this run validates nothing (log.val_every, data.validation, "
                     "data.holdout): no checkpoints/best", best)
     grad_accum, batch_size = cfg.train.grad_accum, cfg.train.micro_batch_size
@@ -298,6 +300,18 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
     host_reads = HostReads() if os.environ.get("AWAM_COUNT_HOST_READS") == "1" else None
     train_step = TrainStep(cfg, env, engine, source, end, watch=host_reads)
     pending: list[PendingStep] = []
+    trained_since = None  # when the last validation ended (the training time it is compared with starts there)
+
+    def validation_row(row: dict, since: float | None) -> dict:
+        """A validation's metrics, with the share of wall time it took against the training before it."""
+        if since is not None:
+            row["val/time_frac"] = row["val/seconds"] / max(time.perf_counter() - since - row["val/seconds"], 1e-9)
+            if row["val/time_frac"] > cfg.log.val_time_budget and env.is_main:
+                log.warning("validation took %.1f s, %.0f%% of the training time since the last one (budget "
+                            "log.val_time_budget %.0f%%): raise log.val_every or log.val_batch_size, or lower "
+                            "data.val_clips", row["val/seconds"], 100 * row["val/time_frac"],
+                            100 * cfg.log.val_time_budget)
+        return row
 
     def read_pending() -> list[dict]:
         """Read every pending step's device values at once and make their rows (the log read)."""
@@ -348,13 +362,14 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
         save = state.step % cfg.checkpoint.every == 0 or state.step == end
         validate = validator is not None and bool(
             cfg.log.val_every and (state.step % cfg.log.val_every == 0 or state.step == 1)
-            or save and best.startswith("val_"))  # a checkpoint's score for checkpoints/best
+            or save and best.startswith("val/"))  # a checkpoint's score for checkpoints/best
         preview = validator is not None and cfg.log.preview_every and (state.step % cfg.log.preview_every == 0
                                                                        or state.step == end)
         if save or validate or preview or state.step % cfg.log.every == 0:  # the log read
             rows = read_pending()
             if validate:  # every rank evaluates (the SPMD rule); rank 0 writes
-                rows[-1][0].update(validator.losses(engine.module))
+                rows[-1][0].update(validation_row(validator.losses(engine.module), trained_since))
+                trained_since = time.perf_counter()
             if preview:
                 rows[-1][0].update(validator.preview(engine.module, state.step))
             for row, skipped_in_row in rows:

@@ -1,12 +1,22 @@
-"""Held-out evaluation during training: validation flow losses and previews of a predicted World.
+"""Held-out evaluation during training: validation losses on the paper's validation set, and previews.
 
-**Validation losses** (every ``log.val_every`` steps): the first ``log.val_samples`` good
-clips of each kind in ``data.validation`` and the holdout of the training sources
-(``data.holdout``; sorted shard order, the same on every rank) with
-fixed per-sample noise and flow times, evaluated without gradient by the joint objective
-(``lambda_action`` 1): ``val_loss_rgb``, ``val_loss_afd``, ``val_loss_heat``, ``val_loss_rec``
-and, on robot clips, ``val_loss_action``. Fixed data and noise make the numbers comparable
-across steps and runs; every rank computes the same ones (the SPMD rule holds).
+**Validation losses** (every ``log.val_every`` steps, and at every checkpoint when
+``checkpoint.best_metric`` is one of them): both parts of :mod:`awam_dist.data.validation_set`, the
+fixed set of ``data.val_clips`` clips of ``data.validation`` (stratified by source) and every clip of
+the training sources' holdout (``data.holdout``), scored with fixed per-clip noise and flow times
+(seeded by the clip's place in its part, so the same on any rank count) by the joint objective
+(``lambda_action`` 1), without gradient. The clips are split over the ranks, in batches of
+``log.val_batch_size`` (weight-0 padding rows keep every rank's batches equal, the SPMD rule); sums
+are all-reduced once. Reported per part, per source and per kind, as means over clips:
+
+    val/<part>/<source>/<term>   part fixed | holdout; term loss_rgb, loss_afd, loss_heat, loss_rec,
+    val/<part>/<kind>/<term>     loss_action (robot clips only); the afd, heat and rec terms over
+    val/all/<kind>/<term>        the clips with an annotated field (data/batches.py afd_weight)
+
+``val/<part>/<source or kind>/clips`` counts the clips each mean is over.
+``val/all/robot/loss_action`` (both parts, every robot clip) is the paper's selection metric and
+the default ``checkpoint.best_metric``. A clip that fails the schema check is logged, scored with
+weight 0 and counted in ``val/bad_samples``. ``val/seconds`` is the validation's wall time.
 
 **Preview** (every ``log.preview_every`` steps): the model's predicted World for the first
 robot validation clip (``log.preview_world_steps`` Euler steps from fixed noise) beside the
@@ -21,26 +31,32 @@ it grows where a prediction drifts in space or over the horizon.
 
 from __future__ import annotations
 
+import io
 import logging
+import time
 from pathlib import Path
 
 import numpy as np
 import torch
+import torch.distributed as dist
 from PIL import Image, ImageDraw
 
-from awam_dist.config import Config, ModelConfig
+from awam_dist.config import VAL_TERMS, Config, ModelConfig
+from awam_dist.data.batches import DeviceCopy, collate, collate_host
 from awam_dist.data.encoders import VideoDecoder, find_vae
-from awam_dist.data.sampler import HUMAN, ROBOT
-from awam_dist.data.shards import collate, read_samples
+from awam_dist.data.sampler import ROBOT
+from awam_dist.data.schema import BadSample, validate
 from awam_dist.data.specs import SourceSpec
-from awam_dist.data.stats import resolve_stats
+from awam_dist.data.stats import Normalizer, resolve_stats
 from awam_dist.data.subset import holdout_split
 from awam_dist.data.synthetic import sample_noise
 from awam_dist.data.targets import jet, peak_distances
+from awam_dist.data.validation_set import PARTS, Group, ValClip, rank_batches, read_members, validation_groups
 
 log = logging.getLogger(__name__)
 
-VAL_STEP = -1  # the noise of validation sample i is sample_noise(seed, VAL_STEP, kind index, i)
+VAL_STEP = -1  # the noise of validation clip i of part p is sample_noise(seed, VAL_STEP, PARTS.index(p), i)
+AFFORDANCE_TERMS = ("loss_afd", "loss_heat", "loss_rec")  # weighed by afd_weight as well (model/awam.py weights)
 
 
 def peak_errors(predicted: np.ndarray, target: np.ndarray, frames_per_slot: int) -> list[float | None]:
@@ -104,57 +120,148 @@ def world_rows(cfg: ModelConfig, decoder, frames: np.ndarray | None, target: dic
     return rows
 
 
+def held_out_sources(cfg: Config) -> list[SourceSpec]:
+    """The stratified holdout of the training sources (``data.holdout``, data/subset.py), as sources."""
+    return holdout_split(cfg.data.sources, cfg.data.holdout)[1] if cfg.data.source == "shards" else []
+
+
 def validation_sources(cfg: Config) -> list[SourceSpec]:
-    """``data.validation`` and the stratified holdout of the training sources (``data.holdout``, data/subset.py)."""
-    held = holdout_split(cfg.data.sources, cfg.data.holdout)[1] if cfg.data.source == "shards" else []
-    return [SourceSpec.parse(s) for s in cfg.data.validation] + held
+    """``data.validation`` and the holdout: every source validation reads."""
+    return [SourceSpec.parse(s) for s in cfg.data.validation] + held_out_sources(cfg)
+
+
+def metric_rows(groups: list[Group], sums: list[float]) -> dict[str, float]:
+    """The reported means (module docstring) from each group's (sum, count) per VAL_TERMS, in group order."""
+    pooled: dict[str, list[float]] = {}
+    for g, group in enumerate(groups):
+        for t, term in enumerate(VAL_TERMS):
+            total, count = sums[2 * (g * len(VAL_TERMS) + t)], sums[2 * (g * len(VAL_TERMS) + t) + 1]
+            for key in (f"val/{group.part}/{group.source}/{term}", f"val/{group.part}/{group.kind}/{term}",
+                        f"val/all/{group.kind}/{term}"):
+                entry = pooled.setdefault(key, [0.0, 0.0])
+                entry[0] += total
+                entry[1] += count
+    out = {key: total / count for key, (total, count) in pooled.items() if count > 0}
+    for key, (_, count) in pooled.items():  # the clips each mean is over (loss_rgb: every clip scored)
+        if key.endswith("/loss_rgb"):
+            out[key.removesuffix("loss_rgb") + "clips"] = int(round(count))
+    return out
 
 
 class Validator:
-    """Fixed validation batches of :func:`validation_sources`; computes validation losses and writes previews."""
+    """Scores the validation set (module docstring) on this rank's share; writes previews on rank 0."""
 
-    def __init__(self, cfg: Config, model, device: torch.device, run_dir: Path, is_main: bool):
-        self.cfg, self.device, self.is_main = cfg, device, is_main
+    def __init__(self, cfg: Config, model, device: torch.device, run_dir: Path, rank: int = 0, world_size: int = 1):
+        self.cfg, self.device, self.rank, self.world_size = cfg, device, rank, world_size
+        self.is_main = rank == 0
+        self.model = model
         self.out = Path(run_dir) / "previews"
-        stats = resolve_stats(list(cfg.data.stats) or None)
-        sources = validation_sources(cfg)
-        self.batches, self.noise, self.first = {}, {}, {}
-        for index, kind in enumerate((HUMAN, ROBOT)):
-            if not any(s.kind == kind for s in sources):
-                continue
-            samples = read_samples(sources, kind, cfg.model, cfg.log.val_samples, stats,
-                                   cfg.data.affordance_optional, extra=("frames.npy",))
-            if not samples:
-                raise ValueError(f"data.validation has no readable {kind} sample")
-            self.first[kind] = samples[0]
-            self.batches[kind] = collate(samples, device)
-            self.noise[kind] = sample_noise(model, cfg.run.seed, VAL_STEP, index, range(len(samples)), device)
+        self.stats = resolve_stats(list(cfg.data.stats) or None)
+        self.normalize = Normalizer(self.stats, cfg.model) if self.stats else None
+        self.groups = validation_groups(cfg.data.validation, held_out_sources(cfg), cfg.data.val_clips)
+        if not self.groups:
+            raise ValueError("data.validation and data.holdout hold no readable clip")
+        batch_size = cfg.log.val_batch_size or cfg.train.micro_batch_size
+        self.batches = [rank_batches(g, rank, world_size, batch_size) for g in self.groups]
+        self.bad_samples = 0
+        # a stand-in for padding and bad rows: the first good clip of each group (the same on every rank)
+        self.stand_ins = [self._first_good(g) for g in self.groups]
+        first = next((i for i, g in enumerate(self.groups) if g.kind == ROBOT), 0)
+        self.preview_clip, self.first = self.stand_ins[first][0], self.stand_ins[first][1]
+        self.clips = {part: sum(len(g.clips) for g in self.groups if g.part == part) for part in PARTS}
+        if self.is_main:
+            log.info("validation set: %s", ", ".join(f"{part} {n} clips" for part, n in self.clips.items()))
         self.decoder = None
-        vae = Path(cfg.log.encoders) if cfg.log.encoders else find_vae(
-            Path(sources[0].expand()[0]).parent)
-        if cfg.log.preview_every and is_main:
+        vae = Path(cfg.log.encoders) if cfg.log.encoders else find_vae(Path(self.preview_clip.path).parent)
+        if cfg.log.preview_every and self.is_main:
             if vae is None:
                 log.warning("no saved VAE found for the previews (log.encoders); they show the afd fields only")
             else:
                 self.decoder = VideoDecoder(vae / "vae" if (vae / "vae").is_dir() else vae, cfg.model)
 
+    def _decode(self, clip: ValClip, members: dict | None, error: str | None, extra: tuple[str, ...] = ()):
+        """A clip's sample as training reads it (normalised robot state and action), or None (logged) if bad."""
+        try:
+            if error is not None:
+                raise BadSample(error, clip.path, clip.key)
+            sample = validate(members, self.cfg.model, clip.kind, clip.path, clip.key,
+                              self.cfg.data.affordance_optional)
+        except BadSample as exc:
+            log.warning("validation: bad sample scored with weight 0: %s", exc)
+            return None
+        if self.normalize is not None and clip.kind == ROBOT:
+            sample = self.normalize(sample)
+        for name in extra:
+            if name in members:
+                sample[name.split(".")[0]] = np.load(io.BytesIO(members[name]), allow_pickle=False)
+        sample["__key__"] = clip.key
+        return sample
+
+    def _first_good(self, group: Group) -> tuple[ValClip, dict]:
+        for clip in group.clips:
+            clip, members, error = next(read_members([clip]))
+            sample = self._decode(clip, members, error, extra=("frames.npy",))
+            if sample is not None:
+                return clip, sample
+        raise ValueError(f"validation: no readable clip of {group.source} in the {group.part} part")
+
     @torch.no_grad()
     def losses(self, module) -> dict[str, float]:
-        out = {}
-        for kind, batch in self.batches.items():
-            terms = module(batch, noise=self.noise[kind], action_path="joint", lambda_action=1.0)
-            for name, value in terms.items():
-                if name.startswith("loss_") and (name != "loss_action" or kind == ROBOT):
-                    out.setdefault(f"val_{name}", []).append(float(value))
-        return {name: float(np.mean(values)) for name, values in out.items()}
+        """Every metric of the module docstring, the same on every rank."""
+        start = time.perf_counter()
+        reduced = self.sums(module)
+        if dist.is_available() and dist.is_initialized():
+            dist.all_reduce(reduced)
+        values = reduced.tolist()  # the one host read of a validation
+        self.bad_samples = int(values[-1])
+        out = metric_rows(self.groups, values[:-1])
+        out["val/bad_samples"] = self.bad_samples
+        out["val/seconds"] = time.perf_counter() - start
+        return out
+
+    def sums(self, module) -> torch.Tensor:
+        """This rank's (sum, count) per group and VAL_TERMS, then its bad clips, as one float64 device tensor."""
+        zero = torch.zeros((), dtype=torch.float64, device=self.device)
+        sums, bad = [], 0
+        for g, (group, batches) in enumerate(zip(self.groups, self.batches)):
+            totals = [zero] * (2 * len(VAL_TERMS))
+            stand_in_clip, stand_in = self.stand_ins[g]
+            for rows in batches:
+                decoded = {clip: self._decode(clip, members, error)
+                           for clip, members, error in read_members([c for c in rows if c is not None])}
+                samples, weights, indices = [], [], []
+                for clip in rows:
+                    sample = decoded.get(clip) if clip is not None else None
+                    bad += clip is not None and sample is None
+                    samples.append(stand_in if sample is None else sample)
+                    weights.append(0.0 if sample is None else 1.0)
+                    indices.append((stand_in_clip if sample is None else clip).index)
+                host = collate_host([{k: v for k, v in s.items() if k != "frames"} for s in samples])
+                weight = torch.tensor(weights)
+                afd_weight = weight * host["afd_weight"] if "afd_weight" in host else weight
+                batch = DeviceCopy(host, self.device).take()
+                batch["sample_weight"] = weight.to(self.device)
+                noise = sample_noise(self.model, self.cfg.run.seed, VAL_STEP, PARTS.index(group.part), indices,
+                                     self.device)
+                terms = module(batch, noise=noise, action_path="joint", lambda_action=1.0)
+                rows_n = len(rows)
+                for t, term in enumerate(VAL_TERMS):
+                    if term not in terms or (term == "loss_action" and group.kind != ROBOT):
+                        continue
+                    count = afd_weight if term in AFFORDANCE_TERMS else weight
+                    totals[2 * t] = totals[2 * t] + terms[term].double() * rows_n
+                    totals[2 * t + 1] = totals[2 * t + 1] + float(count.sum())
+            sums += totals
+        return torch.stack(sums + [zero + bad])
 
     @torch.no_grad()
     def preview(self, module, step: int) -> dict:
         """The predicted World of the first robot (else human) validation clip; rank 0 writes the PNG."""
         cfg, m = self.cfg, self.cfg.model
-        kind = ROBOT if ROBOT in self.batches else HUMAN
-        batch = {k: v[:1] for k, v in self.batches[kind].items()}
-        noise = {k: v[:1] for k, v in self.noise[kind].items()}
+        sample = self.first
+        batch = collate([{k: v for k, v in sample.items() if k != "frames"}], self.device)
+        noise = sample_noise(self.model, cfg.run.seed, VAL_STEP, PARTS.index(self.preview_clip.part),
+                             [self.preview_clip.index], self.device)
         world = module(batch, objective="predict", noise=noise, steps=cfg.log.preview_world_steps,
                        shift=cfg.sampler.world_shift)
         fields = world["fields"][0].cpu().numpy() if "fields" in world else None
@@ -164,7 +271,6 @@ class Validator:
         target_fields = batch["afd"][0].cpu().numpy() if "afd" in batch else None
         if fields is not None and target_fields is not None:
             row["afd_peak_error_px"] = peak_errors(fields, target_fields, m.frames_per_slot)
-        sample = self.first[kind]
         history = batch["rgb"][0, :, : m.history_slots].float().cpu().numpy()
         predicted = {"rgb": np.concatenate([history, world["rgb"][0].float().cpu().numpy()], axis=1),
                      "heat": world["heat"][0].float().cpu().numpy() if "heat" in world else None, "fields": fields}
