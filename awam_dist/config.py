@@ -65,9 +65,11 @@ class CodecConfig:
 
     latent_channels: int = MISSING  # C_afd
     channels: list[int] = MISSING  # one stride-2 stage per entry; 2 ** len == image / latent size
-    # null: the RMS-normalised latent is the afd flow target. A number: that latent minus the empty field's code,
-    # divided by this scale (the RMS of that difference on the data, as Stable Diffusion's VAE scaling factor),
-    # so that the field's structure, not the constant empty code, carries the unit scale (model/codec.py)
+    # The afd flow target is the RMS-normalised latent minus the empty field's code, divided by the RMS of that
+    # difference on the data (as Stable Diffusion's VAE scaling factor), so that the field's structure, not the
+    # constant empty code, carries the unit scale; false: the RMS-normalised latent itself (model/codec.py)
+    centre_and_scale: bool = True
+    # null: the scale measured at the end of codec calibration and carried in the weights; a number overrides it
     latent_scale: float | None = None
 
 
@@ -511,8 +513,9 @@ def _validate(cfg: Config) -> None:
     m = cfg.model
     if m.loss.action_samples < 1:
         raise ConfigError("model.loss.action_samples must be >= 1 (action draws per robot clip)")
-    if m.codec.latent_scale is not None and not m.codec.latent_scale > 0:
-        raise ConfigError("model.codec.latent_scale must be > 0 (or null: no centring and scaling)")
+    if m.codec.latent_scale is not None and not (m.codec.latent_scale > 0 and m.codec.centre_and_scale):
+        raise ConfigError("model.codec.latent_scale overrides the measured scale: it must be > 0, with "
+                          "model.codec.centre_and_scale true (null: the measured scale)")
     if m.world.dim % m.world.num_heads:
         raise ConfigError("model.world.dim must be divisible by model.world.num_heads")
     if len(m.patch_size) != 3:

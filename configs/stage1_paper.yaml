@@ -62,7 +62,10 @@ schedule:
   # (schedule.predicted_world_steps: N) cut their cost at a distribution shift; see docs/ablations.md
 log:
   wandb: offline                  # log.wandb=online where the nodes reach the W&B server
-  val_every: 250
+  # at every checkpoint: 2,000 + 1% of a corpus of up to 3.6 M clips (half human) validates within 5% of the
+  # training between validations at 64 ranks (tools/val_budget.py; docs/training.md, "Validation and checkpoint
+  # selection"); the trainer logs the measured share as val/time_frac
+  val_every: 500
   preview_every: 1000
   preview_world_steps: 35
   encoders: /data/awam/encoders   # the frozen encoders the shards were built with (vae/ decodes previews)

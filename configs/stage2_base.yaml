@@ -4,7 +4,7 @@
 # frozen World's features at random noise levels, 25% read completed predicted Worlds.
 defaults: [model/awam_5b.yaml]
 run:
-  init_from: /ckpt/awam/stage1  # the Stage I run: its newest complete checkpoint (or an exported .safetensors)
+  init_from: /ckpt/awam/stage1  # the Stage I run: its checkpoints/best (else its newest, warned), or an exported .safetensors
 train:
   steps: 10000
   micro_batch_size: 8

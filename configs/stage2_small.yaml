@@ -4,7 +4,7 @@
 defaults: [model/small.yaml]
 run:
   dir: runs/stage2_small
-  init_from: runs/stage1_small
+  init_from: runs/stage1_small  # its checkpoints/best (else its newest, with a warning)
 train:
   steps: 1000
   micro_batch_size: 4

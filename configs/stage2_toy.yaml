@@ -1,6 +1,7 @@
 # Stage II at toy size on CPU: the Action Expert adapts on the MetaWorld robot clips with the World
-# frozen, starting from the toy Stage I run's newest checkpoint (run.init_from; a run directory,
-# a checkpoint directory or an exported .safetensors).
+# frozen, starting from the checkpoint the toy Stage I run's validation selected (run.init_from, a run
+# directory: its checkpoints/best, else its newest with a warning; or a checkpoint directory or an exported
+# .safetensors).
 #   accelerate launch --config_file configs/accelerate/cpu_gloo.yaml launch/stage2.py --config configs/stage2_toy.yaml
 defaults: [model/toy.yaml]
 run:

@@ -78,7 +78,8 @@ def toy_run(toy_data, tmp_path_factory) -> Path:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if not done.exists():
             shutil.rmtree(run, ignore_errors=True)  # a worker that died while making it
-            launch(2, run, "data.source=shards", "train.steps=2", "checkpoint.every=2", "log.val_every=0",
+            # validated at its checkpoint (and at step 1): checkpoints/best names it
+            launch(2, run, "data.source=shards", "train.steps=2", "checkpoint.every=2", "log.val_every=100",
                    "log.preview_every=0", config=STAGE1_TOY)
             done.touch()
     return run

@@ -132,7 +132,8 @@ def metrics(run_dir: Path) -> list[dict]:
 
 
 # metrics.jsonl fields that measure the machine (time, memory), not the computation: they differ between runs.
-MEASURED = ("samples_per_s", "tokens_per_s", "mfu", "mem_peak_bytes", "data_wait_frac", "predicted_world_s")
+MEASURED = ("samples_per_s", "tokens_per_s", "mfu", "mem_peak_bytes", "data_wait_frac", "predicted_world_s",
+            "val/seconds", "val/time_frac")
 
 
 def computed(rows: list[dict]) -> list[dict]:

@@ -1,6 +1,8 @@
 """Checkpoint selection and the pieces of the engine that need no process group."""
 
 import json
+import logging
+import shutil
 
 import pytest
 
@@ -197,6 +199,29 @@ def test_best_names_the_best_scored_checkpoint_and_survives_pruning(tmp_path):
     assert checkpointer.best() == root / "step_00000010"
     checkpointer._adopt(root / "step_00000004")  # step 10, the best, moves aside: best is recomputed
     assert checkpointer.best() == root / "step_00000004"
+
+
+def test_init_from_a_run_directory_takes_its_best_else_its_newest_with_a_warning(tmp_path, caplog):
+    from awam_dist.distributed.checkpoint import BEST, init_source
+
+    checkpointer = Checkpointer(tmp_path, CheckpointConfig(keep=5, best_metric="val/all/robot/loss_action"), 0, 1)
+    root = tmp_path / "checkpoints"
+    for step, value in ((2, 0.3), (4, 0.6)):
+        scored_checkpoint(tmp_path, step, value)
+    with caplog.at_level(logging.WARNING):
+        assert init_source(tmp_path) == (root / "step_00000004").resolve()  # no best yet: the newest, said aloud
+    assert "has no checkpoints/best" in caplog.text and "newest complete checkpoint, step_00000004" in caplog.text
+    checkpointer._update_best()
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        assert init_source(tmp_path) == (root / "step_00000002").resolve()  # the selected one, not the newest
+        assert init_source(root / BEST) == (root / "step_00000002").resolve()
+        assert init_source(root / "step_00000004") == (root / "step_00000004").resolve()  # named: as named
+    assert caplog.text == ""
+    shutil.rmtree(root / "step_00000002")  # best names a checkpoint that is gone
+    with caplog.at_level(logging.WARNING):
+        assert init_source(tmp_path) == (root / "step_00000004").resolve()
+    assert "checkpoints/best is unusable" in caplog.text
 
 
 def test_best_mode_max_and_unscored_checkpoints(tmp_path):

@@ -76,7 +76,7 @@ def test_trains_human_and_robot_micro_batches(straight):
     assert checkpoint(straight) == checkpoint(straight, 6)
 
     final, earlier = params(straight), params(straight, 3)
-    shapes = {name: p.shape for name, p in AffordanceWAM(toy_config().model).named_parameters()}
+    shapes = {name: p.shape for name, p in AffordanceWAM(toy_config().model).state_dict().items()}  # buffers too
     assert {name: t.shape for name, t in final.items()} == shapes
     assert all(t.isfinite().all() for t in final.values())
     assert max_difference(final, earlier) > 0
@@ -93,7 +93,7 @@ def test_resume_on_another_world_size_is_a_clear_error(straight, tmp_path, deeps
 
 def test_matches_fsdp2_and_loads_wan_weights(tmp_path, deepspeed):
     """fp32 ZeRO-3 and fp32 FSDP2 from the same Wan weights reach the same parameters (to 1e-6) with clipping on
-    and the afd target centred and scaled (model.codec.latent_scale)."""
+    and the afd target scaled by an override (model.codec.latent_scale) rather than the measured scale."""
     world = {k.removeprefix("world."): v.clone() for k, v in random_model().state_dict().items()
              if k.startswith("world.") and not k.startswith(("world.afd_", "world.heat_"))}
     weights = tmp_path / "wan" / "diffusion_pytorch_model.safetensors"

@@ -7,8 +7,8 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from awam_dist.config import load_config
-from awam_dist.train.flops import (action_block_flops, action_forward_flops, micro_batch_flops, world_block_flops,
-                                   world_forward_flops)
+from awam_dist.train.flops import (action_block_flops, action_forward_flops, micro_batch_flops, validation_flops,
+                                   world_block_flops, world_forward_flops)
 from tests.conftest import CONFIGS
 
 
@@ -58,3 +58,33 @@ def test_late_fusion_flops_count_one_world_reading_block():
     assert counted["AffordanceWAM.action.blocks.0"] == pytest.approx(2 * alone, rel=1e-3)
     assert counted["AffordanceWAM.action.blocks.1"] == pytest.approx(2 * reading, rel=1e-3)
     assert counted["AffordanceWAM.action"] == pytest.approx(2 * action_forward_flops(cfg, text), rel=0.05)
+
+
+def test_validation_flops_are_the_validators_forward():
+    """A validation clip costs one joint forward without gradient (train/validation.py): the World and, for a robot
+    clip, loss.action_samples Action Expert draws."""
+    cfg = load_config(CONFIGS / "model" / "awam_5b.yaml", ["model.world.num_layers=1", "model.action.num_layers=1",
+                                                           "model.loss.action_samples=2"]).model
+    counted, text = counted_flops(cfg)
+    assert counted["AffordanceWAM.world"] + counted["AffordanceWAM.action"] == pytest.approx(
+        validation_flops(cfg, text, 0, 2), rel=0.05)
+    assert validation_flops(cfg, text, 3, 0) == 3 * world_forward_flops(cfg, text)
+
+
+def test_val_budget_weighs_a_validation_against_the_training_between_two(capsys):
+    """tools/val_budget.py: in the World-only warmup an update is 2 micro-batches of 4 clips at 3 World forwards
+    each; its largest corpus is the one whose validation takes log.val_time_budget of an interval."""
+    import math
+    import re
+
+    from tools.val_budget import interval_flops, main
+
+    overrides = ["train.steps=1500", "schedule.calibration_steps=500", "log.val_every=500"]
+    cfg = load_config(CONFIGS / "stage1_paper.yaml", overrides)
+    world = world_forward_flops(cfg.model, 64)
+    fewest, mean = interval_flops(cfg, 64)
+    assert fewest == pytest.approx(500 * 2 * 4 * 3 * world) and mean == pytest.approx(fewest)
+    main(["--config", str(CONFIGS / "stage1_paper.yaml"), "--text-tokens", "64", *overrides])
+    corpus = float(re.search(r"largest corpus .*: ([\d,]+) clips", capsys.readouterr().out)[1].replace(",", ""))
+    per_rank = math.ceil((2000 + 0.01 * corpus) / 64)
+    assert validation_flops(cfg.model, 64, per_rank / 2, per_rank / 2) / fewest == pytest.approx(0.05, rel=0.01)

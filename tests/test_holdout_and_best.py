@@ -58,3 +58,19 @@ def test_checkpoints_best_follows_the_holdout_loss_and_is_a_model_source(tmp_pat
     assert kept == {"step_00000006", best["checkpoint"]}  # keep 1, and the best
     assert model_checkpoint(root / BEST) == root / best["checkpoint"]
     assert consolidated_model_state(model_checkpoint(root / BEST)).keys()
+
+
+@pytest.mark.slow
+def test_stage2_starts_from_the_checkpoint_its_stage1_run_selected(toy_run, tmp_path):
+    """configs/stage2_toy.yaml with run.init_from the toy Stage I run directory: it loads the checkpoint that run's
+    checkpoints/best names, says so in its log and in its first metrics row."""
+    from tests.launch import REPO, STAGE2
+
+    best = json.loads((toy_run / "checkpoints" / BEST).read_text())
+    selected = (toy_run / "checkpoints" / best["checkpoint"]).resolve()
+    proc = launch(1, tmp_path, "data.source=shards", f"run.init_from={toy_run}", "train.steps=1", "checkpoint.every=1",
+                  "log.val_every=100", "log.preview_every=0", script=STAGE2, config=REPO / "configs" / "stage2_toy.yaml")
+    first = metrics(tmp_path)[0]
+    assert first["init_from"] == str(selected) and first["init_step"] == int(best["checkpoint"].split("_")[1])
+    assert f"initialised from {selected} (step {first['init_step']})" in proc.stderr
+    assert "has no checkpoints/best" not in proc.stderr and "val/all/robot/loss_action" in first

@@ -183,7 +183,7 @@ def test_every_source_builds_and_one_stage1_toy_run_trains_on_all_six(toy_data, 
     layer.write_text(json.dumps({"data": {"sources": [robot, *sources]}}))
     run = tmp_path / "run"
     launch(2, run, "data.source=shards", "train.steps=3", "checkpoint.every=3", "log.val_every=0",
-           "log.preview_every=0", "schedule.calibration_steps=1", "schedule.world_warmup_steps=1",
+           "log.preview_every=0", "data.holdout=0", "schedule.calibration_steps=1", "schedule.world_warmup_steps=1",
            config=(STAGE1_TOY, layer))
     rows = metrics(run)
     assert [r["step"] for r in rows] == [1, 2, 3] and all(np.isfinite(r["loss"]) for r in rows)

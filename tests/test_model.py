@@ -161,7 +161,10 @@ def test_codec_round_trip_and_training():
     fields[:, :, 20:40, 10:30] = 1.0
     latent = codec.encode(fields)
     assert latent.shape == (2, cfg.codec.latent_channels, 3, cfg.latent_height, cfg.latent_width)
-    torch.testing.assert_close(latent.pow(2).mean(1), torch.ones_like(latent[:, 0]), atol=1e-4, rtol=0)
+    plain = AffordanceWAM(toy_config("model.codec.centre_and_scale=false").model).codec
+    plain.load_state_dict(codec.state_dict())  # the RMS-normalised latent, before centring: unit RMS per position
+    normalised = plain.encode(fields)
+    torch.testing.assert_close(normalised.pow(2).mean(1), torch.ones_like(normalised[:, 0]), atol=1e-4, rtol=0)
     decoded = codec.decode(latent)
     assert decoded.shape == fields.shape and 0 <= decoded.min() and decoded.max() <= 1
     opt = torch.optim.Adam(codec.parameters(), lr=3e-3)
@@ -306,20 +309,35 @@ def test_meta_build_then_materialise_and_init():
 
 
 def test_codec_latent_scale_centres_on_the_empty_code_and_decodes_the_same():
-    """model.codec.latent_scale: the target is (latent - empty field's latent) / scale; decode inverts it exactly."""
+    """The afd target is (latent - empty field's latent) / scale, the scale measured (a buffer, 1 until measured)
+    or overridden by model.codec.latent_scale; decode inverts it exactly; the weights carry the measured scale."""
     torch.manual_seed(0)
-    plain = AffordanceWAM(toy_config().model).codec
-    scaled = AffordanceWAM(toy_config("model.codec.latent_scale=0.4").model).codec
-    scaled.load_state_dict(plain.state_dict())
+    plain = AffordanceWAM(toy_config("model.codec.centre_and_scale=false").model).codec
+    measured = AffordanceWAM(toy_config().model).codec
+    overridden = AffordanceWAM(toy_config("model.codec.latent_scale=0.4").model).codec
+    for codec in (measured, overridden):
+        codec.load_state_dict(plain.state_dict())
     fields = torch.rand(3, 12, plain.field_size[0], plain.field_size[1]) ** 8
     empty = torch.zeros_like(fields[:1])
-    latent, rec = scaled(fields)
-    torch.testing.assert_close(latent, (plain.encode(fields) - plain.encode(empty)) / 0.4, atol=1e-5, rtol=0)
-    assert scaled.encode(empty).abs().max() < 1e-5  # an empty field is the zero latent
-    torch.testing.assert_close(rec, plain(fields)[1], atol=1e-6, rtol=1e-5)  # reconstruction unchanged
-    torch.testing.assert_close(scaled.decode(latent), plain.decode(plain.encode(fields)), atol=1e-5, rtol=0)
+    centred = plain.encode(fields) - plain.encode(empty)
+    torch.testing.assert_close(measured.encode(fields), centred, atol=1e-5, rtol=0)  # not measured yet: scale 1
+    measured.set_measured_scale(torch.tensor(0.25, dtype=torch.float64))
+    for codec, scale in ((measured, 0.25), (overridden, 0.4)):
+        latent, rec = codec(fields)
+        torch.testing.assert_close(latent, centred / scale, atol=1e-5, rtol=0)
+        assert codec.encode(empty).abs().max() < 1e-5  # an empty field is the zero latent
+        torch.testing.assert_close(rec, plain(fields)[1], atol=1e-6, rtol=1e-5)  # reconstruction unchanged
+        torch.testing.assert_close(codec.decode(latent), plain.decode(plain.encode(fields)), atol=1e-5, rtol=0)
+    state = AffordanceWAM(toy_config().model).state_dict()
+    state["codec.measured_scale"] = torch.tensor(0.25)
+    from awam_dist.infer.policy import _model
+
+    served = _model(toy_config(), state, "cpu")  # how a policy loads exported weights
+    assert float(served.codec.latent_scale()) == 0.25
     with pytest.raises(ConfigError, match="latent_scale"):
         toy_config("model.codec.latent_scale=0")
+    with pytest.raises(ConfigError, match="centre_and_scale"):
+        toy_config("model.codec.latent_scale=0.4", "model.codec.centre_and_scale=false")
 
 
 @pytest.mark.slow

@@ -22,7 +22,7 @@ def test_calibration_trains_the_codec_alone(generator):
     terms = model(batch, objective="calibration")
     terms["loss"].backward()
     assert set(terms) == {"loss", "loss_rec", "rec_zero", "afd_latent_rms"} and calls == []
-    # the latent's deviation from the empty field's code: what model.codec.latent_scale is set to
+    # the latent's deviation from the empty field's code (the target, at scale 1 until measured): the scale the trainer stores
     deviation = model.codec.encode(batch["afd"]) - model.codec.encode(torch.zeros_like(batch["afd"][:1]))
     torch.testing.assert_close(terms["afd_latent_rms"], deviation.pow(2).mean().sqrt())
     assert _grad_parts(model) == {"codec"}

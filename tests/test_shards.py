@@ -493,8 +493,8 @@ def test_training_on_url_shards_resumes_exactly_on_two_ranks(http_root):
     human = url_source(human, "http", base)["shards"]
     args = (*BASE, "train.steps=6", "checkpoint.every=3", "train.micro_batch_size=1", "data.shuffle_buffer=4",
             "data.num_workers=2", "data.source=shards", "data.stats=[]",
-            f"data.sources=[{{name: robot, kind: robot, shards: ['{robot}']}}, "
-            f"{{name: human, kind: human, shards: ['{human}']}}]")
+            f"data.sources=[{{name: arms, kind: robot, shards: ['{robot}']}}, "
+            f"{{name: people, kind: human, shards: ['{human}']}}]")
     straight, _ = straight_and_resumed(www.parent, *args, stop_at=3)
     assert rows(straight)[-1]["bad_samples"] >= 1 and all(r["loss"] is not None for r in rows(straight))
 

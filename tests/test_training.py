@@ -8,6 +8,7 @@ import sys
 
 import pytest
 import torch
+from safetensors.torch import load_file
 
 from tests.launch import REPO, final_params, launch, max_difference, metrics
 
@@ -49,6 +50,8 @@ def test_stage1_metrics_show_the_curriculum(stage1):
     # and it logs the afd latent's structure once (two unit-RMS codes differ by RMS 2 at most)
     assert stderr.count("afd latent after codec calibration (step 2)") == 1
     assert 0 < rows[1]["afd_latent_rms"] < 2 and "afd_latent_rms" not in rows[2]
+    # and stores it as the afd latent scale, in the weights the checkpoints hold (measured, never typed)
+    assert float(final_params(stage1)["codec.measured_scale"]) == pytest.approx(rows[1]["afd_latent_rms"], rel=1e-6)
     assert rows[1]["loss_rec"] > 0.5 * rows[1]["rec_zero"]
     lambdas = [r["lambda_action"] for r in rows]
     assert lambdas[:5] == [0, 0, 0, 0, 0] and lambdas[5:] == [0.25, 0.5, 0.75, 1.0]
@@ -74,7 +77,9 @@ def _stage2(run, *overrides, check=True):
 
 @pytest.mark.slow
 def test_stage2_freezes_the_world_trains_the_action_and_splits_75_25(stage1, tmp_path):
-    _stage2(tmp_path, f"run.init_from={stage1}", "train.steps=4", "checkpoint.every=4")
+    proc = _stage2(tmp_path, f"run.init_from={stage1}", "train.steps=4", "checkpoint.every=4")
+    # the Stage I run validated nothing (synthetic data): no checkpoints/best, so its newest checkpoint, said aloud
+    assert "has no checkpoints/best" in proc.stderr and metrics(tmp_path)[0]["init_step"] == 9
     before, after = final_params(stage1), final_params(tmp_path)
     assert before.keys() == after.keys()
     for name in before:
@@ -94,8 +99,9 @@ def test_stage2_starts_from_an_export_and_refuses_a_stage1_config(stage1, tmp_pa
 
     latest = stage1 / "checkpoints" / (stage1 / "checkpoints" / "latest").read_text().strip()
     exported = export(latest, tmp_path / "stage1.safetensors", "fp32")
+    assert float(load_file(exported)["codec.measured_scale"]) > 0  # the measured afd latent scale travels
     _stage2(tmp_path / "run", f"run.init_from={exported}", "train.steps=1", "optim.lr=0")
-    assert max_difference(final_params(tmp_path / "run"), final_params(stage1)) == 0.0
+    assert max_difference(final_params(tmp_path / "run"), final_params(stage1)) == 0.0  # the scale included
     proc = subprocess.run([sys.executable, str(STAGE2), "--config", str(REPO / "configs" / "stage1_toy.yaml")],
                           cwd=REPO, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "use launch/stage1.py" in proc.stderr

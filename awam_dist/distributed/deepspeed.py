@@ -171,6 +171,11 @@ def build_partitioned_model(cfg: Config, ds_config: dict, dtype: torch.dtype, de
             for key, param in module.named_parameters(recurse=False):
                 module._parameters[key] = torch.nn.Parameter(param.detach().to(device, dtype), param.requires_grad)
         deepspeed.zero.Init(module=unit, config_dict_or_path=ds_config, dtype=dtype)
+    for module in model.modules():  # buffers (the codec's measured scale) stay whole on every rank
+        if module._buffers:
+            for key, buffer in module.named_buffers(recurse=False):
+                module._buffers[key] = torch.empty_like(buffer, device=device)
+            module.reset_buffers()
     return model
 
 

@@ -118,7 +118,7 @@ class FSDP2Engine:
                 self.load_model_weights(base)
             dcp.load({"model": ModelState(self.model, trainable_only=base is not None)}, checkpoint_id=str(source))
         elif source.is_file():
-            params = dict(self.model.named_parameters())
+            params = {**dict(self.model.named_parameters()), **dict(self.model.named_buffers())}
             with safe_open(str(source), framework="pt") as f:
                 keys = set(f.keys())
                 if keys != params.keys():

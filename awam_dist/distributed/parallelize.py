@@ -288,9 +288,13 @@ def materialise(model: AffordanceWAM, device: torch.device, seed: int, skip: set
         model.init_parameters(name, stand_in, seed)
         for k, p in own.items():
             copy_into_shard(p, stand_in._parameters[k].data)
-    buffers = [n for n, _ in model.named_buffers()]
-    if buffers:  # the model keeps no state in buffers; a new one would need initialising here
-        raise RuntimeError(f"materialise does not know how to initialise buffers {buffers}")
+    for name, module in model.named_modules():  # buffers (the codec's measured scale): each module resets its own
+        if next(module.buffers(recurse=False), None) is None:
+            continue
+        if not hasattr(module, "reset_buffers"):
+            raise RuntimeError(f"materialise does not know how to initialise the buffers of {name or 'the model'} "
+                               f"(give {type(module).__name__} a reset_buffers method)")
+        module.reset_buffers()
 
 
 def load_pretrained(model: AffordanceWAM, path: str):

@@ -247,7 +247,8 @@ class AffordanceWAM(nn.Module):
         """Codec calibration (the first Stage I phase): reconstruction of the afd fields only; no expert runs.
         'rec_zero' is the MSE of an all-zero reconstruction (what a codec that has not learned the peaks scores), for
         the trainer's check that calibration ended with a codec that reconstructs them; 'afd_latent_rms' is the RMS
-        of the latent's deviation from the empty field's code, the value for ``model.codec.latent_scale``."""
+        of the latent's deviation from the empty field's code, which the trainer stores as the codec's measured
+        scale at the last calibration update (model/codec.py)."""
         if self.codec is None:
             raise ValueError("codec calibration needs the afd stream (model.streams.afd); set "
                              "schedule.calibration_steps: 0 for a model without it")

@@ -15,13 +15,22 @@ The fields are mostly empty, so the RMS-normalised latent is mostly one constant
 field's: on the policy benchmark's fields 91% of its variance is that constant, and what tells one
 field from another has an RMS of 0.39. Under unit Gaussian noise that structure is drowned from
 tau of about 0.3 on, and the World sampled from noise predicted nearly flat fields (maximum
-0.02-0.09 where the targets reach 1). ``model.codec.latent_scale`` (null: off) makes the target the
-latent minus the empty field's code (the encoder's output for an all-zero field, with the current
-weights), divided by that scale: Stable Diffusion's VAE scaling factor, with the empty code as the
-mean. :meth:`decode` inverts it, so the reconstruction is unchanged.
+0.02-0.09 where the targets reach 1). So the target is the latent minus the empty field's code (the
+encoder's output for an all-zero field, with the current weights), divided by the RMS of that
+difference on the data: Stable Diffusion's VAE scaling factor, with the empty code as the mean.
+:meth:`decode` inverts it, so the reconstruction is unchanged (``model.codec.centre_and_scale:
+false`` keeps the RMS-normalised latent itself).
+
+The scale is **measured, never typed**: the trainer measures it on the training clips of the last
+codec-calibration update (the ``afd_latent_rms`` of that step, over every rank's micro-batches) and
+stores it in the buffer ``measured_scale``, so it travels in the model's weights: checkpoints,
+exports and bundles, from which Stage II and inference read it. Until it is measured (0) the
+scale is 1. ``model.codec.latent_scale`` (a number) overrides it, with a warning.
 """
 
 from __future__ import annotations
+
+import logging
 
 import torch
 import torch.nn.functional as F
@@ -29,6 +38,8 @@ from torch import nn
 
 from awam_dist.config import ModelConfig
 from awam_dist.model.flow import flow_loss
+
+log = logging.getLogger(__name__)
 
 
 class AffordanceCodec(nn.Module):
@@ -50,8 +61,28 @@ class AffordanceCodec(nn.Module):
             up += [nn.ConvTranspose2d(widths[i], widths[max(i - 1, 0)], 4, stride=2, padding=1), nn.SiLU()]
         up.append(nn.Conv2d(widths[0], self.frames, 3, padding=1))
         self.decoder = nn.Sequential(*up)
-        self.latent_scale = cfg.codec.latent_scale
+        self.centred = cfg.codec.centre_and_scale
+        self.override = cfg.codec.latent_scale
+        if self.override is not None:
+            log.warning("model.codec.latent_scale=%g overrides the afd latent scale that codec calibration measures "
+                        "(and that checkpoints carry); leave it null to use the measured one", self.override)
+        self.register_buffer("measured_scale", torch.zeros(()))  # 0: not measured yet
         self.field_size = (cfg.image_height, cfg.image_width)
+
+    def reset_buffers(self) -> None:
+        """A fresh model's buffers (the engine materialises a model built on the meta device)."""
+        self.measured_scale.zero_()
+
+    def latent_scale(self) -> torch.Tensor | float:
+        """The scale of the afd target: the override, else the measured one (1 until measured)."""
+        if self.override is not None:
+            return self.override
+        return torch.where(self.measured_scale > 0, self.measured_scale, torch.ones_like(self.measured_scale))
+
+    @torch.no_grad()
+    def set_measured_scale(self, scale: torch.Tensor) -> None:
+        """Store the measured scale (a device scalar; no host read), kept above 1e-6."""
+        self.measured_scale.copy_(scale.clamp(min=1e-6))
 
     def init_parameters(self, name: str, module: nn.Module) -> None:
         """PyTorch's default convolution initialisation of one module's own parameters."""
@@ -60,7 +91,7 @@ class AffordanceCodec(nn.Module):
 
     def encode(self, fields: torch.Tensor) -> torch.Tensor:
         """fields [B, T, H, W] in [0, 1] (T = slots * frames_per_slot) -> latent [B, C_afd, slots, h, w]."""
-        normalised, empty = self._encode(fields, with_empty=self.latent_scale is not None)
+        normalised, empty = self._encode(fields, with_empty=self.centred)
         return self._target(normalised, empty)
 
     def _encode(self, fields: torch.Tensor, with_empty: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -78,7 +109,7 @@ class AffordanceCodec(nn.Module):
         return z[:b * self.slots].unflatten(0, (b, self.slots)).transpose(1, 2), empty
 
     def _target(self, normalised: torch.Tensor, empty: torch.Tensor | None) -> torch.Tensor:
-        return normalised if self.latent_scale is None else (normalised - empty) / self.latent_scale
+        return (normalised - empty) / self.latent_scale() if self.centred else normalised
 
     @staticmethod
     def _normalised(z: torch.Tensor) -> torch.Tensor:
@@ -92,8 +123,8 @@ class AffordanceCodec(nn.Module):
 
     def _decode_linear(self, latent: torch.Tensor, empty: torch.Tensor | None = None) -> torch.Tensor:
         b = latent.shape[0]
-        if self.latent_scale is not None:
-            latent = latent * self.latent_scale + (self.empty_code() if empty is None else empty)
+        if self.centred:
+            latent = latent * self.latent_scale() + (self.empty_code() if empty is None else empty)
         x = latent.transpose(1, 2).flatten(0, 1).to(self.decoder[0].weight.dtype)
         fields = self.decoder(x)
         return fields.reshape(b, self.slots * self.frames, *fields.shape[-2:])
@@ -106,11 +137,10 @@ class AffordanceCodec(nn.Module):
                 weight: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
         """(latent, reconstruction MSE) of a batch of fields; called as a module so FSDP hooks run. With ``structure``
         a third value, detached: the RMS of the RMS-normalised latent's deviation from the empty field's code
-        (before any ``latent_scale``), the value that ``model.codec.latent_scale`` takes (codec calibration logs
-        it). The encoder runs once, the empty field's slot included. ``reconstruct=False`` skips the decoder (a
+        (before any scaling), what codec calibration measures as the scale (module docstring). The encoder runs once, the empty field's slot included. ``reconstruct=False`` skips the decoder (a
         frozen codec's targets in Stage II) and returns None for the MSE. ``weight`` [B] weighs each sample's
         MSE and its share of the structure (flow.flow_loss): 0 for a clip without an annotated field."""
-        normalised, empty = self._encode(fields, with_empty=structure or self.latent_scale is not None)
+        normalised, empty = self._encode(fields, with_empty=structure or self.centred)
         latent = self._target(normalised, empty)
         rec = flow_loss(self._decode_linear(latent, empty), fields, weight) if reconstruct else None
         if not structure:

@@ -96,6 +96,13 @@ def micro_batch_flops(cfg: ModelConfig, path: str, text_tokens: int, batch_size:
     raise ValueError(f"unknown micro-batch path {path!r}")
 
 
+def validation_flops(cfg: ModelConfig, text_tokens: int, human_clips: float, robot_clips: float) -> float:
+    """FLOPs of scoring ``human_clips`` + ``robot_clips`` validation clips (train/validation.py): one forward without
+    gradient per clip, the joint objective: the World, and for a robot clip its ``loss.action_samples`` draws."""
+    world = world_forward_flops(cfg, text_tokens)
+    return (human_clips + robot_clips) * world + robot_clips * action_forward_flops(cfg, text_tokens) * cfg.loss.action_samples
+
+
 def device_peak_flops(device: torch.device) -> float | None:
     if device.type != "cuda" or not torch.cuda.is_available():
         return None

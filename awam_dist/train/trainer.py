@@ -56,7 +56,7 @@ from awam_dist.distributed.verify import DamagedCheckpoint, read_meta, refuse_da
 from awam_dist.train import schedule as curriculum
 from awam_dist.train.flops import device_peak_flops
 from awam_dist.train.metrics import HostReads, MetricsWriter, StepTimer, event_seconds, peak_memory_bytes, read_values
-from awam_dist.train.step import TrainStep, terms_from_values
+from awam_dist.train.step import TERMS, TrainStep, terms_from_values
 from awam_dist.train.validation import Validator, validation_sources
 
 log = logging.getLogger(__name__)
@@ -71,7 +71,7 @@ def check_calibration(row: dict) -> None:
     latent (the afd flow target) changes a lot when it does: a World trained on it before is trained on a moving
     target (measured on configs/stage1_small.yaml: 20 calibration updates left the codec there, and its
     World-only warmup was spent on that latent; it learns the peaks at about 200). Then log the latent's RMS deviation
-    from the empty field's code, the value for model.codec.latent_scale."""
+    from the empty field's code, which the trainer stored as the afd latent scale (:func:`measure_latent_scale`)."""
     rec, zero = row.get("loss_rec"), row.get("rec_zero")
     if rec is not None and zero and rec > CALIBRATED * zero:
         log.warning("codec calibration ended at step %d with reconstruction MSE %.3g, %.0f%% of an all-zero "
@@ -81,8 +81,19 @@ def check_calibration(row: dict) -> None:
     structure = row.get("afd_latent_rms")
     if structure is not None:
         log.info("afd latent after codec calibration (step %d): its RMS deviation from the empty field's code is "
-                 "%.3g, the value for model.codec.latent_scale (it gives the fields' structure unit scale in the "
-                 "flow target)", row["step"], structure)
+                 "%.3g, measured on this update's training clips and stored as the afd latent scale (it gives the "
+                 "fields' structure unit scale in the flow target; checkpoints, exports and bundles carry it)",
+                 row["step"], structure)
+
+
+def measure_latent_scale(module, cfg: Config, done, env: DistEnv) -> None:
+    """After the last codec-calibration update: store its afd_latent_rms (the mean over every rank's micro-batches,
+    on the device; no host read) as the codec's measured scale (model/codec.py)."""
+    codec = getattr(module, "codec", None)
+    index = TERMS.index("afd_latent_rms")
+    if codec is None or not cfg.model.codec.centre_and_scale or not done.counts[index]:
+        return
+    codec.set_measured_scale(done.sums[index] / (done.counts[index] * env.world_size))
 
 
 class TooManySkippedSteps(RuntimeError):
@@ -289,8 +300,7 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
                             config=asdict(cfg))
     best = cfg.checkpoint.best_metric  # each checkpoint's value of it picks checkpoints/best
     validator = (Validator(cfg, engine.module, env.device, run_dir, env.rank, env.world_size)
-                 if validation_sources(cfg) and (cfg.log.val_every or cfg.log.preview_every or best.startswith("val/"))
-                 else None)
+                 if validation_sources(cfg) and (cfg.log.val_every or cfg.log.preview_every) else None)
     if best.startswith("val/") and validator is None and env.is_main:
         log.warning("checkpoint.best_metric=%s, but this run validates nothing (log.val_every, data.validation, "
                     "data.holdout): no checkpoints/best", best)
@@ -347,6 +357,8 @@ def train(cfg: Config, env: DistEnv) -> TrainerState:
         timer.stop()
         state.step += 1
         plan, plans = done.plan, done.plans
+        if plan.phase == curriculum.CALIBRATION and state.step == cfg.schedule.calibration_steps:
+            measure_latent_scale(engine.module, cfg, done, env)
         record = PendingStep(
             row={"step": state.step, "stage": plan.stage, "phase": plan.phase, "kind": done.kinds,
                  "path": [p.name for p in plans]},

@@ -1,7 +1,8 @@
 """Held-out evaluation during training: validation losses on the paper's validation set, and previews.
 
 **Validation losses** (every ``log.val_every`` steps, and at every checkpoint when
-``checkpoint.best_metric`` is one of them): both parts of :mod:`awam_dist.data.validation_set`, the
+``checkpoint.best_metric`` is one of them; ``log.val_every`` 0 turns validation, and with it
+``checkpoints/best``, off): both parts of :mod:`awam_dist.data.validation_set`, the
 fixed set of ``data.val_clips`` clips of ``data.validation`` (stratified by source) and every clip of
 the training sources' holdout (``data.holdout``), scored with fixed per-clip noise and flow times
 (seeded by the clip's place in its part, so the same on any rank count) by the joint objective

@@ -29,7 +29,6 @@ model:
   codec:
     latent_channels: 8
     channels: [8, 16, 16, 32]
-    # the afd target = (latent - the empty field's code) / 0.39, the RMS of that deviation on the benchmark's fields
-    # (calibration logs it as afd_latent_rms): the predicted World's afd peak error fell from 27.1 / 30.4 px to
-    # 12.1 / 12.4 (seeds 0 / 1), its fields had been flat (docs/benchmarks.md, "The afd latent's scale")
-    latent_scale: 0.39
+    # the afd target = (latent - the empty field's code) / its RMS on the data, measured at the end of codec
+    # calibration (0.39 on the benchmark's fields when it was typed here; it took the predicted World's afd peak
+    # error from 27.1 / 30.4 px to 12.1 / 12.4, docs/benchmarks.md "The afd latent's scale")
