@@ -1,7 +1,10 @@
 # Stage II on RoboCasa (the paper: World frozen, Action Expert only, lr 1e-5, 10,000 updates) on 64 GPUs.
-# Robot clips come from the RoboCasa demonstrations in LeRobot format (tools/build_lerobot.py);
-# they carry no affordance labels, so their afd/heat inputs come from the frozen World's own
-# prediction (has_affordance: false with data.affordance_optional; see README "Stage II").
+# Robot clips come from the RoboCasa demonstrations in LeRobot format (tools/build_lerobot.py). RoboCasa is
+# simulated, so its clips carry afd/heat targets from object state: the export writes each frame's interaction
+# point (the target object's contact point projected through the camera) as a feature, and the builder reads it
+# (awam-build-lerobot --affordance FEATURE; docs/data.md "LeRobot"). A build without that feature gives
+# unlabelled clips: set has_affordance: false, and Stage II fills their afd/heat inputs from the frozen World's
+# own prediction (data.affordance_optional; docs/ablations.md, then the predicted-World row is not available).
 #   accelerate launch --config_file configs/accelerate/8node_64gpu.yaml ... launch/stage2.py \
 #       --config configs/stage2_robocasa.yaml
 #
@@ -15,7 +18,7 @@ run:
   dir: /ckpt/awam/stage2_robocasa
 data:
   sources:
-    - {name: robocasa, kind: robot, shards: ["/data/awam/robocasa/robot/*.tar"], has_affordance: false}
+    - {name: robocasa, kind: robot, shards: ["/data/awam/robocasa/robot/*.tar"]}
   validation:
     - {name: robocasa_val, kind: robot, shards: ["/data/awam/robocasa/val/robot/*.tar"]}
   stats: [/data/awam/robocasa/stats.json]

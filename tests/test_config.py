@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import asdict
+
 import pytest
 
 from awam_dist.config import ConfigError, load_config, to_yaml
@@ -79,6 +81,50 @@ def test_engine_keys_name_their_valid_values():
     assert cfg.dist.mesh == "hsdp" and cfg.train.freeze == ["world", "codec"]
 
 
+# The paper's ablation rows (docs/ablations.md): the model rows hold for both stages (a Stage II run continues its
+# Stage I model), the data rows for Stage I, the post-training row for Stage II.
+MODEL_ROWS = {"no_affordance": "w/o Affordance", "no_scalar_affordance": "w/o Scalar Affordance",
+              "no_heat": "w/o Affordance Heatmap", "heat_to_action": "open heat-to-action attention",
+              "late_fusion": "late fusion", "independent_pipeline": "independent World -> Action",
+              "no_human_no_affordance": "w/o Human & Afd"}
+STAGE1_ROWS = {"no_human_data": "w/o Human, human-data scaling 0%", **{
+    f"human_data_{p}": f"human-data scaling {p}%" for p in (20, 40, 60, 80)}}
+STAGE2_ROWS = {"no_predicted_world_stage2": "w/o predicted-World post-training"}
+PAPER_CONFIGS = ("stage1_paper.yaml", "stage2_robocasa.yaml", "stage2_calvin.yaml")  # where the paper ablated
+ROW_CONFIGS = [(config, row) for config in PAPER_CONFIGS
+               for row in [*MODEL_ROWS, *(STAGE2_ROWS if config.startswith("stage2") else STAGE1_ROWS)]]
+
+
+def test_every_ablation_layer_is_a_paper_row():
+    assert {p.stem for p in (CONFIGS / "ablations").glob("*.yaml")} == {*MODEL_ROWS, *STAGE1_ROWS, *STAGE2_ROWS}
+
+
+@pytest.mark.parametrize(("config", "row"), ROW_CONFIGS)
+def test_every_ablation_row_composes_with_every_paper_config(config, row):
+    """Each row of the paper's ablation and human-data scaling tables is a layer that loads and validates over each
+    paper config of its stage (RoboCasa and CALVIN carry affordance targets from object state, so the
+    predicted-World row runs there), and changes what the row says."""
+    cfg = load_config(CONFIGS / config)
+    layered = load_config([CONFIGS / config, CONFIGS / "ablations" / f"{row}.yaml"])
+    s, d = layered.model.streams, layered.data
+    expected = {
+        "no_affordance": not s.afd and not s.heat and layered.schedule.calibration_steps == 0,
+        "no_scalar_affordance": not s.afd and s.heat, "no_heat": s.afd and not s.heat, "heat_to_action": s.heat_to_action,
+        "late_fusion": s.late_fusion, "independent_pipeline": s.independent_pipeline,
+        "no_human_no_affordance": not s.afd and not s.heat and d.robot_fraction == 1.0,
+        "no_human_data": d.robot_fraction == 1.0 and layered.train.grad_accum * d.robot_fraction
+        == cfg.train.grad_accum * cfg.data.robot_fraction,
+        "no_predicted_world_stage2": layered.schedule.stage2_predicted_fraction == 0.0,
+        **{f"human_data_{p}": d.human_subset == p / 100 and d.robot_fraction == cfg.data.robot_fraction
+           for p in (20, 40, 60, 80)},
+    }
+    assert expected[row], (row, config)
+    if row == "no_human_no_affordance":  # exactly its two layers
+        both = load_config([CONFIGS / config, CONFIGS / "ablations" / "no_human_data.yaml",
+                            CONFIGS / "ablations" / "no_affordance.yaml"])
+        assert asdict(both) == asdict(layered)
+
+
 STAGE_CONFIGS = sorted(p.name for p in CONFIGS.glob("stage*.yaml") if p.name != "stage2_base.yaml")
 
 
@@ -95,10 +141,9 @@ def test_stage_configs_load_and_layer_every_ablation(name):
             assert cfg.optim.lr == 1e-5 and cfg.train.steps == 10000
     unlabelled = any(not s.has_affordance for s in cfg.data.sources)
     for ablation in sorted((CONFIGS / "ablations").glob("*.yaml")):
-        if ("stage2" in ablation.name) == (cfg.schedule.stage == "stage2"):
+        if ("stage2" in ablation.name) == (cfg.schedule.stage == "stage2") or ablation.stem in MODEL_ROWS:
             if ablation.name == "no_predicted_world_stage2.yaml" and unlabelled:  # its labels come from predictions
                 with pytest.raises(ConfigError, match="needs labelled robot data"):
                     load_config([CONFIGS / name, ablation])
                 continue
             load_config([CONFIGS / name, ablation])
-

@@ -432,3 +432,97 @@ def test_image_dataset_with_cameras_chosen_by_name(tmp_path):
     report = build_main(["--toy", "--root", str(root), "--out", str(tmp_path / "out"), "--config", str(TOY),
                          "--camera", "wrist", "--clips-per-episode", "1"])
     assert report["samples"]["robot"] == 2
+
+
+POINT = "observation.affordance_point"
+
+
+def interaction_point(episode: int, n: int) -> np.ndarray:
+    """(x, y, visible) per source row, in the 96 x 80 source frame: a point moving right and down, absent (NaN or
+    visible 0) in episode 0's rows 0-9."""
+    t = np.arange(n, dtype=np.float32)
+    values = np.stack([20 + 1.5 * t + episode, 15 + 0.8 * t, np.ones(n, np.float32)], axis=1)
+    if episode == 0:
+        values[:5, :2] = np.nan
+        values[5:10, 2] = 0.0
+    return values
+
+
+@pytest.fixture(scope="module")
+def v21_points(v21, tmp_path_factory) -> Path:
+    """The v2.1 data set with a simulator's per-frame interaction-point feature beside its state and action."""
+    root = tmp_path_factory.mktemp("lerobot") / "toyset_points"
+    shutil.copytree(v21, root)
+    info = json.loads((root / "meta" / "info.json").read_text())
+    info["features"][POINT] = {"dtype": "float32", "shape": [3], "names": ["x", "y", "visible"]}
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    for e, n in enumerate(V21_LENGTHS):
+        path = root / f"data/chunk-000/episode_{e:06d}.parquet"
+        table = pq.read_table(path)
+        pq.write_table(table.append_column(POINT, pa.array(list(interaction_point(e, n)), pa.list_(pa.float32(), 3))),
+                       path)
+    return root
+
+
+@pytest.mark.parametrize("fit", ["stretch", "crop"])
+def test_interaction_points_map_to_the_frame_as_the_pixels_do(fit):
+    """A bright pixel at a source point lands, after resize_frames, where source_to_frame puts the point."""
+    from awam_dist.data.sources.lerobot import source_to_frame
+
+    for x, y in ((20, 15), (70, 60), (50, 8)):
+        frame = np.zeros((1, 80, 96, 3), np.uint8)
+        frame[0, y - 1:y + 2, x - 1:x + 2] = 255  # a 3 x 3 dot centred on (x, y)
+        resized = resize_frames(frame, M.image_height, M.image_width, fit)[0, ..., 0].astype(np.float64)
+        ys, xs = np.mgrid[:M.image_height, :M.image_width]
+        centre = np.array([(xs * resized).sum(), (ys * resized).sum()]) / resized.sum()
+        mapped = source_to_frame(np.array([x, y], np.float64), (80, 96), (M.image_height, M.image_width), fit)
+        np.testing.assert_allclose(mapped, centre, atol=0.35)
+
+
+def test_interaction_point_feature_annotates_the_episodes_and_the_shards(v21_points, tmp_path):
+    """--affordance FEATURE: per kept row an annotation at the mapped point (absent where the feature says so);
+    the built clips carry afd fields peaked there, afd_valid false where the point was absent."""
+    from awam_dist.data.sources.lerobot import source_to_frame
+
+    got = list(episodes(v21_points, M, fps=10, affordance_key=POINT))
+    assert [len(e.annotations) for e in got] == [len(e.frames) for e in got]
+    step = got[0].meta["frame_step"]
+    for e, episode in enumerate(got):
+        values = interaction_point(e, V21_LENGTHS[e])[::step]
+        for j, annotation in enumerate(episode.annotations):
+            assert annotation.time == j
+            present = values[j, 2] > 0 and np.isfinite(values[j, :2]).all()
+            assert bool(annotation.point_visible[0]) == present
+            if present:
+                np.testing.assert_allclose(annotation.points[0], source_to_frame(
+                    values[j, :2].astype(np.float64), (H, W), (M.image_height, M.image_width), "stretch"))
+    with pytest.raises(LeRobotFormatError, match="no feature 'observation.missing'"):
+        next(episodes(v21_points, M, fps=10, affordance_key="observation.missing"))
+    with pytest.raises(LeRobotFormatError, match="multiple of 3"):
+        next(episodes(v21_points, M, fps=10, affordance_key="action"))
+
+    out = tmp_path / "out"
+    report = build_main(["--toy", "--root", str(v21_points), "--out", str(out), "--config", str(TOY), "--fps", "10",
+                         "--clips-per-episode", "2", "--affordance", POINT])
+    assert report["samples"]["robot"] >= 3
+    stream = SampleStream([{"name": "toyset", "kind": "robot", "shards": str(out / "robot" / "*.tar")}], 0, 1, 0, M,
+                          stats=str(out / "stats.json"), buffer_size=1)
+    P, checked, absent = M.history_frames, 0, 0
+    for _ in range(report["samples"]["robot"]):
+        sample = next(stream)
+        meta, fields = sample["meta"], sample["afd"].numpy()
+        values = interaction_point(meta["lerobot_episode"], V21_LENGTHS[meta["lerobot_episode"]])
+        assert "heat" in sample and len(meta["afd_valid"]) == len(fields)
+        for t, frame in enumerate(meta["frames"][P:]):
+            x, y, visible = values[frame * meta["frame_step"]]
+            if not (visible > 0 and np.isfinite([x, y]).all()):
+                assert not meta["afd_valid"][t] and fields[t].max() == 0
+                absent += 1
+                continue
+            assert meta["afd_valid"][t]
+            peak = np.unravel_index(np.argmax(fields[t]), fields[t].shape)[::-1]
+            want = source_to_frame(np.array([x, y], np.float64), (H, W), (M.image_height, M.image_width), "stretch")
+            assert np.abs(np.array(peak) - want).max() <= 1.0
+            checked += 1
+    stream.close()
+    assert checked and absent

@@ -178,8 +178,9 @@ def test_stage2_fills_labels_only_for_sources_without_them():
     assert not loss_kwargs(plan, labelled)["fill_affordance"]
     unlabelled = load_config(stage2, [f"data.sources=[{source}]"])
     assert loss_kwargs(plan, unlabelled)["fill_affordance"]
-    assert loss_kwargs(plan, load_config(REPO / "configs" / "stage2_robocasa.yaml"))["fill_affordance"]
+    assert loss_kwargs(plan, load_config(REPO / "configs" / "stage2_real.yaml"))["fill_affordance"]
+    assert not loss_kwargs(plan, load_config(REPO / "configs" / "stage2_robocasa.yaml"))["fill_affordance"]
     with pytest.raises(ConfigError, match="has_affordance: false"):
         load_config(stage2, [f"data.sources=[{source}]", "data.affordance_optional=false"])
     with pytest.raises(ConfigError, match="needs labelled robot data"):
-        load_config([REPO / "configs" / "stage2_robocasa.yaml", ABLATIONS / "no_predicted_world_stage2.yaml"])
+        load_config([REPO / "configs" / "stage2_real.yaml", ABLATIONS / "no_predicted_world_stage2.yaml"])

@@ -108,12 +108,16 @@ def test_stage2_starts_from_an_export_and_refuses_a_stage1_config(stage1, tmp_pa
 
 
 ABLATIONS = REPO / "configs" / "ablations"
-STAGE1_ABLATIONS = sorted(p.name for p in ABLATIONS.glob("*.yaml") if "stage2" not in p.name)
+# Trained here: every layer that changes the model or the curriculum. The human-data scaling layers set one data
+# key (tests/test_subset.py), and no_human_no_affordance is two of the layers below (tests/test_config.py).
+STAGE1_ABLATIONS = sorted(p.name for p in ABLATIONS.glob("*.yaml") if "stage2" not in p.name
+                          and not p.name.startswith("human_data_") and p.name != "no_human_no_affordance.yaml")
 
 
 def test_every_ablation_has_a_config():
     assert {p.stem for p in ABLATIONS.glob("*.yaml")} == {
-        "no_human_data", "no_affordance", "no_heat", "no_scalar_affordance", "heat_to_action", "late_fusion",
+        "no_human_data", "no_human_no_affordance", "human_data_20", "human_data_40", "human_data_60",
+        "human_data_80", "no_affordance", "no_heat", "no_scalar_affordance", "heat_to_action", "late_fusion",
         "independent_pipeline", "no_predicted_world_stage2"}
 
 

@@ -3,7 +3,7 @@
     awam-build-lerobot --root DIR --out DIR --vae DIR --text-encoder DIR [--tokenizer DIR]
         [--config configs/stage1_paper.yaml] [--camera NAME] [--fps 10] [--clips-per-episode 3]
         [--episodes-per-shard 4] [--dataset NAME] [--embodiment NAME] [--fit stretch|crop]
-        [--state-key observation.state] [--action-key action] [--device cuda] [--part i/n]
+        [--state-key observation.state] [--action-key action] [--affordance FEATURE] [--device cuda] [--part i/n]
     awam-build-lerobot --toy --root DIR --out DIR      # toy shapes (configs/stage1_toy.yaml), tiny random encoders
 
 Without ``--toy`` the builder needs real encoders and a config with real shapes (default
@@ -21,7 +21,11 @@ the shared loop of :mod:`awam_dist.data.build`::
     OUT/build.json, reports/, report.json, encoders/ (tiny random encoders without --vae)
 
 The clips carry no afd/heat (LeRobot has no affordance annotations): train on them with
-``data.affordance_optional: true`` (Stage II). A rerun with the same command skips finished
+``data.affordance_optional: true`` and ``has_affordance: false`` (Stage II), unless ``--affordance`` names
+a per-frame interaction-point feature (``(x, y, visible)`` per point in the camera's source pixels, the
+module docstring of awam_dist/data/sources/lerobot.py): a simulator's export writes it from object state
+(RoboCasa, CALVIN), and the clips then get afd/heat fields and ``afd_valid`` like MetaWorld's (clips with
+no visible point in any future frame are filtered or masked, ``data.invalid_affordance``). A rerun with the same command skips finished
 units; one with other settings is refused. Episodes shorter than one clip (13 frames after
 resampling: the history before an episode's start repeats frame 0) give no samples and are counted in the report's episodes only.
 """
@@ -59,6 +63,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--fit", choices=FITS, default="stretch", help="resize the whole frame or a centred crop")
     parser.add_argument("--state-key", default="observation.state")
     parser.add_argument("--action-key", default="action")
+    parser.add_argument("--affordance", metavar="FEATURE", help="per-frame interaction points (x, y, visible) "
+                        "in source pixels, e.g. written by a simulator from object state (default: no afd/heat)")
     add_encoder_arguments(parser)
     args = parser.parse_args(argv)
     if args.clips_per_episode < 1 or args.episodes_per_shard < 1:
@@ -85,6 +91,7 @@ def main(argv: list[str] | None = None) -> dict:
         "clips_per_episode": args.clips_per_episode, "episodes_per_shard": args.episodes_per_shard,
         "dataset": dataset, "embodiment": embodiment, "seed": args.seed, "fit": args.fit,
         "state_key": args.state_key, "action_key": args.action_key,
+        **({"affordance_key": args.affordance} if args.affordance else {}),
         "vae": args.vae, "text_encoder": args.text_encoder, "tokenizer": args.tokenizer, **shape_settings(cfg),
     }
     out = args.out
@@ -98,7 +105,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     def unit_episodes(unit: Unit):
         for episode in episodes(data, model, camera, args.fps, dataset, embodiment, indices=unit.work,
-                                fit=args.fit, state_key=args.state_key, action_key=args.action_key):
+                                fit=args.fit, state_key=args.state_key, action_key=args.action_key,
+                                affordance_key=args.affordance):
             yield episode, spread_currents(len(episode.frames), model, args.clips_per_episode)
 
     report = build(out, units, unit_episodes, maker, desc=f"lerobot {dataset}", part=args.part)

@@ -50,7 +50,15 @@ are read; nothing is unpickled.
   the episode's listed tasks; an episode with several tasks keeps them in ``meta["tasks"]``;
 - name ``<dataset>-ep<episode_index:06d>`` with every character outside ``[A-Za-z0-9_-]`` of the
   data set name replaced by ``_`` (episode names prefix sample keys and must not hold '.');
-- kind ``robot``, no annotations: the clips carry no afd/heat (Stage II robot data).
+- kind ``robot``. No annotations (Stage II robot data: the clips carry no afd/heat) unless
+  ``affordance_key`` names a per-frame **interaction-point feature**: float ``[3 k]``, k points of
+  ``(x, y, visible)`` in the camera's source pixels (pixel-centre coordinates of the frame that
+  info.json's camera ``shape`` declares). A simulator writes it from object state (the
+  contact or goal point projected through its camera, as the MetaWorld builder does); a point with
+  ``visible`` <= 0 or a non-finite coordinate is absent in that frame. The points are mapped to the
+  model's frame as the frames are (stretch, or the centred crop) and become the episode's
+  ``FrameAnnotation`` per kept row, so the clips get afd/heat fields and ``afd_valid`` as any
+  annotated source (data/clips.py);
   ``Episode.meta`` adds ``lerobot_episode``, ``source_fps``, ``frame_step`` (a clip's frame j is
   source row ``frames[j] * frame_step``) and ``camera``.
 """
@@ -79,6 +87,7 @@ from PIL import Image
 from awam_dist.config import ModelConfig
 from awam_dist.data.clips import Episode
 from awam_dist.data.sampler import ROBOT
+from awam_dist.data.targets import FrameAnnotation
 
 log = logging.getLogger(__name__)
 
@@ -606,6 +615,38 @@ def pad_dims(array: np.ndarray, dim: int, what: str, source: str) -> np.ndarray:
     return np.concatenate([array, np.zeros((len(array), dim - d), array.dtype)], axis=1)
 
 
+def source_to_frame(points: np.ndarray, source: tuple[int, int], size: tuple[int, int], fit: str) -> np.ndarray:
+    """Pixel-centre (x, y) ``[..., 2]`` in a ``source`` (h, w) frame -> the same points in the ``size`` (h, w) frame
+    that :func:`resize_frames` makes of it with ``fit``."""
+    (h, w), (height, width) = source, size
+    x, y = points[..., 0].astype(np.float64), points[..., 1].astype(np.float64)
+    if fit == "crop" and h * width != w * height:  # the centred region resize_frames keeps
+        if w * height > h * width:
+            keep = max(1, round(h * width / height))
+            x, w = x - (w - keep) // 2, keep
+        else:
+            keep = max(1, round(w * height / width))
+            y, h = y - (h - keep) // 2, keep
+    return np.stack([(x + 0.5) * width / w - 0.5, (y + 0.5) * height / h - 0.5], axis=-1)
+
+
+def interaction_annotations(values: np.ndarray, source: tuple[int, int], size: tuple[int, int], fit: str,
+                            where: str) -> list[FrameAnnotation]:
+    """Per kept row, the interaction points ``[n, 3 k]`` (module docstring) as a FrameAnnotation at ``size``;
+    ``time`` is the row's place among the kept rows (the episode's frame index)."""
+    if values.shape[1] == 0 or values.shape[1] % 3:
+        raise LeRobotFormatError(f"{where}: an interaction-point feature holds (x, y, visible) per point, so its "
+                                 f"width must be a multiple of 3; it is {values.shape[1]}")
+    points = values.reshape(len(values), -1, 3)
+    visible = (points[..., 2] > 0) & np.isfinite(points[..., :2]).all(-1)
+    pixels = source_to_frame(np.nan_to_num(points[..., :2]), source, size, fit)
+    height, width = size
+    inside = (np.rint(pixels[..., 0]) >= 0) & (np.rint(pixels[..., 0]) < width) & (
+        np.rint(pixels[..., 1]) >= 0) & (np.rint(pixels[..., 1]) < height)
+    return [FrameAnnotation(time=float(j), points=pixels[j], point_visible=visible[j] & inside[j])
+            for j in range(len(points))]
+
+
 def frame_step(source_fps: float, fps: float) -> int:
     """Rows to advance per kept frame for a target ``fps`` (at least 1; no upsampling)."""
     if not fps > 0:
@@ -615,12 +656,14 @@ def frame_step(source_fps: float, fps: float) -> int:
 
 def episodes(root: str | Path | LeRobotDataset, cfg: ModelConfig, camera: str | None = None, fps: float = 10.0,
              dataset_name: str | None = None, embodiment: str | None = None, *, indices: Iterable[int] | None = None,
-             fit: str = "stretch", state_key: str = STATE_KEY, action_key: str = ACTION_KEY) -> Iterator[Episode]:
+             fit: str = "stretch", state_key: str = STATE_KEY, action_key: str = ACTION_KEY,
+             affordance_key: str | None = None) -> Iterator[Episode]:
     """Robot episodes at the model's frame size and ``fps`` (choices in the module docstring).
 
     ``dataset_name`` (default: the root directory's name) is the data set named in every sample's
     meta and statistics; ``embodiment`` defaults to info.json's ``robot_type`` (else "unknown");
-    ``indices`` restricts the episodes read (default: all, in index order).
+    ``indices`` restricts the episodes read (default: all, in index order); ``affordance_key`` names
+    the interaction-point feature that annotates the frames (default: none, clips without afd/heat).
     """
     data = root if isinstance(root, LeRobotDataset) else LeRobotDataset(root)
     dataset_name = dataset_name or data.root.resolve().name
@@ -631,13 +674,27 @@ def episodes(root: str | Path | LeRobotDataset, cfg: ModelConfig, camera: str | 
     if abs(effective - fps) > 0.01 * fps:
         log.warning("%s: source fps %g with a step of %d gives %g fps, not the requested %g", data.root, data.fps,
                     step, effective, fps)
+    size = (cfg.image_height, cfg.image_width)
+    if affordance_key is not None:
+        if affordance_key not in data.features:
+            raise LeRobotFormatError(f"{data.root}: no feature '{affordance_key}' for the interaction points "
+                                     f"(features: {', '.join(data.features)})")
+        shape = data.features[key]["shape"]
+        names = data.features[key].get("names") or []
+        source = ((shape[names.index("height")], shape[names.index("width")])
+                  if "height" in names and "width" in names else (shape[0], shape[1]))
     for index in (data.episode_indices() if indices is None else indices):
-        raw = data.episode(index, key, step, (cfg.image_height, cfg.image_width), fit, state_key, action_key)
+        raw = data.episode(index, key, step, size, fit, state_key, action_key)
         where = f"{data.data_path(index)}"
+        annotations = None
+        if affordance_key is not None:
+            values = _matrix(data.table(index, [affordance_key]), affordance_key, data.data_path(index))[raw.rows]
+            annotations = interaction_annotations(values, source, size, fit, f"{where}: '{affordance_key}'")
         meta = {"lerobot_episode": int(index), "source_fps": data.fps, "frame_step": step, "camera": key}
         if len(raw.tasks) > 1:
             meta["tasks"] = raw.tasks
         yield Episode(name=f"{safe_name(dataset_name)}-ep{index:06d}", kind=ROBOT, frames=raw.frames,
                       instruction=raw.task, fps=effective, dataset=dataset_name, embodiment=embodiment,
                       states=pad_dims(raw.states, cfg.action.state_dim, state_key, where),
-                      actions=pad_dims(raw.actions, cfg.action.action_dim, action_key, where), meta=meta)
+                      actions=pad_dims(raw.actions, cfg.action.action_dim, action_key, where), meta=meta,
+                      annotations=annotations)
