@@ -45,6 +45,9 @@ def as_float32(name: str, tensor: torch.Tensor) -> torch.Tensor:
     return tensor.float()
 
 
+LABELS = ("meta", "__key__")  # per-sample entries that are not tensors, kept as lists
+
+
 def collate_host(samples: list[dict]) -> dict:
     """One micro-batch of ``samples`` (see the module docstring): stacked tensors, padded text with its mask,
     per-sample label lists and the affordance validity entries."""
@@ -77,9 +80,6 @@ def collate_host(samples: list[dict]) -> dict:
         batch["afd_valid"] = afd_valid(samples, batch["afd"].shape[1])
         batch["afd_weight"] = batch["afd_valid"].any(dim=1).float()
     return batch
-
-
-LABELS = ("meta", "__key__")  # per-sample entries that are not tensors, kept as lists
 
 
 def afd_valid(samples: list[dict], frames: int) -> torch.Tensor:
