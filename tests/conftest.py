@@ -51,11 +51,14 @@ def toy_data() -> Path:
     pytest-xdist worker while the others wait on the lock)."""
     import fcntl
 
-    from tools.build_metaworld import TOY_DATA, main
+    from tools.build_metaworld import PLACEMENT_SCHEME, TOY_DATA, main
 
     TOY_DATA.parent.mkdir(parents=True, exist_ok=True)
     with open(TOY_DATA.parent / ".toy.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
+        build = TOY_DATA / "build.json"
+        if build.exists() and json.loads(build.read_text()).get("placements") != PLACEMENT_SCHEME:
+            shutil.rmtree(TOY_DATA)  # built by an older builder: its episodes are other ones
         if not (TOY_DATA / "report.json").exists():
             main(["--toy"])
     return TOY_DATA

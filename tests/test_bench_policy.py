@@ -146,8 +146,8 @@ def test_report_table_and_plot(tmp_path):
                         "afd_peak_error_tasks_px": {"reach-v3": 2.5, "push-v3": 3.5}},
           "zero": {"train": 1.0, "val": 1.0}}
     args = argparse.Namespace(tasks=tasks, preset="tiny", episodes=1, val_episodes=1, frames=20, clips_per_episode=2,
-                              eval_episodes=2, eval_seed=1000, execute=4, max_frames=60, seed=0, overrides=[],
-                              variants=list(runs.VARIANTS), jobs=2, threads=None)
+                              eval_episodes=2, eval_seed=1000, split="dev", execute=4, max_frames=60, seed=0,
+                              overrides=[], variants=list(runs.VARIANTS), jobs=2, threads=None)
     report = bench_report.make_report(args, ol, cl, 12.0)
     for key, names in {"full": ["val_mse", "afd_peak_error_px", "success", "tasks"],
                        "no_affordance": ["val_mse", "success", "tasks"], "ridge": ["val_mse", "success"],
@@ -220,7 +220,8 @@ def test_a_variant_is_scored_again_when_its_checkpoint_or_the_sampler_options_ch
     result = runs.task_result(args, "full", "push-v3")
     result.parent.mkdir(parents=True)
     result.write_text(json.dumps({"sampler": {"world_steps": 35, "action_noise": 1.0}, "tasks": {"push-v3": {}},
-                                  "seed": 1000, "episodes_per_task": 10, "execute": 4, "max_frames": 60}))
+                                  "seed": 1000, "split": "dev", "episodes_per_task": 10, "execute": 4,
+                                  "max_frames": 60}))
     os.utime(latest, (0, 0))  # the evaluation is newer than the checkpoint
     assert runs.evaluated(args, "full", "push-v3") and not runs.evaluated(args, "full", "reach-v3")
     assert list(runs.eval_jobs(args, "full")) == ["full-eval-reach-v3", "full-eval-drawer-open-v3",
@@ -230,6 +231,8 @@ def test_a_variant_is_scored_again_when_its_checkpoint_or_the_sampler_options_ch
     for other in (["--action-noise", "0"], ["--world-steps", "10"], ["--eval-episodes", "6"], ["--eval-seed", "7"],
                   ["--max-frames", "40"]):
         assert not runs.evaluated(bp.parse(["--out", str(tmp_path), *other]), "full", "push-v3"), other
+    test = bp.parse(["--out", str(tmp_path), "--split", "test"])  # test episodes land apart, scored on their own
+    assert runs.task_result(test, "full", "push-v3") != result and not runs.evaluated(test, "full", "push-v3")
     os.utime(result, (0, 0))
     os.utime(latest, None)  # a newer checkpoint
     assert not runs.evaluated(args, "full", "push-v3")

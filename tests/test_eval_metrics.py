@@ -57,6 +57,10 @@ def test_paired_outcomes_match_episodes_and_refuse_other_placements():
     assert metrics.paired_outcomes(a, b) == ([True, False, True, False], [True, True, False, False])
     with pytest.raises(ValueError, match="different episodes"):
         metrics.paired_outcomes(a, b[:3])
+    dev = [{**e, "split": "dev", "placement": f"p{e['episode']}"} for e in a]
+    test = [{**e, "split": "test", "placement": f"q{e['episode']}"} for e in b]
+    with pytest.raises(ValueError, match="different episodes"):  # episode i of dev is not episode i of test
+        metrics.paired_outcomes(dev, test)
 
 
 def _loop(outcomes: list[bool], who: str | None = None) -> dict:

@@ -36,7 +36,10 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
    tools/eval_metaworld.py per trained variant and task, single-threaded, ``--jobs`` at a time (after its
    training, or here if its ``OUT/VARIANT/eval/TASK.json`` is older than its newest checkpoint or used other
    settings or sampler options; merged into ``OUT/VARIANT/eval.json``), ``--eval-episodes`` per task from
-   ``--eval-seed`` (1000: placements and reset seeds disjoint from the builder's seed 0), beside
+   ``--eval-seed`` (1000) of the ``--split`` placement split (``dev`` by default: every setting is chosen
+   there; ``test`` reports a chosen one, once per reported number, into ``OUT/VARIANT/eval-test.json``,
+   ``OUT/report-test.json`` and ``OUT/bench-test.png``; no dev or test placement is a training or held-out
+   one, by construction, and an episode on a placement the training shards hold is refused), beside
    MetaWorld's scripted expert on the same episodes (from the same report) and both ridge policies (a
    chunk executed as the model's: ``--execute`` actions, then asked again; ``ridge_latents`` encodes the
    observed frames with the data set's VAE, as the policy does). The ridge policies are deterministic given
@@ -68,7 +71,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 from awam_dist.eval.benchmark import run  # noqa: E402
-from awam_dist.eval.benchmark_runs import PRESETS, TASKS, VARIANTS  # noqa: E402
+from awam_dist.eval.benchmark_runs import PRESETS, TASKS, TEST_EPISODES, VARIANTS  # noqa: E402
 from awam_dist.eval.jobs import REPO  # noqa: E402
 from awam_dist.eval.report import table  # noqa: E402
 
@@ -91,6 +94,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--open-loop-clips", type=int, help="training clips scored open loop (held-out: all)")
     p.add_argument("--eval-episodes", type=int, help="closed-loop episodes per task")
     p.add_argument("--eval-seed", type=int, default=1000, help="closed-loop placements (the builder uses 0)")
+    p.add_argument("--split", choices=("dev", "test"), default="dev",
+                   help="closed-loop placements: dev chooses every setting; test reports, run once per number")
     p.add_argument("--execute", type=int, default=4, help="actions of each chunk executed before asking again")
     p.add_argument("--max-frames", type=int, help="frames per closed-loop episode (default 60)")
     p.add_argument("--world-steps", type=int, help="fewer sampler steps than the paper's 35 (documented option)")
@@ -106,6 +111,11 @@ def parse(argv=None) -> argparse.Namespace:
                    "compared with a run of both variants needs the same --threads (1 at the defaults)")
     p.add_argument("overrides", nargs="*", help="dotted.key=value overrides for both stages and variants")
     args = p.parse_args(argv)
+    if args.split == "test":  # the reported number: at least TEST_EPISODES per task, whatever the preset
+        if args.eval_episodes is not None and args.eval_episodes < TEST_EPISODES:
+            p.error(f"--split test scores at least {TEST_EPISODES} episodes per task (got --eval-episodes "
+                    f"{args.eval_episodes})")
+        args.eval_episodes = args.eval_episodes or TEST_EPISODES
     preset = PRESETS[args.preset]
     for key, value in preset.items():
         if key != "overrides" and getattr(args, key, None) is None:
@@ -126,8 +136,9 @@ def main(argv=None) -> dict | None:
     report = run(args)
     if report is not None:
         print(table(report))
-        print(f"wrote {args.out / 'report.json'} and {args.out / 'bench.png'} ({report['seconds'] / 60:.1f} min"
-              f"{'' if args.only is None else ', this stage only'})")
+        suffix = "" if args.split == "dev" else f"-{args.split}"
+        print(f"wrote {args.out / f'report{suffix}.json'} and {args.out / f'bench{suffix}.png'} "
+              f"({report['seconds'] / 60:.1f} min{'' if args.only is None else ', this stage only'})")
     return report
 
 

@@ -10,7 +10,8 @@
 Writes ``OUT/robot/<task>-<block>.tar`` (robot clips from ``--robot-camera``: RGB, afd, heat,
 text, state, action), ``OUT/human/<task>-<block>.tar`` (action-free clips of the same
 episodes from ``--human-camera``), ``OUT/val/{robot,human}/`` (``--val-episodes`` held-out
-episodes per task), ``OUT/stats.json`` and ``OUT/report.json`` (clip counts,
+episodes per task, of the ``val`` placement split: no placement of them is a training one,
+awam_dist/data/sources/metaworld.py ``placement``), ``OUT/stats.json`` and ``OUT/report.json`` (clip counts,
 filter rejections, fields left empty); see awam_dist/data/build.py for the layout and
 awam_dist/data/sources/metaworld.py for what an episode records. Shapes come from the
 config's model (``--config``, default configs/stage1_paper.yaml, with ``--toy`` the toy run), the
@@ -37,6 +38,7 @@ from awam_dist.data.clips import ClipMaker, spread_currents  # noqa: E402
 from awam_dist.data.sources.metaworld import DEFAULT_TASKS, RecordSettings, record_episode, task_spec  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
+PLACEMENT_SCHEME = "split-benchmarks-without-replacement"  # build.json: how episodes choose placements
 TOY_DATA = REPO / "data" / "toy"
 # 4 tasks x 3 episodes (36 robot + 36 human clips before filtering), 1 held-out episode per task; one episode per
 # shard, so that the toy configs' data.holdout can keep one episode of each source out of training
@@ -80,7 +82,7 @@ def settings_of(args: argparse.Namespace, cfg) -> dict:
             else str(args.config), "episodes": args.episodes, "val_episodes": args.val_episodes, "tasks": args.tasks,
             "seed": args.seed, "frames": args.frames, "steps_per_frame": args.steps_per_frame,
             "clips_per_episode": args.clips_per_episode, "episodes_per_shard": args.episodes_per_shard,
-            "robot_camera": args.robot_camera, "human_camera": args.human_camera,
+            "robot_camera": args.robot_camera, "human_camera": args.human_camera, "placements": PLACEMENT_SCHEME,
             "vae": args.vae, "text_encoder": args.text_encoder, "tokenizer": args.tokenizer, **shape_settings(cfg)}
 
 
@@ -102,13 +104,12 @@ def main(argv=None) -> dict:
     per = args.episodes_per_shard
     units = [Unit(task, block, range(block * per, min(args.episodes, (block + 1) * per)))
              for task in args.tasks for block in range((args.episodes + per - 1) // per)]
-    # held-out episodes continue each task's episode indices, so they are other placements and seeds
-    units += [Unit(task, 0, range(args.episodes, args.episodes + args.val_episodes), split="val")
-              for task in args.tasks if args.val_episodes]
+    # held-out episodes are the val placement split's: placements no training episode has
+    units += [Unit(task, 0, range(args.val_episodes), split="val") for task in args.tasks if args.val_episodes]
 
     def episodes(unit: Unit):
         for index in unit.work:
-            for episode in record_episode(unit.prefix, index, args.seed, record):
+            for episode in record_episode(unit.prefix, index, args.seed, record, unit.split or "train"):
                 yield episode, currents
 
     with warnings.catch_warnings():  # MetaWorld's policies warn on every episode that they clip to [-1, 1]

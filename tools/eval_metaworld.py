@@ -10,8 +10,10 @@ drives a policy that ``tools/serve_policy.py`` (or any server speaking openpi's 
 ``frames_shape`` in its metadata) serves elsewhere, and needs no checkpoint: the frame size and the number of
 observed frames come from the server's metadata, and the sampler is the server's (sampler options here are
 refused). The episodes, the control and the scores are awam_dist/eval/metaworld_loop.py's: per task and episode
-i, the placement and reset seed come from ``episode_seeds(--seed, task, i)`` (the default seed 1000 differs from
-the builders' 0). Control follows the data set's recording as its builder wrote it in ``build.json`` (``--data
+i, the placement and reset seed come from ``episode_seeds(--seed, task, i, --split)`` (the default seed 1000
+differs from the builders' 0). ``--split dev`` (the default) is where settings are chosen; ``--split test``
+reports them, once per reported number. Neither split shares a placement with the data set's training or
+held-out episodes, and an episode on a placement its training shards hold is refused. Control follows the data set's recording as its builder wrote it in ``build.json`` (``--data
 DIR``; default: the directory of the checkpoint config's ``data.stats``, found upward; without one, the
 recorder's defaults, with a warning). Writes per-task and overall success rates (with 95% Wilson intervals) and
 mean closest approach, every episode, seeds and settings as JSON, and prints a table.
@@ -28,7 +30,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 from awam_dist.data.sources.metaworld import task_spec  # noqa: E402
-from awam_dist.eval.metaworld_loop import evaluate_client, find_build  # noqa: E402
+from awam_dist.eval.metaworld_loop import EVAL_SPLITS, evaluate_client, find_build  # noqa: E402
 from awam_dist.eval.report import episodes_table  # noqa: E402
 from awam_dist.infer.client import PolicyClient  # noqa: E402
 from awam_dist.infer.sampler import add_sampler_arguments, sampler_overrides  # noqa: E402
@@ -41,6 +43,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--episodes", type=int, default=5, help="episodes per task")
     p.add_argument("--out", required=True, type=Path, help="JSON report")
     p.add_argument("--seed", type=int, default=1000, help="placement and reset seeds of the episodes")
+    p.add_argument("--split", choices=EVAL_SPLITS, default="dev",
+                   help="dev: choose settings here; test: report, once per number")
     p.add_argument("--server", help="an already running policy server's URL (default: start one here)")
     p.add_argument("--data", type=Path, help="the training data set (its build.json fixes steps per frame and camera; "
                    "default: found from the checkpoint's data.stats)")
@@ -83,7 +87,7 @@ def main(argv=None) -> dict:
     try:
         with PolicyClient(url) as client:
             report = evaluate_client(client, url, tasks, args.episodes, args.seed, args.execute, args.max_frames,
-                                     build)
+                                     build, args.split)
     finally:
         if server is not None:
             server.stop()

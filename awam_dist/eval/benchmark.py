@@ -111,6 +111,7 @@ def ridge_closed_loop(args: argparse.Namespace, ridge: Ridge, name: str = "ridge
     settings = metaworld_loop.recorded_settings(
         RecordSettings(height=cfg.model.image_height, width=cfg.model.image_width), args.out / "data" / "build.json")
     encoders = FrozenEncoders.load(args.out / "data" / "encoders", cfg.model) if ridge.history else None
+    training = metaworld_loop.training_placements(args.out / "data")
     rows, episodes = {}, []
     bar = tqdm(total=len(args.tasks) * args.eval_episodes, desc=f"closed loop {name}", unit="ep")
     for task in args.tasks:
@@ -121,7 +122,8 @@ def ridge_closed_loop(args: argparse.Namespace, ridge: Ridge, name: str = "ridge
         task_episodes = []
         for index in range(args.eval_episodes):
             task_episodes.append(metaworld_loop.run_episode(task, index, args.eval_seed, act, settings,
-                                                            cfg.model.history_frames, args.max_frames, args.execute))
+                                                            cfg.model.history_frames, args.max_frames, args.execute,
+                                                            args.split, training))
             bar.update(1)
         rows[task] = metaworld_loop.rates(task_episodes)
         episodes += task_episodes
@@ -132,7 +134,7 @@ def ridge_closed_loop(args: argparse.Namespace, ridge: Ridge, name: str = "ridge
 def ridge_key(args: argparse.Namespace, ridge: Ridge, name: str) -> str:
     """What a ridge policy's closed loop depends on: its fit (``Ridge.fit_key``) and the evaluation settings."""
     digest = hashlib.sha256(json.dumps([ridge.fit_key, name, list(args.tasks), args.eval_episodes, args.eval_seed,
-                                        args.execute, args.max_frames,
+                                        args.split, args.execute, args.max_frames,
                                         [o for o in args.overrides if o.startswith("model.")],
                                         RIDGE_SCORES_VERSION]).encode())
     return digest.hexdigest()[:16]
@@ -161,13 +163,14 @@ def closed_loop(args: argparse.Namespace, ridges: dict[str, Ridge]) -> dict:
     OUT/VARIANT/eval.json, and the ridge policies'."""
     todo = {name: job for v in args.variants for name, job in eval_jobs(args, v).items()}
     print(f"closed loop: {len(args.variants)} policies x {len(args.tasks)} tasks x {args.eval_episodes} episodes "
-          f"(seeds from {args.eval_seed}; {len(args.variants) * len(args.tasks) - len(todo)} of the policy-task runs "
+          f"({args.split} split, seeds from {args.eval_seed}; {len(args.variants) * len(args.tasks) - len(todo)} of the policy-task runs "
           f"already scored); logs in {args.out / 'logs'}")
     run_graph(todo, slots=args.jobs)
     out = {}
     for v in args.variants:
         out[v] = metaworld_loop.merge_reports([json.loads(task_result(args, v, t).read_text()) for t in args.tasks])
-        write_text_atomically(args.out / v / "eval.json", json.dumps(out[v], indent=1))
+        merged = "eval.json" if args.split == "dev" else f"eval-{args.split}.json"
+        write_text_atomically(args.out / v / merged, json.dumps(out[v], indent=1))
     return {**out, **scored_ridges(args, ridges)}
 
 
@@ -185,7 +188,8 @@ def evaluate_side(args: argparse.Namespace) -> None:
 
 
 def evaluate(args: argparse.Namespace, start: float) -> dict:
-    """Every score, the report (OUT/report.json) and its picture (OUT/bench.png)."""
+    """Every score, the report (OUT/report.json, of the test split OUT/report-test.json) and its picture
+    (OUT/bench.png, bench-test.png)."""
     cfg = model_config(args)
     clips = clip_sets(cfg, args)
     ridges = fitted_ridges(cfg, args, clips)
@@ -193,8 +197,9 @@ def evaluate(args: argparse.Namespace, start: float) -> dict:
     ol["clips"] = clips
     cl = closed_loop(args, ridges)
     report = make_report(args, ol, cl, time.perf_counter() - start)
-    (args.out / "report.json").write_text(json.dumps(report, indent=1))
-    plot(report, args.out / "bench.png")
+    suffix = "" if args.split == "dev" else f"-{args.split}"
+    (args.out / f"report{suffix}.json").write_text(json.dumps(report, indent=1))
+    plot(report, args.out / f"bench{suffix}.png")
     return report
 
 

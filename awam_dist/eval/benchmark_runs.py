@@ -28,6 +28,7 @@ STAGE1, STAGE2 = REPO / "configs" / "stage1_small.yaml", REPO / "configs" / "sta
 ABLATION = REPO / "configs" / "ablations" / "no_affordance.yaml"
 TOOL = REPO / "tools" / "bench_policy.py"  # the command line, run again for a whole run's side jobs
 
+TEST_EPISODES = 25  # closed-loop episodes per task of the test split, at least (the preset's count is dev's)
 # settings of a whole run; the command line overrides each
 PRESETS = {
     # 40 frames per episode: a clip's current frame can be any of 0-27 (its 12 future frames must be recorded), which
@@ -215,8 +216,9 @@ def side_command(args: argparse.Namespace, step: str, variant: str | None = None
 # ----------------------------------------------------------------------------------------------------- closed loop
 
 def task_result(args: argparse.Namespace, variant: str, task: str) -> Path:
-    """Where the variant's closed loop on one task lands (OUT/VARIANT/eval.json merges them)."""
-    return args.out / variant / "eval" / f"{task}.json"
+    """Where the variant's closed loop on one task of ``args.split`` lands (OUT/VARIANT/eval.json merges dev's,
+    OUT/VARIANT/eval-test.json test's)."""
+    return args.out / variant / ("eval" if args.split == "dev" else f"eval-{args.split}") / f"{task}.json"
 
 
 def eval_command(args: argparse.Namespace, variant: str, task: str) -> list[str]:
@@ -224,7 +226,8 @@ def eval_command(args: argparse.Namespace, variant: str, task: str) -> list[str]
     (each episode's placement and sampler seed depend on its task and index only, so the split changes nothing)."""
     cmd = [PY, str(REPO / "tools" / "eval_metaworld.py"), "--checkpoint", str(args.out / variant / "stage2"),
            "--data", str(args.out / "data"), "--tasks", task, "--episodes", str(args.eval_episodes),
-           "--seed", str(args.eval_seed), "--execute", str(args.execute), "--max-frames", str(args.max_frames),
+           "--seed", str(args.eval_seed), "--split", args.split, "--execute", str(args.execute),
+           "--max-frames", str(args.max_frames),
            "--out", str(task_result(args, variant, task))]
     for key, value in sampler_overrides(args).items():
         cmd += [f"--{key.replace('_', '-')}", str(value)]
@@ -245,8 +248,8 @@ def evaluated(args: argparse.Namespace, variant: str, task: str) -> bool:
         return False
     report = json.loads(result.read_text())
     sampler = report.get("sampler") or {}
-    settings = {"seed": args.eval_seed, "episodes_per_task": args.eval_episodes, "execute": args.execute,
-                "max_frames": args.max_frames}
+    settings = {"seed": args.eval_seed, "split": args.split, "episodes_per_task": args.eval_episodes,
+                "execute": args.execute, "max_frames": args.max_frames}
     return (list(report.get("tasks", {})) == [task] and all(report.get(k) == v for k, v in settings.items())
             and all(sampler.get(key) == value for key, value in sampler_overrides(args).items()))
 

@@ -2,7 +2,11 @@
 harness is the one a RoboCasa, CALVIN or real-robot controller uses) and of MetaWorld's scripted expert on the same
 placements, with the recording settings of the training data set.
 
-Per task and episode i, the placement and reset seed come from ``episode_seeds(seed, task, i)``. Control follows
+Per task and episode i, the placement and reset seed come from ``episode_seeds(seed, task, i, split)``: the
+``dev`` split chooses every setting, the ``test`` split reports it, and neither shares a placement with the data
+set's training or held-out episodes (awam_dist/data/sources/metaworld.py ``placement``). Given the training
+placements (:func:`training_placements`, read from the data set's shards), an episode on one of them is refused
+(:class:`PlacementInTraining`). Control follows
 the data set's recording (awam_dist/data/sources/metaworld.py, as its builder recorded it in ``build.json``): one
 action per frame, held for ``steps_per_frame`` simulator steps; the data set's ``robot_camera`` renders each
 frame at the model's image size; the policy sees the last ``history`` frames (frame 0 repeated before the start,
@@ -24,11 +28,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from awam_dist.data.shard_format import iter_shard
 from awam_dist.data.sources.metaworld import (
     Recorder,
     RecordSettings,
     episode_seeds,
     make_env,
+    placement_id,
     proprio,
     scripted_policy,
     target_point,
@@ -42,13 +48,44 @@ def metaworld_action(action7: np.ndarray) -> np.ndarray:
     return np.clip(np.asarray(action7, dtype=np.float64)[[0, 1, 2, 6]], -1.0, 1.0)
 
 
+EVAL_SPLITS = ("dev", "test")
+
+
+class PlacementInTraining(ValueError):
+    """A closed-loop episode whose placement the training data holds: it would score a training episode."""
+
+
+def training_placements(data: Path) -> set[str]:
+    """The placements of a MetaWorld data set's training episodes: the ``placement`` of every clip's meta in
+    ``data/robot`` and ``data/human`` (held-out clips, under ``data/val``, are not training ones)."""
+    found, clips = set(), 0
+    for path in sorted([*Path(data).glob("robot/*.tar"), *Path(data).glob("human/*.tar")]):
+        for _, _, members, _ in iter_shard(str(path)):
+            meta = json.loads(members["meta.json"]) if members and "meta.json" in members else {}
+            clips += 1
+            if "placement" in meta:
+                found.add(meta["placement"])
+    if clips and not found:
+        raise SystemExit(f"error: the clips of {data} record no placement (built before placements were data): "
+                         "rebuild it (tools/build_metaworld.py) to evaluate against it")
+    return found
+
+
 def run_episode(task: str, index: int, seed: int, act, settings: RecordSettings, history: int, max_frames: int,
-                execute: int) -> dict:
-    """One episode; ``act(frames, instruction, state)`` gives a chunk (policy) or None (the scripted expert)."""
-    variant, reset_seed, pick = episode_seeds(seed, task, index)
+                execute: int, split: str = "dev", training: set[str] | frozenset = frozenset()) -> dict:
+    """One episode of ``split``; ``act(frames, instruction, state)`` gives a chunk (policy) or None (the scripted
+    expert). Raises PlacementInTraining when its placement is in ``training``."""
+    if split not in EVAL_SPLITS:
+        raise ValueError(f"closed-loop episodes come from the {' or '.join(EVAL_SPLITS)} split, not {split!r}")
+    bench, variant, reset_seed, pick = episode_seeds(seed, task, index, split)
     spec = task_spec(task)
     instruction = spec.instructions[pick % len(spec.instructions)]
-    env = make_env(task, seed, variant)
+    env = make_env(task, bench, variant)
+    where = placement_id(env)
+    if where in training:
+        env.close()
+        raise PlacementInTraining(f"{task} episode {index} of the {split} split (seed {seed}) has placement {where}, "
+                                  "which the training data holds: it would score a training episode")
     expert = scripted_policy(task)
     obs, _ = env.reset(seed=reset_seed)
     recorder = Recorder(env, [settings.robot_camera], settings.height, settings.width)
@@ -76,7 +113,8 @@ def run_episode(task: str, index: int, seed: int, act, settings: RecordSettings,
     finally:
         recorder.close()
         env.close()
-    return {"task": task, "episode": index, "variant": variant, "reset_seed": reset_seed, "instruction": instruction,
+    return {"task": task, "episode": index, "split": split, "placement": where, "benchmark_seed": bench,
+            "variant": variant, "reset_seed": reset_seed, "instruction": instruction,
             "success": success is not None, "success_frame": success, "queries": queries,
             "closest_cm": round(100 * closest, 2)}
 
@@ -143,12 +181,14 @@ def recorded_settings(settings: RecordSettings, build: Path | None) -> RecordSet
 
 
 def evaluate_client(client, url: str, tasks: list[str], episodes: int, seed: int, execute: int, max_frames: int,
-                    build: Path | None) -> dict:
-    """The policy served at ``client`` and the scripted expert on ``episodes`` episodes per task: the report (its
-    settings, per-task and overall rates, every episode)."""
+                    build: Path | None, split: str = "dev") -> dict:
+    """The policy served at ``client`` and the scripted expert on ``episodes`` episodes per task of ``split``: the
+    report (its settings, per-task and overall rates, every episode). With the data set's ``build``, an episode on
+    one of its training placements is refused."""
     history, settings = observation_settings(client.metadata, url)
     settings = recorded_settings(settings, build)
-    report = {"policy": client.metadata.get("model"), "build": build and str(build), "seed": seed,
+    training = training_placements(Path(build).parent) if build is not None else frozenset()
+    report = {"policy": client.metadata.get("model"), "build": build and str(build), "seed": seed, "split": split,
               "episodes_per_task": episodes, "execute": execute, "max_frames": max_frames,
               "steps_per_frame": settings.steps_per_frame, "camera": settings.robot_camera,
               "frames": [history, settings.height, settings.width], "sampler": client.metadata.get("sampler"),
@@ -160,7 +200,8 @@ def evaluate_client(client, url: str, tasks: list[str], episodes: int, seed: int
         for index in range(episodes):
             for who, act in (("policy", lambda f, i, s, index=index: client.act(f, i, s, seed=index)),
                              ("scripted", None)):
-                episode = run_episode(task, index, seed, act, settings, history, max_frames, execute)
+                episode = run_episode(task, index, seed, act, settings, history, max_frames, execute, split,
+                                      training)
                 rows[who].append(episode)
                 report["episodes"].append({"who": who, **episode})
                 bar.update(1)

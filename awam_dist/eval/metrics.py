@@ -78,9 +78,10 @@ def mcnemar_exact(a, b) -> dict:
 
 
 def paired_outcomes(a: list[dict], b: list[dict]) -> tuple[list[bool], list[bool]]:
-    """The success of two policies on the episodes they share, matched by (task, episode index), in a's order;
-    refuses two lists that do not hold the same episodes (a comparison of other placements is not paired)."""
-    key = lambda e: (e["task"], int(e["episode"]))  # noqa: E731
+    """The success of two policies on the episodes they share, matched by (task, episode index, split, placement),
+    in a's order; refuses two lists that do not hold the same episodes (a comparison of other placements is not
+    paired)."""
+    key = lambda e: (e["task"], int(e["episode"]), e.get("split", ""), e.get("placement", ""))  # noqa: E731
     by_key = {key(e): bool(e["success"]) for e in b}
     if sorted(by_key) != sorted(key(e) for e in a):
         raise ValueError("the two policies ran different episodes: a paired test needs the same ones")

@@ -30,14 +30,22 @@ Choices (MetaWorld 3.x, MuJoCo; rendering needs ``MUJOCO_GL=osmesa`` without a d
 - **Cameras.** Several MetaWorld cameras are mounted upside down (their image up axis
   points below the horizon); such images, and the projected points with them, are rotated
   by 180 degrees so that every camera shows the table below the robot.
-- Deterministic for a seed: episode i of a task uses placement ``variant`` of the task's MT1
-  benchmark built from ``seed`` and a reset seed, both from ``stable_seed(seed, task, i)``;
-  ``meta.json`` records them, so an episode can be replayed exactly (the tests do).
+- **Placements are data, split by construction.** MetaWorld v3's ``reset(seed=...)`` does not
+  move the objects: the placement is the MT1 task set with ``set_task`` (its frozen random vector
+  of object and goal positions). Each split (``SPLITS``: ``train`` for training, ``val`` for the
+  held-out clips, ``dev`` and ``test`` for closed loops) draws from MT1 benchmarks of its own:
+  episode i of a split uses block i // 50, an MT1 benchmark seeded from (seed, task, split, block),
+  and takes its 50 placements in a drawn order, without replacement (:func:`placement`). Two
+  benchmarks draw their placements at random in a continuous space, so two splits share none;
+  ``placement_id`` (a hash of the random vector) names a placement, ``meta.json`` records it with
+  the split, the benchmark seed, the variant and the reset seed, so an episode can be replayed
+  exactly (the tests do) and a test can prove the splits disjoint from the shards.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
 import os
 from dataclasses import dataclass
 
@@ -212,19 +220,47 @@ def proprio(obs: np.ndarray) -> np.ndarray:
     return np.array([obs[0], obs[1], obs[2], 0.0, 0.0, 0.0, obs[3]], dtype=np.float32)
 
 
-def episode_seeds(seed: int, task: str, index: int) -> tuple[int, int, int]:
-    """(placement variant, reset seed, instruction choice) of episode ``index`` of ``task``."""
+SPLITS = ("train", "val", "dev", "test")  # each draws its placements from MT1 benchmarks of its own
+PLACEMENTS = 50  # placements of one MT1 benchmark
+
+
+def placement(seed: int, task: str, split: str, index: int) -> tuple[int, int]:
+    """(MT1 benchmark seed, variant) of episode ``index`` of ``split`` (module docstring): block index // 50 of the
+    split has its own benchmark, whose placements the block takes in a drawn order, none twice."""
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {', '.join(SPLITS)}, got {split!r}")
+    block, slot = divmod(index, PLACEMENTS)
+    bench = stable_seed(seed, "metaworld-placements", task, split, block) % 2 ** 31
+    return bench, int(np.random.default_rng(bench).permutation(PLACEMENTS)[slot])
+
+
+def placement_id(env) -> str:
+    """A name for the placement an environment is set to: a hash of its object and goal positions."""
+    vector = np.round(np.asarray(env._last_rand_vec, dtype=np.float64), 6) + 0.0  # + 0.0: no negative zeros
+    return hashlib.sha256(vector.tobytes()).hexdigest()[:16]
+
+
+def episode_seeds(seed: int, task: str, index: int, split: str = "train") -> tuple[int, int, int, int]:
+    """(MT1 benchmark seed, placement variant, reset seed, instruction choice) of episode ``index`` of ``split``."""
     def draw(what: str) -> int:
-        return stable_seed(seed, "metaworld", task, index, what)
+        return stable_seed(seed, "metaworld", task, split, index, what)
 
-    return draw("variant") % 50, draw("reset") % 2 ** 31, draw("instruction")
+    return (*placement(seed, task, split, index), draw("reset") % 2 ** 31, draw("instruction"))
 
 
-def record_episode(task: str, index: int, seed: int, settings: RecordSettings) -> tuple[Episode, Episode]:
-    """Run the scripted expert for ``settings.frames`` frames; returns (robot episode, human episode)."""
+def episode_name(task: str, index: int, split: str = "train") -> str:
+    """``<task>-<index>`` for training episodes, ``<task>-<split>-<index>`` for the others (keys stay unique)."""
+    return f"{task}-{index:06d}" if split == "train" else f"{task}-{split}-{index:06d}"
+
+
+def record_episode(task: str, index: int, seed: int, settings: RecordSettings, split: str = "train"
+                   ) -> tuple[Episode, Episode]:
+    """Run the scripted expert for ``settings.frames`` frames on episode ``index`` of ``split``; returns (robot
+    episode, human episode)."""
     spec = task_spec(task)
-    variant, reset_seed, pick = episode_seeds(seed, task, index)
-    env = make_env(task, seed, variant)
+    bench, variant, reset_seed, pick = episode_seeds(seed, task, index, split)
+    env = make_env(task, bench, variant)
+    where = placement_id(env)
     policy = scripted_policy(task)
     obs, _ = env.reset(seed=reset_seed)
     cameras = {ROBOT: settings.robot_camera, HUMAN: settings.human_camera}
@@ -253,9 +289,10 @@ def record_episode(task: str, index: int, seed: int, settings: RecordSettings) -
         recorder.close()
         env.close()
     instruction = spec.instructions[pick % len(spec.instructions)]
-    meta = {"task": task, "episode_index": index, "benchmark_seed": seed, "variant": variant, "reset_seed": reset_seed,
-            "steps_per_frame": settings.steps_per_frame, "success_frame": success}
-    name = f"{task}-{index:06d}"
+    meta = {"task": task, "episode_index": index, "split": split, "placement": where, "benchmark_seed": bench,
+            "variant": variant, "reset_seed": reset_seed, "steps_per_frame": settings.steps_per_frame,
+            "success_frame": success}
+    name = episode_name(task, index, split)
 
     def episode(kind: str) -> Episode:
         camera = recorder.cameras[cameras[kind]]
