@@ -112,12 +112,14 @@ def test_parallel_builder_parts_record_their_settings_without_renaming_each_othe
     made one part fail with FileNotFoundError)."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from awam_dist.data.build import check_settings
+    from awam_dist.data.build import record_settings
 
     settings = {"tasks": ["reach-v3"], "steps_per_frame": 5}
     outs = [tmp_path / f"out{i}" for i in range(20)]
+    for out in outs:
+        out.mkdir()
     with ThreadPoolExecutor(4) as pool:
-        list(pool.map(lambda out: check_settings(out, settings), [o for o in outs for _ in range(4)]))
+        list(pool.map(lambda out: record_settings(out, settings), [o for o in outs for _ in range(4)]))
     for out in outs:
         assert json.loads((out / "build.json").read_text()) == settings
         assert [p.name for p in out.iterdir()] == ["build.json"]  # no temporary file left behind

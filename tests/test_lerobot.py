@@ -18,7 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from awam_dist.data.build import SettingsChanged
+from awam_dist.data.build import BuildRefused, SettingsChanged
 from awam_dist.data.schema import clip_frames
 from awam_dist.data.shards import SampleStream
 from awam_dist.data.stats import MIN_STD, load_stats
@@ -526,3 +526,67 @@ def test_interaction_point_feature_annotates_the_episodes_and_the_shards(v21_poi
             checked += 1
     stream.close()
     assert checked and absent
+
+
+def test_a_failed_build_never_blocks_a_corrected_rerun_and_force_starts_over(v21_points, tmp_path, caplog):
+    """build.json is written when the first unit is finished: a build that fails on its first unit leaves none, so
+    the corrected command runs into the same --out; once a unit is finished other settings are refused, naming
+    --force, which starts over."""
+    out = tmp_path / "out"
+    base = ["--toy", "--root", str(v21_points), "--out", str(out), "--config", str(TOY), "--fps", "10",
+            "--clips-per-episode", "1"]
+    with pytest.raises(BuildRefused, match="multiple of 3"):
+        build_main([*base, "--affordance", "action"])  # a 7-wide feature: not (x, y, visible) points
+    assert not out.exists()  # refused before any work: no encoders, no settings
+    out.mkdir()
+    (out / "build.json").write_text(json.dumps({"builder": "lerobot", "fps": 5.0}))  # as an older builder left it
+    with caplog.at_level("WARNING"):
+        first = build_main([*base, "--affordance", POINT])
+    assert "finished no unit; starting over" in caplog.text
+    assert json.loads((out / "build.json").read_text())["affordance_key"] == POINT
+    with pytest.raises(SettingsChanged, match="affordance_key.*--force"):
+        build_main(base)
+    plain = build_main([*base, "--force"])
+    assert plain["samples"]["robot"] == first["samples"]["robot"] and "affordance_key" not in json.loads(
+        (out / "build.json").read_text())
+    stream = SampleStream([{"name": "toyset", "kind": "robot", "shards": str(out / "robot" / "*.tar")}], 0, 1, 0, M,
+                          stats=str(out / "stats.json"), buffer_size=1, affordance_optional=True)
+    assert "afd" not in next(stream)  # the forced rebuild's clips, not the earlier ones with fields
+    stream.close()
+
+
+def test_the_metadata_is_checked_before_any_work_and_check_prints_the_plan(v21_points, tmp_path, capsys):
+    """Every problem that info.json shows is one line, found before any encoder or frame (nothing is written); the
+    console script prints them without a traceback; --check prints the plan and builds nothing."""
+    import subprocess
+    import sys
+
+    narrow = tmp_path / "narrow.yaml"
+    narrow.write_text(json.dumps({"defaults": [str(TOY)], "model": {"action": {"state_dim": 4}}}))
+    out = tmp_path / "out"
+    bad = ["--toy", "--root", str(v21_points), "--out", str(out), "--config", str(narrow), "--camera", "side",
+           "--affordance", "action"]
+    with pytest.raises(BuildRefused) as refused:
+        build_main(bad)
+    problems = refused.value.problems
+    assert len(problems) == 3 and not out.exists()
+    assert all(p.startswith(f"{v21_points}: ") and str(v21_points) not in p[len(str(v21_points)) + 2:]
+               for p in problems)  # each names the data set once
+    assert any("no camera 'side'" in p for p in problems)
+    assert any("'observation.state' has 6 dimensions, more than the model's 4" in p for p in problems)
+    assert any("'action' is float32 [7]" in p and "multiple of 3" in p for p in problems)
+    proc = subprocess.run([sys.executable, str(Path(__file__).parents[1] / "tools" / "build_lerobot.py"), *bad],
+                          capture_output=True, text=True, timeout=120)
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error: ")]
+    assert proc.returncode == 2 and len(errors) == 3 and "Traceback" not in proc.stderr, proc.stderr
+
+    plan = build_main(["--toy", "--root", str(v21_points), "--out", str(out), "--config", str(TOY), "--fps", "10",
+                       "--affordance", POINT, "--check"])["plan"]
+    printed = capsys.readouterr().out
+    assert printed.splitlines() == plan and not out.exists()
+    assert f"camera {TOP} (video, {H} x {W}) -> {M.image_height} x {M.image_width} (stretch)" in plan
+    assert "frames: every 2 row(s) from row 0 -> 10 fps (asked 10)" in plan
+    assert f"state: observation.state [6] {[f's{i}' for i in range(6)]} -> model state dims 0-5, zeros in 6" in plan
+    assert M.action.state_dim == 7
+    assert f"affordance: {POINT}, 1 interaction point(s) per frame -> afd/heat fields" in plan
+    assert plan[-1].endswith("shards: 1 of up to 4 episodes")

@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> dict:
                 "clips_per_episode": args.clips_per_episode, "clips_per_shard": args.clips_per_shard,
                 "seed": args.seed, "vae": args.vae, "text_encoder": args.text_encoder, "tokenizer": args.tokenizer,
                 **shape_settings(cfg)}
-    check_settings(args.out, settings)
+    check_settings(args.out, settings, args.force)
     encoders = frozen_encoders(args.out, model, args.seed, args.vae, args.text_encoder, args.tokenizer, args.device)
     maker = ClipMaker(model, encoders, cfg.data.targets,
                       invalid_affordance=cfg.data.invalid_affordance)
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> dict:
             episode = reader.episode(args.root, clip, size)
             yield episode, spread_currents(len(episode.frames), model, args.clips_per_episode)
 
-    report = build(args.out, units, unit_episodes, maker, desc=f"human {args.source}", part=args.part)
+    report = build(args.out, units, unit_episodes, maker, settings, desc=f"human {args.source}", part=args.part)
     print(json.dumps(report), file=sys.stderr)
     return report
 

@@ -4,12 +4,20 @@
         [--config configs/stage1_paper.yaml] [--camera NAME] [--fps 10] [--clips-per-episode 3]
         [--episodes-per-shard 4] [--dataset NAME] [--embodiment NAME] [--fit stretch|crop]
         [--state-key observation.state] [--action-key action] [--affordance FEATURE] [--device cuda] [--part i/n]
+        [--check] [--force]
     awam-build-lerobot --toy --root DIR --out DIR      # toy shapes (configs/stage1_toy.yaml), tiny random encoders
 
 Without ``--toy`` the builder needs real encoders and a config with real shapes (default
 configs/stage1_paper.yaml) and stops with an error saying what to pass otherwise; ``--toy``
 switches the default config to configs/stage1_toy.yaml and allows tiny random encoders (seed
 ``--seed``). ``--part i/n`` builds every n-th unit (data/build.py): n such runs give one build's files.
+
+**Checked first.** Before any encoder is built or frame read, what ``meta/info.json`` declares is checked
+against the build (the version, fps, feature specs, camera, state/action/interaction-point features and
+their widths against the model's): every problem is one line, and the console script prints them
+without a traceback. ``--check`` does only this and prints the plan (camera and frame size, frame step,
+the state/action mapping into the model's vectors, clips per episode and shards). ``--force`` starts over
+in ``--out``; a build that finished no unit never blocks a corrected rerun (data/build.py).
 
 Reads the episodes with :mod:`awam_dist.data.sources.lerobot` (camera, resizing, fps resampling,
 padding and instruction choices are described there), picks ``--clips-per-episode`` current
@@ -38,10 +46,11 @@ import sys
 from pathlib import Path
 
 from awam_dist.config import load_config
-from awam_dist.data.build import (Unit, add_encoder_arguments, build, check_real_build, check_settings,
+from awam_dist.data.build import (BuildRefused, Unit, add_encoder_arguments, build, check_real_build, check_settings,
                                   finish_encoder_arguments, frozen_encoders, shape_settings)
 from awam_dist.data.clips import ClipMaker, spread_currents
-from awam_dist.data.sources.lerobot import FITS, LeRobotDataset, episodes, frame_step, safe_name
+from awam_dist.data.sources.lerobot import (FITS, LeRobotDataset, build_plan, check_dataset, episodes, frame_step,
+                                            safe_name)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -65,6 +74,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--action-key", default="action")
     parser.add_argument("--affordance", metavar="FEATURE", help="per-frame interaction points (x, y, visible) "
                         "in source pixels, e.g. written by a simulator from object state (default: no afd/heat)")
+    parser.add_argument("--check", action="store_true", help="check the metadata and print the plan; build nothing")
     add_encoder_arguments(parser)
     args = parser.parse_args(argv)
     if args.clips_per_episode < 1 or args.episodes_per_shard < 1:
@@ -81,6 +91,14 @@ def main(argv: list[str] | None = None) -> dict:
     model = cfg.model
     check_real_build(args, model)
     data = LeRobotDataset(args.root)
+    problems = check_dataset(data, model, args.camera, args.state_key, args.action_key, args.affordance)
+    if problems:
+        raise BuildRefused([f"{args.root}: {p}" for p in problems])
+    if args.check:
+        plan = build_plan(data, model, args.camera, args.fps, args.fit, args.state_key, args.action_key,
+                          args.affordance, args.clips_per_episode, args.episodes_per_shard)
+        print("\n".join(plan))
+        return {"plan": plan}
     camera = data.camera_key(args.camera)
     dataset = args.dataset or data.root.resolve().name
     embodiment = args.embodiment or data.robot_type or "unknown"
@@ -95,7 +113,7 @@ def main(argv: list[str] | None = None) -> dict:
         "vae": args.vae, "text_encoder": args.text_encoder, "tokenizer": args.tokenizer, **shape_settings(cfg),
     }
     out = args.out
-    check_settings(out, settings)
+    check_settings(out, settings, args.force)
     encoders = frozen_encoders(out, model, args.seed, args.vae, args.text_encoder, args.tokenizer, args.device)
     maker = ClipMaker(model, encoders, cfg.data.targets,
                       invalid_affordance=cfg.data.invalid_affordance)
@@ -109,10 +127,12 @@ def main(argv: list[str] | None = None) -> dict:
                                 affordance_key=args.affordance):
             yield episode, spread_currents(len(episode.frames), model, args.clips_per_episode)
 
-    report = build(out, units, unit_episodes, maker, desc=f"lerobot {dataset}", part=args.part)
+    report = build(out, units, unit_episodes, maker, settings, desc=f"lerobot {dataset}", part=args.part)
     print(json.dumps(report), file=sys.stderr)
     return report
 
 
 if __name__ == "__main__":
-    main()
+    from tools.cli import build_lerobot
+
+    raise SystemExit(build_lerobot())

@@ -90,7 +90,8 @@ def main(argv=None) -> dict:
     args = parse(argv)
     cfg = load_config(args.config)
     check_real_build(args, cfg.model)
-    check_settings(args.out, settings_of(args, cfg))
+    settings = settings_of(args, cfg)
+    check_settings(args.out, settings, args.force)
     record = RecordSettings(height=cfg.model.image_height, width=cfg.model.image_width, frames=args.frames,
                             steps_per_frame=args.steps_per_frame, robot_camera=args.robot_camera,
                             human_camera=args.human_camera)
@@ -114,7 +115,7 @@ def main(argv=None) -> dict:
 
     with warnings.catch_warnings():  # MetaWorld's policies warn on every episode that they clip to [-1, 1]
         warnings.filterwarnings("ignore", message="Constant.*too high")
-        report = build(args.out, units, episodes, maker, desc="metaworld", part=args.part)
+        report = build(args.out, units, episodes, maker, settings, desc="metaworld", part=args.part)
     if "pending" in report:
         print(f"{args.out}: part {args.part[0]}/{args.part[1]} done ({report['units']} units); {report['pending']} "
               "units of other parts pending (the last part, or a run without --part, writes stats.json)")

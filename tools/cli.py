@@ -10,6 +10,7 @@ which a console script would take for an exit status, so only an int status is p
 from __future__ import annotations
 
 import importlib
+import sys
 
 
 def _run(module: str) -> int:
@@ -17,16 +18,31 @@ def _run(module: str) -> int:
     return result if isinstance(result, int) else 0
 
 
+def _build(module: str, *errors: type[Exception]) -> int:
+    """A builder, whose user errors (awam_dist.data.build.USER_ERRORS and ``errors``: settings that changed, a
+    data set that does not fit) print as one line each, without a traceback; exit status 2."""
+    from awam_dist.data.build import USER_ERRORS
+
+    try:
+        return _run(module)
+    except (*USER_ERRORS, *errors) as exc:
+        for line in str(exc).splitlines():
+            print(f"error: {line}", file=sys.stderr)
+        return 2
+
+
 def build_metaworld() -> int:
-    return _run("build_metaworld")
+    return _build("build_metaworld")
 
 
 def build_lerobot() -> int:
-    return _run("build_lerobot")
+    from awam_dist.data.sources.lerobot import LeRobotFormatError
+
+    return _build("build_lerobot", LeRobotFormatError)
 
 
 def build_human() -> int:
-    return _run("build_human")
+    return _build("build_human")
 
 
 def inspect_shard() -> int:

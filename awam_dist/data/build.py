@@ -2,7 +2,7 @@
 
 A data set directory ``OUT`` holds::
 
-    build.json            the builder's settings (a rerun with other settings is refused)
+    build.json            the builder's settings, written when the first unit is finished
     encoders/             the tiny frozen encoders when no real ones were given (see encoders.py)
     robot/<unit>.tar      robot clips, one shard per unit
     human/<unit>.tar      human (action-free) clips, one shard per unit
@@ -24,6 +24,13 @@ exactly the files of one build: a unit's samples depend only on the settings and
 that finishes last writes them, and a final run without ``--part`` (which skips every finished
 unit) writes them after a copy-together.
 
+**Retry-friendly.** A rerun with other settings is refused once a unit is finished (its shards
+were made with the recorded settings), with the settings that differ named; ``--force`` starts
+over (it removes the build's files, nothing else in OUT). A build that finished no unit (it failed
+on its first, e.g. on a data set it could not read) leaves no settings behind, so a corrected rerun
+into the same OUT just runs, and a leftover ``build.json`` of such a build is replaced with a
+warning.
+
 **Safe by default.** Builders refuse tiny random encoders and the toy model's shapes unless
 ``--toy`` is given (:func:`check_real_build`): shards of a user's data set must fit the run that
 will read them, and a paper-size run rejects 64 x 64 toy shards.
@@ -34,6 +41,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import logging
 import os
 import shutil
 from collections.abc import Callable, Iterable
@@ -51,6 +59,8 @@ from awam_dist.data.sampler import HUMAN, ROBOT
 from awam_dist.data.shard_format import ShardWriter, iter_shard
 from awam_dist.data.stats import compute_stats, write_stats
 from awam_dist.files import write_text_atomically
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -72,19 +82,76 @@ class SettingsChanged(ValueError):
     """OUT was built with other settings; mixing the two would make an inconsistent data set."""
 
 
-def check_settings(out: Path, settings: dict) -> None:
-    """Record the settings on the first run; refuse a rerun whose settings differ."""
-    path = out / "build.json"
-    settings = json.loads(json.dumps(settings))
-    if path.exists():
-        before = json.loads(path.read_text())
-        changed = sorted(k for k in set(before) | set(settings) if before.get(k) != settings.get(k))
-        if changed:
-            raise SettingsChanged(f"{out} was built with other settings ({', '.join(changed)} differ: "
-                                  f"{ {k: before.get(k) for k in changed} } before); use another --out")
+BUILD_FILES = ("build.json", "report.json", "stats.json", "reports", "encoders", ROBOT, HUMAN, "val")
+
+
+def finished_units(out: Path) -> list[Path]:
+    return sorted((Path(out) / "reports").glob("*.json"))
+
+
+def clear_build(out: Path) -> None:
+    """Remove a build's files from OUT (module docstring), and nothing else."""
+    for name in BUILD_FILES:
+        path = Path(out) / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
+    for tmp in Path(out).glob("encoders.tmp-*"):
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _changed(out: Path, settings: dict) -> list[str]:
+    """The settings that differ from OUT/build.json's (none without one)."""
+    path = Path(out) / "build.json"
+    if not path.exists():
+        return []
+    before = json.loads(path.read_text())
+    return sorted(k for k in set(before) | set(settings) if before.get(k) != settings.get(k))
+
+
+def check_settings(out: Path, settings: dict, force: bool = False) -> None:
+    """Before a build: refuse one whose settings differ from those OUT's finished units were built with; with
+    ``force`` start over; a build that finished no unit is replaced (module docstring). Writes nothing:
+    :func:`build` records the settings when a unit is finished."""
+    out, settings = Path(out), json.loads(json.dumps(settings))
+    if force:
+        clear_build(out)
         return
-    out.mkdir(parents=True, exist_ok=True)
-    write_text_atomically(path, json.dumps(settings, indent=1))
+    changed = _changed(out, settings)
+    if not changed:
+        return
+    before = json.loads((out / "build.json").read_text())
+    if finished_units(out):
+        raise SettingsChanged(f"{out} was built with other settings ({', '.join(changed)} differ: "
+                              f"{ {k: before.get(k) for k in changed} } before); use another --out, or --force to "
+                              "start over")
+    log.warning("%s: a build with other settings (%s) finished no unit; starting over with these", out,
+                ", ".join(changed))
+    clear_build(out)
+
+
+def record_settings(out: Path, settings: dict) -> None:
+    """Write OUT/build.json once a unit is finished; refuse settings that differ from a recorded one (another part
+    of the build, started with other settings)."""
+    settings = json.loads(json.dumps(settings))
+    changed = _changed(out, settings)
+    if changed:
+        raise SettingsChanged(f"{out}: another run recorded other settings ({', '.join(changed)} differ) while this "
+                              "one built; use another --out")
+    if not (Path(out) / "build.json").exists():
+        write_text_atomically(Path(out) / "build.json", json.dumps(settings, indent=1))
+
+
+class BuildRefused(ValueError):
+    """Problems a builder found in what a data set's metadata declares, before any work: one line each."""
+
+    def __init__(self, problems: list[str]):
+        super().__init__("\n".join(problems))
+        self.problems = list(problems)
+
+
+USER_ERRORS = (BuildRefused, SettingsChanged)  # what tools/cli.py prints as one line per problem, no traceback
 
 
 class UnsafeBuild(SystemExit):
@@ -128,13 +195,14 @@ def parse_part(text: str | None) -> tuple[int, int] | None:
 
 
 def add_encoder_arguments(parser) -> None:
-    """The command-line options every builder takes for the frozen encoders (see :func:`frozen_encoders`) and
-    ``--part i/n`` (see the module docstring)."""
+    """The command-line options every builder takes for the frozen encoders (see :func:`frozen_encoders`),
+    ``--part i/n`` and ``--force`` (see the module docstring)."""
     parser.add_argument("--part", help="build only part i of n (i/n, 0-based): units i, i+n, ... (see data/build.py)")
     parser.add_argument("--vae", help="local diffusers AutoencoderKLWan directory (default: tiny random encoders)")
     parser.add_argument("--text-encoder", help="local transformers UMT5EncoderModel directory (with --vae)")
     parser.add_argument("--tokenizer", help="local tokenizer directory (default: --text-encoder)")
     parser.add_argument("--device", default="cpu", help="where the encoders run")
+    parser.add_argument("--force", action="store_true", help="start over: remove OUT's build files first")
 
 
 def finish_encoder_arguments(parser, args, configs: Path) -> None:
@@ -181,16 +249,19 @@ def frozen_encoders(out: Path, cfg: ModelConfig, seed: int, vae: str | None = No
 
 
 def build(out: str | Path, units: list[Unit], episodes: Callable[[Unit], Iterable[tuple[Episode, list[int]]]],
-          maker: ClipMaker, desc: str = "building", part: tuple[int, int] | None = None) -> dict:
+          maker: ClipMaker, settings: dict, desc: str = "building", part: tuple[int, int] | None = None) -> dict:
     """Make every unfinished unit's shards (of ``part`` (i, n) only, if given), then, once every unit is
     finished, the statistics and the report; returns the report (or, for a part whose build is not
-    finished yet, ``{"part": [i, n], "units": ..., "pending": units left to other parts}``).
+    finished yet, ``{"part": [i, n], "units": ..., "pending": units left to other parts}``). ``settings``
+    (checked by :func:`check_settings` before) go into OUT/build.json when the first unit is finished.
 
     ``episodes(unit)`` yields ``(episode, current frames)`` pairs; their clips go into the unit's
     ``robot/`` or ``human/`` shard by the episode's kind.
     """
     out = Path(out)
     (out / "reports").mkdir(parents=True, exist_ok=True)
+    if finished_units(out):
+        record_settings(out, settings)
     mine = units if part is None else units[part[0]::part[1]]
     todo = [u for u in mine if not (out / "reports" / f"{u.name}.json").exists()]
     bar = tqdm(total=len(mine), initial=len(mine) - len(todo), desc=desc, unit="unit")
@@ -214,6 +285,7 @@ def build(out: str | Path, units: list[Unit], episodes: Callable[[Unit], Iterabl
         report["invalid_fields"] = maker.invalid_fields - before_invalid
         report["shake_from"] = {k: v - before_shake[k] for k, v in maker.shake_from.items()}
         write_text_atomically(out / "reports" / f"{unit.name}.json", json.dumps(report, indent=1))
+        record_settings(out, settings)
         bar.update(1)
         bar.set_postfix(robot=report["samples"][ROBOT], human=report["samples"][HUMAN])
     bar.close()

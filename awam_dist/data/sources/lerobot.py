@@ -647,6 +647,79 @@ def interaction_annotations(values: np.ndarray, source: tuple[int, int], size: t
             for j in range(len(points))]
 
 
+NUMERIC = ("float16", "float32", "float64", "int8", "int16", "int32", "int64", "uint8", "bool")
+
+
+def camera_size(data: LeRobotDataset, key: str) -> tuple[int, int]:
+    """(height, width) of a camera feature as info.json declares it (its ``names``, else [H, W, C])."""
+    shape, names = data.features[key]["shape"], data.features[key].get("names") or []
+    if "height" in names and "width" in names:
+        return shape[names.index("height")], shape[names.index("width")]
+    return shape[0], shape[1]
+
+
+def check_dataset(data: LeRobotDataset, cfg: ModelConfig, camera: str | None, state_key: str, action_key: str,
+                  affordance_key: str | None = None) -> list[str]:
+    """What info.json declares, checked against what a build needs, before any frame or encoder: one line per
+    problem (none: the build can run). The version, fps and feature specs were checked when ``data`` opened."""
+    problems = []
+    try:
+        key = data.camera_key(camera)
+        if len(data.features[key]["shape"]) != 3:
+            problems.append(f"camera '{key}' has shape {data.features[key]['shape']}, not [height, width, channels]")
+    except LeRobotFormatError as exc:
+        problems.append(str(exc).removeprefix(f"{data.root}: "))
+    if not data.episode_indices():
+        problems.append("no episodes (total_episodes 0)")
+    for what, name, dim in (("state", state_key, cfg.action.state_dim), ("action", action_key, cfg.action.action_dim)):
+        spec = data.features.get(name)
+        if spec is None:
+            problems.append(f"no feature '{name}' for the {what} (--{what}-key; features: {', '.join(data.features)})")
+        elif spec["dtype"] not in NUMERIC or len(spec["shape"]) != 1:
+            problems.append(f"the {what} feature '{name}' is {spec['dtype']} {spec['shape']}, not a numeric vector")
+        elif spec["shape"][0] > dim:
+            problems.append(f"the {what} feature '{name}' has {spec['shape'][0]} dimensions, more than the model's "
+                            f"{dim} (model.action.{what}_dim): choose a model config with more, or select dimensions")
+    if affordance_key is not None:
+        spec = data.features.get(affordance_key)
+        if spec is None:
+            problems.append(f"no feature '{affordance_key}' for the interaction points (features: "
+                            f"{', '.join(data.features)})")
+        elif spec["dtype"] not in NUMERIC or len(spec["shape"]) != 1 or spec["shape"][0] % 3:
+            problems.append(f"the interaction-point feature '{affordance_key}' is {spec['dtype']} {spec['shape']}; "
+                            "it needs (x, y, visible) per point: a numeric vector whose length is a multiple of 3")
+    return problems
+
+
+def build_plan(data: LeRobotDataset, cfg: ModelConfig, camera: str | None, fps: float, fit: str, state_key: str,
+               action_key: str, affordance_key: str | None, clips_per_episode: int, episodes_per_shard: int
+               ) -> list[str]:
+    """The lines ``awam-build-lerobot --check`` prints: what a build would read and make, from the metadata."""
+    key = data.camera_key(camera)
+    step = frame_step(data.fps, fps)
+    episodes = len(data.episode_indices())
+    h, w = camera_size(data, key)
+    lines = [f"LeRobot {data.version} data set {data.root} ({data.robot_type or 'unknown robot'}): {episodes} "
+             f"episodes at {data.fps:g} fps",
+             f"camera {key} ({data.features[key]['dtype']}, {h} x {w}) -> {cfg.image_height} x {cfg.image_width} "
+             f"({fit})",
+             f"frames: every {step} row(s) from row 0 -> {data.fps / step:g} fps (asked {fps:g})"]
+    for what, name, dim in (("state", state_key, cfg.action.state_dim), ("action", action_key, cfg.action.action_dim)):
+        d = data.features[name]["shape"][0]
+        names = data.features[name].get("names")
+        named = f" {names}" if isinstance(names, list) and all(isinstance(n, str) for n in names) else ""
+        pad = "" if d >= dim else f", zeros in {d}" if d == dim - 1 else f", zeros in {d}-{dim - 1}"
+        lines.append(f"{what}: {name} [{d}]{named} -> model {what} dims 0-{d - 1}{pad}")
+    if affordance_key is None:
+        lines.append("affordance: none (clips without afd/heat: has_affordance: false, Stage II)")
+    else:
+        points = data.features[affordance_key]["shape"][0] // 3
+        lines.append(f"affordance: {affordance_key}, {points} interaction point(s) per frame -> afd/heat fields")
+    lines.append(f"clips: up to {clips_per_episode} per episode (an episode shorter than one clip after resampling "
+                 f"gives none); shards: {-(-episodes // episodes_per_shard)} of up to {episodes_per_shard} episodes")
+    return lines
+
+
 def frame_step(source_fps: float, fps: float) -> int:
     """Rows to advance per kept frame for a target ``fps`` (at least 1; no upsampling)."""
     if not fps > 0:
@@ -679,10 +752,7 @@ def episodes(root: str | Path | LeRobotDataset, cfg: ModelConfig, camera: str | 
         if affordance_key not in data.features:
             raise LeRobotFormatError(f"{data.root}: no feature '{affordance_key}' for the interaction points "
                                      f"(features: {', '.join(data.features)})")
-        shape = data.features[key]["shape"]
-        names = data.features[key].get("names") or []
-        source = ((shape[names.index("height")], shape[names.index("width")])
-                  if "height" in names and "width" in names else (shape[0], shape[1]))
+        source = camera_size(data, key)
     for index in (data.episode_indices() if indices is None else indices):
         raw = data.episode(index, key, step, size, fit, state_key, action_key)
         where = f"{data.data_path(index)}"
