@@ -29,6 +29,20 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tools"))
 import bench_policy as bp  # noqa: E402
 
+def test_the_splits_on_the_command_line():
+    """dev by default; test scores at least 25 episodes per task; --overfit replays the training placements at the
+    builder's seed, every training episode, on the full model."""
+    assert bp.parse([]).split == "dev"
+    assert bp.parse(["--split", "test"]).eval_episodes == 25
+    with pytest.raises(SystemExit):
+        bp.parse(["--split", "test", "--eval-episodes", "10"])
+    overfit = bp.parse(["--overfit"])
+    assert (overfit.split, overfit.eval_seed, overfit.episodes, overfit.eval_episodes, overfit.variants) == (
+        "train", 0, 2, 2, ["full"]) and overfit.out.name == "bench-overfit"
+    with pytest.raises(SystemExit):
+        bp.parse(["--overfit", "--split", "test"])
+
+
 # ------------------------------------------------------------------ (d) parallel builds, one thread each
 
 def test_the_benchmark_builds_in_parts_with_one_thread_each(tmp_path):
@@ -157,6 +171,11 @@ def test_report_table_and_plot(tmp_path):
     assert report["full"]["success_ci"] == metrics.success_interval(2, 4) and report["ridge"]["success_ci"] is None
     text = bench_report.table(report)
     assert "| 0.50 [0.15, 0.85] " in text and "| 1.00 [0.51, 1.00] " in text  # full, scripted: 2/4 and 4/4
+    assert "overfit" not in report and "overfit check" not in text
+    overfit = bench_report.make_report(argparse.Namespace(**{**vars(args), "split": "train"}), ol, cl, 12.0)
+    assert overfit["overfit"] == {"full": 2, "scripted": 4, "episodes": 4, "ratio": 0.5, "target": 0.9}
+    assert "full solved 2 of 4 episodes, the scripted expert 4: 50% of the expert's successes, target 90%: NOT " \
+           "reached" in bench_report.table(overfit)
     assert "no_affordance" in text and "0.300" in text and "scripted" in text
     assert "| 2.00 (median 1.0) " in text and "| 3.00 " in text  # the mean field's row has no median here
     assert metrics.peak_summary([1.0, 2.0, 9.0]) == {"afd_peak_error_px": 4.0, "afd_peak_error_median_px": 2.0}

@@ -94,7 +94,7 @@ def test_the_closed_loop_refuses_a_training_placement(toy_data, tmp_path):
     with pytest.raises(metaworld_loop.PlacementInTraining, match="training data holds"):
         metaworld_loop.run_episode(task, 0, 1000, None, settings, 5, 2, 4, "dev", training | {dev})
     with pytest.raises(ValueError, match="dev or test split"):
-        metaworld_loop.run_episode(task, 0, 1000, None, settings, 5, 2, 4, "train")
+        metaworld_loop.run_episode(task, 0, 1000, None, settings, 5, 2, 4, "val")
     episode = metaworld_loop.run_episode(task, 0, 1000, None, settings, 5, 2, 4, "dev", training)
     assert episode["placement"] == dev and episode["split"] == "dev"
 
@@ -112,3 +112,14 @@ def test_the_closed_loop_refuses_a_training_placement(toy_data, tmp_path):
             dst.addfile(member, io.BytesIO(data))
     with pytest.raises(SystemExit, match="record no placement"):
         metaworld_loop.training_placements(old)
+
+
+def test_the_overfit_split_replays_the_training_placements(toy_data):
+    """split "train" at the builder's seed is the overfit check: the closed loop's episode i is the data set's
+    training episode i of the task (the same placement), and the refusal is not applied to it."""
+    built = shard_placements(toy_data)
+    seed = json.loads((toy_data / "build.json").read_text())["seed"]
+    for (split, task), episodes in built.items():
+        if split == "train":
+            assert placements_of(seed, task, metaworld_loop.OVERFIT_SPLIT, len(episodes)) == [
+                episodes[i] for i in sorted(episodes)]

@@ -4,6 +4,12 @@ no_affordance ablation through Stage I and Stage II, and compare them with simpl
     python tools/bench_policy.py --out runs/bench-policy            # the benchmark (about 50 minutes on 2 idle cores)
     python tools/bench_policy.py --out /tmp/bp --preset tiny        # the same pipeline in about a minute (tests)
     python tools/bench_policy.py --out runs/bench-policy --only eval --world-steps 10 --action-steps 10
+    python tools/bench_policy.py --split test    # the chosen setting on test, once;  --overfit: does it learn?
+
+``--overfit`` trains the full model on 2 episodes per task (8 over the 4 tasks) and replays exactly those
+placements in closed loop (the ``train`` split at the builder's seed): the report's last line says what share
+of the scripted expert's successes the policy reached, against a target of 90%. Below it the training path
+has a defect; no lever is worth measuring before it is found.
 
 Every stage reuses the project's tools and resumes where it stopped (rerun the same command):
 
@@ -53,12 +59,10 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
    files and the baselines' open loop.
 
 The stages, baselines, metrics and report are awam_dist/eval/'s; this file is their command line. Writes
-``OUT/report.json`` (the keys of issue 13; MSE on normalised actions of held-out clips; rates in [0, 1] with their
-95% Wilson intervals, ``success_ci``; ``paired``: the exact McNemar test of the full model against every other
-policy on the same episodes; ``closest_cm``: the mean closest approach of the gripper to the task's point, overall
-and per task), ``OUT/bench.png`` (success per task and policy, beside the MSE and afd panels) and prints one table.
-One training seed (``--seed``) per run; a second seed is a second run (``--seed 1``, another ``--out``; a copy of
-``OUT/data`` skips the build).
+``OUT/report.json`` (MSE on normalised actions of held-out clips; rates with 95% Wilson intervals, ``success_ci``;
+``paired``: the exact McNemar test of the full model against every other policy on the same episodes;
+``closest_cm``: the gripper's mean closest approach to the task's point), ``OUT/bench.png`` and one table. One
+training seed (``--seed``) per run; a second seed is another run (``--seed 1``, another ``--out``).
 """
 
 from __future__ import annotations
@@ -71,14 +75,13 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 from awam_dist.eval.benchmark import run  # noqa: E402
-from awam_dist.eval.benchmark_runs import PRESETS, TASKS, TEST_EPISODES, VARIANTS  # noqa: E402
-from awam_dist.eval.jobs import REPO  # noqa: E402
+from awam_dist.eval.benchmark_runs import PRESETS, TASKS, VARIANTS, split_settings  # noqa: E402
 from awam_dist.eval.report import table  # noqa: E402
 
 
 def parse(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--out", type=Path, default=REPO / "runs" / "bench-policy")
+    p.add_argument("--out", type=Path)
     p.add_argument("--preset", choices=sorted(PRESETS), default="bench")
     p.add_argument("--only", choices=("data", "train", "eval", "ridges", "open-loop"),
                    help="run one stage (the earlier ones must be done). ridges: score the ridge policies' closed "
@@ -96,6 +99,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--eval-seed", type=int, default=1000, help="closed-loop placements (the builder uses 0)")
     p.add_argument("--split", choices=("dev", "test"), default="dev",
                    help="closed-loop placements: dev chooses every setting; test reports, run once per number")
+    p.add_argument("--overfit", action="store_true",
+                   help="the overfit check: train on 2 episodes per task (--episodes) and replay exactly those "
+                   "placements in closed loop (default --out runs/bench-overfit, --variants full)")
     p.add_argument("--execute", type=int, default=4, help="actions of each chunk executed before asking again")
     p.add_argument("--max-frames", type=int, help="frames per closed-loop episode (default 60)")
     p.add_argument("--world-steps", type=int, help="fewer sampler steps than the paper's 35 (documented option)")
@@ -103,7 +109,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--refine-steps", type=int)
     p.add_argument("--action-noise", type=float, help="std of the chunk's starting noise (default: the config's "
                    "sampler.action_noise; 0: the deterministic flow, a documented option)")
-    p.add_argument("--variants", default=",".join(VARIANTS),
+    p.add_argument("--variants",
                    help=f"comma-separated of {','.join(VARIANTS)} (one variant: a lever study; default both)")
     p.add_argument("--jobs", type=int, help="processes at a time (default 2: the cores of this machine)")
     p.add_argument("--threads", type=int, help="threads per training process (default jobs // variants). The count "
@@ -111,11 +117,9 @@ def parse(argv=None) -> argparse.Namespace:
                    "compared with a run of both variants needs the same --threads (1 at the defaults)")
     p.add_argument("overrides", nargs="*", help="dotted.key=value overrides for both stages and variants")
     args = p.parse_args(argv)
-    if args.split == "test":  # the reported number: at least TEST_EPISODES per task, whatever the preset
-        if args.eval_episodes is not None and args.eval_episodes < TEST_EPISODES:
-            p.error(f"--split test scores at least {TEST_EPISODES} episodes per task (got --eval-episodes "
-                    f"{args.eval_episodes})")
-        args.eval_episodes = args.eval_episodes or TEST_EPISODES
+    problem = split_settings(args)
+    if problem:
+        p.error(problem)
     preset = PRESETS[args.preset]
     for key, value in preset.items():
         if key != "overrides" and getattr(args, key, None) is None:

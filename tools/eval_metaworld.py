@@ -30,7 +30,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 from awam_dist.data.sources.metaworld import task_spec  # noqa: E402
-from awam_dist.eval.metaworld_loop import EVAL_SPLITS, evaluate_client, find_build  # noqa: E402
+from awam_dist.eval.metaworld_loop import EVAL_SPLITS, OVERFIT_SPLIT, evaluate_client, find_build  # noqa: E402
 from awam_dist.eval.report import episodes_table  # noqa: E402
 from awam_dist.infer.client import PolicyClient  # noqa: E402
 from awam_dist.infer.sampler import add_sampler_arguments, sampler_overrides  # noqa: E402
@@ -43,8 +43,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--episodes", type=int, default=5, help="episodes per task")
     p.add_argument("--out", required=True, type=Path, help="JSON report")
     p.add_argument("--seed", type=int, default=1000, help="placement and reset seeds of the episodes")
-    p.add_argument("--split", choices=EVAL_SPLITS, default="dev",
-                   help="dev: choose settings here; test: report, once per number")
+    p.add_argument("--split", choices=(*EVAL_SPLITS, OVERFIT_SPLIT), default="dev",
+                   help="dev: choose settings here; test: report, once per number; train: the overfit check, which "
+                   "replays the training placements (with the builder's --seed)")
     p.add_argument("--server", help="an already running policy server's URL (default: start one here)")
     p.add_argument("--data", type=Path, help="the training data set (its build.json fixes steps per frame and camera; "
                    "default: found from the checkpoint's data.stats)")

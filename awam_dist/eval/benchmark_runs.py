@@ -46,6 +46,27 @@ PRESETS = {
 }
 
 
+def split_settings(args: argparse.Namespace) -> str | None:
+    """The command line's split settings, before the preset fills the rest; a usage problem, or None. ``--overfit``
+    replays the training placements (the ``train`` split at the builder's seed 0, every training episode, 2 per
+    task by default) on the full model; ``--split test`` scores at least TEST_EPISODES episodes per task."""
+    if args.overfit:
+        if args.split != "dev":
+            return "--overfit replays the training placements; it takes no --split"
+        args.split, args.eval_seed = "train", 0
+        args.episodes = args.episodes or 2
+        args.eval_episodes = args.episodes
+        args.out = args.out or REPO / "runs" / "bench-overfit"
+        args.variants = args.variants or "full"
+    args.out = args.out or REPO / "runs" / "bench-policy"
+    args.variants = args.variants or ",".join(VARIANTS)
+    if args.split == "test":
+        if args.eval_episodes is not None and args.eval_episodes < TEST_EPISODES:
+            return f"--split test scores at least {TEST_EPISODES} episodes per task (got {args.eval_episodes})"
+        args.eval_episodes = args.eval_episodes or TEST_EPISODES
+    return None
+
+
 # ----------------------------------------------------------------------------------------------------- data
 
 def build_args(args: argparse.Namespace) -> list[str]:

@@ -6,7 +6,8 @@ Per task and episode i, the placement and reset seed come from ``episode_seeds(s
 ``dev`` split chooses every setting, the ``test`` split reports it, and neither shares a placement with the data
 set's training or held-out episodes (awam_dist/data/sources/metaworld.py ``placement``). Given the training
 placements (:func:`training_placements`, read from the data set's shards), an episode on one of them is refused
-(:class:`PlacementInTraining`). Control follows
+(:class:`PlacementInTraining`). The ``train`` split is the overfit check's: it replays the training episodes'
+placements on purpose (at the builder's seed). Control follows
 the data set's recording (awam_dist/data/sources/metaworld.py, as its builder recorded it in ``build.json``): one
 action per frame, held for ``steps_per_frame`` simulator steps; the data set's ``robot_camera`` renders each
 frame at the model's image size; the policy sees the last ``history`` frames (frame 0 repeated before the start,
@@ -49,6 +50,7 @@ def metaworld_action(action7: np.ndarray) -> np.ndarray:
 
 
 EVAL_SPLITS = ("dev", "test")
+OVERFIT_SPLIT = "train"  # the overfit check replays the training placements (no refusal: that is its point)
 
 
 class PlacementInTraining(ValueError):
@@ -75,8 +77,9 @@ def run_episode(task: str, index: int, seed: int, act, settings: RecordSettings,
                 execute: int, split: str = "dev", training: set[str] | frozenset = frozenset()) -> dict:
     """One episode of ``split``; ``act(frames, instruction, state)`` gives a chunk (policy) or None (the scripted
     expert). Raises PlacementInTraining when its placement is in ``training``."""
-    if split not in EVAL_SPLITS:
-        raise ValueError(f"closed-loop episodes come from the {' or '.join(EVAL_SPLITS)} split, not {split!r}")
+    if split not in (*EVAL_SPLITS, OVERFIT_SPLIT):
+        raise ValueError(f"closed-loop episodes come from the {' or '.join(EVAL_SPLITS)} split (or, for the overfit "
+                         f"check, {OVERFIT_SPLIT}), not {split!r}")
     bench, variant, reset_seed, pick = episode_seeds(seed, task, index, split)
     spec = task_spec(task)
     instruction = spec.instructions[pick % len(spec.instructions)]
@@ -187,7 +190,8 @@ def evaluate_client(client, url: str, tasks: list[str], episodes: int, seed: int
     one of its training placements is refused."""
     history, settings = observation_settings(client.metadata, url)
     settings = recorded_settings(settings, build)
-    training = training_placements(Path(build).parent) if build is not None else frozenset()
+    training = (training_placements(Path(build).parent) if build is not None and split != OVERFIT_SPLIT
+                else frozenset())
     report = {"policy": client.metadata.get("model"), "build": build and str(build), "seed": seed, "split": split,
               "episodes_per_task": episodes, "execute": execute, "max_frames": max_frames,
               "steps_per_frame": settings.steps_per_frame, "camera": settings.robot_camera,

@@ -12,9 +12,11 @@ import numpy as np
 
 from awam_dist.eval.baselines import RIDGES
 from awam_dist.eval.benchmark_runs import VARIANTS, training_threads
+from awam_dist.eval.metaworld_loop import OVERFIT_SPLIT
 from awam_dist.eval.metrics import mcnemar_exact, paired_outcomes, success_interval
 
 ALPHA = 0.05  # a comparison is reported as a difference only below this p
+OVERFIT_TARGET = 0.9  # the overfit check: the trained policy solves this share of the expert's training episodes
 
 
 def rate(row: dict) -> float:
@@ -105,7 +107,19 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
                      "overrides": args.overrides,
                      "clips": {k: len(v) for k, v in ol.get("clips", {}).items()}},
     })
+    if args.split == OVERFIT_SPLIT:  # the overfit check: the training placements replayed
+        mine, expert = cl["full"]["overall"]["policy"]["successes"], scripted["overall"]["scripted"]["successes"]
+        report["overfit"] = {"full": mine, "scripted": expert, "episodes": cl["full"]["overall"]["policy"]["episodes"],
+                             "ratio": mine / expert if expert else None, "target": OVERFIT_TARGET}
     return report
+
+
+def overfit_line(check: dict) -> str:
+    ratio = "-" if check["ratio"] is None else f"{check['ratio']:.0%}"
+    reached = check["ratio"] is not None and check["ratio"] >= check["target"]
+    return (f"overfit check (training placements replayed): full solved {check['full']} of {check['episodes']} "
+            f"episodes, the scripted expert {check['scripted']}: {ratio} of the expert's successes, target "
+            f"{check['target']:.0%}: {'reached' if reached else 'NOT reached (a defect in the training path?)'}")
 
 
 def table(report: dict) -> str:
@@ -144,6 +158,8 @@ def table(report: dict) -> str:
                      ", ".join(f"{t} {f(by_task.get(t), '{:.1f}')} / {f(mean_field.get(t), '{:.1f}')} "
                                f"({frames.get(t, 0)})" for t in tasks))
     lines += [verdict("full", other, test) for other, test in report.get("paired", {}).items()]
+    if "overfit" in report:
+        lines.append(overfit_line(report["overfit"]))
     return "\n".join(lines)
 
 
