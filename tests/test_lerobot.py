@@ -546,6 +546,8 @@ def test_a_failed_build_never_blocks_a_corrected_rerun_and_force_starts_over(v21
     assert json.loads((out / "build.json").read_text())["affordance_key"] == POINT
     with pytest.raises(SettingsChanged, match="affordance_key.*--force"):
         build_main(base)
+    with pytest.raises(SystemExit):  # parts would remove each other's work
+        build_main([*base, "--force", "--part", "0/2"])
     plain = build_main([*base, "--force"])
     assert plain["samples"]["robot"] == first["samples"]["robot"] and "affordance_key" not in json.loads(
         (out / "build.json").read_text())

@@ -91,12 +91,12 @@ def finished_units(out: Path) -> list[Path]:
 
 def clear_build(out: Path) -> None:
     """Remove a build's files from OUT (module docstring), and nothing else."""
-    for name in BUILD_FILES:
+    for name in BUILD_FILES:  # parts of one build may clear at once: what another removed is gone already
         path = Path(out) / name
         if path.is_dir():
-            shutil.rmtree(path)
-        elif path.exists():
-            path.unlink()
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
     for tmp in Path(out).glob("encoders.tmp-*"):
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -206,14 +206,17 @@ def add_encoder_arguments(parser) -> None:
 
 
 def finish_encoder_arguments(parser, args, configs: Path) -> None:
-    """After parsing: ``--config`` defaults to ``configs``' stage1_paper.yaml (stage1_toy.yaml with ``--toy``), and
-    ``--part`` becomes (i, n) or a usage error."""
+    """After parsing: ``--config`` defaults to ``configs``' stage1_paper.yaml (stage1_toy.yaml with ``--toy``),
+    ``--part`` becomes (i, n) or a usage error, and ``--force`` with ``--part`` is refused (parts would remove each
+    other's work)."""
     if args.config is None:
         args.config = Path(configs) / ("stage1_toy.yaml" if args.toy else "stage1_paper.yaml")
     try:
         args.part = parse_part(args.part)
     except ValueError as exc:
         parser.error(str(exc))
+    if getattr(args, "force", False) and args.part is not None:
+        parser.error("--force starts the whole build over: run it once without --part, then the parts")
 
 
 def shape_settings(cfg) -> dict:
