@@ -111,7 +111,8 @@ def ridge_closed_loop(args: argparse.Namespace, ridge: Ridge, name: str = "ridge
     settings = metaworld_loop.recorded_settings(
         RecordSettings(height=cfg.model.image_height, width=cfg.model.image_width), args.out / "data" / "build.json")
     encoders = FrozenEncoders.load(args.out / "data" / "encoders", cfg.model) if ridge.history else None
-    training = metaworld_loop.training_placements(args.out / "data")
+    training = (frozenset() if args.split == metaworld_loop.OVERFIT_SPLIT  # the overfit check replays them
+                else metaworld_loop.training_placements(args.out / "data"))
     rows, episodes = {}, []
     bar = tqdm(total=len(args.tasks) * args.eval_episodes, desc=f"closed loop {name}", unit="ep")
     for task in args.tasks:
