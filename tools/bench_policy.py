@@ -75,7 +75,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 from awam_dist.eval.benchmark import run  # noqa: E402
-from awam_dist.eval.benchmark_runs import PRESETS, TASKS, VARIANTS, split_settings  # noqa: E402
+from awam_dist.eval.benchmark_runs import PRESETS, TASKS, VARIANTS, split_settings, split_suffix  # noqa: E402
 from awam_dist.eval.report import table  # noqa: E402
 
 
@@ -140,7 +140,7 @@ def main(argv=None) -> dict | None:
     report = run(args)
     if report is not None:
         print(table(report))
-        suffix = "" if args.split == "dev" else f"-{args.split}"
+        suffix = split_suffix(args.split)
         print(f"wrote {args.out / f'report{suffix}.json'} and {args.out / f'bench{suffix}.png'} "
               f"({report['seconds'] / 60:.1f} min{'' if args.only is None else ', this stage only'})")
     return report

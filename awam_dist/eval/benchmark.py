@@ -23,7 +23,8 @@ from awam_dist.data.sources.metaworld import RecordSettings
 from awam_dist.data.stats import Normalizer, resolve_stats
 from awam_dist.eval import metaworld_loop
 from awam_dist.eval.baselines import RIDGES, Ridge, mean_fields, task_means
-from awam_dist.eval.benchmark_runs import STAGE1, build_data, eval_jobs, task_result, train, written_after_checkpoint
+from awam_dist.eval.benchmark_runs import (STAGE1, build_data, eval_jobs, split_suffix, task_result, train,
+                                          written_after_checkpoint)
 from awam_dist.eval.jobs import run_graph
 from awam_dist.eval.open_loop import baselines_open_loop, policy_open_loop
 from awam_dist.eval.report import make_report, plot
@@ -111,8 +112,7 @@ def ridge_closed_loop(args: argparse.Namespace, ridge: Ridge, name: str = "ridge
     settings = metaworld_loop.recorded_settings(
         RecordSettings(height=cfg.model.image_height, width=cfg.model.image_width), args.out / "data" / "build.json")
     encoders = FrozenEncoders.load(args.out / "data" / "encoders", cfg.model) if ridge.history else None
-    training = (frozenset() if args.split == metaworld_loop.OVERFIT_SPLIT  # the overfit check replays them
-                else metaworld_loop.training_placements(args.out / "data"))
+    training = metaworld_loop.refused_placements(args.out / "data", args.split)
     rows, episodes = {}, []
     bar = tqdm(total=len(args.tasks) * args.eval_episodes, desc=f"closed loop {name}", unit="ep")
     for task in args.tasks:
@@ -164,14 +164,14 @@ def closed_loop(args: argparse.Namespace, ridges: dict[str, Ridge]) -> dict:
     OUT/VARIANT/eval.json, and the ridge policies'."""
     todo = {name: job for v in args.variants for name, job in eval_jobs(args, v).items()}
     print(f"closed loop: {len(args.variants)} policies x {len(args.tasks)} tasks x {args.eval_episodes} episodes "
-          f"({args.split} split, seeds from {args.eval_seed}; {len(args.variants) * len(args.tasks) - len(todo)} of the policy-task runs "
+          f"({args.split} split, seeds from {args.eval_seed}; {len(args.variants) * len(args.tasks) - len(todo)} of "
+          "the policy-task runs "
           f"already scored); logs in {args.out / 'logs'}")
     run_graph(todo, slots=args.jobs)
     out = {}
     for v in args.variants:
         out[v] = metaworld_loop.merge_reports([json.loads(task_result(args, v, t).read_text()) for t in args.tasks])
-        merged = "eval.json" if args.split == "dev" else f"eval-{args.split}.json"
-        write_text_atomically(args.out / v / merged, json.dumps(out[v], indent=1))
+        write_text_atomically(args.out / v / f"eval{split_suffix(args.split)}.json", json.dumps(out[v], indent=1))
     return {**out, **scored_ridges(args, ridges)}
 
 
@@ -198,7 +198,7 @@ def evaluate(args: argparse.Namespace, start: float) -> dict:
     ol["clips"] = clips
     cl = closed_loop(args, ridges)
     report = make_report(args, ol, cl, time.perf_counter() - start)
-    suffix = "" if args.split == "dev" else f"-{args.split}"
+    suffix = split_suffix(args.split)
     (args.out / f"report{suffix}.json").write_text(json.dumps(report, indent=1))
     plot(report, args.out / f"bench{suffix}.png")
     return report

@@ -46,6 +46,11 @@ PRESETS = {
 }
 
 
+def split_suffix(split: str) -> str:
+    """What a split's results add to their file names: nothing for dev, ``-test`` (``-train``) otherwise."""
+    return "" if split == "dev" else f"-{split}"
+
+
 def split_settings(args: argparse.Namespace) -> str | None:
     """The command line's split settings, before the preset fills the rest; a usage problem, or None. ``--overfit``
     replays the training placements (the ``train`` split at the builder's seed 0, every training episode, 2 per
@@ -239,7 +244,7 @@ def side_command(args: argparse.Namespace, step: str, variant: str | None = None
 def task_result(args: argparse.Namespace, variant: str, task: str) -> Path:
     """Where the variant's closed loop on one task of ``args.split`` lands (OUT/VARIANT/eval.json merges dev's,
     OUT/VARIANT/eval-test.json test's)."""
-    return args.out / variant / ("eval" if args.split == "dev" else f"eval-{args.split}") / f"{task}.json"
+    return args.out / variant / f"eval{split_suffix(args.split)}" / f"{task}.json"
 
 
 def eval_command(args: argparse.Namespace, variant: str, task: str) -> list[str]:

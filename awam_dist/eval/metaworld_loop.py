@@ -73,6 +73,12 @@ def training_placements(data: Path) -> set[str]:
     return found
 
 
+def refused_placements(data: Path | None, split: str) -> set[str] | frozenset:
+    """The placements a closed loop of ``split`` must not score: the training ones of the data set at ``data``, none
+    without one or for the overfit check (which replays them on purpose)."""
+    return training_placements(data) if data is not None and split != OVERFIT_SPLIT else frozenset()
+
+
 def run_episode(task: str, index: int, seed: int, act, settings: RecordSettings, history: int, max_frames: int,
                 execute: int, split: str = "dev", training: set[str] | frozenset = frozenset()) -> dict:
     """One episode of ``split``; ``act(frames, instruction, state)`` gives a chunk (policy) or None (the scripted
@@ -190,8 +196,7 @@ def evaluate_client(client, url: str, tasks: list[str], episodes: int, seed: int
     one of its training placements is refused."""
     history, settings = observation_settings(client.metadata, url)
     settings = recorded_settings(settings, build)
-    training = (training_placements(Path(build).parent) if build is not None and split != OVERFIT_SPLIT
-                else frozenset())
+    training = refused_placements(Path(build).parent if build is not None else None, split)
     report = {"policy": client.metadata.get("model"), "build": build and str(build), "seed": seed, "split": split,
               "episodes_per_task": episodes, "execute": execute, "max_frames": max_frames,
               "steps_per_frame": settings.steps_per_frame, "camera": settings.robot_camera,
