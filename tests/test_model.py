@@ -330,9 +330,9 @@ def test_codec_latent_scale_centres_on_the_empty_code_and_decodes_the_same():
         torch.testing.assert_close(codec.decode(latent), plain.decode(plain.encode(fields)), atol=1e-5, rtol=0)
     state = AffordanceWAM(toy_config().model).state_dict()
     state["codec.measured_scale"] = torch.tensor(0.25)
-    from awam_dist.infer.policy import _model
+    from awam_dist.infer.policy import model_from_params
 
-    served = _model(toy_config(), state, "cpu")  # how a policy loads exported weights
+    served = model_from_params(toy_config(), state, "cpu")  # how a policy loads exported weights
     assert float(served.codec.latent_scale()) == 0.25
     with pytest.raises(ConfigError, match="latent_scale"):
         toy_config("model.codec.latent_scale=0")

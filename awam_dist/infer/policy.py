@@ -15,7 +15,9 @@ covering several data sets need ``dataset`` (the name whose units the actions co
 time, so 5 frames give exactly the 2 history latent slots that the training clips' first 5
 frames gave), the instruction with the text encoder (once per instruction string: its features and the
 model's text keys/values are kept for later calls), normalises the state, runs
-:func:`awam_dist.infer.sampler.generate` and returns the de-normalised chunk. The model runs in
+:func:`awam_dist.infer.sampler.generate` and returns the de-normalised chunk. Where the statistics of the served data
+set carry its layout (data/layout.py: a source whose vectors the builder selected or converted), the state comes in
+and the actions go out in that robot's own layout, and the padded state dimensions are zero, as in training. The model runs in
 BF16 on a GPU and fp32 on the CPU, and so do the frozen encoders.
 """
 
@@ -33,6 +35,7 @@ from safetensors.torch import load_file
 
 from awam_dist.config import Config, load_config
 from awam_dist.data.encoders import RANDOM_MARK, FrozenEncoders, find_encoders
+from awam_dist.data.layout import RobotLayout
 from awam_dist.data.shard_format import iter_shard
 from awam_dist.data.specs import DataSourceError, SourceSpec
 from awam_dist.data.stats import Normalizer, StatsError, load_stats
@@ -126,6 +129,8 @@ class Policy:
         self.dataset = dataset
         self.action_scale = ActionScale(*moments["action"])
         self.state_mean, self.state_std = moments["state"]
+        entry = stats.get(dataset, {}).get("layout") if dataset is not None else None
+        self.layout = RobotLayout.from_json(entry) if entry else None  # the robot's own vectors (data/layout.py)
         self.info = dict(info or {})
         self.control_hz = (control_hz or {}).get(dataset)
         # The instruction's umT5 features on the device in the model's dtype, one tensor per string (the same
@@ -150,8 +155,10 @@ class Policy:
         return {
             "policy": "AffordanceWAM",
             "frames_shape": [m.history_frames, m.image_height, m.image_width, 3],
-            "state_dim": m.action.state_dim,
-            "action_shape": [m.action.chunk, m.action.action_dim],
+            "state_dim": self.state_dim,
+            "action_shape": [m.action.chunk, self.action_dim],
+            "layout": None if self.layout is None else {"state": self.layout.state.describe(),
+                                                        "action": self.layout.action.describe()},
             "control_hz": self.control_hz,
             "request": {"frames": "uint8 [P, H, W, 3], the last P observed frames, oldest first",
                         "state": "float32 [state_dim], in the data set's units",
@@ -165,6 +172,16 @@ class Policy:
                       "device": str(self.device)},
         }
 
+    @property
+    def state_dim(self) -> int:
+        """The state the robot sends: its own layout's width (the data set's layout), else the model's."""
+        return self.layout.state.source_dim if self.layout else self.cfg.model.action.state_dim
+
+    @property
+    def action_dim(self) -> int:
+        """The action the robot gets back: its own layout's width, else the model's."""
+        return self.layout.action.source_dim if self.layout else self.cfg.model.action.action_dim
+
     def check(self, frames: np.ndarray, state: np.ndarray) -> None:
         m = self.cfg.model
         want = (m.history_frames, m.image_height, m.image_width, 3)
@@ -172,8 +189,8 @@ class Policy:
             got = f"{frames.dtype} {list(frames.shape)}" if isinstance(frames, np.ndarray) else type(frames).__name__
             raise ValueError(f"frames must be uint8 {list(want)} (the last {m.history_frames} observed frames, "
                              f"oldest first), got {got}")
-        if not isinstance(state, np.ndarray) or state.shape != (m.action.state_dim,) or not np.isfinite(state).all():
-            raise ValueError(f"state must be a finite float array of shape [{m.action.state_dim}]")
+        if not isinstance(state, np.ndarray) or state.shape != (self.state_dim,) or not np.isfinite(state).all():
+            raise ValueError(f"state must be a finite float array of shape [{self.state_dim}]")
 
     @torch.inference_mode()
     def generate(self, frames: np.ndarray, instruction: str, state: np.ndarray, seed: int | None = None) -> Generation:
@@ -183,15 +200,24 @@ class Policy:
             raise ValueError("instruction must be a non-empty string")
         history = torch.from_numpy(self.encoders.encode_video(frames[None]).astype(np.float32)).to(self.device)
         text = self.instruction(instruction)
-        normalised = (torch.as_tensor(state, dtype=torch.float32) - self.state_mean) / self.state_std
+        normalised = (torch.as_tensor(self.model_state(state)) - self.state_mean) / self.state_std
+        if self.layout is not None:  # padded dimensions are zero at the input, as in training (data/stats.py)
+            normalised = normalised * torch.tensor(self.layout.state.valid, dtype=torch.float32)
         generator = torch.Generator(self.device).manual_seed(int(seed) if seed is not None else 0)
         return generate(self.model, history, text, None, normalised[None].to(self.device), self.sampler, generator,
                         text_cache=self.text_cache)
 
+    def model_state(self, state: np.ndarray) -> np.ndarray:
+        """The robot's state in the model's layout, float32 (the data set's layout applied, if it has one)."""
+        state = np.asarray(state, dtype=np.float32)
+        return state if self.layout is None else self.layout.state.apply(state)
+
     def act(self, frames: np.ndarray, instruction: str, state: np.ndarray, seed: int | None = None) -> np.ndarray:
-        """The de-normalised action chunk float32 [T_A, d_A] for frames uint8 [P, H, W, 3] and state [d_s]."""
+        """The de-normalised action chunk float32 [T_A, d_A] for frames uint8 [P, H, W, 3] and state [d_s], both
+        vectors in the robot's own layout where the data set has one (:attr:`state_dim`, :attr:`action_dim`)."""
         out = self.generate(frames, instruction, state, seed)
-        return self.action_scale(out.action[0]).cpu().numpy().astype(np.float32)
+        chunk = self.action_scale(out.action[0]).cpu().numpy().astype(np.float32)
+        return chunk if self.layout is None else self.layout.action.invert(chunk)
 
 
 def load_policy(checkpoint: str | Path, encoders: str | Path | None = None, device: str = "cpu",
@@ -202,7 +228,7 @@ def load_policy(checkpoint: str | Path, encoders: str | Path | None = None, devi
     if is_bundle(checkpoint):
         return _bundle_policy(Bundle.open(checkpoint), encoders, device, stats, dataset, sampler)
     cfg, params = read_checkpoint(checkpoint)
-    model = _model(cfg, params, device)
+    model = model_from_params(cfg, params, device)
     directory = Path(encoders) if encoders else encoders_of(cfg)
     if directory is None or not (directory / "tokenizer").is_dir():
         raise ValueError(f"no frozen encoders found for {checkpoint} (looked at {directory}); pass the encoders/ "
@@ -225,7 +251,8 @@ def encoder_dtype(device: str | torch.device) -> torch.dtype:
     return torch.bfloat16 if torch.device(device).type == "cuda" else torch.float32
 
 
-def _model(cfg: Config, params: dict[str, torch.Tensor], device: str) -> AffordanceWAM:
+def model_from_params(cfg: Config, params: dict[str, torch.Tensor], device: str = "cpu") -> AffordanceWAM:
+    """The model of ``cfg`` with ``params`` on ``device``: BF16 on a GPU, fp32 on the CPU (no encoders, no statistics)."""
     model = AffordanceWAM(cfg.model)
     model.load_state_dict(params)
     dtype = torch.bfloat16 if torch.device(device).type == "cuda" else torch.float32
@@ -236,7 +263,7 @@ def _bundle_policy(bundle: Bundle, encoders: str | Path | None, device: str, sta
                    dataset: str | None, sampler: SamplerConfig | None) -> Policy:
     """A policy from the bundle's files alone (encoders too large to copy: found under ``encoders``, checked)."""
     cfg = bundle.cfg
-    model = _model(cfg, bundle.weights(), device)
+    model = model_from_params(cfg, bundle.weights(), device)
     paths = bundle.encoder_paths(encoders)
     frozen = FrozenEncoders.from_pretrained(cfg.model, paths["vae"], paths["text_encoder"], paths["tokenizer"], device,
                                             encoder_dtype(device), random=bundle.random_encoders)
