@@ -231,7 +231,10 @@ def test_v21_episodes_resampled_resized_padded(v21):
         state, action = ramps(e, n)
         assert ep.kind == "robot" and ep.annotations is None and ep.fps == 10.0
         assert ep.dataset == "toyset" and ep.embodiment == "toy_arm" and ep.instruction == TASKS[V21_TASKS[e]]
-        assert ep.meta == {"lerobot_episode": e, "source_fps": 20.0, "frame_step": 2, "camera": TOP}
+        layout = ep.meta.pop("layout")
+        assert ep.meta == {"lerobot_episode": e, "source_fps": 20.0, "frame_step": 2, "camera": TOP,
+                           "state_valid": [True] * 6 + [False], "action_valid": [True] * 7}
+        assert layout["state"] == {"spec": None, "source_dim": 6, "model_dim": 7, "names": [f"s{i}" for i in range(6)]}
         assert ep.frames.shape == ((n + 1) // 2, M.image_height, M.image_width, 3)
         expected = resize_frames(make_frames(n, e)[::2], M.image_height, M.image_width)
         assert_frames_match(ep.frames, expected, TOLERANCE)
@@ -341,7 +344,7 @@ def test_malformed_datasets_give_clear_errors(v21, tmp_path):
     with pytest.raises(LeRobotFormatError, match="is not a LeRobot data set"):
         LeRobotDataset(tmp_path / "nothing")
     small = toy_config("model.action.state_dim=5").model
-    with pytest.raises(LeRobotFormatError, match="6 dimensions, more than the model's 5"):
+    with pytest.raises(LeRobotFormatError, match=r"has 6 dimensions \(s0, .*s5\), more than the model's 5"):
         next(episodes(v21, small))
     short = tmp_path / "short"
     shutil.copytree(v21, short)
@@ -575,7 +578,8 @@ def test_the_metadata_is_checked_before_any_work_and_check_prints_the_plan(v21_p
     assert all(p.startswith(f"{v21_points}: ") and str(v21_points) not in p[len(str(v21_points)) + 2:]
                for p in problems)  # each names the data set once
     assert any("no camera 'side'" in p for p in problems)
-    assert any("'observation.state' has 6 dimensions, more than the model's 4" in p for p in problems)
+    assert any("state 'observation.state': the source has 6 dimensions (s0, s1, s2, s3, s4, s5), more than the "
+               "model's 4: choose the ones to keep" in p for p in problems)
     assert any("'action' is float32 [7]" in p and "multiple of 3" in p for p in problems)
     proc = subprocess.run([sys.executable, str(Path(__file__).parents[1] / "tools" / "build_lerobot.py"), *bad],
                           capture_output=True, text=True, timeout=120)
@@ -588,7 +592,9 @@ def test_the_metadata_is_checked_before_any_work_and_check_prints_the_plan(v21_p
     assert printed.splitlines() == plan and not out.exists()
     assert f"camera {TOP} (video, {H} x {W}) -> {M.image_height} x {M.image_width} (stretch)" in plan
     assert "frames: every 2 row(s) from row 0 -> 10 fps (asked 10)" in plan
-    assert f"state: observation.state [6] {[f's{i}' for i in range(6)]} -> model state dims 0-5, zeros in 6" in plan
+    at = plan.index(f"state: observation.state [6] {[f's{i}' for i in range(6)]} -> model state [7], layout 'identity':")
+    assert plan[at + 1:at + 8] == [f"  model {i} <- s{i}" for i in range(6)] + [
+        "  model 6: padding (no loss on actions, zero state)"]
     assert M.action.state_dim == 7
     assert f"affordance: {POINT}, 1 interaction point(s) per frame -> afd/heat fields" in plan
     assert plan[-1].endswith("shards: 1 of up to 4 episodes")

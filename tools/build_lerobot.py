@@ -3,7 +3,8 @@
     awam-build-lerobot --root DIR --out DIR --vae DIR --text-encoder DIR [--tokenizer DIR]
         [--config configs/stage1_paper.yaml] [--camera NAME] [--fps 10] [--clips-per-episode 3]
         [--episodes-per-shard 4] [--dataset NAME] [--embodiment NAME] [--fit stretch|crop]
-        [--state-key observation.state] [--action-key action] [--affordance FEATURE] [--device cuda] [--part i/n]
+        [--state-key observation.state] [--action-key action] [--state LAYOUT] [--action LAYOUT]
+        [--affordance FEATURE] [--device cuda] [--part i/n]
         [--check] [--force]
     awam-build-lerobot --toy --root DIR --out DIR      # toy shapes (configs/stage1_toy.yaml), tiny random encoders
 
@@ -11,6 +12,13 @@ Without ``--toy`` the builder needs real encoders and a config with real shapes 
 configs/stage1_paper.yaml) and stops with an error saying what to pass otherwise; ``--toy``
 switches the default config to configs/stage1_toy.yaml and allows tiny random encoders (seed
 ``--seed``). ``--part i/n`` builds every n-th unit (data/build.py): n such runs give one build's files.
+
+**Layouts.** ``--state`` and ``--action`` choose and convert the source's dimensions into the model's vectors
+(names from info.json, indices, ``A:B`` slices, ``euler(...)``, ``quat(...)``, ``gripper(ITEM,CLOSED,OPEN)``;
+awam_dist/data/layout.py), e.g. ``--state x,y,z,euler(qx,qy,qz,qw),gripper`` for an 8-D state with a quaternion,
+or ``--state 0:7`` for the first arm of a two-arm set. What the layout leaves is padding: no action loss there,
+zero state; the layout travels in meta.json and stats.json, and a policy built from the data answers in the
+source's own layout.
 
 **Checked first.** Before any encoder is built or frame read, what ``meta/info.json`` declares is checked
 against the build (the version, fps, feature specs, camera, state/action/interaction-point features and
@@ -72,6 +80,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--fit", choices=FITS, default="stretch", help="resize the whole frame or a centred crop")
     parser.add_argument("--state-key", default="observation.state")
     parser.add_argument("--action-key", default="action")
+    parser.add_argument("--state", metavar="LAYOUT", help="the state's layout: names, indices or A:B slices, with "
+                        "euler(...)/quat(...)/gripper(ITEM,CLOSED,OPEN), in model order (awam_dist/data/layout.py; "
+                        "default: the identity, zero-padded)")
+    parser.add_argument("--action", metavar="LAYOUT", help="the action's layout, as --state")
     parser.add_argument("--affordance", metavar="FEATURE", help="per-frame interaction points (x, y, visible) "
                         "in source pixels, e.g. written by a simulator from object state (default: no afd/heat)")
     parser.add_argument("--check", action="store_true", help="check the metadata and print the plan; build nothing")
@@ -91,12 +103,13 @@ def main(argv: list[str] | None = None) -> dict:
     model = cfg.model
     check_real_build(args, model)
     data = LeRobotDataset(args.root)
-    problems = check_dataset(data, model, args.camera, args.state_key, args.action_key, args.affordance)
+    problems = check_dataset(data, model, args.camera, args.state_key, args.action_key, args.affordance, args.state,
+                             args.action)
     if problems:
         raise BuildRefused([f"{args.root}: {p}" for p in problems])
     if args.check:
         plan = build_plan(data, model, args.camera, args.fps, args.fit, args.state_key, args.action_key,
-                          args.affordance, args.clips_per_episode, args.episodes_per_shard)
+                          args.affordance, args.clips_per_episode, args.episodes_per_shard, args.state, args.action)
         print("\n".join(plan))
         return {"plan": plan}
     camera = data.camera_key(args.camera)
@@ -109,6 +122,7 @@ def main(argv: list[str] | None = None) -> dict:
         "clips_per_episode": args.clips_per_episode, "episodes_per_shard": args.episodes_per_shard,
         "dataset": dataset, "embodiment": embodiment, "seed": args.seed, "fit": args.fit,
         "state_key": args.state_key, "action_key": args.action_key,
+        **({"state_layout": args.state} if args.state else {}), **({"action_layout": args.action} if args.action else {}),
         **({"affordance_key": args.affordance} if args.affordance else {}),
         "vae": args.vae, "text_encoder": args.text_encoder, "tokenizer": args.tokenizer, **shape_settings(cfg),
     }
@@ -124,7 +138,7 @@ def main(argv: list[str] | None = None) -> dict:
     def unit_episodes(unit: Unit):
         for episode in episodes(data, model, camera, args.fps, dataset, embodiment, indices=unit.work,
                                 fit=args.fit, state_key=args.state_key, action_key=args.action_key,
-                                affordance_key=args.affordance):
+                                affordance_key=args.affordance, state=args.state, action=args.action):
             yield episode, spread_currents(len(episode.frames), model, args.clips_per_episode)
 
     report = build(out, units, unit_episodes, maker, settings, desc=f"lerobot {dataset}", part=args.part)

@@ -17,7 +17,9 @@ bool ``has_<name>`` [B] says which rows are real. Where the batch has fields, ``
 as annotated where it has fields) and ``afd_weight`` [B] (float: 1 where the clip has at least one
 annotated frame, else 0) are derived from them: the model's afd, heat and reconstruction losses weigh
 each sample by ``afd_weight`` (docs/data.md#interaction-annotations), so a clip without a valid
-interaction annotation, or without fields at all, trains no affordance stream.
+interaction annotation, or without fields at all, trains no affordance stream. Where a sample's layout pads
+the action (meta ``action_valid``, data/layout.py), ``action_valid`` [B, d_A] (float, 0 on padding) lets the action
+loss ignore those dimensions.
 
 :class:`DeviceCopy` issues the copy to the device at once (``non_blocking``; on CUDA on a side
 stream, so the next micro-batch moves while the current one computes) and :meth:`DeviceCopy.take`
@@ -79,7 +81,18 @@ def collate_host(samples: list[dict]) -> dict:
     if "afd" in batch:
         batch["afd_valid"] = afd_valid(samples, batch["afd"].shape[1])
         batch["afd_weight"] = batch["afd_valid"].any(dim=1).float()
+    if "action" in batch and any("action_valid" in (s.get("meta") or {}) for s in samples):
+        batch["action_valid"] = action_valid(samples, batch["action"].shape[-1])
     return batch
+
+
+def action_valid(samples: list[dict], dims: int) -> torch.Tensor:
+    """[B, d_A] float: 1 on the action dimensions a sample's layout fills, 0 on its padding (a sample whose meta does
+    not say: every dimension)."""
+    rows = [(s.get("meta") or {}).get("action_valid") or [True] * dims for s in samples]
+    if any(len(r) != dims for r in rows):
+        raise ValueError(f"a sample's meta action_valid does not have the action's {dims} entries")
+    return torch.tensor(rows, dtype=torch.float32)
 
 
 def afd_valid(samples: list[dict], frames: int) -> torch.Tensor:

@@ -300,17 +300,24 @@ def build(out: str | Path, units: list[Unit], episodes: Callable[[Unit], Iterabl
 
 
 def robot_stats(shards: list[Path]) -> dict[str, dict]:
-    """Per-data-set statistics of the raw state/action members of robot shards (data set from meta.json)."""
+    """Per-data-set statistics of the raw state/action members of robot shards (data set from meta.json), with the
+    data set's layout (meta.json ``layout``) where its builder mapped the source's vectors."""
     state: dict[str, list] = {}
     action: dict[str, list] = {}
+    layouts: dict[str, dict | None] = {}
     for shard in shards:
         for _, key, members, error in iter_shard(str(shard)):
             if error or not members or not {"meta.json", "state.npy", "action.npy"} <= members.keys():
                 raise ValueError(f"robot shard {shard}: sample {key} is incomplete ({error or 'members missing'})")
-            dataset = json.loads(members["meta.json"])["dataset"]
+            meta = json.loads(members["meta.json"])
+            dataset = meta["dataset"]
+            if layouts.setdefault(dataset, meta.get("layout")) != meta.get("layout"):
+                raise ValueError(f"robot shard {shard}: sample {key} of data set '{dataset}' has another state/action "
+                                 "layout than the data set's other samples; build each layout as its own data set")
             state.setdefault(dataset, []).append(np.load(io.BytesIO(members["state.npy"]), allow_pickle=False))
             action.setdefault(dataset, []).append(np.load(io.BytesIO(members["action.npy"]), allow_pickle=False))
-    return {name: compute_stats(np.stack(action[name]), np.stack(state[name])) for name in sorted(state)}
+    return {name: {**compute_stats(np.stack(action[name]), np.stack(state[name])),
+                   **({"layout": layouts[name]} if layouts[name] else {})} for name in sorted(state)}
 
 
 def write_report(out: Path, units: list[Unit]) -> dict:

@@ -2,8 +2,10 @@
 
 **Statistics** (:func:`write_stats` / :func:`load_stats`): one JSON file beside a data set's
 shards, ``{"normalization": "mean_std", "datasets": {name: {"action": {"mean": [d_A],
-"std": [d_A]}, "state": {"mean": [d_s], "std": [d_s]}, "count": n}}}``, per dimension
-(the action's statistics pool all chunk steps). A robot sample is normalised on load as
+"std": [d_A]}, "state": {"mean": [d_s], "std": [d_s]}, "count": n, "layout": {...}}}}``, per dimension
+(the action's statistics pool all chunk steps; ``layout``, where the builder mapped the source's vectors into the
+model's, is that mapping: data/layout.py). A padded state dimension (``state_valid`` False in the sample's meta) is
+zero after normalisation. A robot sample is normalised on load as
 ``(x - mean) / std`` with the entry named by its ``meta.json`` ``dataset``; a std below
 1e-6 (a constant dimension) is replaced by 1, so that dimension is only centred. Without
 statistics, action and state are used as stored (builders may store normalised values).
@@ -49,6 +51,8 @@ def write_stats(path: str | Path, stats: Mapping[str, Mapping]) -> None:
                                       "std": [float(v) for v in entry[part]["std"]]} for part in ("action", "state")}
         if "count" in entry:
             datasets[str(name)]["count"] = int(entry["count"])
+        if entry.get("layout"):  # the source's state/action layout (data/layout.py): the policy serves it
+            datasets[str(name)]["layout"] = entry["layout"]
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     write_text_atomically(path, json.dumps({"normalization": STATS_FORMAT, "datasets": datasets}, indent=1))
 
@@ -111,6 +115,10 @@ class Normalizer:
         for part, (mean, std) in self.moments(sample["meta"]["dataset"]).items():
             if part in sample:
                 sample[part] = (sample[part] - mean) / std
+        valid = sample["meta"].get("state_valid")
+        if valid is not None and "state" in sample:  # padded state dimensions are masked at the input
+            sample["state"] = torch.where(torch.tensor(valid, dtype=torch.bool), sample["state"],
+                                          torch.zeros_like(sample["state"]))
         return sample
 
 

@@ -287,6 +287,12 @@ class AffordanceWAM(nn.Module):
             tau = repeat_samples(sync_with, r)
         return tau, noise
 
+    def action_mask(self, batch: dict) -> torch.Tensor | None:
+        """[B * R, 1, d_A] of the batch's 'action_valid' (data/batches.py: 0 on the action dimensions a sample's
+        layout pads, which then train nothing), repeated for the R action draws per clip; None: every dimension."""
+        valid = batch.get("action_valid")
+        return None if valid is None else repeat_samples(valid, self.cfg.loss.action_samples)[:, None, :]
+
     @staticmethod
     def weights(batch: dict) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """(every term's per-sample weight, the afd/heat/reconstruction terms' one) [B] of a batch, None: 1.
@@ -304,8 +310,9 @@ class AffordanceWAM(nn.Module):
 
         batch: 'rgb' [B, C, history+future slots, h, w] clean latents; 'afd' fields
         [B, T, H, W] in [0, 1]; 'heat' [B, C, future slots, h, w]; 'text' [B, L, text_dim];
-        optional 'text_mask' [B, L]; robot batches add 'action' [B, T_A, d_A] and 'state'; optional per-sample
-        weights 'sample_weight' and 'afd_weight' [B] (:meth:`weights`).
+        optional 'text_mask' [B, L]; robot batches add 'action' [B, T_A, d_A] and 'state', optionally
+        'action_valid' [B, d_A] (:meth:`action_mask`); optional per-sample weights 'sample_weight' and 'afd_weight'
+        [B] (:meth:`weights`).
         ``action_path`` is 'joint' or 'fixed' (fixed-World: World at tau = 0 on
         ``condition_world``, default the clean targets, detached if ``detach_fixed_world``;
         ``condition='predicted'`` makes it the model's own :meth:`predict_world` of
@@ -366,7 +373,8 @@ class AffordanceWAM(nn.Module):
             total = total + weights.rec * terms["loss_rec"]
         if robot:
             terms["loss_action"] = flow.flow_loss(pred["action"], flow.velocity_target(clean_action, action_noise),
-                                                  repeat_samples(weight, cfg.loss.action_samples))
+                                                  repeat_samples(weight, cfg.loss.action_samples),
+                                                  self.action_mask(batch))
             lam = weights.action if lambda_action is None else lambda_action
             total = total + lam * terms["loss_action"]
         return {"loss": total, **terms}
@@ -441,7 +449,8 @@ class AffordanceWAM(nn.Module):
         action_noise = action_noise.to(action.dtype)
         pred = self.action_velocity(reads, flow.interpolate(action, action_noise, tau_a), tau_a, batch["state"], text,
                                     text_mask)
-        terms["loss_action"] = flow.flow_loss(pred, flow.velocity_target(action, action_noise))
+        terms["loss_action"] = flow.flow_loss(pred, flow.velocity_target(action, action_noise),
+                                              mask=self.action_mask(batch))
         lam = cfg.loss.action if lambda_action is None else lambda_action
         return {"loss": lam * terms["loss_action"], **terms}
 

@@ -46,11 +46,18 @@ def velocity_target(y0: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
     return noise - y0
 
 
-def flow_loss(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+def flow_loss(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None = None,
+              mask: torch.Tensor | None = None) -> torch.Tensor:
     """MSE normalised per entry (mean over every element), in fp32. With ``weight`` [B] (per sample, the first
     dimension): each sample's mean times its weight, averaged over B, so a weight-0 sample adds nothing (no
-    gradient) and weights of one give the plain mean up to rounding."""
+    gradient) and weights of one give the plain mean up to rounding. With ``mask`` (0/1, broadcastable to the error:
+    [B, 1, d] for the action's dimensions that a sample's layout fills) a sample's mean is over its masked-in entries
+    only, so a masked-out entry adds nothing either."""
     error = (pred.float() - target.float()).pow(2)
+    if mask is not None:
+        mask = mask.float().expand_as(error).flatten(1)
+        per_sample = (error.flatten(1) * mask).sum(1) / mask.sum(1).clamp_min(1)
+        return (per_sample if weight is None else per_sample * weight.float()).sum() / error.shape[0]
     if weight is None:
         return error.mean()
     return (error.flatten(1).mean(1) * weight.float()).sum() / error.shape[0]

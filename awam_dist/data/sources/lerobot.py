@@ -43,9 +43,13 @@ are read; nothing is unpickled.
   kept rows. For absolute actions (target positions) this is exact; for **delta actions it is
   approximate**: a kept action is one source step's delta, not the sum over the ``step`` rows
   it now stands for;
-- state/action: ``observation.state`` and ``action`` (overridable), float32; dimensions
-  smaller than the model's ``action.state_dim`` / ``action.action_dim`` are zero-padded at the
-  end (normalisation later only centres the padded, constant dimensions), larger ones raise;
+- state/action: ``observation.state`` and ``action`` (overridable), mapped into the model's ``action.state_dim`` /
+  ``action.action_dim`` vectors by a layout (data/layout.py; ``state``/``action``: selection by info.json's
+  dimension names or by index, Euler/quaternion and gripper-range conversions; default the identity, zero-padded
+  at the end), float32. The layout and its per-dimension validity travel in every clip's meta (``layout``,
+  ``state_valid``, ``action_valid``) and in stats.json: padded action dimensions get no loss, padded state
+  dimensions are zero at the input, and a policy answers in the source's own layout. A source wider than the
+  model without a layout, and joint-space actions without a declared one, are refused with the options;
 - instruction: the task string of the episode's first row (``task_index``), else the first of
   the episode's listed tasks; an episode with several tasks keeps them in ``meta["tasks"]``;
 - name ``<dataset>-ep<episode_index:06d>`` with every character outside ``[A-Za-z0-9_-]`` of the
@@ -86,6 +90,7 @@ from PIL import Image
 
 from awam_dist.config import ModelConfig
 from awam_dist.data.clips import Episode
+from awam_dist.data.layout import LayoutError, RobotLayout, VectorLayout, joint_space
 from awam_dist.data.sampler import ROBOT
 from awam_dist.data.targets import FrameAnnotation
 
@@ -604,17 +609,6 @@ class LeRobotDataset:
         return RawEpisode(episode, rows, frames, states, actions, task, tasks)
 
 
-def pad_dims(array: np.ndarray, dim: int, what: str, source: str) -> np.ndarray:
-    """Zero-pad ``[n, d]`` to ``[n, dim]`` at the end; a ``d`` above ``dim`` is an error naming both."""
-    d = array.shape[1]
-    if d > dim:
-        raise LeRobotFormatError(f"{source}: '{what}' has {d} dimensions, more than the model's {dim}; "
-                                 "choose a model config with a larger dimension or select dimensions first")
-    if d == dim:
-        return array
-    return np.concatenate([array, np.zeros((len(array), dim - d), array.dtype)], axis=1)
-
-
 def source_to_frame(points: np.ndarray, source: tuple[int, int], size: tuple[int, int], fit: str) -> np.ndarray:
     """Pixel-centre (x, y) ``[..., 2]`` in a ``source`` (h, w) frame -> the same points in the ``size`` (h, w) frame
     that :func:`resize_frames` makes of it with ``fit``."""
@@ -658,8 +652,38 @@ def camera_size(data: LeRobotDataset, key: str) -> tuple[int, int]:
     return shape[0], shape[1]
 
 
+def feature_names(data: LeRobotDataset, key: str) -> list[str] | None:
+    """The per-dimension names info.json declares for a vector feature (a list, or a mapping with one list, as some
+    LeRobot writers give), when there is one name per dimension; else None."""
+    names = data.features[key].get("names")
+    if isinstance(names, dict) and len(names) == 1:
+        names = next(iter(names.values()))
+    if isinstance(names, list) and all(isinstance(n, str) for n in names) and len(names) == data.features[key]["shape"][0]:
+        return names
+    return None
+
+
+def robot_layout(data: LeRobotDataset, cfg: ModelConfig, state_key: str, action_key: str, state: str | None = None,
+                 action: str | None = None) -> RobotLayout:
+    """The state and action layouts of a build (data/layout.py: ``state``/``action`` specs, default the identity);
+    LayoutError with the reason and the options when one does not parse or fit, or when the action is joint space and
+    no layout was declared (no declared transform maps joints to the model's end-effector chunk)."""
+    parts = {}
+    for what, key, spec, dim in (("state", state_key, state, cfg.action.state_dim),
+                                 ("action", action_key, action, cfg.action.action_dim)):
+        names = feature_names(data, key)
+        if what == "action" and spec is None and joint_space(names):
+            raise LayoutError(f"the action '{key}' holds joint positions ({', '.join(names)}); no declared transform "
+                              f"maps them to the model's {dim}-D end-effector action (that is the robot's forward "
+                              "kinematics): choose end-effector features (--action-key, --action), or, for a model "
+                              "whose action is this robot's joints, declare it with --action (e.g. --action 0:"
+                              f"{min(dim, len(names))})")
+        parts[what] = VectorLayout.parse(spec, data.features[key]["shape"][0], dim, names, what=f"{what} '{key}'")
+    return RobotLayout(**parts)
+
+
 def check_dataset(data: LeRobotDataset, cfg: ModelConfig, camera: str | None, state_key: str, action_key: str,
-                  affordance_key: str | None = None) -> list[str]:
+                  affordance_key: str | None = None, state: str | None = None, action: str | None = None) -> list[str]:
     """What info.json declares, checked against what a build needs, before any frame or encoder: one line per
     problem (none: the build can run). The version, fps and feature specs were checked when ``data`` opened."""
     problems = []
@@ -671,15 +695,21 @@ def check_dataset(data: LeRobotDataset, cfg: ModelConfig, camera: str | None, st
         problems.append(str(exc).removeprefix(f"{data.root}: "))
     if not data.episode_indices():
         problems.append("no episodes (total_episodes 0)")
-    for what, name, dim in (("state", state_key, cfg.action.state_dim), ("action", action_key, cfg.action.action_dim)):
+    vectors = True
+    for what, name in (("state", state_key), ("action", action_key)):
         spec = data.features.get(name)
         if spec is None:
             problems.append(f"no feature '{name}' for the {what} (--{what}-key; features: {', '.join(data.features)})")
         elif spec["dtype"] not in NUMERIC or len(spec["shape"]) != 1:
             problems.append(f"the {what} feature '{name}' is {spec['dtype']} {spec['shape']}, not a numeric vector")
-        elif spec["shape"][0] > dim:
-            problems.append(f"the {what} feature '{name}' has {spec['shape'][0]} dimensions, more than the model's "
-                            f"{dim} (model.action.{what}_dim): choose a model config with more, or select dimensions")
+        else:
+            continue
+        vectors = False
+    if vectors:
+        try:
+            robot_layout(data, cfg, state_key, action_key, state, action)
+        except LayoutError as exc:
+            problems.append(f"{exc} (--state / --action; model.action.state_dim / action_dim)")
     if affordance_key is not None:
         spec = data.features.get(affordance_key)
         if spec is None:
@@ -692,8 +722,8 @@ def check_dataset(data: LeRobotDataset, cfg: ModelConfig, camera: str | None, st
 
 
 def build_plan(data: LeRobotDataset, cfg: ModelConfig, camera: str | None, fps: float, fit: str, state_key: str,
-               action_key: str, affordance_key: str | None, clips_per_episode: int, episodes_per_shard: int
-               ) -> list[str]:
+               action_key: str, affordance_key: str | None, clips_per_episode: int, episodes_per_shard: int,
+               state: str | None = None, action: str | None = None) -> list[str]:
     """The lines ``awam-build-lerobot --check`` prints: what a build would read and make, from the metadata."""
     key = data.camera_key(camera)
     step = frame_step(data.fps, fps)
@@ -704,12 +734,13 @@ def build_plan(data: LeRobotDataset, cfg: ModelConfig, camera: str | None, fps: 
              f"camera {key} ({data.features[key]['dtype']}, {h} x {w}) -> {cfg.image_height} x {cfg.image_width} "
              f"({fit})",
              f"frames: every {step} row(s) from row 0 -> {data.fps / step:g} fps (asked {fps:g})"]
-    for what, name, dim in (("state", state_key, cfg.action.state_dim), ("action", action_key, cfg.action.action_dim)):
-        d = data.features[name]["shape"][0]
-        names = data.features[name].get("names")
-        named = f" {names}" if isinstance(names, list) and all(isinstance(n, str) for n in names) else ""
-        pad = "" if d >= dim else f", zeros in {d}" if d == dim - 1 else f", zeros in {d}-{dim - 1}"
-        lines.append(f"{what}: {name} [{d}]{named} -> model {what} dims 0-{d - 1}{pad}")
+    layout = robot_layout(data, cfg, state_key, action_key, state, action)
+    for what, name, vector in (("state", state_key, layout.state), ("action", action_key, layout.action)):
+        names = feature_names(data, name)
+        named = f" {names}" if names else ""
+        lines.append(f"{what}: {name} [{vector.source_dim}]{named} -> model {what} [{vector.model_dim}], layout "
+                     f"'{vector.spec or 'identity'}':")
+        lines += [f"  {line}" for line in vector.describe()]
     if affordance_key is None:
         lines.append("affordance: none (clips without afd/heat: has_affordance: false, Stage II)")
     else:
@@ -730,13 +761,15 @@ def frame_step(source_fps: float, fps: float) -> int:
 def episodes(root: str | Path | LeRobotDataset, cfg: ModelConfig, camera: str | None = None, fps: float = 10.0,
              dataset_name: str | None = None, embodiment: str | None = None, *, indices: Iterable[int] | None = None,
              fit: str = "stretch", state_key: str = STATE_KEY, action_key: str = ACTION_KEY,
-             affordance_key: str | None = None) -> Iterator[Episode]:
+             affordance_key: str | None = None, state: str | None = None, action: str | None = None
+             ) -> Iterator[Episode]:
     """Robot episodes at the model's frame size and ``fps`` (choices in the module docstring).
 
     ``dataset_name`` (default: the root directory's name) is the data set named in every sample's
     meta and statistics; ``embodiment`` defaults to info.json's ``robot_type`` (else "unknown");
     ``indices`` restricts the episodes read (default: all, in index order); ``affordance_key`` names
-    the interaction-point feature that annotates the frames (default: none, clips without afd/heat).
+    the interaction-point feature that annotates the frames (default: none, clips without afd/heat); ``state`` and
+    ``action`` are the layouts of :func:`robot_layout` (data/layout.py).
     """
     data = root if isinstance(root, LeRobotDataset) else LeRobotDataset(root)
     dataset_name = dataset_name or data.root.resolve().name
@@ -748,6 +781,10 @@ def episodes(root: str | Path | LeRobotDataset, cfg: ModelConfig, camera: str | 
         log.warning("%s: source fps %g with a step of %d gives %g fps, not the requested %g", data.root, data.fps,
                     step, effective, fps)
     size = (cfg.image_height, cfg.image_width)
+    try:
+        layout = robot_layout(data, cfg, state_key, action_key, state, action)
+    except LayoutError as exc:
+        raise LeRobotFormatError(f"{data.root}: {exc}") from None
     if affordance_key is not None:
         if affordance_key not in data.features:
             raise LeRobotFormatError(f"{data.root}: no feature '{affordance_key}' for the interaction points "
@@ -760,11 +797,11 @@ def episodes(root: str | Path | LeRobotDataset, cfg: ModelConfig, camera: str | 
         if affordance_key is not None:
             values = _matrix(data.table(index, [affordance_key]), affordance_key, data.data_path(index))[raw.rows]
             annotations = interaction_annotations(values, source, size, fit, f"{where}: '{affordance_key}'")
-        meta = {"lerobot_episode": int(index), "source_fps": data.fps, "frame_step": step, "camera": key}
+        meta = {"lerobot_episode": int(index), "source_fps": data.fps, "frame_step": step, "camera": key,
+                "layout": layout.to_json(), "state_valid": layout.state.valid, "action_valid": layout.action.valid}
         if len(raw.tasks) > 1:
             meta["tasks"] = raw.tasks
         yield Episode(name=f"{safe_name(dataset_name)}-ep{index:06d}", kind=ROBOT, frames=raw.frames,
                       instruction=raw.task, fps=effective, dataset=dataset_name, embodiment=embodiment,
-                      states=pad_dims(raw.states, cfg.action.state_dim, state_key, where),
-                      actions=pad_dims(raw.actions, cfg.action.action_dim, action_key, where), meta=meta,
+                      states=layout.state.apply(raw.states), actions=layout.action.apply(raw.actions), meta=meta,
                       annotations=annotations)
