@@ -2,6 +2,7 @@
 no_affordance ablation through Stage I and Stage II, and compare them with simple baselines, open and closed loop.
 
     python tools/bench_policy.py --out runs/bench-policy            # the benchmark (about 50 minutes on 2 idle cores)
+    python tools/bench_policy.py --quick                            # a whole run's smoke check (about 10 minutes)
     python tools/bench_policy.py --out /tmp/bp --preset tiny        # the same pipeline in about a minute (tests)
     python tools/bench_policy.py --out runs/bench-policy --only eval --world-steps 10 --action-steps 10
     python tools/bench_policy.py --split test    # the chosen setting on test, once;  --overfit: does it learn?
@@ -83,6 +84,8 @@ def parse(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--out", type=Path)
     p.add_argument("--preset", choices=sorted(PRESETS), default="bench")
+    p.add_argument("--quick", action="store_true", help="--preset quick: a whole run's smoke check, same code path "
+                   "(about 10 minutes; default --out runs/bench-quick)")
     p.add_argument("--only", choices=("data", "train", "eval", "ridges", "open-loop"),
                    help="run one stage (the earlier ones must be done). ridges: score the ridge policies' closed "
                    "loops; open-loop: score the --variants open loop (what a whole run runs beside its training)")

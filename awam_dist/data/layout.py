@@ -22,7 +22,8 @@ a source no wider than the model. :meth:`VectorLayout.invert` maps a model vecto
 back as 0.
 
 Rotations and their conversions come from scipy's ``Rotation`` (a well-tested implementation of the conventions
-named above) rather than hand-written formulas.
+named above) rather than hand-written formulas; scipy is imported only where a layout converts a rotation (the
+``build`` extra installs it; a policy server needs it only for such a layout).
 """
 
 from __future__ import annotations
@@ -32,7 +33,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 KINDS = {"dim": (1, 1), "euler": (4, 3), "quat": (3, 4), "gripper": (1, 1)}  # kind: (source dims, model dims)
 EULER = "xyz"  # extrinsic x-y-z, radians
@@ -222,6 +222,8 @@ def _convert(item: Item, values: np.ndarray) -> np.ndarray:
     if item.kind == "gripper":
         closed, opened = item.args
         return (values - closed) / (opened - closed)
+    from scipy.spatial.transform import Rotation
+
     flat = values.reshape(-1, values.shape[-1])
     if item.kind == "euler":
         converted = Rotation.from_quat(flat).as_euler(EULER)
@@ -236,6 +238,8 @@ def _unconvert(item: Item, values: np.ndarray) -> np.ndarray:
     if item.kind == "gripper":
         closed, opened = item.args
         return values * (opened - closed) + closed
+    from scipy.spatial.transform import Rotation
+
     flat = values.reshape(-1, values.shape[-1])
     if item.kind == "euler":
         converted = _canonical(Rotation.from_euler(EULER, flat).as_quat())

@@ -36,6 +36,14 @@ PRESETS = {
     # clips per episode: a current frame about every 2nd of those, where closed loop asks every 4th
     "bench": {"episodes": 20, "val_episodes": 2, "frames": 40, "clips_per_episode": 15, "stage1_steps": None,
               "stage2_steps": None, "open_loop_clips": 48, "eval_episodes": 10, "jobs": 2},
+    # a smoke check of a whole run (--quick): the bench's model, data shapes, tasks, variants and code path at a
+    # few episodes and updates, with 10-step samplers (a documented option); about 10 minutes, numbers mean nothing
+    "quick": {"episodes": 2, "val_episodes": 1, "frames": 40, "clips_per_episode": 6, "stage1_steps": 160,
+              "stage2_steps": 40, "open_loop_clips": 16, "eval_episodes": 2, "jobs": 2, "world_steps": 10,
+              "action_steps": 10,
+              "overrides": ["schedule.calibration_steps=40", "schedule.world_warmup_steps=40",
+                            "schedule.p_joint.steps=60", "schedule.p_sync.steps=60",
+                            "schedule.p_predicted_world.steps=60", "log.val_every=40", "checkpoint.every=40"]},
     # the same pipeline at a toy size, for tests: minutes become seconds, numbers mean nothing
     "tiny": {"episodes": 1, "val_episodes": 1, "frames": 20, "clips_per_episode": 2, "stage1_steps": 3,
              "stage2_steps": 2, "open_loop_clips": 2, "eval_episodes": 1, "jobs": 2,
@@ -55,6 +63,10 @@ def split_settings(args: argparse.Namespace) -> str | None:
     """The command line's split settings, before the preset fills the rest; a usage problem, or None. ``--overfit``
     replays the training placements (the ``train`` split at the builder's seed 0, every training episode, 2 per
     task by default) on the full model; ``--split test`` scores at least TEST_EPISODES episodes per task."""
+    if getattr(args, "quick", False):
+        if args.overfit or args.split != "dev" or args.preset != "bench":
+            return "--quick is a dev smoke check of a whole run; it takes no --overfit, --split or --preset"
+        args.preset, args.out = "quick", args.out or REPO / "runs" / "bench-quick"
     if args.overfit:
         if args.split != "dev":
             return "--overfit replays the training placements; it takes no --split"
