@@ -61,12 +61,21 @@ def make_frames(n: int, seed: int, camera: str = TOP) -> np.ndarray:
     return frames
 
 
-def write_video(path: Path, frames: np.ndarray, fps: int) -> None:
+# What the current lerobot release writes by default (its video encoder's defaults): AV1 from SVT-AV1, yuv420p, a
+# keyframe every 2 frames, crf 30; info.json names the codec "av1".
+LEROBOT_AV1 = {"codec": "libsvtav1", "options": {"g": "2", "crf": "30"}}
+
+
+def write_video(path: Path, frames: np.ndarray, fps: int, codec: str | None = None, options: dict | None = None
+                ) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
+    codec = codec or CODEC
+    if options is None:
+        options = {"crf": "8"} if codec == "libx264" else {}
     with av.open(str(path), "w") as container:
-        stream = container.add_stream(CODEC, rate=fps, options={"crf": "8"} if CODEC == "libx264" else {})
+        stream = container.add_stream(codec, rate=fps, options=options)
         stream.width, stream.height, stream.pix_fmt = W, H, "yuv420p"
-        if CODEC != "libx264":
+        if codec == "mpeg4":
             stream.bit_rate = 8_000_000
         for frame in frames:
             for packet in stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")):
@@ -140,13 +149,17 @@ def write_v21(root: Path) -> None:
 V3_LENGTHS, V3_FPS, V3_FILES, V3_TASKS = (30, 26, 24), 10, (0, 0, 1), (1, 0, 1)
 
 
-def write_v30(root: Path) -> None:
+def write_v30(root: Path, codec: str | None = None, options: dict | None = None) -> None:
+    features = base_features(V3_FPS)
+    if codec == LEROBOT_AV1["codec"]:
+        for camera in (TOP, WRIST):
+            features[camera]["info"]["video.codec"] = "av1"
     info = {"codebase_version": "v3.0", "robot_type": "toy_arm", "total_episodes": len(V3_LENGTHS),
             "total_frames": sum(V3_LENGTHS), "total_tasks": 2, "chunks_size": 1000, "data_files_size_in_mb": 100,
             "video_files_size_in_mb": 500, "fps": V3_FPS, "splits": {"train": f"0:{len(V3_LENGTHS)}"},
             "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
             "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
-            "features": base_features(V3_FPS)}
+            "features": features}
     (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
     (root / "meta" / "info.json").write_text(json.dumps(info, indent=4))
     # as pandas writes DataFrame({"task_index": ...}, index=tasks): the unnamed index becomes a column
@@ -176,7 +189,7 @@ def write_v30(root: Path) -> None:
         pq.write_table(pa.concat_tables(tables), path)
         for camera in (TOP, WRIST):
             write_video(root / f"videos/{camera}/chunk-000/file-{file:03d}.mp4", np.concatenate(videos[camera]),
-                        V3_FPS)
+                        V3_FPS, codec, options)
     pq.write_table(pa.Table.from_pylist(rows), root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
 
 
@@ -191,6 +204,18 @@ def v21(tmp_path_factory) -> Path:
 def v30(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("lerobot") / "toyset_v3"
     write_v30(root)
+    return root
+
+
+@pytest.fixture(scope="module")
+def v30_av1(tmp_path_factory) -> Path:
+    """The v3.0 set with its videos written as the current lerobot release writes them (AV1)."""
+    try:
+        av.codec.Codec(LEROBOT_AV1["codec"], "w")
+    except Exception:  # noqa: BLE001 - this FFmpeg lacks SVT-AV1
+        pytest.skip("PyAV has no libsvtav1 encoder")
+    root = tmp_path_factory.mktemp("lerobot") / "toyset_av1"
+    write_v30(root, **LEROBOT_AV1)
     return root
 
 
@@ -244,6 +269,15 @@ def test_v21_episodes_resampled_resized_padded(v21):
     assert crop.fps == 20.0 and crop.meta["frame_step"] == 1 and len(crop.frames) == V21_LENGTHS[1]
     centred = make_frames(V21_LENGTHS[1], 1)[:, :, (W - H) // 2:(W - H) // 2 + H]  # 80 x 80 centre
     assert_frames_match(crop.frames, resize_frames(centred, M.image_height, M.image_width), TOLERANCE)
+
+
+def test_v30_reader_of_the_current_lerobot_release_s_av1_videos(v30_av1):
+    data = LeRobotDataset(v30_av1)
+    with av.open(str(data.video_span(0)[0])) as container:
+        assert container.streams.video[0].codec_context.name in ("libdav1d", "av1", "libaom-av1")
+    for e, n in enumerate(V3_LENGTHS):  # episode 1 starts mid-file, between the 2-frame keyframes
+        assert_frames_match(data.episode(e).frames, make_frames(n, e), tolerance=TOLERANCE)
+    assert_frames_match(data.frames(1, WRIST), make_frames(V3_LENGTHS[1], 1, WRIST), tolerance=TOLERANCE)
 
 
 def test_v30_reader(v30):
