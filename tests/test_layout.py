@@ -29,6 +29,7 @@ M = toy_config().model
 QUAT_STATE = ["x", "y", "z", "qx", "qy", "qz", "qw", "gripper"]
 EEF_ACTION = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "grip"]
 TWO_ARMS = [f"{arm}_{n}" for arm in ("left", "right") for n in EEF_ACTION]
+POINT = "observation.affordance_point"  # (x, y, visible) per frame: the clips get afd/heat (Stage I trains on them)
 
 
 # ------------------------------------------------------------------------------------------------ the layout itself
@@ -80,12 +81,13 @@ def test_a_bad_layout_says_why_and_what_to_use(spec, source_dim, names, message)
 
 def write_dataset(root: Path, state_names: list[str], action_names: list[str], seed: int) -> None:
     """A v2.1 LeRobot data set with one image camera (PNG bytes: no video to encode), 2 episodes of 16 frames at 10 fps,
-    whose state and action vectors are named ``state_names`` / ``action_names`` (quaternions where the names say)."""
+    whose state and action vectors are named ``state_names`` / ``action_names`` (quaternions where the names say), and
+    an interaction-point feature."""
     rng = np.random.default_rng(seed)
     h = w = 32
     n, fps = 16, 10
     image = {"dtype": "image", "shape": [h, w, 3], "names": ["height", "width", "channel"]}
-    vector = {"observation.state": state_names, "action": action_names}
+    vector = {"observation.state": state_names, "action": action_names, POINT: ["x", "y", "visible"]}
     features = {"observation.images.top": image,
                 **{k: {"dtype": "float32", "shape": [len(v)], "names": v} for k, v in vector.items()},
                 **{k: {"dtype": d, "shape": [1], "names": None} for k, d in (
@@ -103,6 +105,8 @@ def write_dataset(root: Path, state_names: list[str], action_names: list[str], s
         columns = {}
         for key, names in vector.items():
             values = rng.normal(size=(n, len(names))).astype(np.float32)
+            if key == POINT:  # an interaction point near the middle, moving right, always visible
+                values = np.stack([12 + np.arange(n) * 0.5, np.full(n, 16.0), np.ones(n)], 1).astype(np.float32)
             for i in [i for i, name in enumerate(names) if name.endswith("qx")]:  # unit quaternions
                 values[:, i:i + 4] = Rotation.random(n, random_state=seed + e).as_quat()
             columns[key] = pa.array(list(values), type=pa.list_(pa.float32(), len(names)))
@@ -125,7 +129,7 @@ def build(root: Path, out: Path, *layout: str) -> dict:
     from tools.build_lerobot import main
 
     return main(["--toy", "--root", str(root), "--out", str(out), "--config", str(TOY), "--fps", "10",
-                 "--clips-per-episode", "2", *layout])
+                 "--clips-per-episode", "2", "--affordance", POINT, *layout])
 
 
 @pytest.fixture(scope="module")
@@ -195,8 +199,7 @@ def test_padded_action_dimensions_train_nothing(two_embodiments):
     two_arms = collate(clips("two", "two_arms", 2), "cpu")
     model = random_model()
     noise = model.draw_noise(2, torch.Generator().manual_seed(0))
-    out = model(two_arms, objective="adaptation", noise=noise, fill_affordance=True,  # LeRobot clips: no afd/heat
-                predicted_world_steps=2)
+    out = model(two_arms, objective="adaptation", noise=noise)
     out["loss_action"].backward()
     head = model.action.head.head
     assert torch.all(head.weight.grad[6] == 0) and head.bias.grad[6] == 0
@@ -204,8 +207,7 @@ def test_padded_action_dimensions_train_nothing(two_embodiments):
 
     model.zero_grad()
     unmasked = {k: v for k, v in two_arms.items() if k != "action_valid"}  # the same clips without their layout
-    model(unmasked, objective="adaptation", noise=noise, fill_affordance=True,
-          predicted_world_steps=2)["loss_action"].backward()
+    model(unmasked, objective="adaptation", noise=noise)["loss_action"].backward()
     assert head.bias.grad[6] != 0  # without the mask the padding would train
 
 
@@ -245,3 +247,47 @@ def test_one_model_serves_each_robot_in_its_own_layout(two_embodiments):
     chunk = two.generate(frames, "push the block", np.ones(14, np.float32)).action[0]
     expected = two.action_scale(chunk).numpy()
     np.testing.assert_allclose(actions[:, [0, 1, 2, 4, 5, 6]], expected[:, :6], atol=1e-5)
+
+
+# ------------------------------------------------------------------------------------------------ a mixed run
+
+@pytest.mark.slow
+def test_a_toy_run_mixes_two_embodiments_and_its_bundle_serves_each_in_its_own_layout(two_embodiments, toy_data,
+                                                                                     tmp_path):
+    from tests.launch import STAGE1_TOY, launch
+    from tools.export import export_bundle
+
+    from awam_dist.infer.policy import load_policy
+
+    stats = [str(two_embodiments[k] / "stats.json") for k in ("quat", "two")]
+    sources = [{"name": "quat_arm", "kind": "robot", "shards": [str(two_embodiments["quat"] / "robot" / "*.tar")]},
+               {"name": "two_arms", "kind": "robot", "shards": [str(two_embodiments["two"] / "robot" / "*.tar")]},
+               {"name": "metaworld_human", "kind": "human", "shards": [str(toy_data / "human" / "*.tar")]}]
+    layer = tmp_path / "mixed.yaml"
+    layer.write_text(json.dumps({"data": {"sources": sources, "validation": [], "holdout": 0.0, "stats": stats}}))
+    run = tmp_path / "run"
+    launch(1, run, "data.source=shards", "train.steps=4", "schedule.calibration_steps=1",
+           "schedule.world_warmup_steps=1", "schedule.lambda_action.steps=1", "checkpoint.every=4", "log.val_every=0",
+           "log.preview_every=0", config=(STAGE1_TOY, layer))
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert any(r.get("loss_action") is not None for r in rows)  # the Action phase ran on both robot sources
+
+    # each source normalised with its own statistics: over a data set's clips, its filled dimensions have mean 0
+    for key, name in (("quat", "quat_arm"), ("two", "two_arms")):
+        spec = [s for s in sources if s["name"] == name]
+        clips = read_samples(spec, "robot", M, 100, stats)
+        actions = torch.stack([c["action"] for c in clips]).flatten(0, 1)
+        filled = torch.tensor(clips[0]["meta"]["action_valid"])
+        np.testing.assert_allclose(actions[:, filled].mean(0).numpy(), 0.0, atol=1e-4)
+        assert torch.all(actions[:, ~filled] == 0)
+
+    bundle = export_bundle(run, tmp_path / "bundle", dtype="fp32")
+    frames = np.zeros((M.history_frames, M.image_height, M.image_width, 3), np.uint8)
+    quat = load_policy(bundle, dataset="quat_arm")
+    state = np.array([0.1, 0.2, 0.3, *Rotation.from_euler("xyz", [0.1, 0.2, 0.3]).as_quat(), 0.5], np.float32)
+    assert quat.metadata()["state_dim"] == 8 and quat.act(frames, "push the block", state).shape == (12, 7)
+    two = load_policy(bundle, dataset="two_arms")
+    assert two.metadata()["state_dim"] == 14 and two.metadata()["action_shape"] == [12, 14]
+    actions = two.act(frames, "push the block", np.ones(14, np.float32))
+    assert actions.shape == (12, 14) and np.all(actions[:, 7:] == 0) and np.all(actions[:, 3] == 0)
+    assert np.all(actions[:, [0, 1, 2, 4, 5, 6]] != 0)
