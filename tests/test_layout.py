@@ -60,6 +60,8 @@ def test_selection_conversions_and_their_inverse():
     assert arm.apply(two).tolist() == [[*range(7), *[0] * 9]]
     assert arm.invert(arm.apply(two)).tolist() == [[*range(7), *[0] * 7]]  # the right arm is not the model's
     assert VectorLayout.parse(None, 5, 7).valid == [True] * 5 + [False] * 2
+    single = VectorLayout.parse("0:6,gripper(6,0,0.08)", 7, 7)  # docs/data.md: a gripper stored in metres
+    assert single.apply(np.array([[1, 2, 3, 4, 5, 6, 0.08], [0, 0, 0, 0, 0, 0, 0.0]]))[:, 6].tolist() == [1.0, 0.0]
 
 
 @pytest.mark.parametrize("spec, source_dim, names, message", [
