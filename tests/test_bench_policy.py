@@ -161,7 +161,7 @@ def test_report_table_and_plot(tmp_path):
           "zero": {"train": 1.0, "val": 1.0}}
     args = argparse.Namespace(tasks=tasks, preset="tiny", episodes=1, val_episodes=1, frames=20, clips_per_episode=2,
                               eval_episodes=2, eval_seed=1000, split="dev", execute=4, max_frames=60, seed=0,
-                              overrides=[], variants=list(runs.VARIANTS), jobs=2, threads=None)
+                              overrides=[], variants=list(runs.DEFAULT_VARIANTS), jobs=2, threads=None)
     report = bench_report.make_report(args, ol, cl, 12.0)
     for key, names in {"full": ["val_mse", "afd_peak_error_px", "success", "tasks"],
                        "no_affordance": ["val_mse", "success", "tasks"], "ridge": ["val_mse", "success"],
@@ -207,7 +207,8 @@ def test_training_commands_give_both_variants_the_same_budget(tmp_path):
     args = bp.parse(["--out", str(tmp_path), "--stage1-steps", "7", "--stage2-steps", "5",
                      "schedule.calibration_steps=3"])
     full, ablated = runs.train_commands(args, "full"), runs.train_commands(args, "no_affordance")
-    assert str(runs.ABLATION) in ablated[0] and str(runs.ABLATION) in ablated[1] and str(runs.ABLATION) not in full[0]
+    layer = str(runs.ABLATIONS / "no_affordance.yaml")
+    assert layer in ablated[0] and layer in ablated[1] and layer not in full[0]
     # the ablation skips the 3 codec-only updates: both train 4 expert updates in Stage I and 5 in Stage II
     assert runs.steps_of(full[0]) == 7 and runs.config_of(full[0]).schedule.calibration_steps == 3
     assert runs.steps_of(ablated[0]) == 4 and runs.config_of(ablated[0]).schedule.calibration_steps == 0
@@ -216,6 +217,15 @@ def test_training_commands_give_both_variants_the_same_budget(tmp_path):
         assert any(a.startswith("run.init_from=") and a.endswith("stage1") for a in cmds[1])
     layers = [c for i, c in enumerate(ablated[1]) if ablated[1][i - 1] == "--config"]
     assert load_config(layers).train.freeze == ["world"]
+    # w/o Human: one robot micro-batch per update, the full run's robot exposure and updates; & Afd: the codec skip too
+    for variant, steps in (("no_human", 7), ("no_human_no_affordance", 4)):
+        stage1, stage2 = runs.train_commands(args, variant)
+        cfg = runs.config_of(stage1)
+        assert cfg.data.robot_fraction == 1.0 and cfg.train.grad_accum == 1 and runs.steps_of(stage1) == steps
+        assert cfg.model.streams.afd == (variant == "no_human") and runs.steps_of(stage2) == 5
+        assert runs.config_of(stage2).model.streams.afd == (variant == "no_human")
+    full_cfg = runs.config_of(full[0])
+    assert full_cfg.data.robot_fraction * full_cfg.train.grad_accum == 1.0  # one robot micro-batch in the full run too
 
 
 def test_a_finished_stage_is_not_launched_again(tmp_path):
@@ -359,3 +369,21 @@ def test_baselines_open_loop_scores_the_trivial_answers_on_each_split():
     # the per-task mean field has each task's peak where every clip of that task has it: no error
     assert out["task_mean"]["afd_peak_error_px"] == 0.0 and out["task_mean"]["afd_frames_tasks"] == {"reach-v3": 33,
                                                                                                       "push-v3": 33}
+
+
+def test_the_human_x_affordance_table_splits_robot_covered_from_human_only_tasks():
+    tasks = ["reach-v3", "push-v3", "button-press-v3"]
+    wins = {"full": (3, 2, 1), "no_human": (3, 1, 0), "no_human_no_affordance": (2, 1, 0), "no_affordance": (1, 1, 1)}
+    cl = {v: {"tasks": {t: {"policy": {"successes": w, "episodes": 4, "rate": w / 4}} for t, w in zip(tasks, counts)}}
+          for v, counts in wins.items()}
+    args = argparse.Namespace(tasks=tasks, human_only_tasks=["button-press-v3"], human_only_episodes=2)
+    table = bench_report.human_table(args, cl)
+    assert [r["variant"] for r in table["rows"]] == ["full", "no_human", "no_human_no_affordance", "no_affordance"]
+    full = table["rows"][0]
+    assert (full["human"], full["affordance"]) == (True, True) and (full["all"]["successes"], full["all"]["episodes"]) == (6, 12)
+    assert full["robot_tasks"]["successes"] == 5 and full["human_only_tasks"]["successes"] == 1
+    assert full["robot_tasks"]["ci"] == metrics.success_interval(5, 8)
+    assert table["rows"][2]["human"] is False and table["rows"][2]["affordance"] is False
+    lines = bench_report.human_table_lines(table)
+    assert lines[3].startswith("| Full | yes | yes | 6/12 (0.50 [") and "| 1/4 (0.25 [" in lines[3]
+    assert lines[5].startswith("| w/o Human & Afd | no | no | 3/12")

@@ -206,3 +206,24 @@ def test_toy_config_trains_on_the_embedded_metaworld_data(toy_data, tmp_path):
     assert len(rows[2]["afd_peak_error_px"]) == CFG.model.future_slots
     assert list((tmp_path / "wandb").glob("offline-run-*")), "W&B (offline) wrote no run"
     assert (toy_data / "robot").is_dir() and json.loads((toy_data / "report.json").read_text())["samples"]["robot"] > 0
+
+
+def test_human_only_tasks_and_episodes_give_no_robot_clips(tmp_path):
+    """--human-only-tasks / --human-only-episodes: tasks, and further training placements of the others, that only
+    human clips cover (the benchmark's human x affordance table)."""
+    out = tmp_path / "mw"
+    build_metaworld.main(["--out", str(out), "--toy", "--episodes", "1", "--val-episodes", "0", "--tasks",
+                          "push-v3,reach-v3", "--human-only-tasks", "reach-v3", "--human-only-episodes", "1",
+                          "--clips-per-episode", "1", "--frames", "16"])
+    robot = {meta["episode"]: meta for shard in sorted((out / "robot").glob("*.tar"))
+             for _, meta, _ in raw_samples(shard)}
+    human = {meta["episode"]: meta for shard in sorted((out / "human").glob("*.tar"))
+             for _, meta, _ in raw_samples(shard)}
+    assert {m["task"] for m in robot.values()} == {"push-v3"} and len(robot) == 1  # push's first episode only
+    assert {(m["task"], m["split"]) for m in human.values()} == {("push-v3", "train"), ("reach-v3", "train")}
+    assert len(human) == 4  # push: its robot episode's and one human-only placement; reach: two human-only
+    placements = {m["placement"] for m in human.values()}
+    assert len(placements) == 4 and len(placements - {m["placement"] for m in robot.values()}) == 3
+    with pytest.raises(SystemExit):
+        build_metaworld.main(["--out", str(tmp_path / "x"), "--toy", "--tasks", "push-v3", "--human-only-tasks",
+                              "push-v3"])

@@ -94,6 +94,11 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--val-episodes", type=int, help="held-out episodes per task")
     p.add_argument("--frames", type=int, help="frames recorded per episode (a clip's current frame: 0 to frames - 13)")
     p.add_argument("--clips-per-episode", type=int)
+    p.add_argument("--human-only-tasks", default="", help="comma-separated tasks of --tasks that only human "
+                   "(action-free) clips cover (the human x affordance table: --variants "
+                   "full,no_human,no_human_no_affordance,no_affordance)")
+    p.add_argument("--human-only-episodes", type=int, default=0, help="per robot task, more training placements "
+                   "that only human clips cover")
     p.add_argument("--stage1-steps", type=int, help="Stage I updates (default: configs/stage1_small.yaml)")
     p.add_argument("--stage2-steps", type=int, help="Stage II updates (default: configs/stage2_small.yaml)")
     p.add_argument("--seed", type=int, default=0, help="training seed (run.seed)")
@@ -113,7 +118,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--action-noise", type=float, help="std of the chunk's starting noise (default: the config's "
                    "sampler.action_noise; 0: the deterministic flow, a documented option)")
     p.add_argument("--variants",
-                   help=f"comma-separated of {','.join(VARIANTS)} (one variant: a lever study; default both)")
+                   help=f"comma-separated of {','.join(VARIANTS)} (one variant: a lever study; default "
+                   "full,no_affordance; all four: the human x affordance table)")
     p.add_argument("--jobs", type=int, help="processes at a time (default 2: the cores of this machine)")
     p.add_argument("--threads", type=int, help="threads per training process (default jobs // variants). The count "
                    "changes the rounding, which after a Stage I acts like another seed: a one-variant lever study "
@@ -128,6 +134,9 @@ def parse(argv=None) -> argparse.Namespace:
         if key != "overrides" and getattr(args, key, None) is None:
             setattr(args, key, value)
     args.tasks = [t for t in (args.tasks or ",".join(TASKS)).split(",") if t]
+    args.human_only_tasks = [t for t in args.human_only_tasks.split(",") if t]
+    if set(args.human_only_tasks) - set(args.tasks):
+        p.error(f"--human-only-tasks {','.join(args.human_only_tasks)} must be among --tasks")
     args.variants = [v for v in args.variants.split(",") if v]
     if not args.variants or set(args.variants) - set(VARIANTS):
         p.error(f"--variants {','.join(args.variants)}: choose from {','.join(VARIANTS)}")

@@ -17,7 +17,9 @@ awam_dist/data/sources/metaworld.py for what an episode records. Shapes come fro
 config's model (``--config``, default configs/stage1_paper.yaml, with ``--toy`` the toy run), the
 affordance-target settings from its ``data.targets``. Without ``--toy`` real encoders
 (``--vae``/``--text-encoder``) and real shapes are required; with it, tiny random encoders are
-made and saved in ``OUT/encoders``. ``--part i/n`` builds every n-th unit (awam_dist/data/build.py). Rerunning the same command skips finished shards; the output
+made and saved in ``OUT/encoders``. ``--human-only-tasks`` and ``--human-only-episodes`` make human video matter:
+tasks, and further training placements of the other tasks, that only human (action-free) clips cover (the
+benchmark's human x affordance table, docs/benchmarks.md). ``--part i/n`` builds every n-th unit (awam_dist/data/build.py). Rerunning the same command skips finished shards; the output
 depends only on the arguments (``--device`` aside).
 """
 
@@ -35,6 +37,7 @@ from awam_dist.config import load_config  # noqa: E402
 from awam_dist.data.build import (Unit, add_encoder_arguments, build, check_real_build, check_settings,  # noqa: E402
                                   finish_encoder_arguments, frozen_encoders, shape_settings)
 from awam_dist.data.clips import ClipMaker, spread_currents  # noqa: E402
+from awam_dist.data.sampler import ROBOT  # noqa: E402
 from awam_dist.data.sources.metaworld import DEFAULT_TASKS, RecordSettings, record_episode, task_spec  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -59,6 +62,10 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--steps-per-frame", type=int, default=4, help="simulator steps (80 Hz) per frame")
     p.add_argument("--clips-per-episode", type=int, default=3)
     p.add_argument("--episodes-per-shard", type=int, default=4)
+    p.add_argument("--human-only-tasks", default="", help="comma-separated tasks of --tasks whose episodes give "
+                   "human (action-free) clips only: tasks no robot clip covers")
+    p.add_argument("--human-only-episodes", type=int, default=0, help="per robot task, this many more training "
+                   "episodes (further train-split placements) that give human clips only")
     p.add_argument("--robot-camera", default="corner")
     p.add_argument("--human-camera", default="corner3")
     add_encoder_arguments(p)
@@ -69,6 +76,13 @@ def parse(argv=None) -> argparse.Namespace:
     args.tasks = [t for t in args.tasks.split(",") if t]
     for task in args.tasks:
         task_spec(task)  # unknown task: an error that lists the known ones
+    args.human_only_tasks = [t for t in args.human_only_tasks.split(",") if t]
+    if set(args.human_only_tasks) - set(args.tasks):
+        p.error(f"--human-only-tasks {','.join(args.human_only_tasks)} must be among --tasks {','.join(args.tasks)}")
+    if set(args.human_only_tasks) == set(args.tasks):
+        p.error("--human-only-tasks leaves no task with robot clips")
+    if args.human_only_episodes < 0:
+        p.error("--human-only-episodes must be at least 0")
     if args.episodes < 1 or args.episodes_per_shard < 1:
         p.error("--episodes and --episodes-per-shard must be at least 1")
     finish_encoder_arguments(p, args, REPO / "configs")
@@ -83,6 +97,8 @@ def settings_of(args: argparse.Namespace, cfg) -> dict:
             "seed": args.seed, "frames": args.frames, "steps_per_frame": args.steps_per_frame,
             "clips_per_episode": args.clips_per_episode, "episodes_per_shard": args.episodes_per_shard,
             "robot_camera": args.robot_camera, "human_camera": args.human_camera, "placements": PLACEMENT_SCHEME,
+            **({"human_only_tasks": args.human_only_tasks} if args.human_only_tasks else {}),
+            **({"human_only_episodes": args.human_only_episodes} if args.human_only_episodes else {}),
             "vae": args.vae, "text_encoder": args.text_encoder, "tokenizer": args.tokenizer, **shape_settings(cfg)}
 
 
@@ -102,15 +118,23 @@ def main(argv=None) -> dict:
     currents = spread_currents(args.frames, cfg.model, args.clips_per_episode)
     if not currents:
         raise SystemExit(f"--frames {args.frames} is too short for one clip")
-    per = args.episodes_per_shard
-    units = [Unit(task, block, range(block * per, min(args.episodes, (block + 1) * per)))
-             for task in args.tasks for block in range((args.episodes + per - 1) // per)]
+    per, total = args.episodes_per_shard, args.episodes + args.human_only_episodes
+    units = [Unit(task, block, range(block * per, min(total, (block + 1) * per)))
+             for task in args.tasks for block in range((total + per - 1) // per)]
     # held-out episodes are the val placement split's: placements no training episode has
     units += [Unit(task, 0, range(args.val_episodes), split="val") for task in args.tasks if args.val_episodes]
 
+    def human_only(task: str, index: int, split: str) -> bool:
+        """Episodes whose robot clips are left out: every one of a human-only task; a robot task's training episodes
+        after its first --episodes (further placements of the train split, which only human clips cover)."""
+        return task in args.human_only_tasks or (split == "train" and index >= args.episodes)
+
     def episodes(unit: Unit):
+        split = unit.split or "train"
         for index in unit.work:
-            for episode in record_episode(unit.prefix, index, args.seed, record, unit.split or "train"):
+            for episode in record_episode(unit.prefix, index, args.seed, record, split):
+                if episode.kind == ROBOT and human_only(unit.prefix, index, split):
+                    continue
                 yield episode, currents
 
     with warnings.catch_warnings():  # MetaWorld's policies warn on every episode that they clip to [-1, 1]

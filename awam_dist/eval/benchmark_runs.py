@@ -23,9 +23,19 @@ from awam_dist.infer.sampler import sampler_overrides
 
 PY = sys.executable
 TASKS = ("reach-v3", "push-v3", "drawer-open-v3", "button-press-v3")
-VARIANTS = ("full", "no_affordance")
 STAGE1, STAGE2 = REPO / "configs" / "stage1_small.yaml", REPO / "configs" / "stage2_small.yaml"
-ABLATION = REPO / "configs" / "ablations" / "no_affordance.yaml"
+ABLATIONS = REPO / "configs" / "ablations"
+# Every variant the benchmark trains: its (Stage I, Stage II) ablation layers. The four rows of the paper's human x
+# affordance table (docs/benchmarks.md); the w/o Human layers keep robot exposure and update counts those of the full
+# run (configs/ablations/no_human_data.yaml), and Stage II trains on robot clips alone in every variant.
+VARIANT_LAYERS = {"full": ((), ()),
+                  "no_affordance": ((ABLATIONS / "no_affordance.yaml",), (ABLATIONS / "no_affordance.yaml",)),
+                  "no_human": ((ABLATIONS / "no_human_data.yaml",), ()),
+                  "no_human_no_affordance": ((ABLATIONS / "no_human_no_affordance.yaml",),
+                                             (ABLATIONS / "no_affordance.yaml",))}
+VARIANTS = tuple(VARIANT_LAYERS)
+DEFAULT_VARIANTS = ("full", "no_affordance")
+HUMAN_TABLE = ("full", "no_human", "no_human_no_affordance", "no_affordance")  # the paper's row order
 TOOL = REPO / "tools" / "bench_policy.py"  # the command line, run again for a whole run's side jobs
 
 TEST_EPISODES = 25  # closed-loop episodes per task of the test split, at least (the preset's count is dev's)
@@ -76,7 +86,7 @@ def split_settings(args: argparse.Namespace) -> str | None:
         args.out = args.out or REPO / "runs" / "bench-overfit"
         args.variants = args.variants or "full"
     args.out = args.out or REPO / "runs" / "bench-policy"
-    args.variants = args.variants or ",".join(VARIANTS)
+    args.variants = args.variants or ",".join(DEFAULT_VARIANTS)
     if args.split == "test":
         if args.eval_episodes is not None and args.eval_episodes < TEST_EPISODES:
             return f"--split test scores at least {TEST_EPISODES} episodes per task (got {args.eval_episodes})"
@@ -90,7 +100,9 @@ def build_args(args: argparse.Namespace) -> list[str]:
     return [str(REPO / "tools" / "build_metaworld.py"), "--toy", "--out", str(args.out / "data"),
             "--config", str(STAGE1), "--episodes", str(args.episodes), "--val-episodes", str(args.val_episodes),
             "--tasks", ",".join(args.tasks), "--frames", str(args.frames),
-            "--clips-per-episode", str(args.clips_per_episode), "--episodes-per-shard", "2"]
+            "--clips-per-episode", str(args.clips_per_episode), "--episodes-per-shard", "2",
+            *(["--human-only-tasks", ",".join(args.human_only_tasks)] if args.human_only_tasks else []),
+            *(["--human-only-episodes", str(args.human_only_episodes)] if args.human_only_episodes else [])]
 
 
 def build_commands(args: argparse.Namespace) -> list[tuple[list[str], dict, Path]]:
@@ -101,7 +113,7 @@ def build_commands(args: argparse.Namespace) -> list[tuple[list[str], dict, Path
 
 
 def units_total(args: argparse.Namespace) -> int:
-    per_task = (args.episodes + 1) // 2 + (1 if args.val_episodes else 0)
+    per_task = (args.episodes + args.human_only_episodes + 1) // 2 + (1 if args.val_episodes else 0)
     return per_task * len(args.tasks)
 
 
@@ -144,19 +156,19 @@ def data_layers(args: argparse.Namespace) -> dict[str, Path]:
 def train_commands(args: argparse.Namespace, variant: str) -> list[list[str]]:
     """Stage I then Stage II of one variant, through the project's launchers (single process each)."""
     layers = data_layers(args)
-    ablation = ["--config", str(ABLATION)] if variant == "no_affordance" else []
+    first, second = ([a for layer in stage for a in ("--config", str(layer))] for stage in VARIANT_LAYERS[variant])
     common = [f"run.seed={args.seed}", *args.overrides]
     stage1 = args.out / variant / "stage1"
     stage2 = args.out / variant / "stage2"
     cmd1 = [PY, str(REPO / "launch" / "stage1.py"), "--config", str(STAGE1), "--config", str(layers["stage1"]),
-            *ablation, f"run.dir={stage1}", *common]
+            *first, f"run.dir={stage1}", *common]
     cmd2 = [PY, str(REPO / "launch" / "stage2.py"), "--config", str(STAGE2), "--config", str(layers["stage2"]),
-            *ablation, f"run.dir={stage2}", f"run.init_from={stage1}", *common]
+            *second, f"run.dir={stage2}", f"run.init_from={stage1}", *common]
     if args.stage1_steps:
         cmd1.append(f"train.steps={args.stage1_steps}")
     if args.stage2_steps:
         cmd2.append(f"train.steps={args.stage2_steps}")
-    if variant == "no_affordance":
+    if "no_affordance" in variant:
         # after any override: the ablation has no codec to calibrate, and skips the full model's codec-only
         # updates, so that both train the same World warmup and Action phase (the same expert budget)
         full = config_of(train_commands(args, "full")[0])

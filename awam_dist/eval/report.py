@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from awam_dist.eval.baselines import RIDGES
-from awam_dist.eval.benchmark_runs import VARIANTS, training_threads
+from awam_dist.eval.benchmark_runs import HUMAN_TABLE, VARIANTS, training_threads
 from awam_dist.eval.metaworld_loop import OVERFIT_SPLIT
 from awam_dist.eval.metrics import mcnemar_exact, paired_outcomes, success_interval
 
@@ -104,14 +104,58 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
                      "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed, "split": args.split,
                      "execute": args.execute, "max_frames": args.max_frames, "sampler": scripted.get("sampler"), "training_seeds": [args.seed],
                      "variants": list(args.variants), "training_threads": training_threads(args),
+                     "human_only_tasks": list(getattr(args, "human_only_tasks", [])),
+                     "human_only_episodes": getattr(args, "human_only_episodes", 0),
                      "overrides": args.overrides,
                      "clips": {k: len(v) for k, v in ol.get("clips", {}).items()}},
     })
+    if set(HUMAN_TABLE) <= set(args.variants):
+        report["human_table"] = human_table(args, cl)
     if args.split == OVERFIT_SPLIT:  # the overfit check: the training placements replayed
         mine, expert = cl["full"]["overall"]["policy"]["successes"], scripted["overall"]["scripted"]["successes"]
         report["overfit"] = {"full": mine, "scripted": expert, "episodes": cl["full"]["overall"]["policy"]["episodes"],
                              "ratio": mine / expert if expert else None, "target": OVERFIT_TARGET}
     return report
+
+
+def kind_counts(task_rows: dict, tasks: list[str]) -> dict | None:
+    """Successes over ``tasks`` of a variant's per-task closed-loop rows, with the rate and its Wilson interval."""
+    rows = [task_rows[t]["policy"] for t in tasks if t in task_rows]
+    if not rows:
+        return None
+    wins, n = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
+    return {"successes": wins, "episodes": n, "rate": wins / n if n else None, "ci": success_interval(wins, n)}
+
+
+def human_table(args: argparse.Namespace, cl: dict) -> dict:
+    """The paper's human x affordance table at this scale: the four variants of HUMAN_TABLE in the paper's order,
+    success over every task, over the tasks robot clips cover and over those only human clips cover."""
+    human_only = [t for t in args.tasks if t in getattr(args, "human_only_tasks", [])]
+    robot = [t for t in args.tasks if t not in human_only]
+    rows = []
+    for variant in HUMAN_TABLE:
+        tasks = cl[variant]["tasks"]
+        rows.append({"variant": variant, "human": "no_human" not in variant, "affordance": "no_affordance" not in variant,
+                     "all": kind_counts(tasks, list(args.tasks)), "robot_tasks": kind_counts(tasks, robot),
+                     "human_only_tasks": kind_counts(tasks, human_only)})
+    return {"rows": rows, "robot_tasks": robot, "human_only_tasks": human_only,
+            "human_only_episodes": getattr(args, "human_only_episodes", 0)}
+
+
+def human_table_lines(table: dict) -> list[str]:
+    def cell(c):
+        return "-" if c is None else f"{c['successes']}/{c['episodes']} ({c['rate']:.2f} [{c['ci'][0]:.2f}, {c['ci'][1]:.2f}])"
+
+    names = {"full": "Full", "no_human": "w/o Human", "no_human_no_affordance": "w/o Human & Afd",
+             "no_affordance": "w/o Afd"}
+    lines = [f"human x affordance (paper's Q2 table; robot-covered tasks: {', '.join(table['robot_tasks'])}; "
+             f"only human clips cover: {', '.join(table['human_only_tasks']) or 'none'})",
+             "| | human | afd | all tasks | robot-covered tasks | human-only tasks |", "|---|---|---|---|---|---|"]
+    for row in table["rows"]:
+        lines.append(f"| {names[row['variant']]} | {'yes' if row['human'] else 'no'} | "
+                     f"{'yes' if row['affordance'] else 'no'} | {cell(row['all'])} | {cell(row['robot_tasks'])} | "
+                     f"{cell(row['human_only_tasks'])} |")
+    return lines
 
 
 def overfit_line(check: dict) -> str:
@@ -158,6 +202,8 @@ def table(report: dict) -> str:
                      ", ".join(f"{t} {f(by_task.get(t), '{:.1f}')} / {f(mean_field.get(t), '{:.1f}')} "
                                f"({frames.get(t, 0)})" for t in tasks))
     lines += [verdict("full", other, test) for other, test in report.get("paired", {}).items()]
+    if "human_table" in report:
+        lines += human_table_lines(report["human_table"])
     if "overfit" in report:
         lines.append(overfit_line(report["overfit"]))
     return "\n".join(lines)
