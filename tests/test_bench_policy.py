@@ -115,6 +115,9 @@ def test_baselines_and_peak_errors(tmp_path):
     assert means["push-v3"].shape == (12, 7)
     assert metrics.mse(np.stack([means[metrics.task_of(c)] for c in clips]), baselines.actions(clips)) > 0.5
     fields = baselines.mean_fields(clips, tasks)
+    # a task only human clips cover has no robot clip: no mean chunk and no mean field for it, and no error
+    assert set(baselines.task_means(clips, [*tasks, "button-press-v3"])) == set(tasks)
+    assert set(baselines.mean_fields(clips, [*tasks, "button-press-v3"])) == set(tasks)
     assert peak_distances(fields["push-v3"], clips[1]["afd"].numpy(), clips[1]["meta"]["afd_valid"]) == [0.0] * 11
     shifted = np.roll(clips[1]["afd"].numpy(), 4, axis=2)  # 4 px to the right
     assert peak_distances(shifted, clips[1]["afd"].numpy(), [True] * 12) == [4.0] * 12

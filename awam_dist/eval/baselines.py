@@ -108,15 +108,20 @@ class Ridge:
 
 
 def task_means(samples: list[dict], tasks: list[str]) -> dict[str, np.ndarray]:
+    """The mean training chunk per task that has robot clips (a task only human clips cover has none to average)."""
     y = actions(samples)
-    return {t: y[[task_of(s) == t for s in samples]].mean(axis=0) for t in tasks}
+    return {t: y[[task_of(s) == t for s in samples]].mean(axis=0) for t in tasks
+            if any(task_of(s) == t for s in samples)}
 
 
 def mean_fields(samples: list[dict], tasks: list[str]) -> dict[str, np.ndarray]:
-    """Per task and future frame, the mean training field over clips where that frame has a field."""
+    """Per task and future frame, the mean training field over clips where that frame has a field (tasks without
+    such robot clips have none)."""
     out = {}
     for t in tasks:
         rows = [s for s in samples if task_of(s) == t and "afd" in s]
+        if not rows:
+            continue
         fields = np.stack([s["afd"].numpy() for s in rows])  # [N, T, H, W]
         valid = np.stack([np.asarray(s["meta"].get("afd_valid", [True] * fields.shape[1]), bool) for s in rows])
         weight = valid[..., None, None].astype(np.float64)
