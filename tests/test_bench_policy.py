@@ -331,11 +331,11 @@ def test_end_to_end_tiny(tmp_path):
     assert (sorted(bench_report.rate(r["overall"]) for r in scores.values())
             == sorted(saved[n]["success"] for n in baselines.RIDGES))
     assert (tmp_path / "logs" / "ridges.log").is_file()  # scored beside the training, the report read them
-    for variant in runs.VARIANTS:  # a closed loop per task, merged
+    for variant in runs.DEFAULT_VARIANTS:  # a closed loop per task, merged
         assert sorted(p.name for p in (tmp_path / variant / "eval").iterdir()) == ["reach-v3.json"]
         merged = json.loads((tmp_path / variant / "eval.json").read_text())
         assert bench_report.rate(merged["overall"]["policy"]) == saved[variant]["success"]
-    for variant in runs.VARIANTS:  # each variant's open loop, scored by its own job after its training
+    for variant in runs.DEFAULT_VARIANTS:  # each variant's open loop, scored by its own job after its training
         scored = json.loads((tmp_path / variant / benchmark.OPEN_LOOP).read_text())
         assert scored["row"]["val"] == saved[variant]["val_mse"] and scored["key"]["clips"] == {"train": 2, "val": 2}
         assert scored["key"]["checkpoint"] == "step_00000002" and scored["key"]["sampler"]["world_steps"] == 2
