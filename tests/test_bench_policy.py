@@ -383,7 +383,8 @@ def test_the_human_x_affordance_table_splits_robot_covered_from_human_only_tasks
     table = bench_report.human_table(args, cl)
     assert [r["variant"] for r in table["rows"]] == ["full", "no_human", "no_human_no_affordance", "no_affordance"]
     full = table["rows"][0]
-    assert (full["human"], full["affordance"]) == (True, True) and (full["all"]["successes"], full["all"]["episodes"]) == (6, 12)
+    assert (full["human"], full["affordance"]) == (True, True)
+    assert (full["all"]["successes"], full["all"]["episodes"]) == (6, 12)
     assert full["robot_tasks"]["successes"] == 5 and full["human_only_tasks"]["successes"] == 1
     assert full["robot_tasks"]["ci"] == metrics.success_interval(5, 8)
     assert table["rows"][2]["human"] is False and table["rows"][2]["affordance"] is False

@@ -626,7 +626,8 @@ def test_the_metadata_is_checked_before_any_work_and_check_prints_the_plan(v21_p
     assert printed.splitlines() == plan and not out.exists()
     assert f"camera {TOP} (video, {H} x {W}) -> {M.image_height} x {M.image_width} (stretch)" in plan
     assert "frames: every 2 row(s) from row 0 -> 10 fps (asked 10)" in plan
-    at = plan.index(f"state: observation.state [6] {[f's{i}' for i in range(6)]} -> model state [7], layout 'identity':")
+    names = [f"s{i}" for i in range(6)]
+    at = plan.index(f"state: observation.state [6] {names} -> model state [7], layout 'identity':")
     assert plan[at + 1:at + 8] == [f"  model {i} <- s{i}" for i in range(6)] + [
         "  model 6: padding (no loss on actions, zero state)"]
     assert M.action.state_dim == 7

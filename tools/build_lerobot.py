@@ -122,7 +122,8 @@ def main(argv: list[str] | None = None) -> dict:
         "clips_per_episode": args.clips_per_episode, "episodes_per_shard": args.episodes_per_shard,
         "dataset": dataset, "embodiment": embodiment, "seed": args.seed, "fit": args.fit,
         "state_key": args.state_key, "action_key": args.action_key,
-        **({"state_layout": args.state} if args.state else {}), **({"action_layout": args.action} if args.action else {}),
+        **({"state_layout": args.state} if args.state else {}),
+        **({"action_layout": args.action} if args.action else {}),
         **({"affordance_key": args.affordance} if args.affordance else {}),
         "vae": args.vae, "text_encoder": args.text_encoder, "tokenizer": args.tokenizer, **shape_settings(cfg),
     }

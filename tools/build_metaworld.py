@@ -19,7 +19,8 @@ affordance-target settings from its ``data.targets``. Without ``--toy`` real enc
 (``--vae``/``--text-encoder``) and real shapes are required; with it, tiny random encoders are
 made and saved in ``OUT/encoders``. ``--human-only-tasks`` and ``--human-only-episodes`` make human video matter:
 tasks, and further training placements of the other tasks, that only human (action-free) clips cover (the
-benchmark's human x affordance table, docs/benchmarks.md). ``--part i/n`` builds every n-th unit (awam_dist/data/build.py). Rerunning the same command skips finished shards; the output
+benchmark's human x affordance table, docs/benchmarks.md). ``--part i/n`` builds every n-th unit
+(awam_dist/data/build.py). Rerunning the same command skips finished shards; the output
 depends only on the arguments (``--device`` aside).
 """
 

@@ -6,9 +6,9 @@ diagnosis, docs/benchmarks.md "The overfit check").
 
 ``CHECKPOINT`` is a run directory (its newest complete checkpoint), a checkpoint directory or an export. The clips
 are the robot clips of ``--shards`` (default: the run's own training sources, ``data.sources``), normalised with
-``--stats`` (default: the run's ``data.stats``), ``--clips`` of them spread evenly over the sorted shard order. For each it
-measures the chunk error under the conditions of awam_dist/eval/fit_check.py (the sampler, the chunk on the
-predicted and on the clean World, with and without the sampler's noise) and the denoising error by noise level;
+``--stats`` (default: the run's ``data.stats``), ``--clips`` of them spread evenly over the sorted shard order. For
+each it measures the chunk error under the conditions of awam_dist/eval/fit_check.py (the sampler, the chunk on
+the predicted and on the clean World, with and without the sampler's noise) and the denoising error by noise level;
 ``--probe-steps N`` trains a copy of the Action Expert N more updates on the same clips and measures again. Writes
 OUT/fit_check.json and OUT/fit_check.png and prints a table.
 """

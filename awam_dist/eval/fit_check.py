@@ -172,7 +172,8 @@ def fit_check(model: AffordanceWAM, cfg: SamplerConfig, samples: list[dict], pro
         row["denoising"] = dict(zip(map(str, NOISE_LEVELS), map(float, denoising_errors(m, batches, seed))))
         return row
 
-    report = {"clips": len(samples), "action_variance": float(np.mean([np.square(np.asarray(s["action"])).mean() for s in samples])),
+    zero_chunk = float(np.mean([np.square(np.asarray(s["action"])).mean() for s in samples]))
+    report = {"clips": len(samples), "action_variance": zero_chunk,
               "sampler": {k: getattr(cfg, k) for k in ("world_steps", "action_steps", "action_shift",
                                                        "refine_strength", "refine_steps", "action_noise")},
               "trained": measured(model)}

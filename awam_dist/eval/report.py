@@ -135,7 +135,8 @@ def human_table(args: argparse.Namespace, cl: dict) -> dict:
     rows = []
     for variant in HUMAN_TABLE:
         tasks = cl[variant]["tasks"]
-        rows.append({"variant": variant, "human": "no_human" not in variant, "affordance": "no_affordance" not in variant,
+        rows.append({"variant": variant, "human": "no_human" not in variant,
+                     "affordance": "no_affordance" not in variant,
                      "all": kind_counts(tasks, list(args.tasks)), "robot_tasks": kind_counts(tasks, robot),
                      "human_only_tasks": kind_counts(tasks, human_only)})
     return {"rows": rows, "robot_tasks": robot, "human_only_tasks": human_only,
@@ -144,7 +145,9 @@ def human_table(args: argparse.Namespace, cl: dict) -> dict:
 
 def human_table_lines(table: dict) -> list[str]:
     def cell(c):
-        return "-" if c is None else f"{c['successes']}/{c['episodes']} ({c['rate']:.2f} [{c['ci'][0]:.2f}, {c['ci'][1]:.2f}])"
+        if c is None:
+            return "-"
+        return f"{c['successes']}/{c['episodes']} ({c['rate']:.2f} [{c['ci'][0]:.2f}, {c['ci'][1]:.2f}])"
 
     names = {"full": "Full", "no_human": "w/o Human", "no_human_no_affordance": "w/o Human & Afd",
              "no_affordance": "w/o Afd"}

@@ -17,8 +17,8 @@ frames gave), the instruction with the text encoder (once per instruction string
 model's text keys/values are kept for later calls), normalises the state, runs
 :func:`awam_dist.infer.sampler.generate` and returns the de-normalised chunk. Where the statistics of the served data
 set carry its layout (data/layout.py: a source whose vectors the builder selected or converted), the state comes in
-and the actions go out in that robot's own layout, and the padded state dimensions are zero, as in training. The model runs in
-BF16 on a GPU and fp32 on the CPU, and so do the frozen encoders.
+and the actions go out in that robot's own layout, and the padded state dimensions are zero, as in training. The
+model runs in BF16 on a GPU and fp32 on the CPU, and so do the frozen encoders.
 """
 
 from __future__ import annotations
@@ -252,7 +252,7 @@ def encoder_dtype(device: str | torch.device) -> torch.dtype:
 
 
 def model_from_params(cfg: Config, params: dict[str, torch.Tensor], device: str = "cpu") -> AffordanceWAM:
-    """The model of ``cfg`` with ``params`` on ``device``: BF16 on a GPU, fp32 on the CPU (no encoders, no statistics)."""
+    """The model of ``cfg`` with ``params`` on ``device``: BF16 on a GPU, fp32 on the CPU (no encoders, no stats)."""
     model = AffordanceWAM(cfg.model)
     model.load_state_dict(params)
     dtype = torch.bfloat16 if torch.device(device).type == "cuda" else torch.float32

@@ -658,7 +658,8 @@ def feature_names(data: LeRobotDataset, key: str) -> list[str] | None:
     names = data.features[key].get("names")
     if isinstance(names, dict) and len(names) == 1:
         names = next(iter(names.values()))
-    if isinstance(names, list) and all(isinstance(n, str) for n in names) and len(names) == data.features[key]["shape"][0]:
+    width = data.features[key]["shape"][0]
+    if isinstance(names, list) and all(isinstance(n, str) for n in names) and len(names) == width:
         return names
     return None
 
