@@ -215,6 +215,9 @@ class DataSourceConfig:
     shards: list[str] = MISSING  # glob or {a..b} patterns of tar files
     weight: float = 1.0
     has_affordance: bool = True  # false: robot clips without afd/heat labels (Stage II; the frozen World fills them)
+    # {state: LAYOUT, action: LAYOUT} (awam_dist/data/layout.py): how awam-build-lerobot --config maps this source's
+    # vectors into the model's (its --state/--action override it); the built shards and stats.json record it
+    layout: dict[str, str] = field(default_factory=dict)
 
 
 @dataclass
@@ -616,6 +619,9 @@ def _validate_sources(data: DataConfig) -> None:
         if source.name in ("human", "robot", "all") or "/" in source.name:
             raise ConfigError(f"data.sources[{i}]: the name {source.name!r} would be read as a validation metric's "
                               f"kind or part (val/<part>/<source>/<term>); choose another")
+        if set(source.layout) - {"state", "action"} or (source.layout and source.kind != "robot"):
+            raise ConfigError(f"data.sources[{i}] ({source.name}): layout takes the keys state and action (a robot "
+                              f"source's layouts, docs/data.md#robot-layouts), got {sorted(source.layout)}")
         if not source.has_affordance and not (source.kind == "robot" and data.affordance_optional):
             raise ConfigError(f"data.sources[{i}] ({source.name}): has_affordance: false is for robot sources "
                               "read with data.affordance_optional: true (Stage II)")

@@ -293,3 +293,30 @@ def test_a_toy_run_mixes_two_embodiments_and_its_bundle_serves_each_in_its_own_l
     actions = two.act(frames, "push the block", np.ones(14, np.float32))
     assert actions.shape == (12, 14) and np.all(actions[:, 7:] == 0) and np.all(actions[:, 3] == 0)
     assert np.all(actions[:, [0, 1, 2, 4, 5, 6]] != 0)
+
+
+def test_a_run_config_can_state_each_source_s_layout(two_embodiments, tmp_path):
+    """data.sources[].layout: what the builder applies to the source of that name when --state/--action are not
+    given (so one run config states every source's layout); a layout on a human source or with other keys is
+    refused at config load."""
+    from awam_dist.config import ConfigError, load_config
+
+    layer = tmp_path / "run.yaml"
+    source = {"name": "two_arms", "kind": "robot", "shards": ["unused/*.tar"],
+              "layout": {"state": "0:7", "action": "left_dx,left_dy,left_dz,4:6,left_grip"}}
+    layer.write_text(json.dumps({"defaults": [str(TOY)], "data": {"sources": [source], "robot_fraction": 1.0}}))
+    from tools.build_lerobot import main
+
+    main(["--toy", "--root", str(two_embodiments["base"] / "two_arms"), "--out", str(tmp_path / "out"), "--config",
+          str(layer), "--fps", "10", "--clips-per-episode", "1", "--affordance", POINT])
+    stats = load_stats(tmp_path / "out" / "stats.json")
+    assert stats["two_arms"]["layout"]["action"]["spec"] == source["layout"]["action"]
+    assert stats["two_arms"]["layout"]["state"]["spec"] == "0:7"
+    plan = main(["--toy", "--root", str(two_embodiments["base"] / "two_arms"), "--out", str(tmp_path / "never"),
+                 "--config", str(layer), "--affordance", POINT, "--action", "0:7", "--check"])["plan"]
+    assert any("layout '0:7'" in line and line.startswith("action:") for line in plan)  # the command line wins
+
+    bad = dict(source, layout={"gripper": "6"})
+    layer.write_text(json.dumps({"defaults": [str(TOY)], "data": {"sources": [bad], "robot_fraction": 1.0}}))
+    with pytest.raises(ConfigError, match="layout takes the keys state and action"):
+        load_config(layer)

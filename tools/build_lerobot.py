@@ -16,7 +16,9 @@ switches the default config to configs/stage1_toy.yaml and allows tiny random en
 **Layouts.** ``--state`` and ``--action`` choose and convert the source's dimensions into the model's vectors
 (names from info.json, indices, ``A:B`` slices, ``euler(...)``, ``quat(...)``, ``gripper(ITEM,CLOSED,OPEN)``;
 awam_dist/data/layout.py), e.g. ``--state x,y,z,euler(qx,qy,qz,qw),gripper`` for an 8-D state with a quaternion,
-or ``--state 0:7`` for the first arm of a two-arm set. What the layout leaves is padding: no action loss there,
+or ``--state 0:7`` for the first arm of a two-arm set. Without them, the ``--config``'s ``data.sources`` entry named
+like the data set (``--dataset``) gives them (its ``layout: {state: ..., action: ...}``), so a run config can state
+every source's layout. What the layout leaves is padding: no action loss there,
 zero state; the layout travels in meta.json and stats.json, and a policy built from the data answers in the
 source's own layout.
 
@@ -103,6 +105,9 @@ def main(argv: list[str] | None = None) -> dict:
     model = cfg.model
     check_real_build(args, model)
     data = LeRobotDataset(args.root)
+    dataset = args.dataset or data.root.resolve().name
+    declared = next((dict(s.layout) for s in cfg.data.sources if s.name == dataset), {})
+    args.state, args.action = args.state or declared.get("state"), args.action or declared.get("action")
     problems = check_dataset(data, model, args.camera, args.state_key, args.action_key, args.affordance, args.state,
                              args.action)
     if problems:
@@ -113,7 +118,6 @@ def main(argv: list[str] | None = None) -> dict:
         print("\n".join(plan))
         return {"plan": plan}
     camera = data.camera_key(args.camera)
-    dataset = args.dataset or data.root.resolve().name
     embodiment = args.embodiment or data.robot_type or "unknown"
     indices = data.episode_indices()
     settings = {
