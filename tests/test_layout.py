@@ -73,6 +73,7 @@ def test_selection_conversions_and_their_inverse():
     ("spin(0)", 8, None, "unknown conversion 'spin'"),
     ("0,(1", 8, None, "unbalanced"),
     ("0:8", 8, None, "fills 8 model dimensions, more than the model's 7"),
+    ("x,y,0", 8, QUAT_STATE, r"reads source dimension\(s\) \[0\] twice"),
 ])
 def test_a_bad_layout_says_why_and_what_to_use(spec, source_dim, names, message):
     with pytest.raises(LayoutError, match=message):

@@ -16,7 +16,7 @@ list of items that fill the model's dimensions in order; whatever the items leav
 - ``gripper(ITEM,CLOSED,OPEN)``: one dimension whose value CLOSED means closed and OPEN open, mapped linearly so that
   closed is 0 and open is 1 (either order; values beyond are extrapolated, not clipped).
 
-Items inside ``euler``, ``quat`` and ``gripper`` are names or indices. The empty layout (``None``) is the identity of
+Items inside ``euler``, ``quat`` and ``gripper`` are names or indices; no source dimension may be read twice. The empty layout (``None``) is the identity of
 a source no wider than the model. :meth:`VectorLayout.invert` maps a model vector back to the source's own layout
 (the policy's reply to that robot): every converted item is converted back; source dimensions that no item reads come
 back as 0.
@@ -153,6 +153,11 @@ class VectorLayout:
             items = tuple(Item("dim", (i,)) for i in range(source_dim))
         else:
             items = tuple(i for part in _split(spec) for i in _item(part, names, source_dim, what))
+            read = [s for item in items for s in item.source]
+            if len(read) != len(set(read)):
+                twice = sorted({s for s in read if read.count(s) > 1})
+                raise LayoutError(f"{what}: layout '{spec}' reads source dimension(s) {twice} twice (the policy's "
+                                  "answer in the robot's layout would be ambiguous)")
         width = sum(i.width for i in items)
         if width > model_dim:
             raise LayoutError(f"{what}: layout '{spec}' fills {width} model dimensions, more than the model's "
