@@ -64,6 +64,33 @@ def test_selection_conversions_and_their_inverse():
     assert single.apply(np.array([[1, 2, 3, 4, 5, 6, 0.08], [0, 0, 0, 0, 0, 0, 0.0]]))[:, 6].tolist() == [1.0, 0.0]
 
 
+ABS_STATE = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
+ABS_ACTION = ["target_x", "target_y", "target_z", "target_roll", "target_pitch", "target_yaw", "grip"]
+DELTA = "delta(target_x,x),delta(target_y,y),delta(target_z,z),delta(3:6,3:6),grip"
+
+
+def test_a_delta_action_is_relative_to_the_state_and_comes_back_absolute():
+    layout = VectorLayout.parse(DELTA, 7, 7, ABS_ACTION, what="action", reference_dim=7, reference_names=ABS_STATE)
+    assert layout.deltas == [(i, i) for i in range(6)]
+    state = np.array([0.5, -0.2, 0.9, 0.1, 0.2, 0.3, 1.0])
+    np.testing.assert_allclose(layout.reference(state), [*state[:6], 0.0], atol=1e-6)  # the gripper stays absolute
+    targets = np.array([[0.6, -0.1, 0.8, 0.15, 0.2, 0.25, 0.0], [0.7, 0.0, 0.7, 0.2, 0.2, 0.2, 1.0]])
+    relative = layout.apply(targets) - layout.reference(state)  # what a clip stores (data/clips.py)
+    np.testing.assert_allclose(relative[:, :3], targets[:, :3] - state[:3], atol=1e-6)
+    np.testing.assert_allclose(layout.invert(relative, state), targets, atol=1e-6)
+    with pytest.raises(LayoutError, match="needs the robot's current state"):
+        layout.invert(relative)
+    again = VectorLayout.from_json(json.loads(json.dumps(layout.to_json())))  # as stats.json and bundles carry it
+    assert again == layout
+    assert layout.describe()[0] == "model 0 <- target_x minus x at the clip's current frame (delta)"
+    with pytest.raises(LayoutError, match="pairs 3 action dimension"):
+        VectorLayout.parse("delta(0:3,0:2)", 7, 7, what="action", reference_dim=7)
+    with pytest.raises(LayoutError, match="'w' is neither"):
+        VectorLayout.parse("delta(0,w)", 7, 7, what="action", reference_dim=7, reference_names=ABS_STATE)
+    with pytest.raises(LayoutError, match="is an action item"):
+        VectorLayout.parse("delta(0,0)", 7, 7, what="state")
+
+
 @pytest.mark.parametrize("spec, source_dim, names, message", [
     (None, 8, QUAT_STATE, r"the source has 8 dimensions \(x, y, z, qx, qy, qz, qw, gripper\), more than the model's 7"),
     ("x,y,z,roll", 8, QUAT_STATE, r"'roll' is neither .* \(names: x, y, z, qx, qy, qz, qw, gripper\)"),
@@ -186,6 +213,37 @@ def test_a_check_prints_the_mapping_and_refusals_name_the_options(two_embodiment
     assert not (tmp_path / "joint_out").exists()
 
 
+@pytest.fixture(scope="module")
+def absolute_arm(tmp_path_factory) -> Path:
+    """A single arm whose actions are absolute end-effector targets, built with delta actions (its output folder)."""
+    base = tmp_path_factory.mktemp("absolute")
+    write_dataset(base / "abs_arm", ABS_STATE, ABS_ACTION, seed=4)
+    build(base / "abs_arm", base / "out", "--action", DELTA)
+    return base
+
+
+def test_absolute_end_effector_targets_are_stored_relative_to_each_clip_s_state(absolute_arm):
+    """openpi's delta actions at build time: every step of a clip's chunk minus the state at its current frame; the
+    gripper, not in a delta, stays as recorded."""
+    tmp_path = absolute_arm
+    table = pq.read_table(tmp_path / "abs_arm" / "data/chunk-000/episode_000000.parquet")
+    states = np.asarray(table.column("observation.state").to_pylist(), dtype=np.float64)
+    actions = np.asarray(table.column("action").to_pylist(), dtype=np.float64)
+    samples = read_samples([{"name": "a", "kind": "robot", "shards": str(tmp_path / "out" / "robot" / "*.tar")}],
+                           "robot", M, 4, affordance_optional=True)
+    checked = 0
+    for sample in samples:
+        if sample["meta"]["lerobot_episode"] != 0:
+            continue
+        c, chunk = sample["meta"]["current_frame"], sample["action"].numpy()
+        expected = actions[c:c + M.action.chunk].copy()
+        expected[:, :6] -= states[c, :6]
+        np.testing.assert_allclose(chunk[:len(expected)], expected, atol=1e-5)
+        checked += 1
+    assert checked >= 1
+    assert load_stats(tmp_path / "out" / "stats.json")["abs_arm"]["layout"]["action"]["reference_names"] == ABS_STATE
+
+
 # ------------------------------------------------------------------------------------------------ training
 
 def test_padded_action_dimensions_train_nothing(two_embodiments):
@@ -250,6 +308,24 @@ def test_one_model_serves_each_robot_in_its_own_layout(two_embodiments):
     chunk = two.generate(frames, "push the block", np.ones(14, np.float32)).action[0]
     expected = two.action_scale(chunk).numpy()
     np.testing.assert_allclose(actions[:, [0, 1, 2, 4, 5, 6]], expected[:, :6], atol=1e-5)
+
+
+def test_a_delta_trained_policy_answers_absolute_targets(absolute_arm):
+    """The served chunk of a delta layout is the model's (de-normalised) chunk plus the state the robot sent."""
+    from awam_dist.data.encoders import FrozenEncoders
+    from awam_dist.infer.policy import Policy
+
+    cfg = toy_config("sampler.world_steps=2", "sampler.action_steps=2", "sampler.refine_steps=1")
+    out = absolute_arm / "out"
+    policy = Policy(random_model(), cfg, FrozenEncoders.load(out / "encoders", cfg.model), load_stats(out / "stats.json"),
+                    "abs_arm")
+    frames = np.zeros((M.history_frames, M.image_height, M.image_width, 3), np.uint8)
+    state = np.array([0.5, -0.2, 0.9, 0.1, 0.2, 0.3, 1.0], np.float32)
+    actions = policy.act(frames, "push the block", state)
+    relative = policy.action_scale(policy.generate(frames, "push the block", state).action[0]).numpy()
+    np.testing.assert_allclose(actions[:, :6], relative[:, :6] + state[:6], atol=1e-5)
+    np.testing.assert_allclose(actions[:, 6], relative[:, 6], atol=1e-5)
+    assert "minus x at the clip's current frame (delta)" in policy.metadata()["layout"]["action"][0]
 
 
 # ------------------------------------------------------------------------------------------------ a mixed run

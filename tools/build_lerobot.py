@@ -85,7 +85,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--state", metavar="LAYOUT", help="the state's layout: names, indices or A:B slices, with "
                         "euler(...)/quat(...)/gripper(ITEM,CLOSED,OPEN), in model order (awam_dist/data/layout.py; "
                         "default: the identity, zero-padded)")
-    parser.add_argument("--action", metavar="LAYOUT", help="the action's layout, as --state")
+    parser.add_argument("--action", metavar="LAYOUT", help="the action's layout, as --state, and delta(ITEM,STATE): "
+                        "absolute targets relative to the state at each clip's current frame (openpi's delta actions)")
     parser.add_argument("--affordance", metavar="FEATURE", help="per-frame interaction points (x, y, visible) "
                         "in source pixels, e.g. written by a simulator from object state (default: no afd/heat)")
     parser.add_argument("--check", action="store_true", help="check the metadata and print the plan; build nothing")

@@ -61,7 +61,9 @@ class Episode:
     """One recorded episode at the model's frame size.
 
     frames [N, H, W, 3] uint8; states [N, d_s] and actions [N, d_A] (robot only; actions[n]
-    is taken at frame n); annotations: one per frame with ``time`` = frame index, or None.
+    is taken at frame n); annotations: one per frame with ``time`` = frame index, or None. ``action_reference``
+    [N, d_A] (robot, optional): what a clip's chunk is relative to, taken at its current frame (an action layout's
+    ``delta`` items, data/layout.py: the state there, openpi's delta actions; 0 in the other dimensions).
     ``name`` is unique within a data set and contains no '.' (it prefixes the sample keys). Human video may be
     annotated on some frames only: its annotations are those frames' (``time`` = frame index), the others are
     filled or flagged by data/targets.py. ``camera_motion`` [N - 1]: the image motion in pixels between
@@ -81,6 +83,7 @@ class Episode:
     annotations: list[FrameAnnotation] | None = None
     meta: dict = field(default_factory=dict)
     camera_motion: np.ndarray | None = None
+    action_reference: np.ndarray | None = None
 
     def __post_init__(self):
         if self.kind not in (HUMAN, ROBOT):
@@ -90,7 +93,8 @@ class Episode:
         n = len(self.frames)
         if self.kind == ROBOT and (self.states is None or self.actions is None):
             raise ValueError(f"robot episode {self.name} needs states and actions")
-        for what, array in (("states", self.states), ("actions", self.actions)):
+        for what, array in (("states", self.states), ("actions", self.actions),
+                            ("action references", self.action_reference)):
             if array is not None and len(array) != n:
                 raise ValueError(f"episode {self.name}: {len(array)} {what} for {n} frames")
         if self.kind == ROBOT and self.annotations is not None and len(self.annotations) != n:
@@ -196,6 +200,9 @@ class ClipMaker:
                 sample["frames"] = frames[entry["window"]]
             if episode.kind == ROBOT:
                 sample["state"] = np.asarray(episode.states[c], dtype=np.float32)
-                sample["action"] = np.asarray(episode.actions[c:c + cfg.action.chunk], dtype=np.float32)
+                chunk = np.asarray(episode.actions[c:c + cfg.action.chunk], dtype=np.float32)
+                if episode.action_reference is not None:
+                    chunk = chunk - np.asarray(episode.action_reference[c], dtype=np.float32)
+                sample["action"] = chunk
             out.append((f"{episode.name}-c{c:04d}", sample))
         return out

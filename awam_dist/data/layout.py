@@ -14,9 +14,15 @@ list of items that fill the model's dimensions in order; whatever the items leav
 - ``quat(E1,E2,E3)``: three extrinsic x-y-z Euler angles (radians) as a quaternion, x, y, z, w (4 model dims); a
   quaternion's sign is chosen with w >= 0, so one rotation has one code;
 - ``gripper(ITEM,CLOSED,OPEN)``: one dimension whose value CLOSED means closed and OPEN open, mapped linearly so that
-  closed is 0 and open is 1 (either order; values beyond are extrapolated, not clipped).
+  closed is 0 and open is 1 (either order; values beyond are extrapolated, not clipped);
+- ``delta(ITEM,STATE)`` (actions only): absolute end-effector targets made relative to the robot's state, openpi's
+  ``DeltaActions``: every step of a clip's action chunk minus the state at the clip's current frame. ITEM (action)
+  and STATE (state) are names, indices or slices of equal length, paired in order; the model dimension is plain
+  subtraction (for a rotation, component by component, as openpi does). The inverse adds the robot's current
+  state back (openpi's ``AbsoluteActions``), so the policy needs the state it was asked with.
 
-Items inside ``euler``, ``quat`` and ``gripper`` are names or indices; no source dimension may be read twice. The empty layout (``None``) is the identity of
+Items inside ``euler``, ``quat``, ``gripper`` and ``delta`` are names or indices; no source dimension may be read
+twice. The empty layout (``None``) is the identity of
 a source no wider than the model. :meth:`VectorLayout.invert` maps a model vector back to the source's own layout
 (the policy's reply to that robot): every converted item is converted back; source dimensions that no item reads come
 back as 0.
@@ -34,7 +40,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-KINDS = {"dim": (1, 1), "euler": (4, 3), "quat": (3, 4), "gripper": (1, 1)}  # kind: (source dims, model dims)
+KINDS = {"dim": (1, 1), "euler": (4, 3), "quat": (3, 4), "gripper": (1, 1), "delta": (1, 1)}  # (source, model dims)
+CONVERSIONS = ("euler", "quat", "gripper", "delta")
 EULER = "xyz"  # extrinsic x-y-z, radians
 
 
@@ -53,7 +60,8 @@ def joint_space(names: Sequence[str] | None) -> bool:
 
 @dataclass(frozen=True)
 class Item:
-    """One item of a layout: its kind, the source dimensions it reads, and its arguments (gripper: closed, open)."""
+    """One item of a layout: its kind, the source dimensions it reads, and its arguments (gripper: closed, open;
+    delta: the state dimension it is relative to)."""
 
     kind: str
     source: tuple[int, ...]
@@ -101,13 +109,25 @@ def _indices(token: str, names: Sequence[str] | None, source_dim: int, what: str
     raise LayoutError(f"{what}: '{token}' is neither an index, a slice A:B nor a dimension name ({known})")
 
 
-def _item(part: str, names, source_dim: int, what: str) -> list[Item]:
+def _item(part: str, names, source_dim: int, what: str, reference: tuple[int, Sequence[str] | None] | None
+          ) -> list[Item]:
     m = re.fullmatch(r"(\w+)\((.*)\)", part)
     if m is None:
         return [Item("dim", (i,)) for i in _indices(part, names, source_dim, what)]
     kind, inner = m[1], _split(m[2])
-    if kind not in ("euler", "quat", "gripper"):
-        raise LayoutError(f"{what}: unknown conversion '{kind}' (euler, quat, gripper)")
+    if kind not in CONVERSIONS:
+        raise LayoutError(f"{what}: unknown conversion '{kind}' ({', '.join(CONVERSIONS)})")
+    if kind == "delta":
+        if reference is None:
+            raise LayoutError(f"{what}: delta(ITEM,STATE) is an action item (the action relative to the state)")
+        if len(inner) != 2:
+            raise LayoutError(f"{what}: delta(ITEM,STATE) takes 2 arguments, got '{part}'")
+        action = _indices(inner[0], names, source_dim, what)
+        state = _indices(inner[1], reference[1], reference[0], f"{what}: delta's state")
+        if len(action) != len(state):
+            raise LayoutError(f"{what}: delta(ITEM,STATE) pairs {len(action)} action dimension(s) with {len(state)} "
+                              f"state dimension(s) in '{part}'; they must pair one to one")
+        return [Item("delta", (a,), (s,)) for a, s in zip(action, state)]
     if kind == "gripper":
         if len(inner) != 3:
             raise LayoutError(f"{what}: gripper(ITEM,CLOSED,OPEN) takes 3 arguments, got '{part}'")
@@ -137,13 +157,19 @@ class VectorLayout:
     source_dim: int
     model_dim: int
     names: tuple[str, ...] | None = None
+    reference_dim: int | None = None
+    reference_names: tuple[str, ...] | None = None
 
     @classmethod
     def parse(cls, spec: str | None, source_dim: int, model_dim: int, names: Sequence[str] | None = None,
-              what: str = "layout") -> VectorLayout:
+              what: str = "layout", reference_dim: int | None = None,
+              reference_names: Sequence[str] | None = None) -> VectorLayout:
         """``spec`` for a source of ``source_dim`` (with per-dimension ``names``, if declared); LayoutError naming
-        ``what`` and the options when it does not parse or fit."""
+        ``what`` and the options when it does not parse or fit. An action layout passes its state source's width
+        (``reference_dim``) and names, which ``delta`` items read."""
         names = tuple(names) if names is not None else None
+        reference_names = tuple(reference_names) if reference_names is not None else None
+        reference = None if reference_dim is None else (reference_dim, reference_names)
         if spec is None or not spec.strip():
             if source_dim > model_dim:
                 listed = f" ({', '.join(names)})" if names else ""
@@ -152,7 +178,7 @@ class VectorLayout:
                                   "quat/gripper conversions), or a model config with more")
             items = tuple(Item("dim", (i,)) for i in range(source_dim))
         else:
-            items = tuple(i for part in _split(spec) for i in _item(part, names, source_dim, what))
+            items = tuple(i for part in _split(spec) for i in _item(part, names, source_dim, what, reference))
             read = [s for item in items for s in item.source]
             if len(read) != len(set(read)):
                 twice = sorted({s for s in read if read.count(s) > 1})
@@ -162,7 +188,8 @@ class VectorLayout:
         if width > model_dim:
             raise LayoutError(f"{what}: layout '{spec}' fills {width} model dimensions, more than the model's "
                               f"{model_dim}")
-        return cls(spec.strip() if spec else None, items, source_dim, model_dim, names)
+        return cls(spec.strip() if spec else None, items, source_dim, model_dim, names, reference_dim,
+                   reference_names)
 
     @property
     def valid(self) -> list[bool]:
@@ -184,10 +211,38 @@ class VectorLayout:
             at += item.width
         return out.astype(np.float32)
 
-    def invert(self, y: np.ndarray) -> np.ndarray:
+    @property
+    def deltas(self) -> list[tuple[int, int]]:
+        """(model dimension, state source dimension) of every ``delta`` item."""
+        pairs, at = [], 0
+        for item in self.items:
+            if item.kind == "delta":
+                pairs.append((at, item.args[0]))
+            at += item.width
+        return pairs
+
+    def reference(self, state: np.ndarray) -> np.ndarray:
+        """What the model's action is relative to, for source states ``[..., reference_dim]``: ``[..., model_dim]``
+        float32, the state's values in the ``delta`` dimensions and 0 elsewhere."""
+        state = np.asarray(state, dtype=np.float64)
+        if self.reference_dim is not None and state.shape[-1] != self.reference_dim:
+            raise LayoutError(f"a state of {state.shape[-1]} dimensions for an action layout relative to a "
+                              f"{self.reference_dim}-dimensional state")
+        out = np.zeros((*state.shape[:-1], self.model_dim))
+        for model, source in self.deltas:
+            out[..., model] = state[..., source]
+        return out.astype(np.float32)
+
+    def invert(self, y: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:
         """Model vectors ``[..., model_dim]`` -> the source's own layout ``[..., source_dim]`` float32 (dimensions no
-        item reads: 0)."""
+        item reads: 0). A layout with ``delta`` items needs the source ``state`` they are relative to (the robot's
+        current state, ``[reference_dim]`` or broadcastable)."""
         y = np.asarray(y, dtype=np.float64)
+        if self.deltas:
+            if state is None:
+                raise LayoutError(f"action layout '{self.spec}' is relative to the state (delta): its inverse needs "
+                                  "the robot's current state")
+            y = y + self.reference(state)
         out = np.zeros((*y.shape[:-1], self.source_dim))
         at = 0
         for item in self.items:
@@ -205,6 +260,9 @@ class VectorLayout:
                    "quat": " (Euler xyz -> quaternion x,y,z,w)"}.get(item.kind, "")
             if item.kind == "gripper":
                 how = f" (gripper: {item.args[0]:g} closed -> 0, {item.args[1]:g} open -> 1)"
+            if item.kind == "delta":
+                state = self.reference_names[item.args[0]] if self.reference_names else f"state {item.args[0]}"
+                how = f" minus {state} at the clip's current frame (delta)"
             lines.append(f"model {dims} <- {source}{how}")
             at += item.width
         if at < self.model_dim:
@@ -213,16 +271,21 @@ class VectorLayout:
         return lines
 
     def to_json(self) -> dict:
-        return {"spec": self.spec, "source_dim": self.source_dim, "model_dim": self.model_dim,
-                "names": list(self.names) if self.names else None}
+        entry = {"spec": self.spec, "source_dim": self.source_dim, "model_dim": self.model_dim,
+                 "names": list(self.names) if self.names else None}
+        if self.deltas:
+            entry["reference_dim"] = self.reference_dim
+            entry["reference_names"] = list(self.reference_names) if self.reference_names else None
+        return entry
 
     @classmethod
     def from_json(cls, entry: dict) -> VectorLayout:
-        return cls.parse(entry.get("spec"), int(entry["source_dim"]), int(entry["model_dim"]), entry.get("names"))
+        return cls.parse(entry.get("spec"), int(entry["source_dim"]), int(entry["model_dim"]), entry.get("names"),
+                         reference_dim=entry.get("reference_dim"), reference_names=entry.get("reference_names"))
 
 
 def _convert(item: Item, values: np.ndarray) -> np.ndarray:
-    if item.kind == "dim":
+    if item.kind in ("dim", "delta"):  # a delta's state is subtracted per clip (data/clips.py), not per frame
         return values
     if item.kind == "gripper":
         closed, opened = item.args
@@ -238,7 +301,7 @@ def _convert(item: Item, values: np.ndarray) -> np.ndarray:
 
 
 def _unconvert(item: Item, values: np.ndarray) -> np.ndarray:
-    if item.kind == "dim":
+    if item.kind in ("dim", "delta"):
         return values
     if item.kind == "gripper":
         closed, opened = item.args

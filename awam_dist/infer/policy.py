@@ -17,7 +17,8 @@ frames gave), the instruction with the text encoder (once per instruction string
 model's text keys/values are kept for later calls), normalises the state, runs
 :func:`awam_dist.infer.sampler.generate` and returns the de-normalised chunk. Where the statistics of the served data
 set carry its layout (data/layout.py: a source whose vectors the builder selected or converted), the state comes in
-and the actions go out in that robot's own layout, and the padded state dimensions are zero, as in training. The
+and the actions go out in that robot's own layout (an action trained relative to the state, a ``delta`` layout,
+comes back absolute: the state the robot sent is added), and the padded state dimensions are zero, as in training. The
 model runs in BF16 on a GPU and fp32 on the CPU, and so do the frozen encoders.
 """
 
@@ -217,7 +218,7 @@ class Policy:
         vectors in the robot's own layout where the data set has one (:attr:`state_dim`, :attr:`action_dim`)."""
         out = self.generate(frames, instruction, state, seed)
         chunk = self.action_scale(out.action[0]).cpu().numpy().astype(np.float32)
-        return chunk if self.layout is None else self.layout.action.invert(chunk)
+        return chunk if self.layout is None else self.layout.action.invert(chunk, np.asarray(state, np.float32))
 
 
 def load_policy(checkpoint: str | Path, encoders: str | Path | None = None, device: str = "cpu",

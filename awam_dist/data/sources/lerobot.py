@@ -679,7 +679,10 @@ def robot_layout(data: LeRobotDataset, cfg: ModelConfig, state_key: str, action_
                               "kinematics): choose end-effector features (--action-key, --action), or, for a model "
                               "whose action is this robot's joints, declare it with --action (e.g. --action 0:"
                               f"{min(dim, len(names))})")
-        parts[what] = VectorLayout.parse(spec, data.features[key]["shape"][0], dim, names, what=f"{what} '{key}'")
+        reference = {} if what == "state" else {"reference_dim": data.features[state_key]["shape"][0],
+                                                 "reference_names": feature_names(data, state_key)}
+        parts[what] = VectorLayout.parse(spec, data.features[key]["shape"][0], dim, names, what=f"{what} '{key}'",
+                                         **reference)
     return RobotLayout(**parts)
 
 
@@ -805,4 +808,5 @@ def episodes(root: str | Path | LeRobotDataset, cfg: ModelConfig, camera: str | 
         yield Episode(name=f"{safe_name(dataset_name)}-ep{index:06d}", kind=ROBOT, frames=raw.frames,
                       instruction=raw.task, fps=effective, dataset=dataset_name, embodiment=embodiment,
                       states=layout.state.apply(raw.states), actions=layout.action.apply(raw.actions), meta=meta,
-                      annotations=annotations)
+                      annotations=annotations,
+                      action_reference=layout.action.reference(raw.states) if layout.action.deltas else None)
