@@ -159,10 +159,11 @@ def test_meccano_reads_action_files_with_and_without_a_header_and_hands_by_any_n
     assert np.hypot(*(far - fx.expected_peak(SIZE))) > 10
 
 
-def build(source: str, root: Path, out: Path) -> dict:
+def build(source: str, root: Path, out: Path, *extra: str) -> dict:
     from tools.build_human import main
 
-    return main(["--source", source, "--toy", "--root", str(root), "--out", str(out), "--clips-per-episode", "2"])
+    return main(["--source", source, "--toy", "--root", str(root), "--out", str(out), "--clips-per-episode", "2",
+                 *extra])
 
 
 @pytest.mark.slow
@@ -189,3 +190,20 @@ def test_every_source_builds_and_one_stage1_toy_run_trains_on_all_six(toy_data, 
     assert [r["step"] for r in rows] == [1, 2, 3] and all(np.isfinite(r["loss"]) for r in rows)
     assert any("human" in r["kind"] for r in rows)
     shutil.rmtree(tmp_path / "raw")
+
+
+def test_a_check_lists_the_clips_and_builds_nothing_and_a_bad_root_is_one_line(tmp_path, monkeypatch, capsys):
+    from tools import cli
+
+    root = fx.WRITERS["generic"](tmp_path / "raw")
+    out = tmp_path / "never"
+    plan = build("generic", root, out, "--check")["plan"]
+    clips = importlib.import_module("awam_dist.data.sources.generic").clips(root)
+    assert plan[0].startswith(f"generic at {root}: {len(clips)} clips, 2 windows each") and not out.exists()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    monkeypatch.setattr("sys.argv", ["awam-build-human", "--source", "generic", "--toy", "--root", str(empty),
+                                     "--out", str(out), "--check"])
+    assert cli.build_human() == 2  # a user error: one line, no traceback
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line == f"error: {empty}: <clip>/annotations.json: no clip directory found"

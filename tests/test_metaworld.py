@@ -227,3 +227,14 @@ def test_human_only_tasks_and_episodes_give_no_robot_clips(tmp_path):
     with pytest.raises(SystemExit):
         build_metaworld.main(["--out", str(tmp_path / "x"), "--toy", "--tasks", "push-v3", "--human-only-tasks",
                               "push-v3"])
+
+
+def test_a_check_prints_the_plan_and_builds_nothing(tmp_path):
+    out = tmp_path / "never"
+    plan = build_metaworld.main(["--toy", "--out", str(out), "--episodes", "2", "--val-episodes", "1", "--tasks",
+                                 "push-v3,reach-v3", "--human-only-tasks", "reach-v3", "--episodes-per-shard", "1",
+                                 "--check"])["plan"]
+    assert "human clips only for reach-v3 (2 episodes each)" in plan
+    assert "1 val-split episodes per task into " + str(out / "val") in plan
+    assert plan[-1].startswith(f"6 shards (units) into {out}")  # 2 tasks x 2 training episodes + 2 val units
+    assert not out.exists()

@@ -44,6 +44,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--clips-per-episode", type=int, default=3, help="windows per source clip")
     parser.add_argument("--clips-per-shard", type=int, default=8, help="source clips per unit (one shard each)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the tiny random encoders")
+    parser.add_argument("--check", action="store_true", help="read the annotations, print the plan; build nothing")
     add_encoder_arguments(parser)
     args = parser.parse_args(argv)
     if args.clips_per_episode < 1 or args.clips_per_shard < 1:
@@ -60,7 +61,16 @@ def main(argv: list[str] | None = None) -> dict:
     model = cfg.model
     check_real_build(args, model)
     reader = importlib.import_module(f"awam_dist.data.sources.{args.source}")
-    clips = reader.clips(args.root)
+    clips = reader.clips(args.root)  # the annotations, read before any encoder or frame (AnnotationFormatError)
+    per = args.clips_per_shard
+    if args.check:
+        plan = [f"{args.source} at {args.root}: {len(clips)} clips, {args.clips_per_episode} windows each, "
+                f"{(len(clips) + per - 1) // per} shards of up to {per} clips -> {args.out / 'human'}",
+                f"frames at {model.image_height} x {model.image_width}; the first clips:",
+                *[f"  {clip}" for clip in clips[:5]],
+                *([f"  ... {len(clips) - 5} more"] if len(clips) > 5 else [])]
+        print("\n".join(plan))
+        return {"plan": plan}
     settings = {"builder": "human", "source": args.source, "root": str(args.root.resolve()), "clips": len(clips),
                 "clips_per_episode": args.clips_per_episode, "clips_per_shard": args.clips_per_shard,
                 "seed": args.seed, "vae": args.vae, "text_encoder": args.text_encoder, "tokenizer": args.tokenizer,
@@ -69,7 +79,6 @@ def main(argv: list[str] | None = None) -> dict:
     encoders = frozen_encoders(args.out, model, args.seed, args.vae, args.text_encoder, args.tokenizer, args.device)
     maker = ClipMaker(model, encoders, cfg.data.targets,
                       invalid_affordance=cfg.data.invalid_affordance)
-    per = args.clips_per_shard
     units = [Unit(args.source, i, tuple(clips[i * per:(i + 1) * per])) for i in range((len(clips) + per - 1) // per)]
     size = (model.image_height, model.image_width)
 

@@ -69,6 +69,7 @@ def parse(argv=None) -> argparse.Namespace:
                    "episodes (further train-split placements) that give human clips only")
     p.add_argument("--robot-camera", default="corner")
     p.add_argument("--human-camera", default="corner3")
+    p.add_argument("--check", action="store_true", help="print the plan (episodes, placements, shards); build nothing")
     add_encoder_arguments(p)
     argv = list(sys.argv[1:] if argv is None else argv)
     args = p.parse_args(TOY_ARGS + argv if "--toy" in argv else argv)
@@ -103,19 +104,29 @@ def settings_of(args: argparse.Namespace, cfg) -> dict:
             "vae": args.vae, "text_encoder": args.text_encoder, "tokenizer": args.tokenizer, **shape_settings(cfg)}
 
 
+def plan_of(args: argparse.Namespace, cfg, units: list[Unit], currents: list[int]) -> list[str]:
+    """What a build would record, one line each (``--check``)."""
+    robot = [t for t in args.tasks if t not in args.human_only_tasks]
+    lines = [f"{len(args.tasks)} tasks ({', '.join(args.tasks)}), {args.frames} frames per episode at "
+             f"{cfg.model.image_height} x {cfg.model.image_width}, clips at frames {currents}",
+             f"robot ({args.robot_camera}) and human ({args.human_camera}) clips of {args.episodes} train-split "
+             f"episodes per task for {', '.join(robot)}"]
+    if args.human_only_tasks:
+        lines.append(f"human clips only for {', '.join(args.human_only_tasks)} ({args.episodes} episodes each)")
+    if args.human_only_episodes:
+        lines.append(f"human clips only of {args.human_only_episodes} more train-split episodes per robot task")
+    if args.val_episodes:
+        lines.append(f"{args.val_episodes} val-split episodes per task into {args.out / 'val'}")
+    lines.append(f"{len(units)} shards (units) into {args.out}; placements: {PLACEMENT_SCHEME} "
+                 "(awam_dist/data/sources/metaworld.py placement)")
+    return lines
+
+
 def main(argv=None) -> dict:
     args = parse(argv)
     cfg = load_config(args.config)
     check_real_build(args, cfg.model)
     settings = settings_of(args, cfg)
-    check_settings(args.out, settings, args.force)
-    record = RecordSettings(height=cfg.model.image_height, width=cfg.model.image_width, frames=args.frames,
-                            steps_per_frame=args.steps_per_frame, robot_camera=args.robot_camera,
-                            human_camera=args.human_camera)
-    encoders = frozen_encoders(args.out, cfg.model, args.seed, args.vae, args.text_encoder, args.tokenizer,
-                               args.device)
-    maker = ClipMaker(cfg.model, encoders, cfg.data.targets,
-                      invalid_affordance=cfg.data.invalid_affordance)
     currents = spread_currents(args.frames, cfg.model, args.clips_per_episode)
     if not currents:
         raise SystemExit(f"--frames {args.frames} is too short for one clip")
@@ -124,6 +135,18 @@ def main(argv=None) -> dict:
              for task in args.tasks for block in range((total + per - 1) // per)]
     # held-out episodes are the val placement split's: placements no training episode has
     units += [Unit(task, 0, range(args.val_episodes), split="val") for task in args.tasks if args.val_episodes]
+    if args.check:
+        plan = plan_of(args, cfg, units, currents)
+        print("\n".join(plan))
+        return {"plan": plan}
+    check_settings(args.out, settings, args.force)
+    record = RecordSettings(height=cfg.model.image_height, width=cfg.model.image_width, frames=args.frames,
+                            steps_per_frame=args.steps_per_frame, robot_camera=args.robot_camera,
+                            human_camera=args.human_camera)
+    encoders = frozen_encoders(args.out, cfg.model, args.seed, args.vae, args.text_encoder, args.tokenizer,
+                               args.device)
+    maker = ClipMaker(cfg.model, encoders, cfg.data.targets,
+                      invalid_affordance=cfg.data.invalid_affordance)
 
     def human_only(task: str, index: int, split: str) -> bool:
         """Episodes whose robot clips are left out: every one of a human-only task; a robot task's training episodes

@@ -42,7 +42,9 @@ def build_lerobot() -> int:
 
 
 def build_human() -> int:
-    return _build("build_human")
+    from awam_dist.data.sources.human import AnnotationFormatError
+
+    return _build("build_human", AnnotationFormatError)
 
 
 def inspect_shard() -> int:
