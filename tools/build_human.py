@@ -64,8 +64,8 @@ def main(argv: list[str] | None = None) -> dict:
     clips = reader.clips(args.root)  # the annotations, read before any encoder or frame (AnnotationFormatError)
     per = args.clips_per_shard
     if args.check:
-        plan = [f"{args.source} at {args.root}: {len(clips)} clips, {args.clips_per_episode} windows each, "
-                f"{(len(clips) + per - 1) // per} shards of up to {per} clips -> {args.out / 'human'}",
+        plan = [(f"{args.source} at {args.root}: {len(clips)} clips, {args.clips_per_episode} windows each, "
+                 f"{(len(clips) + per - 1) // per} shards of up to {per} clips -> {args.out / 'human'}"),
                 f"frames at {model.image_height} x {model.image_width}; the first clips:",
                 *[f"  {clip}" for clip in clips[:5]],
                 *([f"  ... {len(clips) - 5} more"] if len(clips) > 5 else [])]

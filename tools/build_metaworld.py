@@ -107,10 +107,10 @@ def settings_of(args: argparse.Namespace, cfg) -> dict:
 def plan_of(args: argparse.Namespace, cfg, units: list[Unit], currents: list[int]) -> list[str]:
     """What a build would record, one line each (``--check``)."""
     robot = [t for t in args.tasks if t not in args.human_only_tasks]
-    lines = [f"{len(args.tasks)} tasks ({', '.join(args.tasks)}), {args.frames} frames per episode at "
-             f"{cfg.model.image_height} x {cfg.model.image_width}, clips at frames {currents}",
-             f"robot ({args.robot_camera}) and human ({args.human_camera}) clips of {args.episodes} train-split "
-             f"episodes per task for {', '.join(robot)}"]
+    lines = [(f"{len(args.tasks)} tasks ({', '.join(args.tasks)}), {args.frames} frames per episode at "
+              f"{cfg.model.image_height} x {cfg.model.image_width}, clips at frames {currents}"),
+             (f"robot ({args.robot_camera}) and human ({args.human_camera}) clips of {args.episodes} train-split "
+              f"episodes per task for {', '.join(robot)}")]
     if args.human_only_tasks:
         lines.append(f"human clips only for {', '.join(args.human_only_tasks)} ({args.episodes} episodes each)")
     if args.human_only_episodes:
