@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -171,6 +172,7 @@ def test_report_table_and_plot(tmp_path):
                        "task_mean": ["val_mse", "afd_peak_error_px"], "scripted": ["success"]}.items():
         assert set(names) <= set(report[key]), key
     assert report["task_list"] == tasks and report["seconds"] == 12.0 and report["full"]["tasks"]["push-v3"] == 0.5
+    assert re.fullmatch(r"[0-9a-f]{40}(\+dirty)?", report["commit"]), report["commit"]  # the tests run in a checkout
     assert report["full"]["success_ci"] == metrics.success_interval(2, 4) and report["ridge"]["success_ci"] is None
     text = bench_report.table(report)
     assert "| 0.50 [0.15, 0.85] " in text and "| 1.00 [0.51, 1.00] " in text  # full, scripted: 2/4 and 4/4

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from awam_dist.eval.baselines import RIDGES
-from awam_dist.eval.benchmark_runs import HUMAN_TABLE, VARIANTS, training_threads
+from awam_dist.eval.benchmark_runs import HUMAN_TABLE, VARIANTS, source_commit, training_threads
 from awam_dist.eval.metaworld_loop import OVERFIT_SPLIT
 from awam_dist.eval.metrics import mcnemar_exact, paired_outcomes, success_interval
 
@@ -99,6 +99,7 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
                      "closest_cm": closest(scripted["overall"]["scripted"]),
                      "tasks_closest_cm": {t: closest(r["scripted"]) for t, r in scripted["tasks"].items()}},
         "paired": paired_tests(cl), "task_list": list(args.tasks), "seconds": round(seconds, 1),
+        "commit": source_commit(),
         "settings": {"preset": args.preset, "episodes": args.episodes, "val_episodes": args.val_episodes,
                      "frames": args.frames, "clips_per_episode": args.clips_per_episode,
                      "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed, "split": args.split,
