@@ -343,6 +343,9 @@ def test_end_to_end_tiny(tmp_path):
         assert scored["key"]["checkpoint"] == "step_00000002" and scored["key"]["sampler"]["world_steps"] == 2
         assert scored["key"]["scores"] == benchmark.OPEN_LOOP_SCORES
     assert set(saved["full"]["afd_frames_tasks"]) <= set(saved["task_list"])  # scored per task where fields exist
+    tested = saved["open_loop_paired"]["val_mse"]  # the paired tests of the held-out clips, every predictor's
+    assert set(tested) == {"no_affordance", *baselines.RIDGES, "task_mean", "zero"}
+    assert all(t["n"] == 2 for t in tested.values()) and "val_errors" not in saved["full"]
 
 
 def test_run_all_runs_chains_in_order_side_by_side_and_stops_at_a_failure(tmp_path):

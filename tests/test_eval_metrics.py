@@ -1,5 +1,6 @@
 """awam_dist/eval/metrics.py and the report's statistics: the afd peak error (one definition, shared with training's
-validation), Wilson intervals and the exact McNemar test against known values, and the words the report may use."""
+validation), Wilson intervals, the exact McNemar test and the Wilcoxon signed-rank test against known values, and the
+words the report may use."""
 
 from __future__ import annotations
 
@@ -82,3 +83,39 @@ def test_the_report_pairs_full_with_every_policy_and_words_follow_the_p_value():
     assert bench_report.verdict("full", "scripted", tests["scripted"]).startswith("scripted beats full")
     said = bench_report.verdict("full", "no_affordance", tests["no_affordance"])
     assert said.startswith("full and no_affordance are not distinguishable at n = 20") and "beats" not in said
+
+
+def test_wilcoxon_pairs_errors_item_by_item():
+    a = np.linspace(0.1, 1.0, 30)
+    b = a + 0.05 + 0.01 * np.sin(np.arange(30))  # b errs more on every item
+    test = metrics.wilcoxon_paired(a, b)
+    assert (test["n"], test["a_lower"], test["b_lower"]) == (30, 30, 0)
+    assert test["p"] == pytest.approx(stats.wilcoxon(a, b).pvalue) and test["p"] < 1e-6
+    assert test["median_difference"] == pytest.approx(float(np.median(a - b)))
+    assert metrics.wilcoxon_paired(a, a)["p"] == 1.0  # no item tells them apart
+    # the pairing matters: the same values in another order are not distinguishable
+    shuffled = metrics.wilcoxon_paired(a, np.random.default_rng(0).permutation(b))
+    assert shuffled["p"] > 0.05
+    with pytest.raises(ValueError, match="different shapes"):
+        metrics.wilcoxon_paired(a, b[:-1])
+    assert metrics.clip_errors(np.ones((2, 3, 2)), np.zeros((2, 3, 2))) == [1.0, 1.0]
+
+
+def test_the_report_tests_open_loop_errors_on_the_same_clips_and_frames():
+    rng = np.random.default_rng(1)
+    clips, frames = rng.uniform(0.1, 1.0, 40), rng.uniform(0, 20, 60)
+    ol = {"full": {"val_errors": list(clips), "afd_peak_errors_px": list(frames)},
+          "ridge": {"val_errors": list(clips + 0.2)},  # every clip worse
+          "zero": {"val_errors": list(clips + rng.normal(0, 0.01, 40))},  # noise around full's
+          "task_mean": {"val_errors": list(clips - 0.1), "afd_peak_errors_px": list(frames + 3.0)},
+          "no_affordance": {"train": 0.1}}  # a row from before per-clip errors: not tested
+    tests = bench_report.open_loop_tests(ol)
+    assert set(tests["val_mse"]) == {"ridge", "zero", "task_mean"} and set(tests["afd_peak_error"]) == {"task_mean"}
+    said = bench_report.error_verdict("full", "ridge", "held-out action MSE", tests["val_mse"]["ridge"])
+    assert said.startswith("full has a lower held-out action MSE than ridge at n = 40")
+    said = bench_report.error_verdict("full", "task_mean", "held-out action MSE", tests["val_mse"]["task_mean"])
+    assert said.startswith("task_mean has a lower held-out action MSE than full")
+    assert "not distinguishable" in bench_report.error_verdict("full", "zero", "held-out action MSE",
+                                                               tests["val_mse"]["zero"])
+    afd = tests["afd_peak_error"]["task_mean"]
+    assert (afd["n"], afd["a_lower"]) == (60, 60) and afd["p"] < 0.05

@@ -1,5 +1,6 @@
 """What the benchmark measures: action MSE, the afd peak error of predicted fields, success rates with their 95%
-Wilson intervals, and the exact McNemar test of two policies on the same episodes (scipy.stats)."""
+Wilson intervals, the exact McNemar test of two policies on the same episodes, and the Wilcoxon signed-rank test of
+two predictors' errors on the same clips or frames (scipy.stats)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,12 @@ def task_of(sample: dict) -> str:
 
 def mse(predicted: np.ndarray, target: np.ndarray) -> float:
     return float(np.mean((np.asarray(predicted) - target) ** 2))
+
+
+def clip_errors(predicted: np.ndarray, target: np.ndarray) -> list[float]:
+    """Each clip's mean squared error (the open loop's per-clip scores, for the paired test of two predictors)."""
+    diff = (np.asarray(predicted, dtype=np.float64) - target) ** 2
+    return [round(float(e), 6) for e in diff.reshape(len(diff), -1).mean(axis=1)]
 
 
 def peak_summary(errors: list[float]) -> dict:
@@ -38,6 +45,7 @@ def afd_scores(samples: list[dict], predicted) -> dict:
             errors += sample_errors
             by_task.setdefault(task_of(s), []).extend(sample_errors)
     summary = peak_summary(errors)
+    summary["afd_peak_errors_px"] = [round(float(e), 3) for e in errors]  # per frame, in order: the paired test
     summary["afd_peak_error_tasks_px"] = {t: float(np.mean(e)) if e else None for t, e in by_task.items()}
     summary["afd_frames_tasks"] = {t: len(e) for t, e in by_task.items()}
     return summary
@@ -75,6 +83,19 @@ def mcnemar_exact(a, b) -> dict:
     a_only, b_only = int((a & ~b).sum()), int((~a & b).sum())
     p = stats.binomtest(a_only, a_only + b_only, 0.5).pvalue if a_only + b_only else 1.0
     return {"n": int(a.size), "a_only": a_only, "b_only": b_only, "p": float(p)}
+
+
+def wilcoxon_paired(a, b) -> dict:
+    """The two-sided Wilcoxon signed-rank test of two predictors' errors on the same items (``a[i]``, ``b[i]``: the
+    error of each on clip or frame i): ``a_lower``/``b_lower`` count the items where each erred less,
+    ``median_difference`` is the median of ``a - b``; ``p`` is 1 when no item tells them apart."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 1:
+        raise ValueError(f"paired errors of different shapes: {a.shape} and {b.shape}")
+    diff = a - b
+    p = float(stats.wilcoxon(a, b).pvalue) if np.any(diff != 0) else 1.0
+    return {"n": int(a.size), "a_lower": int((diff < 0).sum()), "b_lower": int((diff > 0).sum()),
+            "median_difference": float(np.median(diff)) if a.size else 0.0, "p": p}
 
 
 def paired_outcomes(a: list[dict], b: list[dict]) -> tuple[list[bool], list[bool]]:

@@ -13,7 +13,7 @@ import numpy as np
 from awam_dist.eval.baselines import RIDGES
 from awam_dist.eval.benchmark_runs import HUMAN_TABLE, VARIANTS, source_commit, training_threads
 from awam_dist.eval.metaworld_loop import OVERFIT_SPLIT
-from awam_dist.eval.metrics import mcnemar_exact, paired_outcomes, success_interval
+from awam_dist.eval.metrics import mcnemar_exact, paired_outcomes, success_interval, wilcoxon_paired
 
 ALPHA = 0.05  # a comparison is reported as a difference only below this p
 OVERFIT_TARGET = 0.9  # the overfit check: the trained policy solves this share of the expert's training episodes
@@ -54,6 +54,35 @@ def paired_tests(cl: dict, first: str = "full") -> dict:
     return out
 
 
+PER_ITEM = ("val_errors", "afd_peak_errors_px")  # the open loop's per-clip and per-frame errors: tests, not report
+
+
+def open_loop_tests(ol: dict, first: str = "full") -> dict:
+    """The Wilcoxon signed-rank test of ``first`` against every other predictor on the same held-out clips (action
+    MSE per clip) and, against the per-task mean field, on the same held-out frames (afd peak error); empty where
+    the open loops kept no per-item errors (rows written before they were)."""
+    mine = ol.get(first, {})
+    out = {"val_mse": {}, "afd_peak_error": {}}
+    for other in [*VARIANTS, *RIDGES, "task_mean", "zero"]:
+        theirs = ol.get(other, {})
+        if other != first and "val_errors" in mine and "val_errors" in theirs:
+            out["val_mse"][other] = wilcoxon_paired(mine["val_errors"], theirs["val_errors"])
+    if mine.get("afd_peak_errors_px") and ol.get("task_mean", {}).get("afd_peak_errors_px"):
+        out["afd_peak_error"]["task_mean"] = wilcoxon_paired(mine["afd_peak_errors_px"],
+                                                             ol["task_mean"]["afd_peak_errors_px"])
+    return out
+
+
+def error_verdict(first: str, other: str, what: str, test: dict) -> str:
+    """As :func:`verdict`, for a lower error on the same clips or frames (Wilcoxon signed-rank)."""
+    counts = (f"Wilcoxon p = {test['p']:.3g}; {first} lower on {test['a_lower']}, {other} on {test['b_lower']}, "
+              f"median difference {test['median_difference']:+.3g}")
+    if test["p"] >= ALPHA:
+        return f"{first} and {other} are not distinguishable in {what} at n = {test['n']} ({counts})"
+    winner, loser = (first, other) if test["median_difference"] < 0 else (other, first)
+    return f"{winner} has a lower {what} than {loser} at n = {test['n']} ({counts})"
+
+
 def verdict(first: str, other: str, test: dict) -> str:
     """The words a comparison may use: a difference only at p < ALPHA, otherwise that the two cannot be told
     apart at this n."""
@@ -80,7 +109,7 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
                "closest_cm": closest(cl[variant]["overall"]["policy"]),
                "tasks_closest_cm": {t: closest(r["policy"]) for t, r in cl[variant]["tasks"].items()}}
         row.update({k: v for k, v in ol[variant].items()
-                    if (k.startswith("afd_") or k == "codec_peak_error_px") and v is not None})
+                    if (k.startswith("afd_") or k == "codec_peak_error_px") and v is not None and k not in PER_ITEM})
         report[variant] = row
     scripted = cl[args.variants[0]]  # every eval_metaworld run scores the scripted expert on the same episodes
     report.update({
@@ -91,15 +120,15 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
                   "tasks_closest_cm": {t: closest(r) for t, r in cl[name]["tasks"].items()}}
            for name in RIDGES},
         "task_mean": {"val_mse": ol["task_mean"]["val"], "train_mse": ol["task_mean"]["train"],
-                      **{k: v for k, v in ol["task_mean"].items() if k.startswith("afd_")}},
+                      **{k: v for k, v in ol["task_mean"].items() if k.startswith("afd_") and k not in PER_ITEM}},
         "zero": {"val_mse": ol["zero"]["val"], "train_mse": ol["zero"]["train"]},
         "scripted": {"success": rate(scripted["overall"]["scripted"]),
                      "success_ci": interval(scripted["overall"]["scripted"]),
                      "tasks": {t: rate(r["scripted"]) for t, r in scripted["tasks"].items()},
                      "closest_cm": closest(scripted["overall"]["scripted"]),
                      "tasks_closest_cm": {t: closest(r["scripted"]) for t, r in scripted["tasks"].items()}},
-        "paired": paired_tests(cl), "task_list": list(args.tasks), "seconds": round(seconds, 1),
-        "commit": source_commit(),
+        "paired": paired_tests(cl), "open_loop_paired": open_loop_tests(ol), "task_list": list(args.tasks),
+        "seconds": round(seconds, 1), "commit": source_commit(),
         "settings": {"preset": args.preset, "episodes": args.episodes, "val_episodes": args.val_episodes,
                      "frames": args.frames, "clips_per_episode": args.clips_per_episode,
                      "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed, "split": args.split,
@@ -206,6 +235,11 @@ def table(report: dict) -> str:
                      ", ".join(f"{t} {f(by_task.get(t), '{:.1f}')} / {f(mean_field.get(t), '{:.1f}')} "
                                f"({frames.get(t, 0)})" for t in tasks))
     lines += [verdict("full", other, test) for other, test in report.get("paired", {}).items()]
+    tests = report.get("open_loop_paired", {})
+    lines += [error_verdict("full", other, "held-out action MSE", test)
+              for other, test in tests.get("val_mse", {}).items()]
+    lines += [error_verdict("full", other, "afd peak error", test)
+              for other, test in tests.get("afd_peak_error", {}).items()]
     if "human_table" in report:
         lines += human_table_lines(report["human_table"])
     if "overfit" in report:
