@@ -194,6 +194,9 @@ def test_report_table_and_plot(tmp_path):
     assert "reach-v3 1.0 / 2.5 (10), push-v3 3.0 / 3.5 (10)" in text
     bench_report.plot(report, tmp_path / "bench.png")
     assert (tmp_path / "bench.png").stat().st_size > 1000
+    # with the four variants the picture adds the human x affordance table
+    bench_report.plot({**report, "human_table": bench_report.human_table(args, cl)}, tmp_path / "human.png")
+    assert (tmp_path / "human.png").stat().st_size > (tmp_path / "bench.png").stat().st_size
     # a lever study trains one variant (--variants full): its report, table and plot leave the other out
     one = bench_report.make_report(argparse.Namespace(**{**vars(args), "variants": ["full"]}), ol, cl, 12.0)
     assert "no_affordance" not in one and "no_affordance" not in bench_report.table(one)

@@ -54,6 +54,8 @@ def paired_tests(cl: dict, first: str = "full") -> dict:
     return out
 
 
+HUMAN_TABLE_NAMES = {"full": "Full", "no_human": "w/o Human", "no_human_no_affordance": "w/o Human & Afd",
+                     "no_affordance": "w/o Afd"}  # the paper's row names
 PER_ITEM = ("val_errors", "afd_peak_errors_px")  # the open loop's per-clip and per-frame errors: tests, not report
 
 
@@ -179,8 +181,7 @@ def human_table_lines(table: dict) -> list[str]:
             return "-"
         return f"{c['successes']}/{c['episodes']} ({c['rate']:.2f} [{c['ci'][0]:.2f}, {c['ci'][1]:.2f}])"
 
-    names = {"full": "Full", "no_human": "w/o Human", "no_human_no_affordance": "w/o Human & Afd",
-             "no_affordance": "w/o Afd"}
+    names = HUMAN_TABLE_NAMES
     lines = [f"human x affordance (paper's Q2 table; robot-covered tasks: {', '.join(table['robot_tasks'])}; "
              f"only human clips cover: {', '.join(table['human_only_tasks']) or 'none'})",
              "| | human | afd | all tasks | robot-covered tasks | human-only tasks |", "|---|---|---|---|---|---|"]
@@ -247,29 +248,54 @@ def table(report: dict) -> str:
     return "\n".join(lines)
 
 
+def _bars_with_intervals(ax, x, rates: list[float], n: int | None, **kw) -> None:
+    """Bars of success rates with their 95% Wilson intervals (``n`` episodes each) as error bars."""
+    ax.bar(x, rates, **kw)
+    if n:
+        cis = [success_interval(round(r * n), n) for r in rates]
+        ax.errorbar(x, rates, yerr=[[r - c[0] for r, c in zip(rates, cis)], [c[1] - r for r, c in zip(rates, cis)]],
+                    fmt="none", ecolor="k", elinewidth=0.7, capsize=1.5)
+
+
+def _p(test: dict | None) -> str:
+    return "" if test is None else f" (p = {test['p']:.2g} vs full)"
+
+
 def plot(report: dict, path: Path) -> None:
+    """The report as a picture: closed-loop success by task with 95% Wilson intervals and each policy's exact McNemar
+    p against the full model, held-out action MSE with the Wilcoxon p, the afd peak error against the mean field,
+    and the human x affordance table where the run has it; the title names the split, size, time and commit."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tasks = report["task_list"]
+    tasks, settings = report["task_list"], report["settings"]
+    paired, ol_tests = report.get("paired", {}), report.get("open_loop_paired", {})
     who = ([(v, v) for v in VARIANTS if v in report] + [(r, label) for r, (label, _) in RIDGES.items() if r in report]
            + [("scripted", "scripted expert")])
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4), gridspec_kw={"width_ratios": [3, 1.3, 1.6]})
+    human = report.get("human_table")
+    ratios = [3, 1.3, 1.6] + ([1.6] if human else [])
+    fig, axes = plt.subplots(1, len(ratios), figsize=(14 + 3 * bool(human), 4.4), gridspec_kw={"width_ratios": ratios})
+    n = settings.get("eval_episodes")
     x = np.arange(len(tasks) + 1)
     width = 0.8 / len(who)
     for i, (key, label) in enumerate(who):
         values = [report[key]["tasks"].get(t, 0.0) for t in tasks] + [report[key]["success"]]
-        axes[0].bar(x + (i - (len(who) - 1) / 2) * width, values, width, label=label)
+        offset = x + (i - (len(who) - 1) / 2) * width
+        _bars_with_intervals(axes[0], offset[:-1], values[:-1], n, width=width, color=f"C{i}",
+                             label=label + _p(paired.get(key)))
+        _bars_with_intervals(axes[0], offset[-1:], values[-1:], n and n * len(tasks), width=width, color=f"C{i}")
     axes[0].set_xticks(x, [*tasks, "mean"], fontsize=8)
-    axes[0].set_ylim(0, 1.05)
-    axes[0].set_ylabel("closed-loop success")
-    axes[0].legend(fontsize=7)
+    axes[0].set_ylim(0, 1.4)
+    axes[0].set_ylabel("closed-loop success (95% Wilson)")
+    axes[0].legend(fontsize=6, ncol=2, loc="upper left", title="exact McNemar p against full", title_fontsize=6)
     names = [v for v in VARIANTS if v in report] + [r for r in RIDGES if r in report] + ["task_mean", "zero"]
     axes[1].bar(names, [report[n]["val_mse"] for n in names], color="tab:gray")
-    axes[1].set_title("held-out action MSE (normalised)", fontsize=9)
-    axes[1].tick_params(axis="x", labelrotation=45, labelsize=7)
+    tested = ol_tests.get("val_mse", {})
+    axes[1].set_xticks(range(len(names)), [name + (f"\np={tested[name]['p']:.2g}" if name in tested else "")
+                                           for name in names], rotation=45, fontsize=6)
+    axes[1].set_title("held-out action MSE (normalised)\nWilcoxon p against full", fontsize=8)
     full, mean_field = report.get("full", {}), report["task_mean"]
     groups = [*tasks, "all"] if full.get("afd_peak_error_tasks_px") else ["all"]
 
@@ -284,10 +310,27 @@ def plot(report: dict, path: Path) -> None:
         axes[2].axhline(full["codec_peak_error_px"], color="k", linestyle="--", linewidth=0.8,
                         label="codec reconstruction")
     axes[2].set_xticks(x, [g.removesuffix("-v3") for g in groups], fontsize=7, rotation=30)
-    axes[2].set_title("afd peak error (px), held-out", fontsize=9)
+    afd_test = ol_tests.get("afd_peak_error", {}).get("task_mean")
+    axes[2].set_title("afd peak error (px), held-out" + (f"\nall: Wilcoxon p = {afd_test['p']:.2g} vs mean field"
+                                                          if afd_test else ""), fontsize=8)
     axes[2].legend(fontsize=6)
-    fig.suptitle(f"policy benchmark: {report['settings']['eval_episodes']} episodes per task, "
-                 f"{report['seconds'] / 60:.0f} min", fontsize=10)
+    if human:
+        kinds = [("all", "all tasks"), ("robot_tasks", "robot-covered"), ("human_only_tasks", "human-only")]
+        x = np.arange(len(kinds))
+        for i, row in enumerate(human["rows"]):
+            cells = [row[k] for k, _ in kinds]
+            rates = [c["rate"] if c else 0.0 for c in cells]
+            err = [[r - c["ci"][0] if c else 0.0 for r, c in zip(rates, cells)],
+                   [c["ci"][1] - r if c else 0.0 for r, c in zip(rates, cells)]]
+            axes[3].bar(x + (i - 1.5) * 0.2, rates, 0.2, label=HUMAN_TABLE_NAMES[row["variant"]])
+            axes[3].errorbar(x + (i - 1.5) * 0.2, rates, yerr=err, fmt="none", ecolor="k", elinewidth=0.7, capsize=1.5)
+        axes[3].set_xticks(x, [label for _, label in kinds], fontsize=7)
+        axes[3].set_ylim(0, 1.1)
+        axes[3].set_title("human x affordance (paper Q2), 95% Wilson", fontsize=8)
+        axes[3].legend(fontsize=6)
+    commit = report.get("commit")
+    fig.suptitle(f"policy benchmark, {settings.get('split', 'dev')} split: {n} episodes per task, "
+                 f"{report['seconds'] / 60:.0f} min" + (f", commit {commit[:12]}" if commit else ""), fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
