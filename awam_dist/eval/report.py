@@ -288,6 +288,7 @@ def plot(report: dict, path: Path) -> None:
         _bars_with_intervals(axes[0], offset[-1:], values[-1:], n and n * len(tasks), width=width, color=f"C{i}")
     axes[0].set_xticks(x, [*tasks, "mean"], fontsize=8)
     axes[0].set_ylim(0, 1.4)
+    axes[0].set_yticks(np.linspace(0, 1, 6))
     axes[0].set_ylabel("closed-loop success (95% Wilson)")
     axes[0].legend(fontsize=6, ncol=2, loc="upper left", title="exact McNemar p against full", title_fontsize=6)
     names = [v for v in VARIANTS if v in report] + [r for r in RIDGES if r in report] + ["task_mean", "zero"]
