@@ -23,8 +23,8 @@ from awam_dist.data.sources.metaworld import RecordSettings
 from awam_dist.data.stats import Normalizer, resolve_stats
 from awam_dist.eval import metaworld_loop
 from awam_dist.eval.baselines import RIDGES, Ridge, mean_fields, task_means
-from awam_dist.eval.benchmark_runs import (STAGE1, build_data, eval_jobs, split_suffix, task_result, train,
-                                          written_after_checkpoint)
+from awam_dist.eval.benchmark_runs import (STAGE1, build_data, eval_jobs, source_commit, split_suffix, task_result,
+                                          train, written_after_checkpoint)
 from awam_dist.eval.jobs import run_graph
 from awam_dist.eval.open_loop import baselines_open_loop, policy_open_loop
 from awam_dist.eval.report import make_report, plot
@@ -208,6 +208,7 @@ def evaluate(args: argparse.Namespace, start: float) -> dict:
 def run(args: argparse.Namespace) -> dict | None:
     """The stages ``args.only`` names (all by default), each resuming where it stopped; the report when it scores."""
     start = time.perf_counter()
+    args.commit = source_commit()  # the code this invocation started from (the report is written at its end)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.only in (None, "data"):
         build_data(args)

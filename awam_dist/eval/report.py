@@ -130,7 +130,7 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
                      "closest_cm": closest(scripted["overall"]["scripted"]),
                      "tasks_closest_cm": {t: closest(r["scripted"]) for t, r in scripted["tasks"].items()}},
         "paired": paired_tests(cl), "open_loop_paired": open_loop_tests(ol), "task_list": list(args.tasks),
-        "seconds": round(seconds, 1), "commit": source_commit(),
+        "seconds": round(seconds, 1), "commit": getattr(args, "commit", None) or source_commit(),
         "settings": {"preset": args.preset, "episodes": args.episodes, "val_episodes": args.val_episodes,
                      "frames": args.frames, "clips_per_episode": args.clips_per_episode,
                      "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed, "split": args.split,
@@ -331,7 +331,8 @@ def plot(report: dict, path: Path) -> None:
         axes[3].legend(fontsize=6)
     commit = report.get("commit")
     fig.suptitle(f"policy benchmark, {settings.get('split', 'dev')} split: {n} episodes per task, "
-                 f"{report['seconds'] / 60:.0f} min" + (f", commit {commit[:12]}" if commit else ""), fontsize=10)
+                 f"{report['seconds'] / 60:.0f} min this invocation" + (f", commit {commit[:12]}" if commit else ""),
+                 fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
