@@ -172,7 +172,8 @@ def test_report_table_and_plot(tmp_path):
                        "task_mean": ["val_mse", "afd_peak_error_px"], "scripted": ["success"]}.items():
         assert set(names) <= set(report[key]), key
     assert report["task_list"] == tasks and report["seconds"] == 12.0 and report["full"]["tasks"]["push-v3"] == 0.5
-    assert re.fullmatch(r"[0-9a-f]{40}(\+dirty)?", report["commit"]), report["commit"]  # the tests run in a checkout
+    if (jobs.REPO / ".git").exists():  # a git checkout (CI clones one): the report names its commit
+        assert re.fullmatch(r"[0-9a-f]{40}(\+dirty)?", report["commit"]), report["commit"]
     assert report["full"]["success_ci"] == metrics.success_interval(2, 4) and report["ridge"]["success_ci"] is None
     text = bench_report.table(report)
     assert "| 0.50 [0.15, 0.85] " in text and "| 1.00 [0.51, 1.00] " in text  # full, scripted: 2/4 and 4/4
@@ -346,9 +347,9 @@ def test_end_to_end_tiny(tmp_path):
         assert scored["key"]["checkpoint"] == "step_00000002" and scored["key"]["sampler"]["world_steps"] == 2
         assert scored["key"]["scores"] == benchmark.OPEN_LOOP_SCORES
     assert set(saved["full"]["afd_frames_tasks"]) <= set(saved["task_list"])  # scored per task where fields exist
-    tested = saved["open_loop_paired"]["val_mse"]  # the paired tests of the held-out clips, every predictor's
+    tested = saved["open_loop_paired"]["val_mse"]  # the paired tests on the held-out episodes, every predictor's
     assert set(tested) == {"no_affordance", *baselines.RIDGES, "task_mean", "zero"}
-    assert all(t["n"] == 2 for t in tested.values()) and "val_errors" not in saved["full"]
+    assert all(t["n"] == 1 for t in tested.values()) and "val_episode_mse" not in saved["full"]  # 1 val episode
 
 
 def test_run_all_runs_chains_in_order_side_by_side_and_stops_at_a_failure(tmp_path):

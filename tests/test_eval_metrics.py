@@ -89,33 +89,51 @@ def test_wilcoxon_pairs_errors_item_by_item():
     a = np.linspace(0.1, 1.0, 30)
     b = a + 0.05 + 0.01 * np.sin(np.arange(30))  # b errs more on every item
     test = metrics.wilcoxon_paired(a, b)
-    assert (test["n"], test["a_lower"], test["b_lower"]) == (30, 30, 0)
+    assert (test["n"], test["untied"], test["a_lower"], test["b_lower"], test["lower"]) == (30, 30, 30, 0, "a")
     assert test["p"] == pytest.approx(stats.wilcoxon(a, b).pvalue) and test["p"] < 1e-6
     assert test["median_difference"] == pytest.approx(float(np.median(a - b)))
-    assert metrics.wilcoxon_paired(a, a)["p"] == 1.0  # no item tells them apart
+    same = metrics.wilcoxon_paired(a, a)  # no item tells them apart
+    assert (same["p"], same["lower"], same["untied"]) == (1.0, None, 0)
     # the pairing matters: the same values in another order are not distinguishable
     shuffled = metrics.wilcoxon_paired(a, np.random.default_rng(0).permutation(b))
     assert shuffled["p"] > 0.05
+    # the direction comes from the signed ranks, not the median: ties put the median at 0 here
+    ties = metrics.wilcoxon_paired(np.r_[np.zeros(11), np.zeros(10)], np.r_[np.zeros(11), np.arange(1.0, 11.0)])
+    assert ties["median_difference"] == 0.0 and ties["lower"] == "a" and ties["untied"] == 10 and ties["p"] < 0.05
+    assert bench_report.error_verdict("full", "x", "error", ties).startswith("full has a lower error than x")
     with pytest.raises(ValueError, match="different shapes"):
         metrics.wilcoxon_paired(a, b[:-1])
-    assert metrics.clip_errors(np.ones((2, 3, 2)), np.zeros((2, 3, 2))) == [1.0, 1.0]
 
 
-def test_the_report_tests_open_loop_errors_on_the_same_clips_and_frames():
+def test_open_loop_errors_are_averaged_per_episode_and_paired_by_it():
+    samples = [{"meta": {"episode": e}} for e in ("e1", "e1", "e2", "e3", "e3", "e3")]
+    predicted, target = np.arange(6.0).reshape(6, 1, 1), np.zeros((6, 1, 1))
+    assert metrics.episode_errors(predicted, target, samples) == pytest.approx({"e1": 0.5, "e2": 4.0, "e3": 50 / 3})
+    assert metrics.paired_by_key({"e1": 1.0, "e2": 2.0}, {"e2": 5.0, "e1": 4.0}) == ([1.0, 2.0], [4.0, 5.0])
+    with pytest.raises(ValueError, match="different episodes"):
+        metrics.paired_by_key({"e1": 1.0}, {"e2": 1.0})
+
+
+def test_the_report_tests_open_loop_errors_on_the_same_episodes():
     rng = np.random.default_rng(1)
-    clips, frames = rng.uniform(0.1, 1.0, 40), rng.uniform(0, 20, 60)
-    ol = {"full": {"val_errors": list(clips), "afd_peak_errors_px": list(frames)},
-          "ridge": {"val_errors": list(clips + 0.2)},  # every clip worse
-          "zero": {"val_errors": list(clips + rng.normal(0, 0.01, 40))},  # noise around full's
-          "task_mean": {"val_errors": list(clips - 0.1), "afd_peak_errors_px": list(frames + 3.0)},
-          "no_affordance": {"train": 0.1}}  # a row from before per-clip errors: not tested
+    names = [f"ep{i}" for i in range(12)]
+    clips, frames = rng.uniform(0.1, 1.0, 12), rng.uniform(0, 20, 12)
+
+    def per_episode(values):
+        return dict(zip(names, map(float, values)))
+
+    ol = {"full": {"val_episode_mse": per_episode(clips), "afd_episode_errors_px": per_episode(frames)},
+          "ridge": {"val_episode_mse": per_episode(clips + 0.2)},  # every episode worse
+          "zero": {"val_episode_mse": per_episode(clips + rng.normal(0, 0.01, 12))},  # noise around full's
+          "task_mean": {"val_episode_mse": per_episode(clips - 0.1), "afd_episode_errors_px": per_episode(frames + 3)},
+          "no_affordance": {"train": 0.1}}  # a row from before per-episode errors: not tested
     tests = bench_report.open_loop_tests(ol)
     assert set(tests["val_mse"]) == {"ridge", "zero", "task_mean"} and set(tests["afd_peak_error"]) == {"task_mean"}
     said = bench_report.error_verdict("full", "ridge", "held-out action MSE", tests["val_mse"]["ridge"])
-    assert said.startswith("full has a lower held-out action MSE than ridge at n = 40")
+    assert said.startswith("full has a lower held-out action MSE than ridge at n = 12 episodes")
     said = bench_report.error_verdict("full", "task_mean", "held-out action MSE", tests["val_mse"]["task_mean"])
     assert said.startswith("task_mean has a lower held-out action MSE than full")
     assert "not distinguishable" in bench_report.error_verdict("full", "zero", "held-out action MSE",
                                                                tests["val_mse"]["zero"])
     afd = tests["afd_peak_error"]["task_mean"]
-    assert (afd["n"], afd["a_lower"]) == (60, 60) and afd["p"] < 0.05
+    assert (afd["n"], afd["a_lower"], afd["lower"]) == (12, 12, "a") and afd["p"] < 0.05

@@ -60,8 +60,8 @@ def fitted_ridges(cfg, args: argparse.Namespace, clips: dict) -> dict[str, Ridge
 # ----------------------------------------------------------------------------------------------------- open loop
 
 OPEN_LOOP = "open_loop.json"  # under OUT/VARIANT: its open loop, with what it scored
-OPEN_LOOP_SCORES = 3  # what policy_open_loop computes (2: afd peak errors by task, 3: per clip and frame, for the
-# paired tests); a saved row of another is stale
+OPEN_LOOP_SCORES = 4  # what policy_open_loop computes (2: afd peak errors by task, 4: errors per held-out episode,
+# for the paired tests); a saved row of another is stale
 
 
 def open_loop_key(args: argparse.Namespace, clips: dict, variant: str) -> dict:

@@ -18,10 +18,18 @@ def mse(predicted: np.ndarray, target: np.ndarray) -> float:
     return float(np.mean((np.asarray(predicted) - target) ** 2))
 
 
-def clip_errors(predicted: np.ndarray, target: np.ndarray) -> list[float]:
-    """Each clip's mean squared error (the open loop's per-clip scores, for the paired test of two predictors)."""
+def episode_of(sample: dict) -> str:
+    return str(sample["meta"].get("episode", ""))
+
+
+def episode_errors(predicted: np.ndarray, target: np.ndarray, samples: list[dict]) -> dict[str, float]:
+    """Per episode, the mean squared error over its clips: the unit of the open loop's paired tests, since an
+    episode's clips overlap in time (each frame is a future frame of several) and are not independent."""
     diff = (np.asarray(predicted, dtype=np.float64) - target) ** 2
-    return [round(float(e), 6) for e in diff.reshape(len(diff), -1).mean(axis=1)]
+    by_episode: dict[str, list[float]] = {}
+    for s, e in zip(samples, diff.reshape(len(diff), -1).mean(axis=1)):
+        by_episode.setdefault(episode_of(s), []).append(float(e))
+    return {k: round(float(np.mean(v)), 6) for k, v in by_episode.items()}
 
 
 def peak_summary(errors: list[float]) -> dict:
@@ -38,14 +46,16 @@ def afd_scores(samples: list[dict], predicted) -> dict:
     and per task the mean error (``afd_peak_error_tasks_px``) and the number of frames scored
     (``afd_frames_tasks``): a task with few frames with a field and large errors (button-press: the gripper covers
     the button) moves the mean a lot."""
-    errors, by_task = [], {}
+    errors, by_task, by_episode = [], {}, {}
     for s, f in zip(samples, predicted):
         if "afd" in s:
             sample_errors = peak_distances(f, s["afd"].numpy(), s["meta"].get("afd_valid"))
             errors += sample_errors
             by_task.setdefault(task_of(s), []).extend(sample_errors)
+            by_episode.setdefault(episode_of(s), []).extend(sample_errors)
     summary = peak_summary(errors)
-    summary["afd_peak_errors_px"] = [round(float(e), 3) for e in errors]  # per frame, in order: the paired test
+    # per episode (the paired test's unit: an episode's clips share frames)
+    summary["afd_episode_errors_px"] = {k: round(float(np.mean(v)), 4) for k, v in by_episode.items() if v}
     summary["afd_peak_error_tasks_px"] = {t: float(np.mean(e)) if e else None for t, e in by_task.items()}
     summary["afd_frames_tasks"] = {t: len(e) for t, e in by_task.items()}
     return summary
@@ -87,15 +97,29 @@ def mcnemar_exact(a, b) -> dict:
 
 def wilcoxon_paired(a, b) -> dict:
     """The two-sided Wilcoxon signed-rank test of two predictors' errors on the same items (``a[i]``, ``b[i]``: the
-    error of each on clip or frame i): ``a_lower``/``b_lower`` count the items where each erred less,
-    ``median_difference`` is the median of ``a - b``; ``p`` is 1 when no item tells them apart."""
+    error of each on item i, an episode in the benchmark). ``a_lower``/``b_lower`` count the items where each erred
+    less; ``lower`` names the side whose errors rank lower (from the signed ranks, as the test reads them: the
+    median can be 0 where the test is not), None when no item tells them apart, and then ``p`` is 1. scipy drops
+    the tied items (``zero_method="wilcox"``): ``n`` counts every item, ``untied`` those the test used."""
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     if a.shape != b.shape or a.ndim != 1:
         raise ValueError(f"paired errors of different shapes: {a.shape} and {b.shape}")
     diff = a - b
-    p = float(stats.wilcoxon(a, b).pvalue) if np.any(diff != 0) else 1.0
-    return {"n": int(a.size), "a_lower": int((diff < 0).sum()), "b_lower": int((diff > 0).sum()),
-            "median_difference": float(np.median(diff)) if a.size else 0.0, "p": p}
+    untied = diff[diff != 0]
+    ranks = stats.rankdata(np.abs(untied))
+    below, above = float(ranks[untied < 0].sum()), float(ranks[untied > 0].sum())
+    p = float(stats.wilcoxon(a, b).pvalue) if untied.size else 1.0
+    return {"n": int(a.size), "untied": int(untied.size), "a_lower": int((diff < 0).sum()),
+            "b_lower": int((diff > 0).sum()), "median_difference": float(np.median(diff)) if a.size else 0.0,
+            "lower": None if below == above else ("a" if below > above else "b"), "p": p}
+
+
+def paired_by_key(a: dict, b: dict) -> tuple[list[float], list[float]]:
+    """Two predictors' errors by item key (an episode's name), in a's order; refuses two that scored other items
+    (a test of other episodes is not paired)."""
+    if sorted(a) != sorted(b):
+        raise ValueError("the two predictors scored different episodes: a paired test needs the same ones")
+    return [a[k] for k in a], [b[k] for k in a]
 
 
 def paired_outcomes(a: list[dict], b: list[dict]) -> tuple[list[bool], list[bool]]:

@@ -9,7 +9,7 @@ from tqdm import tqdm
 
 from awam_dist.data.batches import collate
 from awam_dist.eval.baselines import Ridge, actions
-from awam_dist.eval.metrics import afd_scores, clip_errors, codec_peak_error, mse, task_of
+from awam_dist.eval.metrics import afd_scores, codec_peak_error, episode_errors, mse, task_of
 from awam_dist.infer.sampler import generate
 
 
@@ -32,7 +32,8 @@ def predict_clips(policy, samples: list[dict], seed: int = 0, batch: int = 8):
 
 def baselines_open_loop(clips: dict, ridges: dict[str, Ridge], means: dict, fields_mean: dict) -> dict:
     """The trivial answers' action MSE (zeros, the per-task mean, the ridges) on the scored splits ('train', 'val'),
-    with each held-out clip's (``val_errors``), and the per-task mean field's afd peak error on the held-out clips."""
+    with each held-out episode's (``val_episode_mse``), and the per-task mean field's afd peak error on the held-out
+    clips."""
     out = {"zero": {}, "task_mean": {}, **{name: {"lambda": ridge.lam} for name, ridge in ridges.items()}}
     for split in ("train", "val"):
         y = actions(clips[split])
@@ -41,21 +42,21 @@ def baselines_open_loop(clips: dict, ridges: dict[str, Ridge], means: dict, fiel
         for name, predicted in predictions.items():
             out[name][split] = mse(predicted, y)
             if split == "val":
-                out[name]["val_errors"] = clip_errors(predicted, y)
+                out[name]["val_episode_mse"] = episode_errors(predicted, y, clips[split])
     out["task_mean"].update(afd_scores(clips["val"], [fields_mean[task_of(s)] for s in clips["val"]]))
     return out
 
 
 def policy_open_loop(policy, clips: dict, name: str = "policy") -> dict:
-    """A loaded policy's action MSE on the scored splits (and per held-out clip, ``val_errors``), its predicted afd
-    peak error on the held-out clips and its codec's floor (the codec's own reconstruction of the same targets)."""
+    """A loaded policy's action MSE on the scored splits (and per held-out episode, ``val_episode_mse``), its predicted
+    afd peak error on the held-out clips and its codec's floor (the codec's own reconstruction of the same targets)."""
     val, row = clips["val"], {}
     bar = tqdm(total=len(clips["train"]) + len(val), desc=f"open loop {name}", unit="clip")
     for split in ("train", "val"):
         chunks, fields = predict_clips(policy, clips[split])
         row[split] = mse(chunks, actions(clips[split]))
         if split == "val":
-            row["val_errors"] = clip_errors(chunks, actions(clips[split]))
+            row["val_episode_mse"] = episode_errors(chunks, actions(clips[split]), clips[split])
         bar.update(len(clips[split]))
         if split == "val" and fields is not None:
             row.update(afd_scores(val, fields))

@@ -13,7 +13,8 @@ import numpy as np
 from awam_dist.eval.baselines import RIDGES
 from awam_dist.eval.benchmark_runs import HUMAN_TABLE, VARIANTS, source_commit, training_threads
 from awam_dist.eval.metaworld_loop import OVERFIT_SPLIT
-from awam_dist.eval.metrics import mcnemar_exact, paired_outcomes, success_interval, wilcoxon_paired
+from awam_dist.eval.metrics import (mcnemar_exact, paired_by_key, paired_outcomes, success_interval,
+                                    wilcoxon_paired)
 
 ALPHA = 0.05  # a comparison is reported as a difference only below this p
 OVERFIT_TARGET = 0.9  # the overfit check: the trained policy solves this share of the expert's training episodes
@@ -56,33 +57,35 @@ def paired_tests(cl: dict, first: str = "full") -> dict:
 
 HUMAN_TABLE_NAMES = {"full": "Full", "no_human": "w/o Human", "no_human_no_affordance": "w/o Human & Afd",
                      "no_affordance": "w/o Afd"}  # the paper's row names
-PER_ITEM = ("val_errors", "afd_peak_errors_px")  # the open loop's per-clip and per-frame errors: tests, not report
+PER_ITEM = ("val_episode_mse", "afd_episode_errors_px")  # the open loop's errors per episode: tests, not report
 
 
 def open_loop_tests(ol: dict, first: str = "full") -> dict:
-    """The Wilcoxon signed-rank test of ``first`` against every other predictor on the same held-out clips (action
-    MSE per clip) and, against the per-task mean field, on the same held-out frames (afd peak error); empty where
-    the open loops kept no per-item errors (rows written before they were)."""
+    """The Wilcoxon signed-rank test of ``first`` against every other predictor on the same held-out episodes: the
+    action MSE of each episode's clips and, against the per-task mean field, the afd peak error of its frames. The
+    episode is the unit because its clips overlap in time. Empty where the open loops kept no per-episode errors
+    (rows written before they were)."""
     mine = ol.get(first, {})
     out = {"val_mse": {}, "afd_peak_error": {}}
     for other in [*VARIANTS, *RIDGES, "task_mean", "zero"]:
         theirs = ol.get(other, {})
-        if other != first and "val_errors" in mine and "val_errors" in theirs:
-            out["val_mse"][other] = wilcoxon_paired(mine["val_errors"], theirs["val_errors"])
-    if mine.get("afd_peak_errors_px") and ol.get("task_mean", {}).get("afd_peak_errors_px"):
-        out["afd_peak_error"]["task_mean"] = wilcoxon_paired(mine["afd_peak_errors_px"],
-                                                             ol["task_mean"]["afd_peak_errors_px"])
+        if other != first and "val_episode_mse" in mine and "val_episode_mse" in theirs:
+            out["val_mse"][other] = wilcoxon_paired(*paired_by_key(mine["val_episode_mse"],
+                                                                   theirs["val_episode_mse"]))
+    fields = ol.get("task_mean", {}).get("afd_episode_errors_px")
+    if mine.get("afd_episode_errors_px") and fields:
+        out["afd_peak_error"]["task_mean"] = wilcoxon_paired(*paired_by_key(mine["afd_episode_errors_px"], fields))
     return out
 
 
 def error_verdict(first: str, other: str, what: str, test: dict) -> str:
-    """As :func:`verdict`, for a lower error on the same clips or frames (Wilcoxon signed-rank)."""
+    """As :func:`verdict`, for a lower error on the same held-out episodes (Wilcoxon signed-rank)."""
     counts = (f"Wilcoxon p = {test['p']:.3g}; {first} lower on {test['a_lower']}, {other} on {test['b_lower']}, "
               f"median difference {test['median_difference']:+.3g}")
-    if test["p"] >= ALPHA:
-        return f"{first} and {other} are not distinguishable in {what} at n = {test['n']} ({counts})"
-    winner, loser = (first, other) if test["median_difference"] < 0 else (other, first)
-    return f"{winner} has a lower {what} than {loser} at n = {test['n']} ({counts})"
+    if test["p"] >= ALPHA or test["lower"] is None:
+        return f"{first} and {other} are not distinguishable in {what} at n = {test['n']} episodes ({counts})"
+    winner, loser = (first, other) if test["lower"] == "a" else (other, first)
+    return f"{winner} has a lower {what} than {loser} at n = {test['n']} episodes ({counts})"
 
 
 def verdict(first: str, other: str, test: dict) -> str:
@@ -296,7 +299,7 @@ def plot(report: dict, path: Path) -> None:
     tested = ol_tests.get("val_mse", {})
     axes[1].set_xticks(range(len(names)), [name + (f"\np={tested[name]['p']:.2g}" if name in tested else "")
                                            for name in names], rotation=45, fontsize=6)
-    axes[1].set_title("held-out action MSE (normalised)\nWilcoxon p against full", fontsize=8)
+    axes[1].set_title("held-out action MSE (normalised)\nWilcoxon p against full, per episode", fontsize=8)
     full, mean_field = report.get("full", {}), report["task_mean"]
     groups = [*tasks, "all"] if full.get("afd_peak_error_tasks_px") else ["all"]
 
@@ -312,8 +315,9 @@ def plot(report: dict, path: Path) -> None:
                         label="codec reconstruction")
     axes[2].set_xticks(x, [g.removesuffix("-v3") for g in groups], fontsize=7, rotation=30)
     afd_test = ol_tests.get("afd_peak_error", {}).get("task_mean")
-    axes[2].set_title("afd peak error (px), held-out" + (f"\nall: Wilcoxon p = {afd_test['p']:.2g} vs mean field"
-                                                          if afd_test else ""), fontsize=8)
+    axes[2].set_title("afd peak error (px), held-out"
+                      + (f"\nall: Wilcoxon p = {afd_test['p']:.2g} vs mean field, per episode" if afd_test else ""),
+                      fontsize=8)
     axes[2].legend(fontsize=6)
     if human:
         kinds = [("all", "all tasks"), ("robot_tasks", "robot-covered"), ("human_only_tasks", "human-only")]
@@ -331,7 +335,8 @@ def plot(report: dict, path: Path) -> None:
         axes[3].legend(fontsize=6)
     commit = report.get("commit")
     fig.suptitle(f"policy benchmark, {settings.get('split', 'dev')} split: {n} episodes per task, "
-                 f"{report['seconds'] / 60:.0f} min this invocation" + (f", commit {commit[:12]}" if commit else ""),
+                 f"{report['seconds'] / 60:.0f} min this invocation"
+                 + (f", commit {commit[:12]}{'+dirty' if commit.endswith('+dirty') else ''}" if commit else ""),
                  fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
