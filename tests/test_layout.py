@@ -317,8 +317,8 @@ def test_a_delta_trained_policy_answers_absolute_targets(absolute_arm):
 
     cfg = toy_config("sampler.world_steps=2", "sampler.action_steps=2", "sampler.refine_steps=1")
     out = absolute_arm / "out"
-    policy = Policy(random_model(), cfg, FrozenEncoders.load(out / "encoders", cfg.model), load_stats(out / "stats.json"),
-                    "abs_arm")
+    encoders = FrozenEncoders.load(out / "encoders", cfg.model)
+    policy = Policy(random_model(), cfg, encoders, load_stats(out / "stats.json"), "abs_arm")
     frames = np.zeros((M.history_frames, M.image_height, M.image_width, 3), np.uint8)
     state = np.array([0.5, -0.2, 0.9, 0.1, 0.2, 0.3, 1.0], np.float32)
     actions = policy.act(frames, "push the block", state)

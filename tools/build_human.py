@@ -93,4 +93,6 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    from tools.cli import build_human
+
+    raise SystemExit(build_human())

@@ -21,8 +21,8 @@ list of items that fill the model's dimensions in order; whatever the items leav
   subtraction (for a rotation, component by component, as openpi does). The inverse adds the robot's current
   state back (openpi's ``AbsoluteActions``), so the policy needs the state it was asked with.
 
-Items inside ``euler``, ``quat``, ``gripper`` and ``delta`` are names or indices; no source dimension may be read
-twice. The empty layout (``None``) is the identity of
+Items inside ``euler``, ``quat``, ``gripper`` and ``delta`` are names, indices or slices; no source dimension may be
+read twice. The empty layout (``None``) is the identity of
 a source no wider than the model. :meth:`VectorLayout.invert` maps a model vector back to the source's own layout
 (the policy's reply to that robot): every converted item is converted back; source dimensions that no item reads come
 back as 0.
