@@ -184,12 +184,11 @@ def human_table_lines(table: dict) -> list[str]:
             return "-"
         return f"{c['successes']}/{c['episodes']} ({c['rate']:.2f} [{c['ci'][0]:.2f}, {c['ci'][1]:.2f}])"
 
-    names = HUMAN_TABLE_NAMES
     lines = [f"human x affordance (paper's Q2 table; robot-covered tasks: {', '.join(table['robot_tasks'])}; "
              f"only human clips cover: {', '.join(table['human_only_tasks']) or 'none'})",
              "| | human | afd | all tasks | robot-covered tasks | human-only tasks |", "|---|---|---|---|---|---|"]
     for row in table["rows"]:
-        lines.append(f"| {names[row['variant']]} | {'yes' if row['human'] else 'no'} | "
+        lines.append(f"| {HUMAN_TABLE_NAMES[row['variant']]} | {'yes' if row['human'] else 'no'} | "
                      f"{'yes' if row['affordance'] else 'no'} | {cell(row['all'])} | {cell(row['robot_tasks'])} | "
                      f"{cell(row['human_only_tasks'])} |")
     return lines
@@ -251,13 +250,18 @@ def table(report: dict) -> str:
     return "\n".join(lines)
 
 
-def _bars_with_intervals(ax, x, rates: list[float], n: int | None, **kw) -> None:
-    """Bars of success rates with their 95% Wilson intervals (``n`` episodes each) as error bars."""
+def _bars_with_intervals(ax, x, rates: list[float], cis: list | None, **kw) -> None:
+    """Bars of success rates with their 95% Wilson intervals (``cis``: [low, high] per bar, None for none) as error
+    bars."""
     ax.bar(x, rates, **kw)
-    if n:
-        cis = [success_interval(round(r * n), n) for r in rates]
+    if cis:
         ax.errorbar(x, rates, yerr=[[r - c[0] for r, c in zip(rates, cis)], [c[1] - r for r, c in zip(rates, cis)]],
                     fmt="none", ecolor="k", elinewidth=0.7, capsize=1.5)
+
+
+def _intervals(rates: list[float], n: int | None) -> list | None:
+    """The Wilson intervals of rates over ``n`` episodes each (None without a count)."""
+    return [success_interval(round(r * n), n) for r in rates] if n else None
 
 
 def _p(test: dict | None) -> str:
@@ -286,9 +290,10 @@ def plot(report: dict, path: Path) -> None:
     for i, (key, label) in enumerate(who):
         values = [report[key]["tasks"].get(t, 0.0) for t in tasks] + [report[key]["success"]]
         offset = x + (i - (len(who) - 1) / 2) * width
-        _bars_with_intervals(axes[0], offset[:-1], values[:-1], n, width=width, color=f"C{i}",
-                             label=label + _p(paired.get(key)))
-        _bars_with_intervals(axes[0], offset[-1:], values[-1:], n and n * len(tasks), width=width, color=f"C{i}")
+        _bars_with_intervals(axes[0], offset[:-1], values[:-1], _intervals(values[:-1], n), width=width,
+                             color=f"C{i}", label=label + _p(paired.get(key)))
+        _bars_with_intervals(axes[0], offset[-1:], values[-1:], _intervals(values[-1:], n and n * len(tasks)),
+                             width=width, color=f"C{i}")
     axes[0].set_xticks(x, [*tasks, "mean"], fontsize=8)
     axes[0].set_ylim(0, 1.4)
     axes[0].set_yticks(np.linspace(0, 1, 6))
@@ -325,10 +330,9 @@ def plot(report: dict, path: Path) -> None:
         for i, row in enumerate(human["rows"]):
             cells = [row[k] for k, _ in kinds]
             rates = [c["rate"] if c else 0.0 for c in cells]
-            err = [[r - c["ci"][0] if c else 0.0 for r, c in zip(rates, cells)],
-                   [c["ci"][1] - r if c else 0.0 for r, c in zip(rates, cells)]]
-            axes[3].bar(x + (i - 1.5) * 0.2, rates, 0.2, label=HUMAN_TABLE_NAMES[row["variant"]])
-            axes[3].errorbar(x + (i - 1.5) * 0.2, rates, yerr=err, fmt="none", ecolor="k", elinewidth=0.7, capsize=1.5)
+            cis = [c["ci"] if c else [0.0, 0.0] for c in cells]
+            _bars_with_intervals(axes[3], x + (i - 1.5) * 0.2, rates, cis, width=0.2,
+                                 label=HUMAN_TABLE_NAMES[row["variant"]])
         axes[3].set_xticks(x, [label for _, label in kinds], fontsize=7)
         axes[3].set_ylim(0, 1.1)
         axes[3].set_title("human x affordance (paper Q2), 95% Wilson", fontsize=8)
