@@ -42,6 +42,25 @@ def test_the_splits_on_the_command_line():
         "train", 0, 2, 2, ["full"]) and overfit.out.name == "bench-overfit"
     with pytest.raises(SystemExit):
         bp.parse(["--overfit", "--split", "test"])
+    assert (overfit.human_only_tasks, overfit.human_only_episodes) == ([], 0)  # replays robot placements only
+
+
+def test_the_default_recipe_is_the_human_x_affordance_table():
+    """The four variants on data where button-press has human clips only and each robot task 20 more human-only
+    training placements; the preset's human-only task is dropped where --tasks lacks it or it would be the only one."""
+    default = bp.parse([])
+    assert default.variants == list(runs.HUMAN_TABLE) and default.tasks == list(runs.TASKS)
+    assert (default.human_only_tasks, default.human_only_episodes) == (["button-press-v3"], 20)
+    assert "--human-only-tasks" in runs.build_args(default) and "20" in runs.build_args(default)
+    assert bp.parse(["--tasks", "reach-v3,push-v3"]).human_only_tasks == []
+    assert bp.parse(["--tasks", "button-press-v3"]).human_only_tasks == []
+    assert bp.parse(["--human-only-tasks", "", "--human-only-episodes", "0"]).human_only_tasks == []
+    assert bp.parse(["--human-only-tasks", "reach-v3"]).human_only_tasks == ["reach-v3"]
+    with pytest.raises(SystemExit):
+        bp.parse(["--tasks", "reach-v3,push-v3", "--human-only-tasks", "button-press-v3"])
+    tiny = bp.parse(["--preset", "tiny"])
+    assert (tiny.variants, tiny.human_only_tasks, tiny.human_only_episodes) == (["full", "no_affordance"], [], 0)
+    assert bp.parse(["--quick"]).variants == list(runs.HUMAN_TABLE)
 
 
 # ------------------------------------------------------------------ (d) parallel builds, one thread each
@@ -55,7 +74,8 @@ def test_the_benchmark_builds_in_parts_with_one_thread_each(tmp_path):
         assert cmd[cmd.index("--out") + 1] == str(tmp_path / "data")
         # episodes long enough that clips' current frames reach the scripted expert's successes (frame 23)
         assert cmd[cmd.index("--frames") + 1] == "40"
-    assert runs.units_total(args) == 4 * (args.episodes // 2 + 1)  # 2 episodes a shard, 1 held-out unit per task
+    # 2 episodes a shard (the robot-covered and the human-only training placements), 1 held-out unit per task
+    assert runs.units_total(args) == 4 * ((args.episodes + args.human_only_episodes) // 2 + 1)
 
 
 # ------------------------------------------------------------------ the benchmark's pieces
@@ -165,7 +185,7 @@ def test_report_table_and_plot(tmp_path):
           "zero": {"train": 1.0, "val": 1.0}}
     args = argparse.Namespace(tasks=tasks, preset="tiny", episodes=1, val_episodes=1, frames=20, clips_per_episode=2,
                               eval_episodes=2, eval_seed=1000, split="dev", execute=4, max_frames=60, seed=0,
-                              overrides=[], variants=list(runs.DEFAULT_VARIANTS), jobs=2, threads=None)
+                              overrides=[], variants=["full", "no_affordance"], jobs=2, threads=None)
     report = bench_report.make_report(args, ol, cl, 12.0)
     for key, names in {"full": ["val_mse", "afd_peak_error_px", "success", "tasks"],
                        "no_affordance": ["val_mse", "success", "tasks"], "ridge": ["val_mse", "success"],
@@ -337,11 +357,11 @@ def test_end_to_end_tiny(tmp_path):
     assert (sorted(bench_report.rate(r["overall"]) for r in scores.values())
             == sorted(saved[n]["success"] for n in baselines.RIDGES))
     assert (tmp_path / "logs" / "ridges.log").is_file()  # scored beside the training, the report read them
-    for variant in runs.DEFAULT_VARIANTS:  # a closed loop per task, merged
+    for variant in ("full", "no_affordance"):  # the tiny preset's variants; a closed loop per task, merged
         assert sorted(p.name for p in (tmp_path / variant / "eval").iterdir()) == ["reach-v3.json"]
         merged = json.loads((tmp_path / variant / "eval.json").read_text())
         assert bench_report.rate(merged["overall"]["policy"]) == saved[variant]["success"]
-    for variant in runs.DEFAULT_VARIANTS:  # each variant's open loop, scored by its own job after its training
+    for variant in ("full", "no_affordance"):  # each variant's open loop, scored by its own job after its training
         scored = json.loads((tmp_path / variant / benchmark.OPEN_LOOP).read_text())
         assert scored["row"]["val"] == saved[variant]["val_mse"] and scored["key"]["clips"] == {"train": 2, "val": 2}
         assert scored["key"]["checkpoint"] == "step_00000002" and scored["key"]["sampler"]["world_steps"] == 2

@@ -1,11 +1,14 @@
-"""The policy benchmark (`make bench-policy`): build a MetaWorld data set, train the CPU-scale model and its
-no_affordance ablation through Stage I and Stage II, and compare them with simple baselines, open and closed loop.
+"""The policy benchmark (`make bench-policy`): build a MetaWorld data set, train the CPU-scale model and its three
+ablations of the paper's human x affordance table (no_human, no_human_no_affordance, no_affordance) through Stage I
+and Stage II, and compare them with simple baselines, open and closed loop.
 
-    python tools/bench_policy.py --out runs/bench-policy            # the benchmark (about 50 minutes on 2 idle cores)
+    python tools/bench_policy.py --out runs/bench-policy            # the benchmark (about 65 minutes on 2 idle cores)
     python tools/bench_policy.py --quick                            # a whole run's smoke check (about 10 minutes)
     python tools/bench_policy.py --out /tmp/bp --preset tiny        # the same pipeline in about a minute (tests)
     python tools/bench_policy.py --out runs/bench-policy --only eval --world-steps 10 --action-steps 10
     python tools/bench_policy.py --split test    # the chosen setting on test, once;  --overfit: does it learn?
+    python tools/bench_policy.py --variants full,no_affordance --human-only-tasks '' --human-only-episodes 0
+                                                                    # the two-variant recipe of earlier rounds
 
 ``--overfit`` trains the full model on 2 episodes per task (8 over the 4 tasks) and replays exactly those
 placements in closed loop (the ``train`` split at the builder's seed): the report's last line says what share
@@ -17,16 +20,19 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
 1. **Data** (``OUT/data``): tools/build_metaworld.py with tiny random encoders (``--toy``) at the shapes
    of configs/stage1_small.yaml, ``--episodes`` training and ``--val-episodes`` held-out episodes of
    ``--frames`` frames (40: a clip's current frame can be 0-27, the whole task) per task of ``--tasks``,
-   robot clips from one camera and action-free "human" clips from another. The build runs as ``--jobs``
+   robot clips from one camera and action-free "human" clips from another. A
+   human-only task (``--human-only-tasks``, default button-press-v3) has human clips only, and each robot task
+   ``--human-only-episodes`` (20) more training placements that only human clips cover. The build runs as ``--jobs``
    processes ``--part i/n`` with one thread each (``OMP_NUM_THREADS=1``: each builder's numpy/torch would
    otherwise start a thread per core and the parts oversubscribe the machine); finished shards are skipped,
    and a last pass without ``--part`` writes stats.json.
-2. **Training** (``OUT/full/{stage1,stage2}``, ``OUT/no_affordance/{stage1,stage2}``): launch/stage1.py
-   then launch/stage2.py with configs/stage{1,2}_small.yaml, the ablation with
-   configs/ablations/no_affordance.yaml layered on both, the same batch and the same expert updates (the
-   same budget: the ablation has no codec and skips the full model's codec-only calibration updates);
-   ``OUT/data_stage{1,2}.yaml`` are the layers that point the configs at ``OUT/data``. The two variants
-   train at the same time, one single-process job per stage with ``--threads`` (default ``--jobs // 2``)
+2. **Training** (``OUT/VARIANT/{stage1,stage2}``): launch/stage1.py then launch/stage2.py with
+   configs/stage{1,2}_small.yaml, each ablation's layers of configs/ablations/ on them (benchmark_runs.VARIANT_LAYERS;
+   no_affordance on both stages, the w/o Human layers on Stage I), the same batch, robot exposure and expert updates
+   (the same budget: an ablation without codec skips the full model's codec-only calibration updates);
+   ``OUT/data_stage{1,2}.yaml`` are the layers that point the configs at ``OUT/data``. The variants
+   train side by side, one single-process job per stage with ``--threads`` (default ``--jobs // variants``, at
+   least 1)
    threads (a variant starts its Stage II when its own Stage I is done, and in a whole run its evaluation
    jobs when its Stage II is done; at most ``--jobs`` jobs run at a time, the full model's first when several
    are ready, since its longer training ends the run). A finished run (a complete checkpoint of its last step)
@@ -94,11 +100,10 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--val-episodes", type=int, help="held-out episodes per task")
     p.add_argument("--frames", type=int, help="frames recorded per episode (a clip's current frame: 0 to frames - 13)")
     p.add_argument("--clips-per-episode", type=int)
-    p.add_argument("--human-only-tasks", default="", help="comma-separated tasks of --tasks that only human "
-                   "(action-free) clips cover (the human x affordance table: --variants "
-                   "full,no_human,no_human_no_affordance,no_affordance)")
-    p.add_argument("--human-only-episodes", type=int, default=0, help="per robot task, more training placements "
-                   "that only human clips cover")
+    p.add_argument("--human-only-tasks", help="comma-separated tasks of --tasks that only human (action-free) "
+                   "clips cover (default: the preset's, button-press-v3 for the human x affordance table; '' none)")
+    p.add_argument("--human-only-episodes", type=int, help="per robot task, more training placements that only "
+                   "human clips cover (default: the preset's, 20)")
     p.add_argument("--stage1-steps", type=int, help="Stage I updates (default: configs/stage1_small.yaml)")
     p.add_argument("--stage2-steps", type=int, help="Stage II updates (default: configs/stage2_small.yaml)")
     p.add_argument("--seed", type=int, default=0, help="training seed (run.seed)")
@@ -118,8 +123,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--action-noise", type=float, help="std of the chunk's starting noise (default: the config's "
                    "sampler.action_noise; 0: the deterministic flow, a documented option)")
     p.add_argument("--variants",
-                   help=f"comma-separated of {','.join(VARIANTS)} (one variant: a lever study; default "
-                   "full,no_affordance; all four: the human x affordance table)")
+                   help=f"comma-separated of {','.join(VARIANTS)} (one variant: a lever study; default: all four, "
+                   "the human x affordance table)")
     p.add_argument("--jobs", type=int, help="processes at a time (default 2: the cores of this machine)")
     p.add_argument("--threads", type=int, help="threads per training process (default jobs // variants). The count "
                    "changes the rounding, which after a Stage I acts like another seed: a one-variant lever study "
@@ -130,11 +135,16 @@ def parse(argv=None) -> argparse.Namespace:
     if problem:
         p.error(problem)
     preset = PRESETS[args.preset]
+    preset_human_only = args.human_only_tasks is None
     for key, value in preset.items():
         if key != "overrides" and getattr(args, key, None) is None:
             setattr(args, key, value)
     args.tasks = [t for t in (args.tasks or ",".join(TASKS)).split(",") if t]
     args.human_only_tasks = [t for t in args.human_only_tasks.split(",") if t]
+    if preset_human_only:  # the preset's human-only tasks, those of --tasks, while a robot task is left
+        args.human_only_tasks = [t for t in args.human_only_tasks if t in args.tasks]
+        if set(args.human_only_tasks) == set(args.tasks):
+            args.human_only_tasks = []
     if set(args.human_only_tasks) - set(args.tasks):
         p.error(f"--human-only-tasks {','.join(args.human_only_tasks)} must be among --tasks")
     args.variants = [v for v in args.variants.split(",") if v]

@@ -35,7 +35,6 @@ VARIANT_LAYERS = {"full": ((), ()),
                   "no_human_no_affordance": ((ABLATIONS / "no_human_no_affordance.yaml",),
                                              (ABLATIONS / "no_affordance.yaml",))}
 VARIANTS = tuple(VARIANT_LAYERS)
-DEFAULT_VARIANTS = ("full", "no_affordance")
 HUMAN_TABLE = ("full", "no_human", "no_human_no_affordance", "no_affordance")  # the paper's row order
 TOOL = REPO / "tools" / "bench_policy.py"  # the command line, run again for a whole run's side jobs
 
@@ -45,13 +44,17 @@ PRESETS = {
     # 40 frames per episode: a clip's current frame can be any of 0-27 (its 12 future frames must be recorded), which
     # covers the whole task (the scripted expert succeeds by frame 23) and the closed loop's queries until then; 15
     # clips per episode: a current frame about every 2nd of those, where closed loop asks every 4th
+    # The default is the paper's human x affordance table: button-press has human clips only, and each robot task 20
+    # more training placements that only human clips cover (docs/benchmarks.md, "The human x affordance table").
     "bench": {"episodes": 20, "val_episodes": 2, "frames": 40, "clips_per_episode": 15, "stage1_steps": None,
-              "stage2_steps": None, "open_loop_clips": 48, "eval_episodes": 10, "jobs": 2},
+              "stage2_steps": None, "open_loop_clips": 48, "eval_episodes": 10, "jobs": 2,
+              "human_only_tasks": "button-press-v3", "human_only_episodes": 20, "variants": ",".join(HUMAN_TABLE)},
     # a smoke check of a whole run (--quick): the bench's model, data shapes, tasks, variants and code path at a
     # few episodes and updates, with 10-step samplers (a documented option); about 10 minutes, numbers mean nothing
     "quick": {"episodes": 2, "val_episodes": 1, "frames": 40, "clips_per_episode": 6, "stage1_steps": 160,
               "stage2_steps": 40, "open_loop_clips": 16, "eval_episodes": 2, "jobs": 2, "world_steps": 10,
-              "action_steps": 10,
+              "action_steps": 10, "human_only_tasks": "button-press-v3", "human_only_episodes": 2,
+              "variants": ",".join(HUMAN_TABLE),
               "overrides": ["schedule.calibration_steps=40", "schedule.world_warmup_steps=40",
                             "schedule.p_joint.steps=60", "schedule.p_sync.steps=60",
                             "schedule.p_predicted_world.steps=60", "log.val_every=40", "checkpoint.every=40"]},
@@ -59,7 +62,7 @@ PRESETS = {
     "tiny": {"episodes": 1, "val_episodes": 1, "frames": 20, "clips_per_episode": 2, "stage1_steps": 3,
              "stage2_steps": 2, "open_loop_clips": 2, "eval_episodes": 1, "jobs": 2,
              "tasks": "reach-v3", "world_steps": 2, "action_steps": 2, "refine_steps": 1,
-             "max_frames": 4,
+             "max_frames": 4, "human_only_tasks": "", "human_only_episodes": 0, "variants": "full,no_affordance",
              "overrides": ["schedule.calibration_steps=1", "schedule.world_warmup_steps=1", "log.val_every=0",
                            "model.world.num_layers=1", "model.action.num_layers=1", "checkpoint.every=2"]},
 }
@@ -86,8 +89,9 @@ def split_settings(args: argparse.Namespace) -> str | None:
         args.eval_episodes = args.episodes
         args.out = args.out or REPO / "runs" / "bench-overfit"
         args.variants = args.variants or "full"
+        args.human_only_tasks = "" if args.human_only_tasks is None else args.human_only_tasks
+        args.human_only_episodes = args.human_only_episodes or 0
     args.out = args.out or REPO / "runs" / "bench-policy"
-    args.variants = args.variants or ",".join(DEFAULT_VARIANTS)
     if args.split == "test":
         if args.eval_episodes is not None and args.eval_episodes < TEST_EPISODES:
             return f"--split test scores at least {TEST_EPISODES} episodes per task (got {args.eval_episodes})"
