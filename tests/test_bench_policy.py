@@ -45,6 +45,25 @@ def test_the_splits_on_the_command_line():
     assert (overfit.human_only_tasks, overfit.human_only_episodes) == ([], 0)  # replays robot placements only
 
 
+def test_the_test_split_adds_sealed_test_clips_and_scores_its_open_loop_on_them(tmp_path):
+    """--split test: the data build adds TEST_CLIP_EPISODES sealed episodes per robot task (OUT/data/test), the open
+    loop holds out TEST_CLIPS_PER_EPISODE of each, spread over its clips, into OUT/VARIANT/open_loop-test.json;
+    dev holds out the val clips, as before, and builds none."""
+    dev, test = bp.parse(["--out", str(tmp_path)]), bp.parse(["--out", str(tmp_path), "--split", "test"])
+    assert "--test-episodes" not in runs.build_args(dev) and runs.test_units(dev) == 0
+    cmd = runs.build_args(test)
+    assert cmd[cmd.index("--test-episodes") + 1] == str(runs.TEST_CLIP_EPISODES)
+    assert runs.test_units(test) == 3 * runs.TEST_CLIP_EPISODES  # button-press-v3 has human clips only
+    assert runs.units_total(test) == runs.units_total(dev) + runs.test_units(test)
+    assert (runs.held_out_split(dev), runs.held_out_split(test)) == ("val", "test")
+    assert benchmark.open_loop_path(test, "full") == tmp_path / "full" / "open_loop-test.json"
+    assert benchmark.open_loop_path(dev, "full") == tmp_path / "full" / benchmark.OPEN_LOOP
+    clips = [{"meta": {"episode": f"e{e}", "current": c}} for e in range(3) for c in range(7 if e else 2)]
+    spread = benchmark.spread_per_episode(clips, 3)
+    assert [(s["meta"]["episode"], s["meta"]["current"]) for s in spread] == [
+        ("e0", 0), ("e0", 1), ("e1", 0), ("e1", 3), ("e1", 6), ("e2", 0), ("e2", 3), ("e2", 6)]
+
+
 def test_the_default_recipe_is_the_human_x_affordance_table():
     """The four variants on data where button-press has human clips only and each robot task 20 more human-only
     training placements; the preset's human-only task is dropped where --tasks lacks it or it would be the only one."""
@@ -203,6 +222,12 @@ def test_report_table_and_plot(tmp_path):
     assert "full solved 2 of 4 episodes, the scripted expert 4: 50% of the expert's successes, target 90%: NOT " \
            "reached" in bench_report.table(overfit)
     assert "no_affordance" in text and "0.300" in text and "scripted" in text
+    held = [{"meta": {"episode": f"e{i // 3}"}} for i in range(6)]  # --split test: the sealed clips are held out
+    sealed = bench_report.make_report(argparse.Namespace(**{**vars(args), "split": "test"}), {**ol, "clips": {
+        "val": held}}, cl, 12.0)
+    assert sealed["held_out"] == {"split": "test", "clips": 6, "episodes": 2} and report["held_out"]["split"] == "val"
+    assert "held-out (open loop): 6 clips of 2 episodes of the test placement split (sealed" in bench_report.table(
+        sealed)
     assert "| 2.00 (median 1.0) " in text and "| 3.00 " in text  # the mean field's row has no median here
     assert metrics.peak_summary([1.0, 2.0, 9.0]) == {"afd_peak_error_px": 4.0, "afd_peak_error_median_px": 2.0}
     assert report["full"]["closest_cm"] == 4.0 and report["scripted"]["tasks_closest_cm"]["push-v3"] == 1.0

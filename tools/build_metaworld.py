@@ -11,8 +11,10 @@ Writes ``OUT/robot/<task>-<block>.tar`` (robot clips from ``--robot-camera``: RG
 text, state, action), ``OUT/human/<task>-<block>.tar`` (action-free clips of the same
 episodes from ``--human-camera``), ``OUT/val/{robot,human}/`` (``--val-episodes`` held-out
 episodes per task, of the ``val`` placement split: no placement of them is a training one,
-awam_dist/data/sources/metaworld.py ``placement``), ``OUT/stats.json`` and ``OUT/report.json`` (clip counts,
-filter rejections, fields left empty); see awam_dist/data/build.py for the layout and
+awam_dist/data/sources/metaworld.py ``placement``), ``OUT/test/robot/`` (``--test-episodes`` sealed episodes per
+robot task, of the ``test`` placement split, one shard each: only the benchmark's ``--split test`` reads them;
+adding them to a finished build changes no training or held-out file), ``OUT/stats.json`` and ``OUT/report.json``
+(clip counts, filter rejections, fields left empty); see awam_dist/data/build.py for the layout and
 awam_dist/data/sources/metaworld.py for what an episode records. Shapes come from the
 config's model (``--config``, default configs/stage1_paper.yaml, with ``--toy`` the toy run), the
 affordance-target settings from its ``data.targets``. Without ``--toy`` real encoders
@@ -55,6 +57,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, help="data set directory")
     p.add_argument("--episodes", type=int, help="episodes per task")
     p.add_argument("--val-episodes", type=int, default=0, help="held-out episodes per task, written under OUT/val/")
+    p.add_argument("--test-episodes", type=int, default=0, help="sealed test episodes per robot task (test placement "
+                   "split), robot clips under OUT/test/; not a build setting: they can be added to a finished build")
     p.add_argument("--tasks", default=",".join(DEFAULT_TASKS), help="comma-separated MetaWorld v3 tasks")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--config", type=Path, help="run config whose model fixes the shapes and whose data.targets the "
@@ -83,8 +87,8 @@ def parse(argv=None) -> argparse.Namespace:
         p.error(f"--human-only-tasks {','.join(args.human_only_tasks)} must be among --tasks {','.join(args.tasks)}")
     if set(args.human_only_tasks) == set(args.tasks):
         p.error("--human-only-tasks leaves no task with robot clips")
-    if args.human_only_episodes < 0:
-        p.error("--human-only-episodes must be at least 0")
+    if args.human_only_episodes < 0 or args.test_episodes < 0:
+        p.error("--human-only-episodes and --test-episodes must be at least 0")
     if args.episodes < 1 or args.episodes_per_shard < 1:
         p.error("--episodes and --episodes-per-shard must be at least 1")
     finish_encoder_arguments(p, args, REPO / "configs")
@@ -117,6 +121,9 @@ def plan_of(args: argparse.Namespace, cfg, units: list[Unit], currents: list[int
         lines.append(f"human clips only of {args.human_only_episodes} more train-split episodes per robot task")
     if args.val_episodes:
         lines.append(f"{args.val_episodes} val-split episodes per task into {args.out / 'val'}")
+    if args.test_episodes:
+        lines.append(f"{args.test_episodes} sealed test-split episodes per robot task ({', '.join(robot)}), robot "
+                     f"clips into {args.out / 'test'}")
     lines.append(f"{len(units)} shards (units) into {args.out}; placements: {PLACEMENT_SCHEME} "
                  "(awam_dist/data/sources/metaworld.py placement)")
     return lines
@@ -135,6 +142,9 @@ def main(argv=None) -> dict:
              for task in args.tasks for block in range((total + per - 1) // per)]
     # held-out episodes are the val placement split's: placements no training episode has
     units += [Unit(task, 0, range(args.val_episodes), split="val") for task in args.tasks if args.val_episodes]
+    # sealed test episodes, one unit each (any --test-episodes reuses the finished ones), of the robot tasks
+    units += [Unit(task, i, range(i, i + 1), split="test") for task in args.tasks if task not in args.human_only_tasks
+              for i in range(args.test_episodes)]
     if args.check:
         plan = plan_of(args, cfg, units, currents)
         print("\n".join(plan))
@@ -158,6 +168,8 @@ def main(argv=None) -> dict:
         for index in unit.work:
             for episode in record_episode(unit.prefix, index, args.seed, record, split):
                 if episode.kind == ROBOT and human_only(unit.prefix, index, split):
+                    continue
+                if episode.kind != ROBOT and split == "test":  # the test clips score the policy: robot ones only
                     continue
                 yield episode, currents
 

@@ -7,6 +7,7 @@ A data set directory ``OUT`` holds::
     robot/<unit>.tar      robot clips, one shard per unit
     human/<unit>.tar      human (action-free) clips, one shard per unit
     val/{robot,human}/    held-out units (``Unit.split = "val"``), same layout
+    test/robot/           sealed test units (``Unit.split = "test"``), counted apart in report.json
     reports/<unit>.json   written last for a unit: it is finished (counts of its clips and filters)
     stats.json            per-data-set action/state statistics over every training robot shard
     report.json           the sum of the unit reports
@@ -82,7 +83,7 @@ class SettingsChanged(ValueError):
     """OUT was built with other settings; mixing the two would make an inconsistent data set."""
 
 
-BUILD_FILES = ("build.json", "report.json", "stats.json", "reports", "encoders", ROBOT, HUMAN, "val")
+BUILD_FILES = ("build.json", "report.json", "stats.json", "reports", "encoders", ROBOT, HUMAN, "val", "test")
 
 
 def finished_units(out: Path) -> list[Path]:
@@ -321,6 +322,17 @@ def robot_stats(shards: list[Path]) -> dict[str, dict]:
 
 
 def write_report(out: Path, units: list[Unit]) -> dict:
+    """OUT/report.json: the sums of the unit reports, the sealed test units' under ``test`` (the data set's own counts
+    stay those of its training and held-out units)."""
+    sealed = [u for u in units if u.split == "test"]
+    total = _sum_reports(out, [u for u in units if u.split != "test"])
+    if sealed:
+        total["test"] = _sum_reports(out, sealed)
+    write_text_atomically(out / "report.json", json.dumps(total, indent=1))
+    return total
+
+
+def _sum_reports(out: Path, units: list[Unit]) -> dict:
     total = {"units": len(units), "episodes": 0, "samples": {ROBOT: 0, HUMAN: 0}, "filters": {}, "invalid_fields": 0,
              "shake_from": {"camera": 0, "frames": 0}}
     for unit in units:
@@ -333,5 +345,4 @@ def write_report(out: Path, units: list[Unit]) -> dict:
             total["filters"][k] = total["filters"].get(k, 0) + v
         for k, v in report.get("shake_from", {}).items():  # a unit report from before it was counted has none
             total["shake_from"][k] = total["shake_from"].get(k, 0) + v
-    write_text_atomically(out / "report.json", json.dumps(total, indent=1))
     return total

@@ -12,6 +12,7 @@ import hashlib
 import json
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
@@ -23,9 +24,10 @@ from awam_dist.data.sources.metaworld import RecordSettings
 from awam_dist.data.stats import Normalizer, resolve_stats
 from awam_dist.eval import metaworld_loop
 from awam_dist.eval.baselines import RIDGES, Ridge, mean_fields, task_means
-from awam_dist.eval.benchmark_runs import (STAGE1, build_data, eval_jobs, source_commit, split_suffix, task_result,
-                                          train, written_after_checkpoint)
+from awam_dist.eval.benchmark_runs import (STAGE1, TEST_CLIPS_PER_EPISODE, build_data, eval_jobs, held_out_split,
+                                          source_commit, split_suffix, task_result, train, written_after_checkpoint)
 from awam_dist.eval.jobs import run_graph
+from awam_dist.eval.metrics import episode_of
 from awam_dist.eval.open_loop import baselines_open_loop, policy_open_loop
 from awam_dist.eval.report import make_report, plot
 from awam_dist.files import write_text_atomically
@@ -40,16 +42,32 @@ def model_config(args: argparse.Namespace):
 
 def clip_sets(cfg, args: argparse.Namespace) -> dict[str, list[dict]]:
     """Normalised robot clips: 'fit' (every training clip: the baselines' fit), 'train' (the first
-    ``--open-loop-clips`` of them, scored), 'val' (every held-out clip)."""
+    ``--open-loop-clips`` of them, scored), 'val' (the held-out clips of :func:`held_out_split`: every val clip, or
+    TEST_CLIPS_PER_EPISODE of each sealed test episode)."""
     data = args.out / "data"
     stats = [str(data / "stats.json")]
     robot = [{"name": "r", "kind": "robot", "shards": [str(data / "robot" / "*.tar")]}]
-    val = [{"name": "v", "kind": "robot", "shards": [str(data / "val" / "robot" / "*.tar")]}]
+    held = held_out_split(args)
+    val = [{"name": "v", "kind": "robot", "shards": [str(data / held / "robot" / "*.tar")]}]
     fit = read_samples(robot, "robot", cfg.model, 10 ** 9, stats)
     # spread the scored training clips over every task: every k-th clip in sorted order
     k = max(1, len(fit) // max(1, args.open_loop_clips))
-    return {"fit": fit, "train": fit[::k][: args.open_loop_clips],
-            "val": read_samples(val, "robot", cfg.model, 10 ** 9, stats)}
+    held_out = read_samples(val, "robot", cfg.model, 10 ** 9, stats)
+    if held == "test":
+        held_out = spread_per_episode(held_out, TEST_CLIPS_PER_EPISODE)
+    return {"fit": fit, "train": fit[::k][: args.open_loop_clips], "val": held_out}
+
+
+def spread_per_episode(samples: list[dict], per_episode: int) -> list[dict]:
+    """At most ``per_episode`` clips of each episode, spread evenly over its clips in their stored order."""
+    by_episode: dict[str, list[dict]] = {}
+    for s in samples:
+        by_episode.setdefault(episode_of(s), []).append(s)
+    out = []
+    for clips in by_episode.values():
+        picks = np.linspace(0, len(clips) - 1, min(per_episode, len(clips))).round().astype(int)
+        out += [clips[i] for i in sorted(set(picks.tolist()))]
+    return out
 
 
 def fitted_ridges(cfg, args: argparse.Namespace, clips: dict) -> dict[str, Ridge]:
@@ -64,6 +82,11 @@ OPEN_LOOP_SCORES = 4  # what policy_open_loop computes (2: afd peak errors by ta
 # for the paired tests); a saved row of another is stale
 
 
+def open_loop_path(args: argparse.Namespace, variant: str) -> Path:
+    """OUT/VARIANT/open_loop.json, of ``--split test`` open_loop-test.json (its held-out clips are the test ones)."""
+    return args.out / variant / OPEN_LOOP.replace(".json", f"{split_suffix(args.split)}.json")
+
+
 def open_loop_key(args: argparse.Namespace, clips: dict, variant: str) -> dict:
     """What a variant's open loop depends on: its newest Stage II checkpoint, the sampler options, the clips, and
     what it scores."""
@@ -76,7 +99,7 @@ def open_loop_key(args: argparse.Namespace, clips: dict, variant: str) -> dict:
 def scored_open_loop(args: argparse.Namespace, clips: dict, variant: str) -> dict:
     """The variant's open loop, from OUT/VARIANT/open_loop.json when that scored the same checkpoint (and was written
     after it) with the same sampler options and clips, otherwise computed here and written there."""
-    path, key = args.out / variant / OPEN_LOOP, open_loop_key(args, clips, variant)
+    path, key = open_loop_path(args, variant), open_loop_key(args, clips, variant)
     if written_after_checkpoint(args, variant, path):
         saved = json.loads(path.read_text())
         if saved.get("key") == key:

@@ -39,6 +39,10 @@ HUMAN_TABLE = ("full", "no_human", "no_human_no_affordance", "no_affordance")  #
 TOOL = REPO / "tools" / "bench_policy.py"  # the command line, run again for a whole run's side jobs
 
 TEST_EPISODES = 25  # closed-loop episodes per task of the test split, at least (the preset's count is dev's)
+# The open loop of --split test scores sealed clips of test placements (OUT/data/test, built at the first --split test):
+# episodes per robot task, and clips scored per episode (spread over its current frames). Per-episode paired tests
+# need episodes; an episode's clips share frames.
+TEST_CLIP_EPISODES, TEST_CLIPS_PER_EPISODE = 10, 3
 # settings of a whole run; the command line overrides each
 PRESETS = {
     # 40 frames per episode: a clip's current frame can be any of 0-27 (its 12 future frames must be recorded), which
@@ -71,6 +75,12 @@ PRESETS = {
 def split_suffix(split: str) -> str:
     """What a split's results add to their file names: nothing for dev, ``-test`` (``-train``) otherwise."""
     return "" if split == "dev" else f"-{split}"
+
+
+def held_out_split(args: argparse.Namespace) -> str:
+    """Whose clips the open loop holds out: the val episodes for dev and the overfit check (they also chose Stage I's
+    checkpoints), the sealed test episodes for ``--split test`` (no choice ever read them)."""
+    return "test" if args.split == "test" else "val"
 
 
 def split_settings(args: argparse.Namespace) -> str | None:
@@ -107,7 +117,8 @@ def build_args(args: argparse.Namespace) -> list[str]:
             "--tasks", ",".join(args.tasks), "--frames", str(args.frames),
             "--clips-per-episode", str(args.clips_per_episode), "--episodes-per-shard", "2",
             *(["--human-only-tasks", ",".join(args.human_only_tasks)] if args.human_only_tasks else []),
-            *(["--human-only-episodes", str(args.human_only_episodes)] if args.human_only_episodes else [])]
+            *(["--human-only-episodes", str(args.human_only_episodes)] if args.human_only_episodes else []),
+            *(["--test-episodes", str(TEST_CLIP_EPISODES)] if args.split == "test" else [])]
 
 
 def build_commands(args: argparse.Namespace) -> list[tuple[list[str], dict, Path]]:
@@ -117,14 +128,23 @@ def build_commands(args: argparse.Namespace) -> list[tuple[list[str], dict, Path
             for i in range(n)]
 
 
+def test_units(args: argparse.Namespace) -> int:
+    """The sealed test clips' units (one per episode of a robot task) that a ``--split test`` build makes."""
+    robot_tasks = [t for t in args.tasks if t not in args.human_only_tasks]
+    return TEST_CLIP_EPISODES * len(robot_tasks) if args.split == "test" else 0
+
+
 def units_total(args: argparse.Namespace) -> int:
     per_task = (args.episodes + args.human_only_episodes + 1) // 2 + (1 if args.val_episodes else 0)
-    return per_task * len(args.tasks)
+    return per_task * len(args.tasks) + test_units(args)
 
 
 def build_data(args: argparse.Namespace) -> dict:
+    """OUT/data, built (or finished) by the builder's parts; a ``--split test`` run adds the sealed test clips to it
+    (a new unit's shards only: the training and held-out files stay as they were)."""
     data = args.out / "data"
-    if not (data / "stats.json").is_file() or not (data / "report.json").is_file():
+    sealed = len(list((data / "reports").glob("test-*.json"))) if (data / "reports").is_dir() else 0
+    if not (data / "stats.json").is_file() or not (data / "report.json").is_file() or sealed < test_units(args):
         bar = tqdm(total=units_total(args), desc="data (units)", unit="unit")
         def progress():
             bar.n = len(list((data / "reports").glob("*.json"))) if (data / "reports").is_dir() else 0

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 
 from awam_dist.eval.baselines import RIDGES
-from awam_dist.eval.benchmark_runs import HUMAN_TABLE, VARIANTS, source_commit, training_threads
+from awam_dist.eval.benchmark_runs import HUMAN_TABLE, VARIANTS, held_out_split, source_commit, training_threads
 from awam_dist.eval.metaworld_loop import OVERFIT_SPLIT
-from awam_dist.eval.metrics import (mcnemar_exact, paired_by_key, paired_outcomes, success_interval,
+from awam_dist.eval.metrics import (episode_of, mcnemar_exact, paired_by_key, paired_outcomes, success_interval,
                                     wilcoxon_paired)
 
 ALPHA = 0.05  # a comparison is reported as a difference only below this p
@@ -137,13 +137,17 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
         "settings": {"preset": args.preset, "episodes": args.episodes, "val_episodes": args.val_episodes,
                      "frames": args.frames, "clips_per_episode": args.clips_per_episode,
                      "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed, "split": args.split,
-                     "execute": args.execute, "max_frames": args.max_frames, "sampler": scripted.get("sampler"), "training_seeds": [args.seed],
+                     "execute": args.execute, "max_frames": args.max_frames, "sampler": scripted.get("sampler"),
+                     "training_seeds": [args.seed],
                      "variants": list(args.variants), "training_threads": training_threads(args),
                      "human_only_tasks": list(getattr(args, "human_only_tasks", [])),
                      "human_only_episodes": getattr(args, "human_only_episodes", 0),
                      "overrides": args.overrides,
                      "clips": {k: len(v) for k, v in ol.get("clips", {}).items()}},
     })
+    held = ol.get("clips", {}).get("val", [])
+    report["held_out"] = {"split": held_out_split(args), "clips": len(held),
+                          "episodes": len({episode_of(s) for s in held})}
     if set(HUMAN_TABLE) <= set(args.variants):
         report["human_table"] = human_table(args, cl)
     if args.split == OVERFIT_SPLIT:  # the overfit check: the training placements replayed
@@ -226,6 +230,12 @@ def table(report: dict) -> str:
     lines = ["| " + " | ".join(str(c).ljust(w) for c, w in zip(head, widths)) + " |",
              "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
     lines += ["| " + " | ".join(str(c).ljust(w) for c, w in zip(row, widths)) + " |" for row in rows]
+    held = report.get("held_out")
+    if held and held["clips"]:
+        lines.append(f"held-out (open loop): {held['clips']} clips of {held['episodes']} episodes of the "
+                     f"{held['split']} placement split" + (" (sealed: no setting or checkpoint was chosen on them)"
+                                                           if held["split"] == "test" else
+                                                           " (they also chose Stage I's checkpoints)"))
     codec = report.get("full", {}).get("codec_peak_error_px")
     if codec is not None:
         lines.append(f"afd codec's own reconstruction of the held-out fields: {codec:.2f} px (the floor for the "
@@ -304,7 +314,8 @@ def plot(report: dict, path: Path) -> None:
     tested = ol_tests.get("val_mse", {})
     axes[1].set_xticks(range(len(names)), [name + (f"\np={tested[name]['p']:.2g}" if name in tested else "")
                                            for name in names], rotation=45, fontsize=6)
-    axes[1].set_title("held-out action MSE (normalised)\nWilcoxon p against full, per episode", fontsize=8)
+    held = report.get("held_out", {}).get("split", "val")
+    axes[1].set_title(f"held-out ({held}) action MSE (normalised)\nWilcoxon p against full, per episode", fontsize=8)
     full, mean_field = report.get("full", {}), report["task_mean"]
     groups = [*tasks, "all"] if full.get("afd_peak_error_tasks_px") else ["all"]
 
@@ -320,7 +331,7 @@ def plot(report: dict, path: Path) -> None:
                         label="codec reconstruction")
     axes[2].set_xticks(x, [g.removesuffix("-v3") for g in groups], fontsize=7, rotation=30)
     afd_test = ol_tests.get("afd_peak_error", {}).get("task_mean")
-    axes[2].set_title("afd peak error (px), held-out"
+    axes[2].set_title(f"afd peak error (px), held-out ({held})"
                       + (f"\nall: Wilcoxon p = {afd_test['p']:.2g} vs mean field, per episode" if afd_test else ""),
                       fontsize=8)
     axes[2].legend(fontsize=6)
