@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from scipy import stats
 
 from awam_dist.data.targets import peak_distances
@@ -112,6 +113,18 @@ def test_open_loop_errors_are_averaged_per_episode_and_paired_by_it():
     assert metrics.paired_by_key({"e1": 1.0, "e2": 2.0}, {"e2": 5.0, "e1": 4.0}) == ([1.0, 2.0], [4.0, 5.0])
     with pytest.raises(ValueError, match="different episodes"):
         metrics.paired_by_key({"e1": 1.0}, {"e2": 1.0})
+    # the afd peak error per episode: the mean over every frame with a field of its clips (frame-weighted)
+    target = np.zeros((4, 8, 8))
+    target[0, 2, 3] = target[1, 5, 5] = target[3, 0, 0] = 1.0
+    predicted = np.zeros_like(target)
+    predicted[0, 2, 6] = predicted[1, 1, 2] = predicted[2, 4, 4] = predicted[3, 0, 0] = 1.0  # errors 3, 5, -, 0
+    clip = {"afd": torch.from_numpy(target), "meta": {"task": "t", "afd_valid": [True] * 4}}
+    clips = [{**clip, "meta": {**clip["meta"], "episode": e}} for e in ("e1", "e1", "e2")] + [{"meta": {"task": "t"}}]
+    shifted = predicted.copy()
+    shifted[0] = np.roll(predicted[0], 1, axis=1)  # frame 0 now 4 px off
+    scores = metrics.afd_scores(clips, [predicted, shifted, predicted, predicted])  # the last clip has no field
+    assert scores["afd_episode_errors_px"] == pytest.approx({"e1": (3 + 5 + 0 + 4 + 5 + 0) / 6, "e2": 8 / 3}, abs=1e-4)
+    assert scores["afd_frames_tasks"] == {"t": 9}
 
 
 def test_the_report_tests_open_loop_errors_on_the_same_episodes():
