@@ -57,6 +57,9 @@ def paired_tests(cl: dict, first: str = "full") -> dict:
 
 HUMAN_TABLE_NAMES = {"full": "Full", "no_human": "w/o Human", "no_human_no_affordance": "w/o Human & Afd",
                      "no_affordance": "w/o Afd"}  # the paper's row names
+# the open-loop panel's short labels (eight predictors side by side)
+SHORT_NAMES = {**HUMAN_TABLE_NAMES, "ridge": "ridge", "ridge_latents": "ridge+lat", "task_mean": "task mean",
+               "zero": "zeros"}
 PER_ITEM = ("val_episode_mse", "afd_episode_errors_px")  # the open loop's errors per episode: tests, not report
 
 
@@ -291,8 +294,10 @@ def plot(report: dict, path: Path) -> None:
     paired, ol_tests = report.get("paired", {}), report.get("open_loop_paired", {})
     who = ([(v, v) for v in VARIANTS if v in report] + [(r, label) for r, (label, _) in RIDGES.items() if r in report]
            + [("scripted", "scripted expert")])
+    colours = {key: f"C{i}" for i, key in enumerate([*VARIANTS, *RIDGES, "scripted"])}  # one per policy, all panels
     human = report.get("human_table")
-    ratios = [3, 1.3, 1.6] + ([1.6] if human else [])
+    names = [v for v in VARIANTS if v in report] + [r for r in RIDGES if r in report] + ["task_mean", "zero"]
+    ratios = [3, max(1.3, 0.22 * len(names)), 1.6] + ([1.6] if human else [])
     fig, axes = plt.subplots(1, len(ratios), figsize=(14 + 3 * bool(human), 4.4), gridspec_kw={"width_ratios": ratios})
     n = settings.get("eval_episodes")
     x = np.arange(len(tasks) + 1)
@@ -301,19 +306,19 @@ def plot(report: dict, path: Path) -> None:
         values = [report[key]["tasks"].get(t, 0.0) for t in tasks] + [report[key]["success"]]
         offset = x + (i - (len(who) - 1) / 2) * width
         _bars_with_intervals(axes[0], offset[:-1], values[:-1], _intervals(values[:-1], n), width=width,
-                             color=f"C{i}", label=label + _p(paired.get(key)))
+                             color=colours[key], label=label + _p(paired.get(key)))
         _bars_with_intervals(axes[0], offset[-1:], values[-1:], _intervals(values[-1:], n and n * len(tasks)),
-                             width=width, color=f"C{i}")
+                             width=width, color=colours[key])
     axes[0].set_xticks(x, [*tasks, "mean"], fontsize=8)
     axes[0].set_ylim(0, 1.4)
     axes[0].set_yticks(np.linspace(0, 1, 6))
     axes[0].set_ylabel("closed-loop success (95% Wilson)")
     axes[0].legend(fontsize=6, ncol=2, loc="upper left", title="exact McNemar p against full", title_fontsize=6)
-    names = [v for v in VARIANTS if v in report] + [r for r in RIDGES if r in report] + ["task_mean", "zero"]
-    axes[1].bar(names, [report[n]["val_mse"] for n in names], color="tab:gray")
+    axes[1].bar(range(len(names)), [report[n]["val_mse"] for n in names],
+                color=[colours.get(n, "tab:gray") for n in names])
     tested = ol_tests.get("val_mse", {})
-    axes[1].set_xticks(range(len(names)), [name + (f"\np={tested[name]['p']:.2g}" if name in tested else "")
-                                           for name in names], rotation=45, fontsize=6)
+    labels = [SHORT_NAMES.get(n, n) + (f"\np={tested[n]['p']:.2g}" if n in tested else "") for n in names]
+    axes[1].set_xticks(range(len(names)), labels, rotation=60, fontsize=6)
     held = report.get("held_out", {}).get("split", "val")
     axes[1].set_title(f"held-out ({held}) action MSE (normalised)\nWilcoxon p against full, per episode", fontsize=8)
     full, mean_field = report.get("full", {}), report["task_mean"]
@@ -324,7 +329,7 @@ def plot(report: dict, path: Path) -> None:
         return [(per_task.get(g) if g != "all" else row.get("afd_peak_error_px")) or 0.0 for g in groups]
 
     x = np.arange(len(groups))
-    axes[2].bar(x - 0.2, afd_of(full), 0.4, label="full", color="tab:olive")
+    axes[2].bar(x - 0.2, afd_of(full), 0.4, label="full", color=colours["full"])
     axes[2].bar(x + 0.2, afd_of(mean_field), 0.4, label="per-task mean field", color="tab:gray")
     if full.get("codec_peak_error_px") is not None:
         axes[2].axhline(full["codec_peak_error_px"], color="k", linestyle="--", linewidth=0.8,
@@ -343,7 +348,7 @@ def plot(report: dict, path: Path) -> None:
             rates = [c["rate"] if c else 0.0 for c in cells]
             cis = [c["ci"] if c else [0.0, 0.0] for c in cells]
             _bars_with_intervals(axes[3], x + (i - 1.5) * 0.2, rates, cis, width=0.2,
-                                 label=HUMAN_TABLE_NAMES[row["variant"]])
+                                 color=colours[row["variant"]], label=HUMAN_TABLE_NAMES[row["variant"]])
         axes[3].set_xticks(x, [label for _, label in kinds], fontsize=7)
         axes[3].set_ylim(0, 1.1)
         axes[3].set_title("human x affordance (paper Q2), 95% Wilson", fontsize=8)
