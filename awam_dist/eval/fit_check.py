@@ -50,17 +50,6 @@ def clip_batches(samples: list[dict], batch: int) -> list[dict]:
             for i in range(0, len(samples), batch)]
 
 
-def clean_world(model: AffordanceWAM, part: dict) -> dict[str, torch.Tensor]:
-    """The recorded future as the World's streams (RGB latents, the codec's afd latents, heat)."""
-    h = model.cfg.history_slots
-    world = {"rgb": part["rgb"][:, :, h:]}
-    if model.codec is not None:
-        world["afd"] = model.codec(part["afd"], reconstruct=False)[0]
-    if "heat" in model.world.streams:
-        world["heat"] = part["heat"]
-    return world
-
-
 def _reads(model: AffordanceWAM, part: dict, world: dict):
     return world_cache(model, world, part["rgb"][:, :, : model.cfg.history_slots], part["text"],
                        part.get("text_mask"))
@@ -88,7 +77,7 @@ def chunk_errors(model: AffordanceWAM, cfg: SamplerConfig, batches: list[dict], 
         generated = generate(model, part["rgb"][:, :, :h], part["text"], part.get("text_mask"), part["state"], cfg,
                              generator)
         out["sampler"].append(_mse(generated.action, target))
-        for name, world in (("predicted_world", generated.world), ("clean_world", clean_world(model, part))):
+        for name, world in (("predicted_world", generated.world), ("clean_world", model.recorded_world(part))):
             reads = _reads(model, part, world)
             out[name].append(_mse(_from_noise(model, part, reads, cfg, cfg.action_noise, generator), target))
             out[f"{name}_mean"].append(_mse(_from_noise(model, part, reads, cfg, 0.0, generator), target))
@@ -101,7 +90,7 @@ def denoising_errors(model: AffordanceWAM, batches: list[dict], seed: int = 0, d
     generator = torch.Generator().manual_seed(seed)
     total, count = np.zeros(len(NOISE_LEVELS)), 0
     for part in batches:
-        reads, target = _reads(model, part, clean_world(model, part)), part["action"]
+        reads, target = _reads(model, part, model.recorded_world(part)), part["action"]
         b = target.shape[0]
         for j, level in enumerate(NOISE_LEVELS):
             tau = torch.full((b,), level)
@@ -125,7 +114,7 @@ def _joined_reads(model: AffordanceWAM, whole: dict, batch: int):
     parts = []
     for i in range(0, whole["action"].shape[0], batch):
         part = {k: v[i:i + batch] for k, v in whole.items() if isinstance(v, torch.Tensor)}
-        parts.append(_reads(model, part, clean_world(model, part)))
+        parts.append(_reads(model, part, model.recorded_world(part)))
     return [None if kv[0] is None else (torch.cat([p[0] for p in kv]), torch.cat([p[1] for p in kv]))
             for kv in zip(*parts)]
 

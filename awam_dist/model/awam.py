@@ -425,11 +425,7 @@ class AffordanceWAM(nn.Module):
                 mask = None if text_mask is None else text_mask[part]
                 predicted = self._timed_prediction(terms, history[part], text[part], mask, prior,
                                                    predicted_world_steps, predicted_world_shift)
-            clean = {"rgb": rgb[:, :, cfg.history_slots:]}
-            if self.codec is not None:
-                clean["afd"] = self.codec(batch["afd"], reconstruct=False)[0] if "afd" in batch else None
-            if "heat" in self.world.streams:
-                clean["heat"] = batch.get("heat")
+            clean = self.recorded_world(batch)
             for name in labels:  # a sample without labels takes the predicted World's (fill_affordance)
                 if clean[name] is None:
                     clean[name] = predicted[name]
@@ -453,6 +449,16 @@ class AffordanceWAM(nn.Module):
                                               mask=self.action_mask(batch))
         lam = cfg.loss.action if lambda_action is None else lambda_action
         return {"loss": lam * terms["loss_action"], **terms}
+
+    def recorded_world(self, batch: dict) -> dict[str, torch.Tensor | None]:
+        """The batch's recorded future as the World's clean streams: the future RGB latents, the codec's afd latents
+        (encoder only) and the heat fields; None for a label the batch does not carry."""
+        clean = {"rgb": batch["rgb"][:, :, self.cfg.history_slots:]}
+        if self.codec is not None:
+            clean["afd"] = self.codec(batch["afd"], reconstruct=False)[0] if "afd" in batch else None
+        if "heat" in self.world.streams:
+            clean["heat"] = batch.get("heat")
+        return clean
 
     def _inference_action_times(self, tau_a: torch.Tensor, tau_w: torch.Tensor, keep: int, strength: float,
                                 shift: float) -> torch.Tensor:
