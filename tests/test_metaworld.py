@@ -229,6 +229,7 @@ def test_human_only_tasks_and_episodes_give_no_robot_clips(tmp_path):
                               "push-v3"])
 
 
+@pytest.mark.slow
 def test_sealed_test_episodes_are_added_to_a_finished_build_and_change_nothing_else(tmp_path):
     """--test-episodes: robot clips of test-split placements under OUT/test/robot, one shard per episode, of the robot
     tasks only; added to a finished build, every training and held-out file and the statistics stay byte for byte,
