@@ -50,11 +50,11 @@ def test_the_test_split_adds_sealed_test_clips_and_scores_its_open_loop_on_them(
     loop holds out TEST_CLIPS_PER_EPISODE of each, spread over its clips, into OUT/VARIANT/open_loop-test.json;
     dev holds out the val clips, as before, and builds none."""
     dev, test = bp.parse(["--out", str(tmp_path)]), bp.parse(["--out", str(tmp_path), "--split", "test"])
-    assert "--test-episodes" not in runs.build_args(dev) and runs.test_units(dev) == 0
+    assert "--test-episodes" not in runs.build_args(dev) and runs.sealed_units(dev) == 0
     cmd = runs.build_args(test)
     assert cmd[cmd.index("--test-episodes") + 1] == str(runs.TEST_CLIP_EPISODES)
-    assert runs.test_units(test) == 3 * runs.TEST_CLIP_EPISODES  # button-press-v3 has human clips only
-    assert runs.units_total(test) == runs.units_total(dev) + runs.test_units(test)
+    assert runs.sealed_units(test) == 3 * runs.TEST_CLIP_EPISODES  # button-press-v3 has human clips only
+    assert runs.units_total(test) == runs.units_total(dev) + runs.sealed_units(test)
     assert (runs.held_out_split(dev), runs.held_out_split(test)) == ("val", "test")
     assert benchmark.open_loop_path(test, "full") == tmp_path / "full" / "open_loop-test.json"
     assert benchmark.open_loop_path(dev, "full") == tmp_path / "full" / benchmark.OPEN_LOOP

@@ -208,13 +208,15 @@ def test_toy_config_trains_on_the_embedded_metaworld_data(toy_data, tmp_path):
     assert (toy_data / "robot").is_dir() and json.loads((toy_data / "report.json").read_text())["samples"]["robot"] > 0
 
 
-def test_human_only_tasks_and_episodes_give_no_robot_clips(tmp_path):
+def test_human_only_tasks_and_episodes_give_no_robot_clips_and_test_episodes_add_sealed_ones(tmp_path):
     """--human-only-tasks / --human-only-episodes: tasks, and further training placements of the others, that only
-    human clips cover (the benchmark's human x affordance table)."""
+    human clips cover (the benchmark's human x affordance table); --test-episodes: sealed test clips, added to a
+    finished build without changing it."""
     out = tmp_path / "mw"
-    build_metaworld.main(["--out", str(out), "--toy", "--episodes", "1", "--val-episodes", "0", "--tasks",
-                          "push-v3,reach-v3", "--human-only-tasks", "reach-v3", "--human-only-episodes", "1",
-                          "--clips-per-episode", "1", "--frames", "16"])
+    args = ["--out", str(out), "--toy", "--episodes", "1", "--val-episodes", "0", "--tasks", "push-v3,reach-v3",
+            "--human-only-tasks", "reach-v3", "--human-only-episodes", "1", "--clips-per-episode", "1", "--frames",
+            "16"]
+    build_metaworld.main(args)
     robot = {meta["episode"]: meta for shard in sorted((out / "robot").glob("*.tar"))
              for _, meta, _ in raw_samples(shard)}
     human = {meta["episode"]: meta for shard in sorted((out / "human").glob("*.tar"))
@@ -228,32 +230,23 @@ def test_human_only_tasks_and_episodes_give_no_robot_clips(tmp_path):
         build_metaworld.main(["--out", str(tmp_path / "x"), "--toy", "--tasks", "push-v3", "--human-only-tasks",
                               "push-v3"])
 
-
-@pytest.mark.slow
-def test_sealed_test_episodes_are_added_to_a_finished_build_and_change_nothing_else(tmp_path):
-    """--test-episodes: robot clips of test-split placements under OUT/test/robot, one shard per episode, of the robot
-    tasks only; added to a finished build, every training and held-out file and the statistics stay byte for byte,
-    and report.json counts them apart."""
-    out = tmp_path / "mw"
-    args = ["--out", str(out), "--toy", "--episodes", "1", "--tasks", "push-v3,reach-v3", "--human-only-tasks",
-            "reach-v3", "--clips-per-episode", "1", "--frames", "16"]
-    build_metaworld.main(args)
+    # sealed test episodes (--test-episodes), added to the finished build: robot clips of test placements under
+    # OUT/test/robot, one shard per episode, of the robot tasks only; every other file but report.json stays byte for
+    # byte (build.json and stats.json included: not a build setting), and report.json counts them apart
     before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file() and p.suffix in {".tar",
                                                                                                            ".json"}}
     before_report = json.loads((out / "report.json").read_text())
     build_metaworld.main([*args, "--test-episodes", "2"])
     after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
-    changed = {str(p) for p, b in before.items() if after[p] != b}
-    assert changed == {"report.json"}, changed  # build.json, stats.json and every shard as they were
+    assert {str(p) for p, b in before.items() if after[p] != b} == {"report.json"}
     report = json.loads((out / "report.json").read_text())
     assert {k: v for k, v in report.items() if k != "test"} == before_report
     assert report["test"]["episodes"] == 2 and report["test"]["samples"] == {"robot": 2, "human": 0}
     sealed = [meta for shard in sorted((out / "test" / "robot").glob("*.tar")) for _, meta, _ in raw_samples(shard)]
-    assert len(sorted((out / "test" / "robot").glob("*.tar"))) == 2 and not list(out.glob("test/human/*.tar"))
+    assert len(list((out / "test" / "robot").glob("*.tar"))) == 2 and not list(out.glob("test/human/*.tar"))
     assert {(m["task"], m["split"]) for m in sealed} == {("push-v3", "test")}  # reach-v3 is human-only
-    others = {m["placement"] for shard in sorted(out.glob("*/*.tar")) for _, m, _ in raw_samples(shard)}
-    assert len({m["placement"] for m in sealed}) == 2 and not {m["placement"] for m in sealed} & others
-    assert "test" not in json.loads((out / "build.json").read_text())  # not a build setting: any count is added
+    assert len({m["placement"] for m in sealed}) == 2 and not {m["placement"] for m in sealed} & (
+        placements | {m["placement"] for m in robot.values()})
 
 
 def test_a_check_prints_the_plan_and_builds_nothing(tmp_path):

@@ -2,7 +2,7 @@
 ablations of the paper's human x affordance table (no_human, no_human_no_affordance, no_affordance) through Stage I
 and Stage II, and compare them with simple baselines, open and closed loop.
 
-    python tools/bench_policy.py --out runs/bench-policy            # the benchmark (about 65 minutes on 2 idle cores)
+    python tools/bench_policy.py --out runs/bench-policy            # the benchmark (about 68 minutes on 2 idle cores)
     python tools/bench_policy.py --quick                            # a whole run's smoke check (about 10 minutes)
     python tools/bench_policy.py --out /tmp/bp --preset tiny        # the same pipeline in about a minute (tests)
     python tools/bench_policy.py --out runs/bench-policy --only eval --world-steps 10 --action-steps 10
@@ -38,8 +38,10 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
    are ready, since its longer training ends the run). A finished run (a complete checkpoint of its last step)
    is not launched again. ``--variants full`` trains one variant (a lever study).
 3. **Evaluation**: open loop on the training clips (the first ``--open-loop-clips``) and on every
-   held-out clip, the paper's sampler (35 + 35 + 8 steps unless ``--world-steps/--action-steps/
-   --refine-steps`` say fewer; the defaults come from the config's ``sampler``) from a fixed seed:
+   held-out clip (with ``--split test``: 3 clips of each of 10 sealed test episodes per robot task, which the
+   first ``--split test`` adds to ``OUT/data/test``; no choice reads them), the paper's sampler (35 + 35 + 8
+   steps unless ``--world-steps/--action-steps/--refine-steps`` say fewer; the defaults come from the config's
+   ``sampler``) from a fixed seed:
    action MSE in normalised units beside four baselines fitted on the training clips only (zeros, the
    per-task mean chunk, and two ridge regressions of the chunk: ``ridge`` on [state, one-hot task, 1] and
    ``ridge_latents`` on the same plus the flattened history RGB latents, the model's own visual input; each

@@ -128,7 +128,7 @@ def build_commands(args: argparse.Namespace) -> list[tuple[list[str], dict, Path
             for i in range(n)]
 
 
-def test_units(args: argparse.Namespace) -> int:
+def sealed_units(args: argparse.Namespace) -> int:
     """The sealed test clips' units (one per episode of a robot task) that a ``--split test`` build makes."""
     robot_tasks = [t for t in args.tasks if t not in args.human_only_tasks]
     return TEST_CLIP_EPISODES * len(robot_tasks) if args.split == "test" else 0
@@ -136,7 +136,7 @@ def test_units(args: argparse.Namespace) -> int:
 
 def units_total(args: argparse.Namespace) -> int:
     per_task = (args.episodes + args.human_only_episodes + 1) // 2 + (1 if args.val_episodes else 0)
-    return per_task * len(args.tasks) + test_units(args)
+    return per_task * len(args.tasks) + sealed_units(args)
 
 
 def build_data(args: argparse.Namespace) -> dict:
@@ -144,7 +144,7 @@ def build_data(args: argparse.Namespace) -> dict:
     (a new unit's shards only: the training and held-out files stay as they were)."""
     data = args.out / "data"
     sealed = len(list((data / "reports").glob("test-*.json"))) if (data / "reports").is_dir() else 0
-    if not (data / "stats.json").is_file() or not (data / "report.json").is_file() or sealed < test_units(args):
+    if not (data / "stats.json").is_file() or not (data / "report.json").is_file() or sealed < sealed_units(args):
         bar = tqdm(total=units_total(args), desc="data (units)", unit="unit")
         def progress():
             bar.n = len(list((data / "reports").glob("*.json"))) if (data / "reports").is_dir() else 0
