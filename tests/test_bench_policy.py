@@ -58,6 +58,8 @@ def test_the_test_split_adds_sealed_test_clips_and_scores_its_open_loop_on_them(
     assert (runs.held_out_split(dev), runs.held_out_split(test)) == ("val", "test")
     assert benchmark.open_loop_path(test, "full") == tmp_path / "full" / "open_loop-test.json"
     assert benchmark.open_loop_path(dev, "full") == tmp_path / "full" / benchmark.OPEN_LOOP
+    assert (runs.logs_dir(dev), runs.logs_dir(test)) == (tmp_path / "logs", tmp_path / "logs-test")  # dev's stay
+    assert all(log.parent == tmp_path / "logs-test" for _, _, log in runs.build_commands(test))
     clips = [{"meta": {"episode": f"e{e}", "current": c}} for e in range(3) for c in range(7 if e else 2)]
     spread = benchmark.spread_per_episode(clips, 3)
     assert [(s["meta"]["episode"], s["meta"]["current"]) for s in spread] == [

@@ -25,7 +25,8 @@ from awam_dist.data.stats import Normalizer, resolve_stats
 from awam_dist.eval import metaworld_loop
 from awam_dist.eval.baselines import RIDGES, Ridge, mean_fields, task_means
 from awam_dist.eval.benchmark_runs import (STAGE1, TEST_CLIPS_PER_EPISODE, build_data, eval_jobs, held_out_split,
-                                          source_commit, split_suffix, task_result, train, written_after_checkpoint)
+                                          logs_dir, source_commit, split_suffix, task_result, train,
+                                          written_after_checkpoint)
 from awam_dist.eval.jobs import run_graph
 from awam_dist.eval.metrics import by_episode
 from awam_dist.eval.open_loop import baselines_open_loop, policy_open_loop
@@ -187,7 +188,7 @@ def closed_loop(args: argparse.Namespace, ridges: dict[str, Ridge]) -> dict:
     print(f"closed loop: {len(args.variants)} policies x {len(args.tasks)} tasks x {args.eval_episodes} episodes "
           f"({args.split} split, seeds from {args.eval_seed}; {len(args.variants) * len(args.tasks) - len(todo)} of "
           "the policy-task runs "
-          f"already scored); logs in {args.out / 'logs'}")
+          f"already scored); logs in {logs_dir(args)}")
     run_graph(todo, slots=args.jobs)
     out = {}
     for v in args.variants:

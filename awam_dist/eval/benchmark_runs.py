@@ -77,6 +77,11 @@ def split_suffix(split: str) -> str:
     return "" if split == "dev" else f"-{split}"
 
 
+def logs_dir(args: argparse.Namespace) -> Path:
+    """OUT/logs, of another split than dev OUT/logs-SPLIT (a test split keeps the dev run's logs)."""
+    return args.out / f"logs{split_suffix(args.split)}"
+
+
 def held_out_split(args: argparse.Namespace) -> str:
     """Whose clips the open loop holds out: the val episodes for dev and the overfit check (they also chose Stage I's
     checkpoints), the sealed test episodes for ``--split test`` (no choice ever read them)."""
@@ -124,7 +129,7 @@ def build_args(args: argparse.Namespace) -> list[str]:
 def build_commands(args: argparse.Namespace) -> list[tuple[list[str], dict, Path]]:
     """One builder per part (``--part i/n``, n = ``--jobs``), each single-threaded."""
     n = max(1, args.jobs)
-    return [([PY, *build_args(args), "--part", f"{i}/{n}"], child_env(1), args.out / "logs" / f"build-{i}.log")
+    return [([PY, *build_args(args), "--part", f"{i}/{n}"], child_env(1), logs_dir(args) / f"build-{i}.log")
             for i in range(n)]
 
 
@@ -152,7 +157,7 @@ def build_data(args: argparse.Namespace) -> dict:
         run_all(build_commands(args), progress)
         bar.close()
         if not (data / "stats.json").is_file():  # a finishing pass: every unit is done, it writes the totals
-            run_all([([PY, *build_args(args)], child_env(args.jobs), args.out / "logs" / "build.log")])
+            run_all([([PY, *build_args(args)], child_env(args.jobs), logs_dir(args) / "build.log")])
     report = json.loads((data / "report.json").read_text())
     print(f"data: {report['samples']} clips from {report['episodes']} episodes, filters {report['filters']}")
     return report
@@ -270,7 +275,7 @@ def train(args: argparse.Namespace) -> None:
         for stage, cmd in enumerate(chains[v]):
             if not finished(args.out / v / f"stage{stage + 1}", totals[v][stage]):
                 name = f"{v}-stage{stage + 1}"
-                jobs[name] = (cmd, child_env(threads), args.out / "logs" / f"{name}.log")
+                jobs[name] = (cmd, child_env(threads), logs_dir(args) / f"{name}.log")
                 after[name] = [f"{v}-stage1"] if stage and f"{v}-stage1" in jobs else []
     if args.only is None:
         # a whole run then evaluates each variant on the cores the other's longer training leaves idle: its closed
@@ -282,13 +287,13 @@ def train(args: argparse.Namespace) -> None:
             for name, job in eval_jobs(args, v, every=bool(trained)).items():
                 jobs[name], after[name] = job, trained
             name = f"{v}-open-loop"
-            jobs[name] = (side_command(args, "open-loop", v), child_env(1), args.out / "logs" / f"{name}.log")
+            jobs[name] = (side_command(args, "open-loop", v), child_env(1), logs_dir(args) / f"{name}.log")
             after[name] = trained
         first = min(args.variants, key=lambda v: sum(totals[v]))
-        jobs["ridges"] = (side_command(args, "ridges"), child_env(1), args.out / "logs" / "ridges.log")
+        jobs["ridges"] = (side_command(args, "ridges"), child_env(1), logs_dir(args) / "ridges.log")
         after["ridges"] = [n for n in (f"{first}-stage1", f"{first}-stage2") if n in jobs]
         print(f"training {', '.join(args.variants)}; each is evaluated after its training, and the ridge policies "
-              f"after {first}'s training; logs in {args.out / 'logs'}")
+              f"after {first}'s training; logs in {logs_dir(args)}")
     run_graph(jobs, after, args.jobs, progress)
     for bar in bars.values():
         bar.close()
@@ -345,5 +350,5 @@ def eval_jobs(args: argparse.Namespace, variant: str, every: bool = False) -> di
     """The variant's closed-loop jobs still to run (``every``: all, for a checkpoint still to be trained), one per
     task, single-threaded: ``{name: (cmd, env, log)}``."""
     return {f"{variant}-eval-{task}": (eval_command(args, variant, task), child_env(1),
-                                       args.out / "logs" / f"{variant}-eval-{task}.log")
+                                       logs_dir(args) / f"{variant}-eval-{task}.log")
             for task in args.tasks if every or not evaluated(args, variant, task)}
