@@ -28,7 +28,7 @@ from awam_dist.eval.benchmark_runs import (STAGE1, TEST_CLIPS_PER_EPISODE, build
                                           logs_dir, source_commit, split_suffix, task_result, train,
                                           written_after_checkpoint)
 from awam_dist.eval.jobs import run_graph
-from awam_dist.eval.metrics import by_episode
+from awam_dist.eval.metrics import grouped
 from awam_dist.eval.open_loop import baselines_open_loop, policy_open_loop
 from awam_dist.eval.report import make_report, plot
 from awam_dist.files import write_text_atomically
@@ -62,7 +62,7 @@ def clip_sets(cfg, args: argparse.Namespace) -> dict[str, list[dict]]:
 def spread_per_episode(samples: list[dict], per_episode: int) -> list[dict]:
     """At most ``per_episode`` clips of each episode, spread evenly over its clips in their stored order."""
     out = []
-    for clips in by_episode(samples, samples).values():
+    for clips in grouped(samples, samples).values():
         picks = np.linspace(0, len(clips) - 1, min(per_episode, len(clips))).round().astype(int)
         out += [clips[i] for i in sorted(set(picks.tolist()))]
     return out

@@ -22,11 +22,12 @@ def episode_of(sample: dict) -> str:
     return str(sample["meta"].get("episode", ""))
 
 
-def by_episode(samples: list[dict], values) -> dict[str, list]:
-    """``values`` (one per sample, in order) grouped by the samples' episode, episodes in order of appearance."""
+def grouped(samples: list[dict], values, key=episode_of) -> dict[str, list]:
+    """``values`` (one per sample, in order) grouped by ``key`` of their samples (default the episode), groups in
+    order of appearance."""
     out: dict[str, list] = {}
     for s, v in zip(samples, values):
-        out.setdefault(episode_of(s), []).append(v)
+        out.setdefault(key(s), []).append(v)
     return out
 
 
@@ -35,7 +36,7 @@ def episode_errors(predicted: np.ndarray, target: np.ndarray, samples: list[dict
     episode's clips overlap in time (each frame is a future frame of several) and are not independent."""
     diff = (np.asarray(predicted, dtype=np.float64) - target) ** 2
     per_clip = diff.reshape(len(diff), -1).mean(axis=1)
-    return {k: round(float(np.mean(v)), 6) for k, v in by_episode(samples, per_clip).items()}
+    return {k: round(float(np.mean(v)), 6) for k, v in grouped(samples, per_clip).items()}
 
 
 def peak_summary(errors: list[float]) -> dict:
@@ -52,16 +53,14 @@ def afd_scores(samples: list[dict], predicted) -> dict:
     and per task the mean error (``afd_peak_error_tasks_px``) and the number of frames scored
     (``afd_frames_tasks``): a task with few frames with a field and large errors (button-press: the gripper covers
     the button) moves the mean a lot."""
-    scored = [(s, peak_distances(f, s["afd"].numpy(), s["meta"].get("afd_valid")))
-              for s, f in zip(samples, predicted) if "afd" in s]
-    errors, by_task = [e for _, sample_errors in scored for e in sample_errors], {}
-    for s, sample_errors in scored:
-        by_task.setdefault(task_of(s), []).extend(sample_errors)
+    with_field = [(s, f) for s, f in zip(samples, predicted) if "afd" in s]
+    # one (sample, error) per scored frame
+    frames = [(s, e) for s, f in with_field for e in peak_distances(f, s["afd"].numpy(), s["meta"].get("afd_valid"))]
+    owners, errors = [s for s, _ in frames], [e for _, e in frames]
     summary = peak_summary(errors)
     # per episode (the paired test's unit: an episode's clips share frames)
-    episodes = by_episode([s for s, _ in scored], [e for _, e in scored])
-    summary["afd_episode_errors_px"] = {k: round(float(np.mean(np.concatenate(v))), 4)
-                                        for k, v in episodes.items() if sum(map(len, v))}
+    summary["afd_episode_errors_px"] = {k: round(float(np.mean(v)), 4) for k, v in grouped(owners, errors).items()}
+    by_task = {task_of(s): [] for s, _ in with_field} | grouped(owners, errors, task_of)  # a task with no frame: []
     summary["afd_peak_error_tasks_px"] = {t: float(np.mean(e)) if e else None for t, e in by_task.items()}
     summary["afd_frames_tasks"] = {t: len(e) for t, e in by_task.items()}
     return summary
