@@ -46,7 +46,9 @@ def launch(nproc: int, run_dir: Path, *overrides: str, config: Path | tuple[Path
     configs = [a for c in (config if isinstance(config, tuple) else (config,)) for a in ("--config", str(c))]
     args = [str(script), *configs, f"run.dir={run_dir}", "dist.device=cpu", "data.source=synthetic",
             "log.wandb=disabled", *overrides]
-    full_env = {**os.environ, "OMP_NUM_THREADS": "1", **(env or {})}
+    # one thread per rank, and inductor compiles in the rank's own process: its default pool of compile worker
+    # processes (one per core) costs each compiling rank their start-ups, 27 s of CPU in the compiled 2-rank test
+    full_env = {**os.environ, "OMP_NUM_THREADS": "1", "TORCHINDUCTOR_COMPILE_THREADS": "1", **(env or {})}
     timeout = timeout or 200 + 100 * nproc  # ranks share 2 cores in CI
     if launcher is None:
         proc = spawn_ranks(nproc, args, full_env, timeout)

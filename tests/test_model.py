@@ -292,16 +292,21 @@ def test_bf16_forward_tracks_fp32(generator):
 
 
 def test_meta_build_then_materialise_and_init():
-    """The engine's path: build on meta, allocate with to_empty, then init_weights fills every tensor."""
+    """The engine's path: build on meta, allocate with to_empty, then init_weights fills every parameter and each
+    module with buffers resets its own (to_empty leaves them as whatever the memory held: a NaN here)."""
     cfg = toy_config().model
     with torch.device("meta"):
         model = AffordanceWAM(cfg)
     model.to_empty(device="cpu")
     with torch.no_grad():
-        for p in model.parameters():
-            p.fill_(float("nan"))
+        for t in [*model.parameters(), *model.buffers()]:
+            t.fill_(float("nan"))
     model.init_weights()
-    assert all(torch.isfinite(p).all() for p in model.parameters())
+    for module in model.modules():
+        if next(module.buffers(recurse=False), None) is not None:
+            module.reset_buffers()
+    assert all(torch.isfinite(t).all() for t in [*model.parameters(), *model.buffers()])
+    assert model.codec.latent_scale() == 1.0  # not measured yet
     norm = model.world.blocks[0].norm3
     assert torch.equal(norm.weight, torch.ones_like(norm.weight))
     terms = model.loss(model.example_batch(2, generator=torch.Generator().manual_seed(0)))

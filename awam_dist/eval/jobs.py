@@ -20,11 +20,12 @@ def child_env(threads: int) -> dict:
 
 
 def run_graph(jobs: dict, after: dict | None = None, slots: int | None = None, progress=None,
-              poll: float = 2.0) -> None:
+              poll: float = 0.2, refresh: float = 2.0) -> None:
     """Run the named jobs ``{name: (cmd, env, log)}``, at most ``slots`` at a time (default: all), each once every job
     it comes ``after`` (``{name: [names]}``) has succeeded; of the jobs ready when a slot frees, the first in
-    ``jobs``' order starts (the order is the priority). ``progress()`` is polled meanwhile; output goes to each job's
-    log. The first failure stops everything and raises with the end of its log."""
+    ``jobs``' order starts (the order is the priority). Jobs are checked every ``poll`` seconds (a finished one's
+    successors start at once), ``progress()`` is called every ``refresh`` seconds (it may read files); output goes to
+    each job's log. The first failure stops everything and raises with the end of its log."""
     after = {name: list((after or {}).get(name, ())) for name in jobs}
     unknown = {d for deps in after.values() for d in deps} - set(jobs)
     if unknown:
@@ -41,6 +42,7 @@ def run_graph(jobs: dict, after: dict | None = None, slots: int | None = None, p
             running[name] = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=log.open("a"), stderr=subprocess.STDOUT)
             waiting.remove(name)
 
+    shown = float("-inf")
     try:
         start_ready()
         while running:
@@ -55,8 +57,9 @@ def run_graph(jobs: dict, after: dict | None = None, slots: int | None = None, p
                 del running[name]
                 done.add(name)
             start_ready()
-            if progress:
+            if progress and (time.monotonic() - shown >= refresh or not running):
                 progress()
+                shown = time.monotonic()
             if running:
                 time.sleep(poll)
         if waiting:  # a cycle: nothing runs and something waits
@@ -67,7 +70,7 @@ def run_graph(jobs: dict, after: dict | None = None, slots: int | None = None, p
                 proc.terminate()
 
 
-def run_all(jobs: list, progress=None, poll: float = 2.0) -> None:
+def run_all(jobs: list, progress=None, poll: float = 0.2) -> None:
     """Run the jobs at once: a job is ``(cmd, env, log)`` or a chain of them (a list), whose commands run one after
     another (the next when the previous succeeded). :func:`run_graph` with one slot per chain."""
     chains = [list(job) if isinstance(job, list) else [job] for job in jobs]
