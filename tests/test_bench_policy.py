@@ -304,7 +304,7 @@ def test_a_variant_is_scored_again_when_its_checkpoint_or_the_sampler_options_ch
     args = bp.parse(["--out", str(tmp_path)])
     result = runs.task_result(args, "full", "push-v3")
     result.parent.mkdir(parents=True)
-    result.write_text(json.dumps({"sampler": {"world_steps": 35, "action_noise": 1.0}, "tasks": {"push-v3": {}},
+    result.write_text(json.dumps({"sampler": {"world_steps": 35, "action_noise": 0.0}, "tasks": {"push-v3": {}},
                                   "seed": 1000, "split": "dev", "episodes_per_task": 10, "execute": 4,
                                   "max_frames": 60}))
     os.utime(latest, (0, 0))  # the evaluation is newer than the checkpoint
@@ -312,8 +312,8 @@ def test_a_variant_is_scored_again_when_its_checkpoint_or_the_sampler_options_ch
     assert list(runs.eval_jobs(args, "full")) == ["full-eval-reach-v3", "full-eval-drawer-open-v3",
                                                  "full-eval-button-press-v3"]
     assert len(runs.eval_jobs(args, "full", every=True)) == 4  # a Stage II still to train scores every task again
-    assert runs.evaluated(bp.parse(["--out", str(tmp_path), "--action-noise", "1"]), "full", "push-v3")
-    for other in (["--action-noise", "0"], ["--world-steps", "10"], ["--eval-episodes", "6"], ["--eval-seed", "7"],
+    assert runs.evaluated(bp.parse(["--out", str(tmp_path), "--action-noise", "0"]), "full", "push-v3")  # the preset's
+    for other in (["--action-noise", "1"], ["--world-steps", "10"], ["--eval-episodes", "6"], ["--eval-seed", "7"],
                   ["--max-frames", "40"]):
         assert not runs.evaluated(bp.parse(["--out", str(tmp_path), *other]), "full", "push-v3"), other
     test = bp.parse(["--out", str(tmp_path), "--split", "test"])  # test episodes land apart, scored on their own

@@ -41,7 +41,8 @@ Every stage reuses the project's tools and resumes where it stopped (rerun the s
    held-out clip (with ``--split test``: 3 clips of each of 10 sealed test episodes per robot task, which the
    first ``--split test`` adds to ``OUT/data/test``; no choice reads them), the paper's sampler (35 + 35 + 8
    steps unless ``--world-steps/--action-steps/--refine-steps`` say fewer; the defaults come from the config's
-   ``sampler``) from a fixed seed:
+   ``sampler``) from a fixed seed, except that the chunk's flow starts from zero noise (the bench and quick
+   presets' ``--action-noise 0``, chosen on dev; ``--action-noise 1`` is the paper's draw):
    action MSE in normalised units beside four baselines fitted on the training clips only (zeros, the
    per-task mean chunk, and two ridge regressions of the chunk: ``ridge`` on [state, one-hot task, 1] and
    ``ridge_latents`` on the same plus the flattened history RGB latents, the model's own visual input; each

@@ -50,14 +50,17 @@ PRESETS = {
     # clips per episode: a current frame about every 2nd of those, where closed loop asks every 4th
     # The default is the paper's human x affordance table: button-press has human clips only, and each robot task 20
     # more training placements that only human clips cover (docs/benchmarks.md, "The human x affordance table").
+    # The chunk's flow starts from zero noise (the paper's sampler draws it from N(0, 1); --action-noise 1): chosen
+    # on dev, 15/40 against 5/40 (McNemar p = 0.002; docs/benchmarks.md, "The sampler's action noise").
     "bench": {"episodes": 20, "val_episodes": 2, "frames": 40, "clips_per_episode": 15, "stage1_steps": None,
               "stage2_steps": None, "open_loop_clips": 48, "eval_episodes": 10, "jobs": 2,
-              "human_only_tasks": "button-press-v3", "human_only_episodes": 20, "variants": ",".join(HUMAN_TABLE)},
+              "human_only_tasks": "button-press-v3", "human_only_episodes": 20, "variants": ",".join(HUMAN_TABLE),
+              "action_noise": 0.0},
     # a smoke check of a whole run (--quick): the bench's model, data shapes, tasks, variants and code path at a
     # few episodes and updates, with 10-step samplers (a documented option); about 10 minutes, numbers mean nothing
     "quick": {"episodes": 2, "val_episodes": 1, "frames": 40, "clips_per_episode": 6, "stage1_steps": 160,
               "stage2_steps": 40, "open_loop_clips": 16, "eval_episodes": 2, "jobs": 2, "world_steps": 10,
-              "action_steps": 10, "human_only_tasks": "button-press-v3", "human_only_episodes": 2,
+              "action_steps": 10, "action_noise": 0.0, "human_only_tasks": "button-press-v3", "human_only_episodes": 2,
               "variants": ",".join(HUMAN_TABLE),
               "overrides": ["schedule.calibration_steps=40", "schedule.world_warmup_steps=40",
                             "schedule.p_joint.steps=60", "schedule.p_sync.steps=60",
