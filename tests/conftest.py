@@ -13,13 +13,6 @@ import torch
 from awam_dist.config import load_config
 from awam_dist.model import AffordanceWAM
 
-# Under pytest-xdist each worker is one of as many processes as cores: torch's intra-op threads (one per core by
-# default) would oversubscribe the machine, and OpenMP's spinning threads burn the other worker's core. One thread
-# per worker, and for the processes a test starts without setting its own (ranks, builders and jobs set theirs).
-if os.environ.get("PYTEST_XDIST_WORKER"):
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    torch.set_num_threads(1)
-
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 TOY = CONFIGS / "model" / "toy.yaml"
 
