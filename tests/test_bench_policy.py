@@ -447,3 +447,17 @@ def test_the_human_x_affordance_table_splits_robot_covered_from_human_only_tasks
     lines = bench_report.human_table_lines(table)
     assert lines[3].startswith("| Full | yes | yes | 6/12 (0.50 [") and "| 1/4 (0.25 [" in lines[3]
     assert lines[5].startswith("| w/o Human & Afd | no | no | 3/12")
+    assert full["against_full"] is None and table["rows"][1]["against_full"]["all"] is None  # no episodes kept
+    # with the episodes (the first w of each task's 4 solved): Full against each row within each kind of task
+    for v, counts in wins.items():
+        cl[v]["episodes"] = [{"who": who, "task": t, "episode": i, "split": "dev", "placement": f"{t}{i}",
+                              "success": i < w or who == "scripted"}
+                             for t, w in zip(tasks, counts) for i in range(4) for who in ("policy", "scripted")]
+    rows = {r["variant"]: r["against_full"] for r in bench_report.human_table(args, cl)["rows"]}
+    # w/o Human: push's 2nd and button-press's 1st episode only Full solved; w/o Afd: reach's 2nd, 3rd and push's 2nd
+    assert {k: (t["a_only"], t["b_only"]) for k, t in rows["no_human"].items()} == {
+        "all": (2, 0), "robot_tasks": (1, 0), "human_only_tasks": (1, 0)}
+    assert rows["no_affordance"]["robot_tasks"] == metrics.mcnemar_exact([True] * 3 + [False] * 5, [False] * 8)
+    assert rows["no_affordance"]["human_only_tasks"]["p"] == 1.0 and rows["no_affordance"]["all"]["n"] == 12
+    lines = bench_report.human_table_lines(bench_report.human_table(args, cl))
+    assert lines[4].endswith(f"| {rows['no_human']['all']['p']:.2g} / 1 / 1 |") and lines[3].endswith("|  |")

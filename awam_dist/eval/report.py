@@ -169,18 +169,30 @@ def kind_counts(task_rows: dict, tasks: list[str]) -> dict | None:
     return {"successes": wins, "episodes": n, "rate": wins / n if n else None, "ci": success_interval(wins, n)}
 
 
+def kind_test(cl: dict, other: str, tasks: list[str]) -> dict | None:
+    """The exact McNemar test of the full model against ``other`` on their episodes of ``tasks``; None where either
+    kept no episodes or there is no such task."""
+    mine, theirs = closed_loop_episodes(cl, "full"), closed_loop_episodes(cl, other)
+    if mine is None or theirs is None or not tasks:
+        return None
+    return mcnemar_exact(*paired_outcomes(*([e for e in eps if e["task"] in tasks] for eps in (mine, theirs))))
+
+
 def human_table(args: argparse.Namespace, cl: dict) -> dict:
     """The paper's human x affordance table at this scale: the four variants of HUMAN_TABLE in the paper's order,
-    success over every task, over the tasks robot clips cover and over those only human clips cover."""
+    success over every task, over the tasks robot clips cover and over those only human clips cover, and for every
+    row but Full the paired test against Full on each of those (``against_full``; no correction for their number)."""
     human_only = [t for t in args.tasks if t in getattr(args, "human_only_tasks", [])]
     robot = [t for t in args.tasks if t not in human_only]
+    kinds = {"all": list(args.tasks), "robot_tasks": robot, "human_only_tasks": human_only}
     rows = []
     for variant in HUMAN_TABLE:
         tasks = cl[variant]["tasks"]
         rows.append({"variant": variant, "human": "no_human" not in variant,
                      "affordance": "no_affordance" not in variant,
-                     "all": kind_counts(tasks, list(args.tasks)), "robot_tasks": kind_counts(tasks, robot),
-                     "human_only_tasks": kind_counts(tasks, human_only)})
+                     **{kind: kind_counts(tasks, names) for kind, names in kinds.items()},
+                     "against_full": None if variant == "full" else
+                     {kind: kind_test(cl, variant, names) for kind, names in kinds.items()}})
     return {"rows": rows, "robot_tasks": robot, "human_only_tasks": human_only,
             "human_only_episodes": getattr(args, "human_only_episodes", 0)}
 
@@ -193,11 +205,15 @@ def human_table_lines(table: dict) -> list[str]:
 
     lines = [f"human x affordance (paper's Q2 table; robot-covered tasks: {', '.join(table['robot_tasks'])}; "
              f"only human clips cover: {', '.join(table['human_only_tasks']) or 'none'})",
-             "| | human | afd | all tasks | robot-covered tasks | human-only tasks |", "|---|---|---|---|---|---|"]
+             "| | human | afd | all tasks | robot-covered tasks | human-only tasks | McNemar p against Full (all / "
+             "robot-covered / human-only) |", "|---|---|---|---|---|---|---|"]
     for row in table["rows"]:
+        tests = row.get("against_full") or {}
+        against = " / ".join("-" if tests.get(kind) is None else f"{tests[kind]['p']:.2g}"
+                             for kind in ("all", "robot_tasks", "human_only_tasks"))
         lines.append(f"| {HUMAN_TABLE_NAMES[row['variant']]} | {'yes' if row['human'] else 'no'} | "
                      f"{'yes' if row['affordance'] else 'no'} | {cell(row['all'])} | {cell(row['robot_tasks'])} | "
-                     f"{cell(row['human_only_tasks'])} |")
+                     f"{cell(row['human_only_tasks'])} | {against if tests else ''} |")
     return lines
 
 
