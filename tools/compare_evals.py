@@ -17,7 +17,8 @@ from awam_dist.eval.metrics import mcnemar_exact, paired_outcomes, success_inter
 
 
 def policy_episodes(report: dict, task: str | None = None) -> list[dict]:
-    return [e for e in report["episodes"] if e["who"] == "policy" and task in (None, e["task"])]
+    """The policy's episodes (of ``task``); a ridge policy's report has no ``who``, as in report.closed_loop_episodes."""
+    return [e for e in report["episodes"] if e.get("who", "policy") == "policy" and task in (None, e["task"])]
 
 
 def rate_text(outcomes: list[bool]) -> str:
