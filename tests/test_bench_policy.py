@@ -10,6 +10,7 @@ benchmark keeps working between its long runs:
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import re
@@ -42,6 +43,8 @@ def test_the_splits_on_the_command_line():
         "train", 0, 2, 2, ["full"]) and overfit.out.name == "bench-overfit"
     with pytest.raises(SystemExit):
         bp.parse(["--overfit", "--split", "test"])
+    with pytest.raises(SystemExit):
+        bp.parse(["--overfit", "--first-episode", "3"])
     assert (overfit.human_only_tasks, overfit.human_only_episodes) == ([], 0)  # replays robot placements only
 
 
@@ -206,7 +209,8 @@ def test_report_table_and_plot(tmp_path):
           "zero": {"train": 1.0, "val": 1.0}}
     args = argparse.Namespace(tasks=tasks, preset="tiny", episodes=1, val_episodes=1, frames=20, clips_per_episode=2,
                               eval_episodes=2, eval_seed=1000, split="dev", execute=4, max_frames=60, seed=0,
-                              overrides=[], variants=["full", "no_affordance"], jobs=2, threads=None)
+                              overrides=[], variants=["full", "no_affordance"], jobs=2, threads=None,
+                              first_episode=0)
     report = bench_report.make_report(args, ol, cl, 12.0)
     for key, names in {"full": ["val_mse", "afd_peak_error_px", "success", "tasks"],
                        "no_affordance": ["val_mse", "success", "tasks"], "ridge": ["val_mse", "success"],
@@ -314,8 +318,11 @@ def test_a_variant_is_scored_again_when_its_checkpoint_or_the_sampler_options_ch
     assert len(runs.eval_jobs(args, "full", every=True)) == 4  # a Stage II still to train scores every task again
     assert runs.evaluated(bp.parse(["--out", str(tmp_path), "--action-noise", "0"]), "full", "push-v3")  # the preset's
     for other in (["--action-noise", "1"], ["--world-steps", "10"], ["--eval-episodes", "6"], ["--eval-seed", "7"],
-                  ["--max-frames", "40"]):
+                  ["--max-frames", "40"], ["--first-episode", "10"]):
         assert not runs.evaluated(bp.parse(["--out", str(tmp_path), *other]), "full", "push-v3"), other
+    fresh = runs.eval_command(bp.parse(["--out", str(tmp_path), "--split", "test", "--first-episode", "25"]), "full",
+                              "push-v3")
+    assert fresh[fresh.index("--first-episode") + 1] == "25" and fresh[fresh.index("--episodes") + 1] == "25"
     test = bp.parse(["--out", str(tmp_path), "--split", "test"])  # test episodes land apart, scored on their own
     assert runs.task_result(test, "full", "push-v3") != result and not runs.evaluated(test, "full", "push-v3")
     os.utime(result, (0, 0))
@@ -364,10 +371,16 @@ def test_ridge_closed_loops_run_once_per_data_set_and_settings(tmp_path, monkeyp
     os.link(tmp_path / "data" / benchmark.RIDGE_SCORES, copy.parent / benchmark.RIDGE_SCORES)
     assert benchmark.scored_ridges(args, ridges) == first and len(calls) == 2  # scored before: not run again
     assert benchmark.scored_ridges(bp.parse(["--out", str(tmp_path), "--eval-seed", "7"]), ridges) != first
+    later = bp.parse(["--out", str(tmp_path), "--first-episode", "25"])  # other episodes: scored again
+    assert benchmark.ridge_key(later, ridges["ridge"], "ridge") != benchmark.ridge_key(args, ridges["ridge"], "ridge")
     ridges["ridge"].fit_key = "another fit"
     benchmark.scored_ridges(args, ridges)
     assert calls == [("ridge", 1000), ("ridge_latents", 1000), ("ridge", 7), ("ridge_latents", 7), ("ridge", 1000)]
     assert len(json.loads((copy.parent / benchmark.RIDGE_SCORES).read_text())) == 2
+    # the key of --first-episode 0 is the one before the option existed: scores kept by earlier runs stay valid
+    assert benchmark.ridge_key(args, argparse.Namespace(fit_key="k"), "ridge") == hashlib.sha256(json.dumps(
+        ["k", "ridge", list(args.tasks), args.eval_episodes, args.eval_seed, args.split, args.execute,
+         args.max_frames, [], benchmark.RIDGE_SCORES_VERSION]).encode()).hexdigest()[:16]
 
 
 @pytest.mark.slow

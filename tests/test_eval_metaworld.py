@@ -41,6 +41,10 @@ def test_eval_runs_the_toy_policy_and_the_scripted_baseline(toy_run, tmp_path):
                        "--tasks", "reach-v3"])
         with pytest.raises(SystemExit):  # sampler options belong to the server
             main(["--server", server.url, "--out", str(tmp_path / "x.json"), *EPISODES, *FAST])
+        later = main(["--server", server.url, "--out", str(tmp_path / "later.json"), *EPISODES[2:], "--tasks",
+                      "reach-v3", "--first-episode", "1"])  # the next episode: its own placement and sampler seed
+    assert [e["episode"] for e in later["episodes"]] == [1, 1] and later["first_episode"] == 1
+    assert later["episodes"][0]["placement"] != remote["episodes"][0]["placement"]
     assert remote["server"] == server.url and remote["checkpoint"] is None
     assert remote["frames"] == report["frames"] == [5, 64, 64] and remote["sampler"] == report["sampler"]
     # the same actions, so the same episodes

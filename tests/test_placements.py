@@ -51,8 +51,9 @@ def placements_of(seed: int, task: str, split: str, episodes: int) -> list[str]:
 
 def test_splits_share_no_placement_and_a_split_repeats_none(toy_data):
     """Read from the toy data set's shards: within each task the training and held-out episodes' placements are
-    disjoint and none repeats within a split; the closed loop's dev and test placements (25 per task, at the
-    benchmark's evaluation seed 1000) are disjoint from both and from each other."""
+    disjoint and none repeats within a split; the closed loop's dev and test placements (25 per task at the
+    benchmark's evaluation seed 1000, and test episodes 25-49, what ``--first-episode 25`` scores) are disjoint from
+    both and from each other."""
     built = shard_placements(toy_data)
     tasks = sorted({task for _, task in built})
     assert {split for split, _ in built} == {"train", "val"} and len(tasks) == 4
@@ -64,8 +65,8 @@ def test_splits_share_no_placement_and_a_split_repeats_none(toy_data):
             for p in placements:
                 assert seen.setdefault(p, split) == split, f"{task}: placement {p} in {seen[p]} and {split}"
         for split in metaworld_loop.EVAL_SPLITS:
-            placements = placements_of(1000, task, split, TEST_EPISODES)
-            assert len(set(placements)) == TEST_EPISODES
+            placements = placements_of(1000, task, split, TEST_EPISODES * (2 if split == "test" else 1))
+            assert len(set(placements)) == len(placements)
             for p in placements:
                 assert p not in seen, f"{task}: {split} placement {p} is a {seen[p]} one"
                 seen[p] = split

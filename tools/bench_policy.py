@@ -113,6 +113,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--open-loop-clips", type=int, help="training clips scored open loop (held-out: all)")
     p.add_argument("--eval-episodes", type=int, help="closed-loop episodes per task")
     p.add_argument("--eval-seed", type=int, default=1000, help="closed-loop placements (the builder uses 0)")
+    p.add_argument("--first-episode", type=int, default=0, help="index of each task's first closed-loop episode: "
+                   "--split test --first-episode 25 scores test placements that episodes 0-24 never hold (a test "
+                   "split not read yet, where 0-24 were)")
     p.add_argument("--split", choices=("dev", "test"), default="dev",
                    help="closed-loop placements: dev chooses every setting; test reports, run once per number")
     p.add_argument("--overfit", action="store_true",

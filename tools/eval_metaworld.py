@@ -43,6 +43,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--episodes", type=int, default=5, help="episodes per task")
     p.add_argument("--out", required=True, type=Path, help="JSON report")
     p.add_argument("--seed", type=int, default=1000, help="placement and reset seeds of the episodes")
+    p.add_argument("--first-episode", type=int, default=0, help="index of the first episode of each task (episodes "
+                   "FIRST to FIRST + EPISODES - 1: 25 gives 25 test placements that episodes 0-24 never hold)")
     p.add_argument("--split", choices=(*EVAL_SPLITS, OVERFIT_SPLIT), default="dev",
                    help="dev: choose settings here; test: report, once per number; train: the overfit check, which "
                    "replays the training placements (with the builder's --seed)")
@@ -88,7 +90,7 @@ def main(argv=None) -> dict:
     try:
         with PolicyClient(url) as client:
             report = evaluate_client(client, url, tasks, args.episodes, args.seed, args.execute, args.max_frames,
-                                     build, args.split)
+                                     build, args.split, args.first_episode)
     finally:
         if server is not None:
             server.stop()

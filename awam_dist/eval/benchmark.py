@@ -143,7 +143,7 @@ def ridge_closed_loop(args: argparse.Namespace, ridge: Ridge, name: str = "ridge
             chunk = ridge.predict_one((np.asarray(state, np.float64) - state_mean) / state_std, task, latents)
             return chunk * action_std + action_mean
         task_episodes = []
-        for index in range(args.eval_episodes):
+        for index in range(args.first_episode, args.first_episode + args.eval_episodes):
             task_episodes.append(metaworld_loop.run_episode(task, index, args.eval_seed, act, settings,
                                                             cfg.model.history_frames, args.max_frames, args.execute,
                                                             args.split, training))
@@ -159,7 +159,9 @@ def ridge_key(args: argparse.Namespace, ridge: Ridge, name: str) -> str:
     digest = hashlib.sha256(json.dumps([ridge.fit_key, name, list(args.tasks), args.eval_episodes, args.eval_seed,
                                         args.split, args.execute, args.max_frames,
                                         [o for o in args.overrides if o.startswith("model.")],
-                                        RIDGE_SCORES_VERSION]).encode())
+                                        RIDGE_SCORES_VERSION,
+                                        # the keys of the scores kept before the option existed stay valid
+                                        *([args.first_episode] if args.first_episode else [])]).encode())
     return digest.hexdigest()[:16]
 
 

@@ -102,6 +102,8 @@ def split_settings(args: argparse.Namespace) -> str | None:
     if args.overfit:
         if args.split != "dev":
             return "--overfit replays the training placements; it takes no --split"
+        if args.first_episode:
+            return "--overfit replays the training episodes from the first; it takes no --first-episode"
         args.split, args.eval_seed = "train", 0
         args.episodes = args.episodes or 2
         args.eval_episodes = args.episodes
@@ -321,7 +323,8 @@ def eval_command(args: argparse.Namespace, variant: str, task: str) -> list[str]
     (each episode's placement and sampler seed depend on its task and index only, so the split changes nothing)."""
     cmd = [PY, str(REPO / "tools" / "eval_metaworld.py"), "--checkpoint", str(args.out / variant / "stage2"),
            "--data", str(args.out / "data"), "--tasks", task, "--episodes", str(args.eval_episodes),
-           "--seed", str(args.eval_seed), "--split", args.split, "--execute", str(args.execute),
+           "--seed", str(args.eval_seed), "--first-episode", str(args.first_episode), "--split", args.split,
+           "--execute", str(args.execute),
            "--max-frames", str(args.max_frames),
            "--out", str(task_result(args, variant, task))]
     for key, value in sampler_overrides(args).items():
@@ -346,6 +349,7 @@ def evaluated(args: argparse.Namespace, variant: str, task: str) -> bool:
     settings = {"seed": args.eval_seed, "split": args.split, "episodes_per_task": args.eval_episodes,
                 "execute": args.execute, "max_frames": args.max_frames}
     return (list(report.get("tasks", {})) == [task] and all(report.get(k) == v for k, v in settings.items())
+            and report.get("first_episode", 0) == args.first_episode
             and all(sampler.get(key) == value for key, value in sampler_overrides(args).items()))
 
 

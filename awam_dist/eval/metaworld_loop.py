@@ -190,15 +190,15 @@ def recorded_settings(settings: RecordSettings, build: Path | None) -> RecordSet
 
 
 def evaluate_client(client, url: str, tasks: list[str], episodes: int, seed: int, execute: int, max_frames: int,
-                    build: Path | None, split: str = "dev") -> dict:
-    """The policy served at ``client`` and the scripted expert on ``episodes`` episodes per task of ``split``: the
-    report (its settings, per-task and overall rates, every episode). With the data set's ``build``, an episode on
-    one of its training placements is refused."""
+                    build: Path | None, split: str = "dev", first: int = 0) -> dict:
+    """The policy served at ``client`` and the scripted expert on ``episodes`` episodes per task of ``split``,
+    episodes ``first`` to ``first + episodes - 1``: the report (its settings, per-task and overall rates, every
+    episode). With the data set's ``build``, an episode on one of its training placements is refused."""
     history, settings = observation_settings(client.metadata, url)
     settings = recorded_settings(settings, build)
     training = refused_placements(Path(build).parent if build is not None else None, split)
     report = {"policy": client.metadata.get("model"), "build": build and str(build), "seed": seed, "split": split,
-              "episodes_per_task": episodes, "execute": execute, "max_frames": max_frames,
+              "episodes_per_task": episodes, "first_episode": first, "execute": execute, "max_frames": max_frames,
               "steps_per_frame": settings.steps_per_frame, "camera": settings.robot_camera,
               "frames": [history, settings.height, settings.width], "sampler": client.metadata.get("sampler"),
               "tasks": {}, "episodes": []}
@@ -206,7 +206,7 @@ def evaluate_client(client, url: str, tasks: list[str], episodes: int, seed: int
     bar = tqdm(total=2 * len(tasks) * episodes, desc="episodes", unit="ep")
     for task in tasks:
         rows = {"policy": [], "scripted": []}
-        for index in range(episodes):
+        for index in range(first, first + episodes):
             for who, act in (("policy", lambda f, i, s, index=index: client.act(f, i, s, seed=index)),
                              ("scripted", None)):
                 episode = run_episode(task, index, seed, act, settings, history, max_frames, execute, split,

@@ -140,6 +140,7 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
         "settings": {"preset": args.preset, "episodes": args.episodes, "val_episodes": args.val_episodes,
                      "frames": args.frames, "clips_per_episode": args.clips_per_episode,
                      "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed, "split": args.split,
+                     "first_episode": args.first_episode,
                      "execute": args.execute, "max_frames": args.max_frames, "sampler": scripted.get("sampler"),
                      "training_seeds": [args.seed],
                      "variants": list(args.variants), "training_threads": training_threads(args),
