@@ -1,6 +1,7 @@
 """The Action Expert's read probe (awam_dist/eval/action_reads.py): masses that are a softmax's, a hook that changes
 nothing by itself, and a swap that changes the chunk only where the batch's clips differ."""
 
+import numpy as np
 import torch
 
 import awam_dist.model.wan as wan
@@ -24,6 +25,8 @@ def test_masses_are_shares_of_every_action_block_and_the_spans_are_the_read_stre
     spans = action_spans(model)
     assert spans == {"rgb": (0, lengths["rgb"]), "afd": (lengths["rgb"], lengths["rgb"] + lengths["afd"])}
     result = probe(model, FAST, samples_of(model, 3))
+    assert list(result["chunks"]) == ["as is", "rgb", "afd", "all", "neighbour"]
+    assert np.array_equal(result["chunks"]["neighbour"], np.roll(result["chunks"]["as is"], 1, axis=0))
     assert sorted(result["mass"]) == list(range(len(model.action.blocks)))
     for shares in result["mass"].values():
         assert set(shares) == {"rgb", "afd", "action"}
@@ -57,7 +60,7 @@ def test_a_swap_moves_the_chunk_of_a_batch_of_two_and_not_of_one():
     model = random_model().eval()
     spans = action_spans(model)
     two = samples_of(model, 2)
-    for stream in spans:
+    for stream in [*spans, "all"]:
         as_is = sample_chunks(model, FAST, two, Recorder(spans), batch=2)
         assert abs(sample_chunks(model, FAST, two, Recorder(spans, swap=stream), batch=2) - as_is).max() > 1e-4, stream
         alone = sample_chunks(model, FAST, two, Recorder(spans), batch=1)

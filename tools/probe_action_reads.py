@@ -8,9 +8,10 @@ each; a probe of what the model does, not a score), and reports (awam_dist/eval/
 
 - per Action block, the share of the action queries' attention on RGB, afd and its own tokens, beside the
   share of the keys each stream holds;
-- for each World stream the Action reads, the chunk sampled with that stream's keys and values taken from another
-  clip (the World unchanged): how far the chunk moves (mean squared change, normalised action units) and its error
-  against the recorded chunk, with the Wilcoxon signed-rank test per episode against the unperturbed chunk's.
+- for each World stream the Action reads, and for all of them at once, the chunk sampled with that stream's keys
+  and values taken from another clip (the World unchanged): how far the chunk moves (mean squared change, normalised
+  action units) and its error against the recorded chunk, with the Wilcoxon signed-rank test per episode against
+  the unperturbed chunk's; beside the other clip's own chunk, the change if the chunk followed the World alone.
 
 Writes ``OUT/action_reads.json`` and ``OUT/action_reads.png``.
 """
@@ -83,8 +84,10 @@ def picture(result: dict, rows: dict, path: Path, title: str) -> None:
     left.legend(fontsize=8)
     conditions = [c for c in rows if c != "as is"]
     right.bar(np.arange(len(conditions)), [rows[c]["change"] for c in conditions], color="tab:orange")
-    right.set_xticks(np.arange(len(conditions)), [f"{c} from\nanother clip" for c in conditions])
-    right.set_ylabel("mean squared change of the chunk (normalised)")
+    right.set_xticks(np.arange(len(conditions)), [f"{c} from\nanother clip" if c != "neighbour" else
+                                                  "the other clip's\nown chunk" for c in conditions])
+    right.set_yscale("log")
+    right.set_ylabel("chunk's mean squared change (log)")
     right.set_title(f"chunk error as is: {rows['as is']['mse']:.3f}", fontsize=9)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
@@ -107,7 +110,7 @@ def main(argv: list[str] | None = None) -> None:
     samples = clips(args.data or args.variant_dir.parent / "data", policy.cfg, args.train_episodes,
                     args.per_episode, args.seed)
     print(f"{len(samples)} clips of {len(grouped(samples, samples, episode_of))} episodes; sampling each with the "
-          f"streams as they are and with each of {', '.join(action_spans(policy.model))} from another clip")
+          f"streams as they are and with {', '.join(action_spans(policy.model))} and all of them from another clip")
     result = probe(policy.model, sampler, samples, seed=args.seed, progress=True)
     rows = summary(result, samples)
     print(f"{'Action block':<14}" + "".join(f"{s:>10}" for s in result["uniform"]))

@@ -8,8 +8,10 @@ refinement alike):
   read would give (the stream's share of the keys).
 - **Dependence**: the chunk sampled again with one stream's keys and values, as the Action reads them, taken from
   another clip of the batch (rolled by one in a shuffled order, so mostly another episode or task), the World itself
-  unchanged. The change of the chunk (mean squared difference to the unperturbed chunk, normalised action units)
-  and of its error against the recorded chunk say how much of the chunk depends on that stream's content.
+  unchanged; and with all of them at once (``all``: the Action reads the other clip's World, keeps its own state
+  and text). The change of the chunk (mean squared difference to the unperturbed chunk, normalised action units)
+  and of its error against the recorded chunk say how much of the chunk depends on that stream's content; the
+  other clip's own chunk (``neighbour``) is the scale: the change if the chunk followed the World alone.
 
 The World never reads the action, and the noise is drawn from the same generator state for every condition, so
 the conditions are paired clip by clip. The hook replaces ``awam_dist.model.wan.action_attention`` for the duration
@@ -37,7 +39,7 @@ class Recorder:
     """Per Action block, the summed attention mass per key stream and the number of query rows summed."""
 
     spans: dict[str, tuple[int, int]]  # World stream -> [start, end) of the keys the action reads
-    swap: str | None = None  # the World stream whose keys/values come from another clip of the batch
+    swap: str | None = None  # the World stream whose keys/values come from another clip of the batch, or "all"
     layer: int = 0
     mass: dict[int, dict[str, float]] = field(default_factory=dict)
     rows: dict[int, int] = field(default_factory=dict)
@@ -88,7 +90,7 @@ def recording(model, recorder: Recorder):
 
     def probed(q, k, v, world_k, world_v):
         if recorder.swap is not None:
-            span = recorder.spans[recorder.swap]
+            span = (0, world_k.shape[2]) if recorder.swap == "all" else recorder.spans[recorder.swap]
             world_k, world_v = swapped(world_k, span), swapped(world_v, span)
         recorder.record(q, torch.cat([world_k, k], dim=2), world_k.shape[2])
         return original(q, k, v, world_k, world_v)
@@ -127,13 +129,16 @@ def sample_chunks(model, sampler: SamplerConfig, samples: list[dict], recorder: 
 
 def probe(model, sampler: SamplerConfig, samples: list[dict], seed: int = 0, batch: int = 8,
           progress: bool = False) -> dict:
-    """Mass per Action block and stream, and for each World stream the Action reads, the chunks with that stream
-    swapped: ``{"spans", "mass": {layer: {stream: share}}, "uniform": {stream: share}, "chunks": {condition: [N, ...]}}``
-    (condition ``"as is"`` or the swapped stream). ``samples`` should be shuffled so that neighbours differ, and a
-    batch needs two clips for a swap to change anything."""
+    """Mass per Action block and stream, and for each World stream the Action reads (and for all of them), the chunks
+    with that stream swapped: ``{"spans", "mass": {layer: {stream: share}}, "uniform": {stream: share}, "chunks":
+    {condition: [N, ...]}}`` (condition ``"as is"``, a swapped stream, ``"all"``, or ``"neighbour"``: the chunk of the
+    clip the swaps read from). ``samples`` should be shuffled so that neighbours differ, and a batch needs two clips
+    for a swap to change anything."""
     spans = action_spans(model)
     recorder = Recorder(spans)
     chunks = {"as is": sample_chunks(model, sampler, samples, recorder, seed, batch, progress)}
-    for stream in spans:
+    for stream in [*spans, *(["all"] if len(spans) > 1 else [])]:
         chunks[stream] = sample_chunks(model, sampler, samples, Recorder(spans, swap=stream), seed, batch, progress)
+    chunks["neighbour"] = np.concatenate([np.roll(chunks["as is"][start:start + batch], 1, axis=0)
+                                          for start in range(0, len(samples), batch)])
     return {"spans": spans, "mass": recorder.shares(), "uniform": recorder.uniform(), "chunks": chunks}
