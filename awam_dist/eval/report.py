@@ -371,7 +371,9 @@ def plot(report: dict, path: Path) -> None:
         axes[3].set_title("human x affordance (paper Q2), 95% Wilson", fontsize=8)
         axes[3].legend(fontsize=6)
     commit = report.get("commit")
-    fig.suptitle(f"policy benchmark, {settings.get('split', 'dev')} split: {n} episodes per task, "
+    first = settings.get("first_episode") or 0
+    episodes = f"episodes {first}-{first + n - 1}" if first and n else f"{n} episodes"
+    fig.suptitle(f"policy benchmark, {settings.get('split', 'dev')} split: {episodes} per task, "
                  f"{report['seconds'] / 60:.0f} min this invocation"
                  + (f", commit {commit[:12]}{'+dirty' if commit.endswith('+dirty') else ''}" if commit else ""),
                  fontsize=10)
