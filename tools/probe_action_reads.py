@@ -1,6 +1,6 @@
 """Does the Action Expert read the affordance stream? Attention mass and chunk dependence per World stream.
 
-    python tools/probe_action_reads.py runs/bench-policy-42/full --out runs/probe-42-full
+    python tools/probe_action_reads.py runs/bench-policy-42/full --out runs/probe-43/full
 
 Runs a benchmark variant's Stage II checkpoint (``VARIANT_DIR/stage2``) through its sampler on the data set's
 held-out (``val``) clips and on training clips spread over the training episodes (``--train-episodes``, a few clips
