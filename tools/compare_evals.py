@@ -14,11 +14,12 @@ import json
 from pathlib import Path
 
 from awam_dist.eval.metrics import mcnemar_exact, paired_outcomes, success_interval
+from awam_dist.eval.report import policy_runs
 
 
 def policy_episodes(report: dict, task: str | None = None) -> list[dict]:
-    """The policy's episodes (of ``task``); a ridge policy's report has no ``who``, as in report.closed_loop_episodes."""
-    return [e for e in report["episodes"] if e.get("who", "policy") == "policy" and task in (None, e["task"])]
+    """The policy's episodes (of ``task``)."""
+    return [e for e in policy_runs(report["episodes"]) if task in (None, e["task"])]
 
 
 def rate_text(outcomes: list[bool]) -> str:

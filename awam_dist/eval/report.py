@@ -30,6 +30,12 @@ def interval(row: dict) -> list[float] | None:
     return success_interval(row["successes"], row["episodes"]) if "successes" in row else None
 
 
+def policy_runs(episodes: list[dict]) -> list[dict]:
+    """The policy's episodes of a closed-loop report (beside the scripted expert's; a ridge policy's carry no
+    ``who``)."""
+    return [e for e in episodes if e.get("who", "policy") == "policy"]
+
+
 def closed_loop_episodes(cl: dict, name: str) -> list[dict] | None:
     """A policy's closed-loop episodes: a variant's and the scripted expert's from the variants' evaluations
     (``who``), a ridge policy's from its own; None where they were not kept."""
@@ -39,7 +45,7 @@ def closed_loop_episodes(cl: dict, name: str) -> list[dict] | None:
     episodes = cl.get(name, {}).get("episodes")
     if episodes is None:
         return None
-    return [e for e in episodes if e.get("who", "policy") == "policy"]
+    return policy_runs(episodes)
 
 
 def paired_tests(cl: dict, first: str = "full") -> dict:
