@@ -216,7 +216,8 @@ def spawn_ranks(nproc: int, args: list[str], env: dict, timeout: float,
                 p.wait()
     if failed is None:
         failed = next((p.returncode for p in ranks if p.returncode != 0), 0)
-    texts = [(out.read_text(), err.read_text()) for out, err in outputs]
+    # a fork that failed before it opened its files (the forkserver's own error is on this process's stderr)
+    texts = [tuple(f.read_text() if f.exists() else "" for f in pair) for pair in outputs]
     shutil.rmtree(logs, ignore_errors=True)
     stdout, stderr = "".join(o for o, _ in texts), "".join(e for _, e in texts)
     cmd = [f"spawn_ranks({nproc}{', fresh' if fresh else ''})", sys.executable, *args]
