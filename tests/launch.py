@@ -68,7 +68,6 @@ def launch(nproc: int, run_dir: Path, *overrides: str, config: Path | tuple[Path
     full_env = {**os.environ, **IMPORT_ENV, **(env or {})}
     timeout = timeout or 200 + 100 * nproc  # ranks share 2 cores in CI
     if launcher is None:
-        fresh = fresh or any(full_env.get(k) != v for k, v in IMPORT_ENV.items())
         proc = spawn_ranks(nproc, args, full_env, timeout, fresh=fresh)
     else:
         proc = run_launcher([*launcher, *args], full_env, timeout)
@@ -182,7 +181,9 @@ def spawn_ranks(nproc: int, args: list[str], env: dict, timeout: float,
     """``python ARGS`` on ``nproc`` ranks with the environment torchrun gives them, as torchrun runs them: when a
     rank fails the others are stopped (SIGTERM, then SIGKILL), and the result is the first failure's exit status
     (0 when all succeed) with every rank's stdout and stderr, rank by rank. Each rank is a fork of the preloaded
-    interpreter (:class:`ForkedRank`), or with ``fresh`` a new interpreter."""
+    interpreter (:class:`ForkedRank`), or with ``fresh`` (or an ``env`` that sets IMPORT_ENV's variables otherwise)
+    a new interpreter."""
+    fresh = fresh or any(env.get(k) != v for k, v in IMPORT_ENV.items())  # the fork's torch was imported with them
     port, ranks, outputs = free_port(), [], []
     logs = Path(tempfile.mkdtemp(prefix="ranks-"))
     for rank in range(nproc):

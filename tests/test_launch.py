@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from tests.launch import REPO, spawn_ranks
+from tests.launch import IMPORT_ENV, REPO, spawn_ranks
 
 SCRIPT = """
 import os, signal, sys, time
@@ -42,7 +42,7 @@ def script(tmp_path):
 
 @pytest.mark.parametrize("fresh", [False, True])
 def test_ranks_run_the_script_as_main_with_the_launch_environment(script, fresh):
-    env = {**os.environ, "EXTRA": "given"}
+    env = {**os.environ, **IMPORT_ENV, "EXTRA": "given"}
     proc = spawn_ranks(2, [str(script), "ok", "--flag"], env, timeout=60, fresh=fresh)
     assert proc.returncode == 0
     lines = proc.stdout.splitlines()
@@ -52,10 +52,16 @@ def test_ranks_run_the_script_as_main_with_the_launch_environment(script, fresh)
     assert proc.stderr.splitlines() == ["stderr of 0", "stderr of 1"]
 
 
+def test_an_environment_that_torch_reads_at_import_gets_new_interpreters(script):
+    proc = spawn_ranks(2, [str(script), "ok"], {**os.environ, **IMPORT_ENV, "OMP_NUM_THREADS": "2"}, timeout=60)
+    assert proc.returncode == 0 and proc.stdout.splitlines()[2] == "preloaded False"
+    assert proc.args[0] == "spawn_ranks(2, fresh)"
+
+
 @pytest.mark.parametrize("fresh", [False, True])
 @pytest.mark.parametrize("how, status", [("exit", 3), ("raise", 1), ("kill", -9), ("exit_now", 4)])
 def test_a_failing_rank_gives_its_status_and_stops_the_others(script, fresh, how, status):
-    proc = spawn_ranks(2, [str(script), how], dict(os.environ), timeout=50, fresh=fresh)
+    proc = spawn_ranks(2, [str(script), how], {**os.environ, **IMPORT_ENV}, timeout=50, fresh=fresh)
     assert proc.returncode == status
     assert proc.stderr.startswith("stderr of 0\nstderr of 1\n")  # rank 0 stopped; what each wrote is kept
     if how == "raise":
