@@ -107,6 +107,8 @@ def parse(argv=None) -> argparse.Namespace:
                    "clips cover (default: the preset's, button-press-v3 for the human x affordance table; '' none)")
     p.add_argument("--human-only-episodes", type=int, help="per robot task, more training placements that only "
                    "human clips cover (default: the preset's, 20)")
+    p.add_argument("--frame-encoder", choices=("efficientnet-lite0",), help="the data's video encoder: the frozen "
+                   "ImageNet EfficientNet-Lite0 instead of the tiny random VAE (a lever, docs/benchmarks.md)")
     p.add_argument("--stage1-steps", type=int, help="Stage I updates (default: configs/stage1_small.yaml)")
     p.add_argument("--stage2-steps", type=int, help="Stage II updates (default: configs/stage2_small.yaml)")
     p.add_argument("--seed", type=int, default=0, help="training seed (run.seed)")

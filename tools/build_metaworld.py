@@ -34,6 +34,8 @@ import sys
 import warnings
 from pathlib import Path
 
+import numpy as np
+
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 from awam_dist.config import load_config  # noqa: E402
@@ -73,6 +75,9 @@ def parse(argv=None) -> argparse.Namespace:
                    "episodes (further train-split placements) that give human clips only")
     p.add_argument("--robot-camera", default="corner")
     p.add_argument("--human-camera", default="corner3")
+    p.add_argument("--frame-encoder", choices=("efficientnet-lite0",), help="with --toy: the frozen ImageNet "
+                   "EfficientNet-Lite0 as the video encoder instead of the tiny random VAE, its projection fitted on "
+                   "the first training episode of every task (awam_dist/data/frame_encoder.py)")
     p.add_argument("--check", action="store_true", help="print the plan (episodes, placements, shards); build nothing")
     add_encoder_arguments(p)
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -92,6 +97,8 @@ def parse(argv=None) -> argparse.Namespace:
     if args.episodes < 1 or args.episodes_per_shard < 1:
         p.error("--episodes and --episodes-per-shard must be at least 1")
     finish_encoder_arguments(p, args, REPO / "configs")
+    if args.frame_encoder and (args.vae or not args.toy):
+        p.error("--frame-encoder replaces the tiny random VAE: it needs --toy and no --vae")
     return args
 
 
@@ -105,6 +112,7 @@ def settings_of(args: argparse.Namespace, cfg) -> dict:
             "robot_camera": args.robot_camera, "human_camera": args.human_camera, "placements": PLACEMENT_SCHEME,
             **({"human_only_tasks": args.human_only_tasks} if args.human_only_tasks else {}),
             **({"human_only_episodes": args.human_only_episodes} if args.human_only_episodes else {}),
+            **({"frame_encoder": args.frame_encoder} if args.frame_encoder else {}),
             "vae": args.vae, "text_encoder": args.text_encoder, "tokenizer": args.tokenizer, **shape_settings(cfg)}
 
 
@@ -153,8 +161,13 @@ def main(argv=None) -> dict:
     record = RecordSettings(height=cfg.model.image_height, width=cfg.model.image_width, frames=args.frames,
                             steps_per_frame=args.steps_per_frame, robot_camera=args.robot_camera,
                             human_camera=args.human_camera)
+    def calibration_frames():
+        """Every frame of both cameras of each task's first training episode (the train split's placements)."""
+        return np.concatenate([episode.frames for task in args.tasks
+                               for episode in record_episode(task, 0, args.seed, record, "train")])
+
     encoders = frozen_encoders(args.out, cfg.model, args.seed, args.vae, args.text_encoder, args.tokenizer,
-                               args.device)
+                               args.device, calibration_frames if args.frame_encoder else None)
     maker = ClipMaker(cfg.model, encoders, cfg.data.targets,
                       invalid_affordance=cfg.data.invalid_affordance)
 

@@ -232,8 +232,12 @@ def shape_settings(cfg) -> dict:
 
 
 def frozen_encoders(out: Path, cfg: ModelConfig, seed: int, vae: str | None = None, text_encoder: str | None = None,
-                    tokenizer: str | None = None, device: str = "cpu") -> FrozenEncoders:
-    """Real encoders from local paths when given; else the tiny ones, created once and saved in OUT/encoders."""
+                    tokenizer: str | None = None, device: str = "cpu",
+                    calibration_frames: Callable[[], np.ndarray] | None = None) -> FrozenEncoders:
+    """Real encoders from local paths when given; else the tiny ones, created once and saved in OUT/encoders.
+
+    With ``calibration_frames`` (a callable giving uint8 frames ``[N, H, W, 3]`` of the training split) the tiny
+    set's video encoder is the frozen EfficientNet-Lite0 (:meth:`FrozenEncoders.with_frame_encoder`) instead."""
     if vae or text_encoder:
         if not (vae and text_encoder):
             raise ValueError("give both --vae and --text-encoder (or neither, for the tiny random encoders)")
@@ -241,7 +245,10 @@ def frozen_encoders(out: Path, cfg: ModelConfig, seed: int, vae: str | None = No
     saved = out / "encoders"
     if (saved / "tokenizer").is_dir():
         return FrozenEncoders.load(saved, cfg, device)
-    encoders = FrozenEncoders.tiny(cfg, seed)
+    if calibration_frames is None:
+        encoders = FrozenEncoders.tiny(cfg, seed)
+    else:
+        encoders = FrozenEncoders.with_frame_encoder(cfg, calibration_frames(), seed)
     tmp = out / f"encoders.tmp-{os.getpid()}"  # parts of one build may start at once: the same encoders
     encoders.save(tmp)
     try:

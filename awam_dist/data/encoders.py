@@ -8,7 +8,9 @@ instances of the same two classes, sized from the model config (z_dim = latent c
 spatial stride 16, temporal stride 4, text width = ``world.text_dim``) with transformers'
 byte-level ``ByT5Tokenizer``, which needs no vocabulary file. :meth:`FrozenEncoders.save`
 writes them in the same layout beside the data so that later tools (previews, sampling)
-decode with exactly the weights the data was encoded with.
+decode with exactly the weights the data was encoded with. Small configs may put a frozen
+pretrained image network in the VAE's place (:meth:`FrozenEncoders.with_frame_encoder`,
+awam_dist/data/frame_encoder.py): the same latent shapes, no decoder.
 
 Conventions (those of diffusers' Wan pipelines):
 
@@ -26,6 +28,7 @@ import numpy as np
 import torch
 
 from awam_dist.config import ModelConfig
+from awam_dist.data.frame_encoder import FrameFeatureEncoder, NoDecoder, is_frame_encoder
 from awam_dist.data.schema import clip_frames
 
 SPATIAL_STRIDE = 16  # Wan2.2 VAE: patch 2 then three 2x downsamples
@@ -53,6 +56,18 @@ def calibrate_latents(vae, cfg: ModelConfig, videos: int = 4) -> None:
     with torch.no_grad():
         z = vae.encode(video).latent_dist.mode()
     vae.register_to_config(latents_mean=z.mean(dim=(0, 2, 3, 4)).tolist(), latents_std=z.std(dim=(0, 2, 3, 4)).tolist())
+
+
+def tiny_text_encoder(cfg: ModelConfig):
+    """A randomly initialised 2-layer umT5 encoder of width ``world.text_dim`` and the byte-level tokenizer."""
+    from transformers import ByT5Tokenizer, UMT5Config, UMT5EncoderModel
+
+    tokenizer = ByT5Tokenizer()
+    width = cfg.world.text_dim
+    text = UMT5EncoderModel(UMT5Config(vocab_size=len(tokenizer), d_model=width, d_kv=max(width // 4, 8),
+                                       d_ff=2 * width, num_layers=2, num_heads=4,
+                                       relative_attention_num_buckets=8, pad_token_id=tokenizer.pad_token_id))
+    return text, tokenizer
 
 
 class FrozenEncoders:
@@ -85,7 +100,6 @@ class FrozenEncoders:
     def tiny(cls, cfg: ModelConfig, seed: int = 0) -> FrozenEncoders:
         """Randomly initialised small encoders of the real classes, the same for a given seed."""
         from diffusers import AutoencoderKLWan
-        from transformers import ByT5Tokenizer, UMT5Config, UMT5EncoderModel
 
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
@@ -95,12 +109,25 @@ class FrozenEncoders:
                                    scale_factor_spatial=SPATIAL_STRIDE, scale_factor_temporal=TEMPORAL_STRIDE,
                                    latents_mean=[0.0] * cfg.latent_channels, latents_std=[1.0] * cfg.latent_channels)
             calibrate_latents(vae, cfg)
-            tokenizer = ByT5Tokenizer()
-            width = cfg.world.text_dim
-            text = UMT5EncoderModel(UMT5Config(vocab_size=len(tokenizer), d_model=width, d_kv=max(width // 4, 8),
-                                               d_ff=2 * width, num_layers=2, num_heads=4,
-                                               relative_attention_num_buckets=8, pad_token_id=tokenizer.pad_token_id))
+            text, tokenizer = tiny_text_encoder(cfg)
         return cls(vae, text, tokenizer, cfg, random=True)
+
+    @classmethod
+    def with_frame_encoder(cls, cfg: ModelConfig, calibration_frames: np.ndarray, seed: int = 0,
+                           weights: str | Path | None = None) -> FrozenEncoders:
+        """EfficientNet-Lite0's ImageNet features as the video encoder (awam_dist/data/frame_encoder.py), its
+        projection fitted on ``calibration_frames`` (uint8 ``[N, H, W, 3]``), with the tiny random text encoder.
+
+        Marked random like :meth:`tiny`: the text encoder is, and the latents cannot be decoded, so the clips
+        keep their frames for pictures."""
+        from awam_dist.data.frame_encoder import FrameFeatureEncoder
+
+        video = FrameFeatureEncoder.pretrained(cfg.latent_channels, weights)
+        video.calibrate(calibration_frames)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            text, tokenizer = tiny_text_encoder(cfg)
+        return cls(video, text, tokenizer, cfg, random=True)
 
     @classmethod
     def from_pretrained(cls, cfg: ModelConfig, vae_path: str | Path, text_path: str | Path,
@@ -113,7 +140,10 @@ class FrozenEncoders:
         for path in (vae_path, text_path, tokenizer_path or text_path):
             if not Path(path).is_dir():
                 raise FileNotFoundError(f"encoder directory {path} does not exist")
-        vae = AutoencoderKLWan.from_pretrained(str(vae_path), local_files_only=True)
+        if is_frame_encoder(vae_path):
+            vae = FrameFeatureEncoder.from_pretrained(vae_path)
+        else:
+            vae = AutoencoderKLWan.from_pretrained(str(vae_path), local_files_only=True)
         text = UMT5EncoderModel.from_pretrained(str(text_path), local_files_only=True)
         tokenizer = AutoTokenizer.from_pretrained(str(tokenizer_path or text_path), local_files_only=True)
         return cls(vae, text, tokenizer, cfg, device, dtype, random)
@@ -144,9 +174,14 @@ class FrozenEncoders:
         for start in range(0, len(frames), batch_size):
             x = torch.from_numpy(frames[start:start + batch_size]).to(self.device)
             x = x.permute(0, 4, 1, 2, 3).to(self.dtype) / 127.5 - 1.0  # [B, 3, T, H, W]
-            z = self.vae.encode(x).latent_dist.mode().float()
+            z = self._raw_latents(x).float()
             out.append(((z - self.latents_mean) / self.latents_std).cpu().numpy().astype(np.float16))
         return np.concatenate(out)
+
+    def _raw_latents(self, video: torch.Tensor) -> torch.Tensor:
+        if isinstance(self.vae, FrameFeatureEncoder):
+            return self.vae(video)
+        return self.vae.encode(video).latent_dist.mode()
 
     @torch.no_grad()
     def decode_video(self, latents: np.ndarray | torch.Tensor) -> np.ndarray:
@@ -190,6 +225,8 @@ class VideoDecoder:
     def __init__(self, directory: str | Path, cfg: ModelConfig, device: str | torch.device = "cpu"):
         from diffusers import AutoencoderKLWan
 
+        if is_frame_encoder(directory):
+            raise NoDecoder(f"{directory} holds a frame encoder, whose latents have no decoder")
         self.cfg, self.device, self.dtype = cfg, torch.device(device), torch.float32
         self.vae = AutoencoderKLWan.from_pretrained(str(directory), local_files_only=True).to(self.device)
         self.vae.eval().requires_grad_(False)

@@ -128,7 +128,8 @@ def build_args(args: argparse.Namespace) -> list[str]:
             "--clips-per-episode", str(args.clips_per_episode), "--episodes-per-shard", "2",
             *(["--human-only-tasks", ",".join(args.human_only_tasks)] if args.human_only_tasks else []),
             *(["--human-only-episodes", str(args.human_only_episodes)] if args.human_only_episodes else []),
-            *(["--test-episodes", str(TEST_CLIP_EPISODES)] if args.split == "test" else [])]
+            *(["--test-episodes", str(TEST_CLIP_EPISODES)] if args.split == "test" else []),
+            *(["--frame-encoder", args.frame_encoder] if getattr(args, "frame_encoder", None) else [])]
 
 
 def build_commands(args: argparse.Namespace) -> list[tuple[list[str], dict, Path]]:

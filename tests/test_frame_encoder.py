@@ -1,0 +1,139 @@
+"""The frozen EfficientNet-Lite0 frame encoder: TF "SAME" padding, the ImageNet weights it loads, slot frames,
+the calibrated projection, saving and loading through FrozenEncoders, and the builder's option."""
+
+from __future__ import annotations
+
+import io
+import tarfile
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from awam_dist.config import load_config
+from awam_dist.data.efficientnet_lite import EfficientNetLite0Features, SameConv2d, imagenet_weights, stage_blocks
+from awam_dist.data.encoders import FrozenEncoders, VideoDecoder
+from awam_dist.data.frame_encoder import FrameEncoderConfig, FrameFeatureEncoder, NoDecoder, is_frame_encoder
+from tests.launch import REPO
+
+SMALL = load_config(REPO / "configs" / "stage1_small.yaml").model
+
+
+def toy_frames(toy_data, n: int = 24) -> np.ndarray:
+    """MetaWorld frames of the toy data set (its random encoders keep them in every clip)."""
+    frames = []
+    with tarfile.open(sorted((toy_data / "robot").glob("*.tar"))[0]) as tar:
+        for member in tar.getmembers():
+            if member.name.endswith(".frames.npy"):
+                frames.append(np.load(io.BytesIO(tar.extractfile(member).read()), allow_pickle=False))
+    return np.concatenate(frames)[:n]
+
+
+def test_same_padding_is_tensorflows():
+    """Output ceil(in / stride); stride 2 on an even size pads only right/bottom for k=3, 1 then 2 for k=5."""
+    torch.manual_seed(0)
+    x = torch.randn(1, 2, 8, 10)
+    for k, pads in ((3, (0, 1, 0, 1)), (5, (1, 2, 1, 2))):
+        conv = SameConv2d(2, 3, k, stride=2, bias=False)
+        assert conv(x).shape[-2:] == (4, 5)
+        torch.testing.assert_close(conv(x), F.conv2d(F.pad(x, pads), conv.weight, stride=2))
+    conv = SameConv2d(2, 3, 5, bias=False)
+    torch.testing.assert_close(conv(x), F.conv2d(x, conv.weight, padding=2))
+
+
+def test_stage_cut():
+    assert stage_blocks(16) == (11, 112) and stage_blocks(8) == (5, 40) and stage_blocks(32) == (16, 320)
+    assert EfficientNetLite0Features(16)(torch.zeros(1, 3, 128, 128)).shape == (1, 112, 8, 8)
+    with pytest.raises(ValueError, match="strides 2, 4, 8, 16 and 32"):
+        stage_blocks(12)
+
+
+def test_imagenet_weights_fit_the_network(toy_data):
+    """The wheel's state dict loads key for key, and the network computes what its BatchNorm statistics were
+    measured on: on real frames each depthwise and projection BatchNorm's input means follow its running means
+    (correlation over channels; a wrong padding, layout or input scale breaks this), a random network's do not."""
+    frames = torch.from_numpy(toy_frames(toy_data)).permute(0, 3, 1, 2).float()
+    frames = F.interpolate(frames, size=224, mode="bilinear")  # the weights' training size
+
+    def correlations(net):
+        found = []
+
+        def hook(module, inputs, _):
+            mean = inputs[0].mean((0, 2, 3))
+            found.append(torch.corrcoef(torch.stack([mean, module.running_mean]))[0, 1].item())
+
+        hooks = [m.register_forward_hook(hook) for name, m in net.named_modules()
+                 if name.endswith(("._bn1", "._bn2")) and name.startswith("_blocks.")]
+        with torch.no_grad():
+            net(frames)
+        for h in hooks:
+            h.remove()
+        return np.array(found)
+
+    net = EfficientNetLite0Features(32).eval()
+    torch.manual_seed(0)
+    for m in net.modules():  # a random network with random BatchNorm statistics: the control
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.normal_()
+    control = correlations(net)
+    net.load_imagenet(imagenet_weights())
+    loaded = correlations(net)
+    assert len(loaded) == 32 and np.median(loaded) > 0.9, loaded
+    assert np.median(np.abs(control)) < 0.5, control
+
+
+def test_slot_frames_projection_and_round_trip(toy_data, tmp_path):
+    """Slot k reads frame 4k only; calibrated latents are centred with the stored spread per channel; saved and
+    loaded through FrozenEncoders the latents are identical; there is no decoder."""
+    frames = toy_frames(toy_data, 17)
+    frames = F.interpolate(torch.from_numpy(frames).permute(0, 3, 1, 2).float(), size=128).round().clamp(0, 255)
+    frames = frames.to(torch.uint8).permute(0, 2, 3, 1).numpy()
+    encoders = FrozenEncoders.with_frame_encoder(SMALL, frames)
+    video = encoders.vae
+    assert video.config.explained_variance > 0.3 and len(video.config.latents_std) == SMALL.latent_channels
+    proj = video.projection.double()
+    torch.testing.assert_close(proj @ proj.T, torch.eye(SMALL.latent_channels, dtype=torch.double))
+
+    z = encoders.encode_video(frames[None]).astype(np.float32)  # [1, 16, 5, 8, 8]
+    assert z.shape == (1, SMALL.latent_channels, 5, 8, 8)
+    assert abs(z.mean()) < 0.1 and 0.8 < z.std() < 1.2  # normalised on the frames it was calibrated on
+    changed = frames.copy()
+    changed[[1, 2, 3, 5, 6, 7]] = 255 - changed[[1, 2, 3, 5, 6, 7]]  # frames that no slot is encoded from
+    np.testing.assert_array_equal(encoders.encode_video(changed[None]), encoders.encode_video(frames[None]))
+    changed[4] = 255 - changed[4]  # slot 1's frame
+    moved = encoders.encode_video(changed[None]).astype(np.float32) != z
+    assert moved[:, :, 1].any() and not moved[:, :, [0, 2, 3, 4]].any()
+
+    encoders.save(tmp_path / "encoders")
+    assert is_frame_encoder(tmp_path / "encoders" / "vae") and (tmp_path / "encoders" / "RANDOM").exists()
+    loaded = FrozenEncoders.load(tmp_path / "encoders", SMALL)
+    assert isinstance(loaded.vae, FrameFeatureEncoder) and loaded.random
+    np.testing.assert_array_equal(loaded.encode_video(frames[None]), encoders.encode_video(frames[None]))
+    with pytest.raises(NoDecoder):
+        loaded.decode_video(z)
+    with pytest.raises(NoDecoder):
+        VideoDecoder(tmp_path / "encoders" / "vae", SMALL)
+
+
+def test_bad_settings_are_refused():
+    with pytest.raises(ValueError, match="known are efficientnet-lite0"):
+        FrameFeatureEncoder(FrameEncoderConfig(backbone="resnet18"))
+    encoder = FrameFeatureEncoder(FrameEncoderConfig(z_dim=16)).train()
+    assert not encoder.training and not encoder.backbone._bn0.training  # frozen: never batch statistics
+    with pytest.raises(ValueError, match="fewer than 16 components"):
+        encoder.calibrate(np.zeros((1, 16, 16, 3), np.uint8))  # one 1 x 1 feature vector
+    with pytest.raises(ValueError, match="does not fill latent slots"):
+        encoder(torch.zeros(1, 3, 6, 32, 32))
+
+
+def test_builder_option(tmp_path):
+    """--frame-encoder needs --toy, and is recorded in build.json's settings only when given (older builds match)."""
+    from tools.build_metaworld import parse, settings_of
+
+    with pytest.raises(SystemExit):
+        parse(["--out", str(tmp_path), "--episodes", "1", "--frame-encoder", "efficientnet-lite0"])
+    args = parse(["--toy", "--out", str(tmp_path), "--frame-encoder", "efficientnet-lite0"])
+    assert settings_of(args, load_config(args.config))["frame_encoder"] == "efficientnet-lite0"
+    plain = parse(["--toy", "--out", str(tmp_path)])
+    assert "frame_encoder" not in settings_of(plain, load_config(plain.config))
