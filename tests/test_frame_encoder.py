@@ -137,3 +137,23 @@ def test_builder_option(tmp_path):
     assert settings_of(args, load_config(args.config))["frame_encoder"] == "efficientnet-lite0"
     plain = parse(["--toy", "--out", str(tmp_path)])
     assert "frame_encoder" not in settings_of(plain, load_config(plain.config))
+
+
+def test_a_policy_acts_through_a_frame_encoder(toy_run, toy_data, tmp_path):
+    """The inference path takes a frame-encoder folder as it takes a VAE's: the history it encodes is the stored
+    clip's (one frame per slot, no temporal context), and the chunk comes out."""
+    from awam_dist.data.shards import read_samples
+    from awam_dist.infer.policy import load_policy
+    from awam_dist.infer.sampler import SamplerConfig
+
+    cfg = load_config(REPO / "configs" / "stage1_toy.yaml")
+    sample = read_samples(list(cfg.data.validation), "robot", cfg.model, 1, None, extra=("frames.npy",))[0]
+    encoders = FrozenEncoders.with_frame_encoder(cfg.model, toy_frames(toy_data))
+    encoders.save(tmp_path / "encoders")
+    policy = load_policy(toy_run, encoders=tmp_path / "encoders", sampler=SamplerConfig(world_steps=2, action_steps=2, refine_steps=2))
+    assert isinstance(policy.encoders.vae, FrameFeatureEncoder)
+    frames = sample["frames"][: cfg.model.history_frames]
+    whole = encoders.encode_video(sample["frames"][None])[0, :, : cfg.model.history_slots]
+    np.testing.assert_array_equal(policy.encoders.encode_video(frames[None])[0], whole)
+    actions = policy.act(frames, sample["meta"]["instruction"], sample["state"].numpy().astype(np.float32), seed=0)
+    assert actions.shape == (12, 7) and np.isfinite(actions).all()
