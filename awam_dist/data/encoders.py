@@ -120,8 +120,6 @@ class FrozenEncoders:
 
         Marked random like :meth:`tiny`: the text encoder is, and the latents cannot be decoded, so the clips
         keep their frames for pictures."""
-        from awam_dist.data.frame_encoder import FrameFeatureEncoder
-
         video = FrameFeatureEncoder.pretrained(cfg.latent_channels, weights)
         video.calibrate(calibration_frames)
         with torch.random.fork_rng(devices=[]):
