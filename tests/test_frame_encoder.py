@@ -31,14 +31,15 @@ def toy_frames(toy_data, n: int = 24) -> np.ndarray:
 
 
 def test_same_padding_is_tensorflows():
-    """Output ceil(in / stride); stride 2 on an even size pads only right/bottom for k=3, 1 then 2 for k=5."""
+    """Output ceil(in / stride), the odd pixel of padding after: on a 9 x 10 input a stride-2 3 x 3 kernel pads rows
+    1 / 1 and columns 0 / 1, a 5 x 5 one rows 2 / 2 and columns 1 / 2; stride 1 pads (k - 1) / 2 each side."""
     torch.manual_seed(0)
-    x = torch.randn(1, 2, 8, 10)
-    for k, pads in ((3, (0, 1, 0, 1)), (5, (1, 2, 1, 2))):
-        conv = SameConv2d(2, 3, k, stride=2, bias=False)
-        assert conv(x).shape[-2:] == (4, 5)
+    x = torch.randn(1, 2, 9, 10)
+    for k, pads in ((3, (0, 1, 1, 1)), (5, (1, 2, 2, 2))):  # F.pad order: left, right, top, bottom
+        conv = SameConv2d(2, 3, k, stride=2)
+        assert conv(x).shape[-2:] == (5, 5)
         torch.testing.assert_close(conv(x), F.conv2d(F.pad(x, pads), conv.weight, stride=2))
-    conv = SameConv2d(2, 3, 5, bias=False)
+    conv = SameConv2d(2, 3, 5)
     torch.testing.assert_close(conv(x), F.conv2d(x, conv.weight, padding=2))
 
 
@@ -49,38 +50,23 @@ def test_stage_cut():
         stage_blocks(12)
 
 
-def test_imagenet_weights_fit_the_network(toy_data):
-    """The wheel's state dict loads key for key, and the network computes what its BatchNorm statistics were
-    measured on: on real frames each depthwise and projection BatchNorm's input means follow its running means
-    (correlation over channels; a wrong padding, layout or input scale breaks this), a random network's do not."""
-    frames = torch.from_numpy(toy_frames(toy_data)).permute(0, 3, 1, 2).float()
-    frames = F.interpolate(frames, size=224, mode="bilinear")  # the weights' training size
+def test_the_network_is_the_weights_own(toy_data):
+    """Parity with efficientnet-lite-pytorch, the implementation the wheel's weights were converted for (at the
+    224 x 224 its convolutions pad for), through every block: the same state dict, the same features."""
+    import efficientnet_lite_pytorch as reference_package  # a test dependency (pyproject.toml)
 
-    def correlations(net):
-        found = []
-
-        def hook(module, inputs, _):
-            mean = inputs[0].mean((0, 2, 3))
-            found.append(torch.corrcoef(torch.stack([mean, module.running_mean]))[0, 1].item())
-
-        hooks = [m.register_forward_hook(hook) for name, m in net.named_modules()
-                 if name.endswith(("._bn1", "._bn2")) and name.startswith("_blocks.")]
-        with torch.no_grad():
-            net(frames)
-        for h in hooks:
-            h.remove()
-        return np.array(found)
-
-    net = EfficientNetLite0Features(32).eval()
-    torch.manual_seed(0)
-    for m in net.modules():  # a random network with random BatchNorm statistics: the control
-        if isinstance(m, torch.nn.BatchNorm2d):
-            m.running_mean.normal_()
-    control = correlations(net)
-    net.load_imagenet(imagenet_weights())
-    loaded = correlations(net)
-    assert len(loaded) == 32 and np.median(loaded) > 0.9, loaded
-    assert np.median(np.abs(control)) < 0.5, control
+    frames = torch.from_numpy(toy_frames(toy_data, 6)).permute(0, 3, 1, 2).float()
+    frames = F.interpolate(frames, size=224, mode="bilinear")
+    reference = reference_package.EfficientNet.from_pretrained("efficientnet-lite0",
+                                                               weights_path=str(imagenet_weights())).eval()
+    mine = EfficientNetLite0Features(32).eval()
+    mine.load_imagenet(imagenet_weights())
+    with torch.no_grad():
+        expected = reference._swish(reference._bn0(reference._conv_stem((frames - 127.0) / 128.0)))
+        for block in reference._blocks:
+            expected = block(expected)
+        torch.testing.assert_close(mine(frames), expected, rtol=1e-5, atol=1e-4)
+        assert expected.abs().max() > 1.0  # not a network of zeros
 
 
 def test_slot_frames_projection_and_round_trip(toy_data, tmp_path):
@@ -127,12 +113,14 @@ def test_bad_settings_are_refused():
         encoder(torch.zeros(1, 3, 6, 32, 32))
 
 
-def test_builder_option(tmp_path):
+def test_builder_option(tmp_path, capsys):
     """--frame-encoder needs --toy, and is recorded in build.json's settings only when given (older builds match)."""
     from tools.build_metaworld import parse, settings_of
 
-    with pytest.raises(SystemExit):
-        parse(["--out", str(tmp_path), "--episodes", "1", "--frame-encoder", "efficientnet-lite0"])
+    for refused in (["--out", str(tmp_path), "--episodes", "1"], ["--toy", "--vae", "v", "--text-encoder", "t"]):
+        with pytest.raises(SystemExit):
+            parse([*refused, "--frame-encoder", "efficientnet-lite0"])
+    assert "--frame-encoder replaces the tiny random VAE" in capsys.readouterr().err
     args = parse(["--toy", "--out", str(tmp_path), "--frame-encoder", "efficientnet-lite0"])
     assert settings_of(args, load_config(args.config))["frame_encoder"] == "efficientnet-lite0"
     plain = parse(["--toy", "--out", str(tmp_path)])
@@ -140,8 +128,8 @@ def test_builder_option(tmp_path):
 
 
 def test_a_policy_acts_through_a_frame_encoder(toy_run, toy_data, tmp_path):
-    """The inference path takes a frame-encoder folder as it takes a VAE's: the history it encodes is the stored
-    clip's (one frame per slot, no temporal context), and the chunk comes out."""
+    """The inference path takes a frame-encoder folder as it takes a VAE's: the 5 observed frames encode to the
+    history slots of the whole clip's encoding (one frame per slot, no temporal context), and the chunk comes out."""
     from awam_dist.data.shards import read_samples
     from awam_dist.infer.policy import load_policy
     from awam_dist.infer.sampler import SamplerConfig

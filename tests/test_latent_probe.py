@@ -30,8 +30,9 @@ def test_probe_finds_what_the_latents_carry():
     train, val = clips(rng, 30, True), clips(rng, 8, True, prefix="v")
     good = probe(train, val, slot=1)["tasks"]["reach-v3/robot"]
     assert good["probe_px"] < 0.5 < 5 < good["mean_peak_px"]
-    assert good["val_clips"] == 24 and good["against_mean_peak"]["lower"] == "a"
-    assert good["against_mean_peak"]["p"] < 1e-3
+    assert good["val_clips"] == 24 and good["val_episodes"] == 8
+    paired = probe(train, val, slot=1)["against_mean_peak"]
+    assert paired["n"] == 8 and paired["a_lower"] == 8 and paired["p"] < 0.01  # one item per episode
     rng = np.random.default_rng(0)
     blind = probe(clips(rng, 30, False), clips(rng, 8, False, prefix="v"), slot=1)
     noise = blind["tasks"]["reach-v3/robot"]
@@ -45,6 +46,6 @@ def test_two_data_sets_pair_by_clip():
     informative = probe(train, val, slot=1)
     blind = probe([{**s, "rgb": torch.randn_like(s["rgb"])} for s in train],
                   [{**s, "rgb": torch.randn_like(s["rgb"])} for s in val], slot=1)
-    test = compare(informative, blind)["reach-v3/robot"]
-    assert test["n"] == 24 and test["lower"] == "a" and test["p"] < 1e-3
-    assert compare(informative, informative)["reach-v3/robot"]["p"] == 1.0
+    test = compare(informative, blind)
+    assert test["n"] == 8 and test["lower"] == "a" and test["p"] < 0.01
+    assert compare(informative, informative)["p"] == 1.0

@@ -132,6 +132,9 @@ def plan_of(args: argparse.Namespace, cfg, units: list[Unit], currents: list[int
     if args.test_episodes:
         lines.append(f"{args.test_episodes} sealed test-split episodes per robot task ({', '.join(robot)}), robot "
                      f"clips into {args.out / 'test'}")
+    if args.frame_encoder:
+        lines.append(f"video encoder: the frozen ImageNet {args.frame_encoder}, projected on the principal components "
+                     "of its features on each task's first training episode")
     lines.append(f"{len(units)} shards (units) into {args.out}; placements: {PLACEMENT_SCHEME} "
                  "(awam_dist/data/sources/metaworld.py placement)")
     return lines
@@ -161,6 +164,7 @@ def main(argv=None) -> dict:
     record = RecordSettings(height=cfg.model.image_height, width=cfg.model.image_width, frames=args.frames,
                             steps_per_frame=args.steps_per_frame, robot_camera=args.robot_camera,
                             human_camera=args.human_camera)
+
     def calibration_frames():
         """Every frame of both cameras of each task's first training episode (the train split's placements)."""
         return np.concatenate([episode.frames for task in args.tasks

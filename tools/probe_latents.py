@@ -5,8 +5,8 @@
 For each data set (built by tools/build_metaworld.py): a ridge regression per task from a clip's current-frame RGB
 latent slot to the afd peak of its first future frame, fitted on the training clips (robot and human), scored on
 the held-out val clips in pixels, beside the training clips' mean peak (awam_dist/eval/latent_probe.py). With two
-or more data sets of the same episodes (other encoders), the first is the reference: per task a Wilcoxon
-signed-rank test of each other's errors against it on the same val clips. Writes ``OUT/latent_probe.json`` and
+or more data sets of the same episodes (other encoders), the first is the reference: a Wilcoxon signed-rank test
+of each other's errors against it over the held-out episodes (one item per episode and camera). Writes ``OUT/latent_probe.json`` and
 ``OUT/latent_probe.png``.
 """
 
@@ -32,6 +32,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 def samples(data: Path, split: str | None, cfg) -> list[dict]:
     base = data / split if split else data
+    if not (base / "robot").is_dir():
+        raise SystemExit(f"{base} has no robot/ shards (a data set of tools/build_metaworld.py with --val-episodes)")
     return [s for kind in ("robot", "human")
             for s in read_samples([{"name": kind, "kind": kind, "shards": [str(base / kind / "*.tar")]}], kind,
                                   cfg.model, 10 ** 9)]
@@ -53,11 +55,15 @@ def main(argv=None) -> dict:
         print(f"{data}: " + ", ".join(f"{t} {r['probe_px']:.2f} px (mean peak {r['mean_peak_px']:.2f})"
                                       for t, r in rows.items()))
     reference = results[str(args.data[0])]
-    report = {"slot": slot, "data": {k: v["tasks"] for k, v in results.items()},
+    report = {"slot": slot, "data": {k: {"tasks": v["tasks"], "against_mean_peak": v["against_mean_peak"]}
+                                      for k, v in results.items()},
               "against_reference": {str(d): compare(results[str(d)], reference) for d in args.data[1:]}}
-    for d, tests in report["against_reference"].items():
-        print(f"{d} against {args.data[0]}: " + ", ".join(f"{t} p = {r['p']:.2g} ({r['a_lower']} lower, "
-                                                        f"{r['b_lower']} higher)" for t, r in tests.items()))
+    for d, r in results.items():
+        m = r["against_mean_peak"]
+        print(f"{d} against the mean peak: p = {m['p']:.2g} (lower on {m['a_lower']} of {m['n']} episodes)")
+    for d, r in report["against_reference"].items():
+        print(f"{d} against {args.data[0]}: p = {r['p']:.2g} (lower on {r['a_lower']}, higher on {r['b_lower']} of "
+              f"{r['n']} episodes)")
     args.out.mkdir(parents=True, exist_ok=True)
     write_text_atomically(args.out / "latent_probe.json", json.dumps(report, indent=1) + "\n")
     tasks = list(reference["tasks"])

@@ -130,7 +130,8 @@ def preview(policy: Policy, sample: dict, batch: dict, out: Generation, actions:
     predicted = {"rgb": out.rgb[0].cpu().numpy(),
                  "heat": out.world["heat"][0].cpu().numpy() if "heat" in out.world else None,
                  "fields": out.fields[0].cpu().numpy() if out.fields is not None else None}
-    rows = world_rows(policy.cfg.model, policy.encoders, sample.get("frames"), target, predicted)
+    decoder = policy.encoders if policy.encoders.can_decode else None  # a frame encoder: the afd rows only
+    rows = world_rows(policy.cfg.model, decoder, sample.get("frames"), target, predicted)
     title = f"{report['key']}  '{report['instruction']}'  seed {report['seed']}"
     if target_actions is not None:
         title += f"  action MAE {report['action_mae']:.4f}"

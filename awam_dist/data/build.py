@@ -56,6 +56,7 @@ from tqdm import tqdm
 from awam_dist.config import ModelConfig
 from awam_dist.data.clips import ClipMaker, Episode
 from awam_dist.data.encoders import FrozenEncoders
+from awam_dist.data.frame_encoder import is_frame_encoder
 from awam_dist.data.sampler import HUMAN, ROBOT
 from awam_dist.data.shard_format import ShardWriter, iter_shard
 from awam_dist.data.stats import compute_stats, write_stats
@@ -244,7 +245,14 @@ def frozen_encoders(out: Path, cfg: ModelConfig, seed: int, vae: str | None = No
         return FrozenEncoders.from_pretrained(cfg, vae, text_encoder, tokenizer, device)
     saved = out / "encoders"
     if (saved / "tokenizer").is_dir():
-        return FrozenEncoders.load(saved, cfg, device)
+        found, wanted = is_frame_encoder(saved / "vae"), calibration_frames is not None
+        if found == wanted:
+            return FrozenEncoders.load(saved, cfg, device)
+        # build.json comes with the first finished unit, so this is a build that finished none: replaced
+        kinds = {True: "a frame encoder", False: "the tiny random VAE"}
+        log.warning("%s holds %s, this build asks for %s; replacing them (no unit was finished)", saved,
+                    kinds[found], kinds[wanted])
+        shutil.rmtree(saved)
     if calibration_frames is None:
         encoders = FrozenEncoders.tiny(cfg, seed)
     else:

@@ -22,11 +22,13 @@ BN_EPS = 1e-3
 # (repeats, kernel, first stride, expand ratio, in channels, out channels) of Lite0's seven stages
 STAGES = [(1, 3, 1, 1, 32, 16), (2, 3, 2, 6, 16, 24), (2, 5, 2, 6, 24, 40), (3, 3, 2, 6, 40, 80),
           (3, 5, 1, 6, 80, 112), (4, 5, 2, 6, 112, 192), (1, 3, 1, 6, 192, 320)]
-WEIGHTS_FILE = "efficientnet-lite0-57934424.pth"
 
 
 class SameConv2d(nn.Conv2d):
     """A bias-free convolution padded as TensorFlow's "SAME": output size ceil(input / stride)."""
+
+    def __init__(self, cin: int, cout: int, kernel: int, stride: int = 1, groups: int = 1):
+        super().__init__(cin, cout, kernel, stride=stride, groups=groups, bias=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         pads = []
@@ -43,11 +45,11 @@ class MBConv(nn.Module):
         super().__init__()
         hidden = cin * expand
         if expand != 1:
-            self._expand_conv = SameConv2d(cin, hidden, 1, bias=False)
+            self._expand_conv = SameConv2d(cin, hidden, 1)
             self._bn0 = nn.BatchNorm2d(hidden, eps=BN_EPS)
-        self._depthwise_conv = SameConv2d(hidden, hidden, kernel, stride=stride, groups=hidden, bias=False)
+        self._depthwise_conv = SameConv2d(hidden, hidden, kernel, stride, hidden)
         self._bn1 = nn.BatchNorm2d(hidden, eps=BN_EPS)
-        self._project_conv = SameConv2d(hidden, cout, 1, bias=False)
+        self._project_conv = SameConv2d(hidden, cout, 1)
         self._bn2 = nn.BatchNorm2d(cout, eps=BN_EPS)
         self.residual = stride == 1 and cin == cout
 
@@ -76,7 +78,7 @@ class EfficientNetLite0Features(nn.Module):
         super().__init__()
         self.stride = stride
         count, self.channels = stage_blocks(stride)
-        self._conv_stem = SameConv2d(3, 32, 3, stride=2, bias=False)
+        self._conv_stem = SameConv2d(3, 32, 3, stride=2)
         self._bn0 = nn.BatchNorm2d(32, eps=BN_EPS)
         specs = [(k, s if i == 0 else 1, e, cin if i == 0 else cout, cout)
                  for r, k, s, e, cin, cout in STAGES for i in range(r)]

@@ -76,8 +76,12 @@ class FrozenEncoders:
     def __init__(self, vae, text_encoder, tokenizer, cfg: ModelConfig, device: str | torch.device = "cpu",
                  dtype: torch.dtype = torch.float32, random: bool = False):
         self.cfg, self.device, self.dtype = cfg, torch.device(device), dtype
-        self.random = random  # randomly initialised (tiny) encoders: latents carry the frames, decodes are noise
-        self.vae = vae.to(self.device) if dtype == torch.float32 else vae.to(self.device, dtype)
+        # tiny random encoders or a frame encoder: decodes are noise or impossible, so the clips keep their frames
+        self.random = random
+        self.can_decode = not isinstance(vae, FrameFeatureEncoder)
+        # a frame encoder stays fp32 (frame_encoder.py: its projection of a few low-variance components)
+        keep_fp32 = dtype == torch.float32 or isinstance(vae, FrameFeatureEncoder)
+        self.vae = vae.to(self.device) if keep_fp32 else vae.to(self.device, dtype)
         self.vae.eval().requires_grad_(False)
         self.text_encoder = text_encoder.to(self.device, dtype).eval().requires_grad_(False)
         self.tokenizer = tokenizer
@@ -157,7 +161,9 @@ class FrozenEncoders:
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         if self.random:
-            (directory / RANDOM_MARK).write_text("randomly initialised by FrozenEncoders.tiny: decoded latents are noise\n")
+            (directory / RANDOM_MARK).write_text(
+                "a randomly initialised text encoder and the frame encoder in vae/: latents have no decoder\n"
+                if not self.can_decode else "randomly initialised by FrozenEncoders.tiny: decoded latents are noise\n")
         self.vae.save_pretrained(directory / "vae")
         self.text_encoder.save_pretrained(directory / "text_encoder")
         self.tokenizer.save_pretrained(directory / "tokenizer")
@@ -171,15 +177,17 @@ class FrozenEncoders:
         out = []
         for start in range(0, len(frames), batch_size):
             x = torch.from_numpy(frames[start:start + batch_size]).to(self.device)
-            x = x.permute(0, 4, 1, 2, 3).to(self.dtype) / 127.5 - 1.0  # [B, 3, T, H, W]
+            x = x.permute(0, 4, 1, 2, 3).float() / 127.5 - 1.0  # [B, 3, T, H, W]
             z = self._raw_latents(x).float()
             out.append(((z - self.latents_mean) / self.latents_std).cpu().numpy().astype(np.float16))
         return np.concatenate(out)
 
     def _raw_latents(self, video: torch.Tensor) -> torch.Tensor:
+        """fp32 video in [-1, 1] -> un-normalised latents: the VAE's posterior mode (in its dtype) or the frame
+        encoder's features (in fp32)."""
         if isinstance(self.vae, FrameFeatureEncoder):
             return self.vae(video)
-        return self.vae.encode(video).latent_dist.mode()
+        return self.vae.encode(video.to(self.dtype)).latent_dist.mode()
 
     @torch.no_grad()
     def decode_video(self, latents: np.ndarray | torch.Tensor) -> np.ndarray:
@@ -245,9 +253,12 @@ def find_encoders(start: str | Path) -> Path | None:
 
 
 def find_vae(start: str | Path) -> Path | None:
-    """The ``encoders/vae`` folder a builder saved beside a data set: searched from ``start`` upward."""
+    """The ``encoders/vae`` folder a builder saved beside a data set: searched from ``start`` upward (None where
+    the first encoder found is a frame encoder, which cannot decode)."""
     for directory in [Path(start), *Path(start).parents]:
         for candidate in (directory / "encoders" / "vae", directory / "vae", directory):
+            if is_frame_encoder(candidate):  # the data set's own encoder has no decoder: not another one's
+                return None
             if (candidate / "config.json").is_file() and (candidate / "diffusion_pytorch_model.safetensors").is_file():
                 return candidate
     return None

@@ -7,7 +7,9 @@ clips (robot and human) with its penalty chosen by cross-validation over trainin
 held-out ``val`` clips as the mean distance to the true peak, beside the per-task mean peak of the training clips.
 Robot and human clips come from different cameras, so each (task, source) pair is probed on its own.
 Two data sets built from the same episodes with other encoders (``tools/build_metaworld.py --frame-encoder``)
-hold the same clips under the same keys, so their errors pair clip by clip (Wilcoxon signed-rank).
+hold the same clips under the same keys, so their errors pair. The clips of one episode share a placement, so
+the paired tests (Wilcoxon signed-rank) take one item per held-out episode and camera, its clips' mean error,
+pooled over the tasks.
 """
 
 from __future__ import annotations
@@ -15,7 +17,9 @@ from __future__ import annotations
 import numpy as np
 
 from awam_dist.eval.baselines import RIDGE_FOLDS, RIDGE_LAMBDAS, Ridge, episode_folds
-from awam_dist.eval.metrics import task_of, wilcoxon_paired
+from awam_dist.eval.metrics import episode_of, task_of, wilcoxon_paired
+
+EXTRA_PENALTIES = (1e4, 1e5)  # beyond the action ridges' RIDGE_LAMBDAS: thousands of latent inputs per clip
 
 
 def probe_rows(samples: list[dict], slot: int) -> tuple[np.ndarray, np.ndarray, list[dict]]:
@@ -40,7 +44,7 @@ def fit_probe(x: np.ndarray, y: np.ndarray, samples: list[dict]) -> tuple[np.nda
     if len(present) > 1:
         errors = {c: np.mean([np.linalg.norm(z[folds == k] @ Ridge.solve(z[folds != k], y[folds != k], c)
                                              - y[folds == k], axis=1).mean() for k in present])
-                  for c in (*RIDGE_LAMBDAS, 1e4, 1e5)}
+                  for c in (*RIDGE_LAMBDAS, *EXTRA_PENALTIES)}
         lam = min(errors, key=errors.get)
     return mean, std, Ridge.solve(z, y, lam), lam
 
@@ -51,33 +55,45 @@ def group_of(sample: dict) -> str:
 
 
 def probe(train: list[dict], val: list[dict], slot: int) -> dict:
-    """Per task and source: the probe's and the mean peak's error on the val clips (pixels), and each val clip's error."""
+    """Per task and source: the probe's and the mean peak's error on the val clips (pixels); each val clip's error
+    (``clips``: key -> group, episode, both errors); the paired test of the two over the held-out episodes."""
     x, y, kept = probe_rows(train, slot)
     xv, yv, kept_val = probe_rows(val, slot)
-    tasks = sorted({group_of(s) for s in kept_val})
     out = {"slot": slot, "tasks": {}, "clips": {}}
-    for task in tasks:
-        rows = [i for i, s in enumerate(kept) if group_of(s) == task]
-        held = [i for i, s in enumerate(kept_val) if group_of(s) == task]
+    for group in sorted({group_of(s) for s in kept_val}):
+        rows = [i for i, s in enumerate(kept) if group_of(s) == group]
+        held = [i for i, s in enumerate(kept_val) if group_of(s) == group]
         if len(rows) < 2:
             continue
         mean, std, w, lam = fit_probe(x[rows], y[rows], [kept[i] for i in rows])
         predicted = np.c_[(xv[held] - mean) / std, np.ones(len(held))] @ w
         errors = np.linalg.norm(predicted - yv[held], axis=1)
         baseline = np.linalg.norm(y[rows].mean(0) - yv[held], axis=1)
-        out["tasks"][task] = {"probe_px": float(errors.mean()), "mean_peak_px": float(baseline.mean()),
-                              "train_clips": len(rows), "val_clips": len(held), "penalty": float(lam),
-                              "against_mean_peak": wilcoxon_paired(errors, baseline)}
-        out["clips"].update({kept_val[i]["__key__"]: {"task": task, "error_px": float(e)}
-                             for i, e in zip(held, errors)})
+        out["tasks"][group] = {"probe_px": float(errors.mean()), "mean_peak_px": float(baseline.mean()),
+                               "train_clips": len(rows), "val_clips": len(held),
+                               "val_episodes": len({episode_of(kept_val[i]) for i in held}), "penalty": float(lam)}
+        out["clips"].update({kept_val[i]["__key__"]: {"group": group, "episode": episode_of(kept_val[i]),
+                                                      "error_px": float(e), "mean_peak_px": float(b)}
+                             for i, e, b in zip(held, errors, baseline)})
+    out["against_mean_peak"] = wilcoxon_paired(*episode_means(out["clips"], out["clips"], "error_px", "mean_peak_px"))
     return out
 
 
+def episode_means(a: dict, b: dict, key_a: str = "error_px", key_b: str = "error_px") -> tuple[list, list]:
+    """Per (group, episode), the mean of clip errors ``a[key][key_a]`` and ``b[key][key_b]`` over the clips both
+    scored (``a``, ``b``: a probe's ``clips``)."""
+    items: dict[tuple[str, str], tuple[list, list]] = {}
+    for key, clip in a.items():
+        other = b.get(key)
+        if other is None:
+            continue
+        pair = items.setdefault((clip["group"], clip["episode"]), ([], []))
+        pair[0].append(clip[key_a])
+        pair[1].append(other[key_b])
+    return [float(np.mean(p[0])) for p in items.values()], [float(np.mean(p[1])) for p in items.values()]
+
+
 def compare(a: dict, b: dict) -> dict:
-    """Per task and source, the Wilcoxon test of two probes' errors on the val clips both scored (matched by key)."""
-    result = {}
-    for task in sorted(set(a["tasks"]) & set(b["tasks"])):
-        keys = [k for k, clip in a["clips"].items() if clip["task"] == task and k in b["clips"]]
-        result[task] = wilcoxon_paired([a["clips"][k]["error_px"] for k in keys],
-                                       [b["clips"][k]["error_px"] for k in keys])
-    return result
+    """The Wilcoxon test of two probes' errors over the held-out episodes (per episode and camera, pooled over the
+    tasks; the clips both scored, matched by key)."""
+    return wilcoxon_paired(*episode_means(a["clips"], b["clips"]))

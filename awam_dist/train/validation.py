@@ -45,6 +45,7 @@ from PIL import Image, ImageDraw
 from awam_dist.config import VAL_TERMS, Config, ModelConfig
 from awam_dist.data.batches import DeviceCopy, collate, collate_host
 from awam_dist.data.encoders import VideoDecoder, find_vae
+from awam_dist.data.frame_encoder import is_frame_encoder
 from awam_dist.data.sampler import ROBOT
 from awam_dist.data.schema import BadSample, validate
 from awam_dist.data.specs import SourceSpec
@@ -175,8 +176,11 @@ class Validator:
         self.decoder = None
         vae = Path(cfg.log.encoders) if cfg.log.encoders else find_vae(Path(self.preview_clip.path).parent)
         if cfg.log.preview_every and self.is_main:
+            if vae is not None and is_frame_encoder(vae / "vae" if (vae / "vae").is_dir() else vae):
+                vae = None  # log.encoders names a frame encoder
             if vae is None:
-                log.warning("no saved VAE found for the previews (log.encoders); they show the afd fields only")
+                log.warning("no VAE that decodes found for the previews (log.encoders; a frame encoder has no "
+                            "decoder); they show the afd fields only")
             else:
                 self.decoder = VideoDecoder(vae / "vae" if (vae / "vae").is_dir() else vae, cfg.model)
 
