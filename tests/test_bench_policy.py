@@ -76,6 +76,10 @@ def test_the_default_recipe_is_the_human_x_affordance_table():
     assert default.variants == list(runs.HUMAN_TABLE) and default.tasks == list(runs.TASKS)
     assert (default.human_only_tasks, default.human_only_episodes) == (["button-press-v3"], 20)
     assert "--human-only-tasks" in runs.build_args(default) and "20" in runs.build_args(default)
+    cmd = runs.build_args(default)  # the frozen EfficientNet-Lite0 as the video encoder, chosen on dev
+    assert cmd[cmd.index("--frame-encoder") + 1] == "efficientnet-lite0"
+    assert "--frame-encoder" not in runs.build_args(bp.parse(["--frame-encoder", "none"]))  # the tiny random VAE
+    assert "--frame-encoder" not in runs.build_args(bp.parse(["--preset", "tiny"]))
     assert bp.parse(["--tasks", "reach-v3,push-v3"]).human_only_tasks == []
     assert bp.parse(["--tasks", "button-press-v3"]).human_only_tasks == []
     assert bp.parse(["--human-only-tasks", "", "--human-only-episodes", "0"]).human_only_tasks == []

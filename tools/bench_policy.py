@@ -17,7 +17,8 @@ has a defect; no lever is worth measuring before it is found.
 
 Every stage reuses the project's tools and resumes where it stopped (rerun the same command):
 
-1. **Data** (``OUT/data``): tools/build_metaworld.py with tiny random encoders (``--toy``) at the shapes
+1. **Data** (``OUT/data``): tools/build_metaworld.py (``--toy``) with the frozen ImageNet EfficientNet-Lite0 as the
+   video encoder (``--frame-encoder``; ``none``: the tiny random VAE) and a tiny random text encoder, at the shapes
    of configs/stage1_small.yaml, ``--episodes`` training and ``--val-episodes`` held-out episodes of
    ``--frames`` frames (40: a clip's current frame can be 0-27, the whole task) per task of ``--tasks``,
    robot clips from one camera and action-free "human" clips from another. A
@@ -107,8 +108,9 @@ def parse(argv=None) -> argparse.Namespace:
                    "clips cover (default: the preset's, button-press-v3 for the human x affordance table; '' none)")
     p.add_argument("--human-only-episodes", type=int, help="per robot task, more training placements that only "
                    "human clips cover (default: the preset's, 20)")
-    p.add_argument("--frame-encoder", choices=("efficientnet-lite0",), help="the data's video encoder: the frozen "
-                   "ImageNet EfficientNet-Lite0 instead of the tiny random VAE (a lever, docs/benchmarks.md)")
+    p.add_argument("--frame-encoder", choices=("efficientnet-lite0", "none"), help="the data's video encoder: "
+                   "the frozen ImageNet EfficientNet-Lite0 (the bench and quick presets', chosen on dev: docs/benchmarks.md"
+                   ", \"A frozen pretrained image encoder\"), or none: the tiny random VAE (the runs before it)")
     p.add_argument("--stage1-steps", type=int, help="Stage I updates (default: configs/stage1_small.yaml)")
     p.add_argument("--stage2-steps", type=int, help="Stage II updates (default: configs/stage2_small.yaml)")
     p.add_argument("--seed", type=int, default=0, help="training seed (run.seed)")

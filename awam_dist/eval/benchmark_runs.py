@@ -51,17 +51,19 @@ PRESETS = {
     # The default is the paper's human x affordance table: button-press has human clips only, and each robot task 20
     # more training placements that only human clips cover (docs/benchmarks.md, "The human x affordance table").
     # The chunk's flow starts from zero noise (the paper's sampler draws it from N(0, 1); --action-noise 1): chosen
-    # on dev, 15/40 against 5/40 (McNemar p = 0.002; docs/benchmarks.md, "The sampler's action noise").
+    # on dev, 15/40 against 5/40 (McNemar p = 0.002; docs/benchmarks.md, "The sampler's action noise"). The video
+    # encoder is the frozen ImageNet EfficientNet-Lite0, chosen on dev (docs/benchmarks.md, "A frozen pretrained
+    # image encoder"); "none" is the tiny random VAE of the runs before it.
     "bench": {"episodes": 20, "val_episodes": 2, "frames": 40, "clips_per_episode": 15, "stage1_steps": None,
               "stage2_steps": None, "open_loop_clips": 48, "eval_episodes": 10, "jobs": 2,
               "human_only_tasks": "button-press-v3", "human_only_episodes": 20, "variants": ",".join(HUMAN_TABLE),
-              "action_noise": 0.0},
+              "action_noise": 0.0, "frame_encoder": "efficientnet-lite0"},
     # a smoke check of a whole run (--quick): the bench's model, data shapes, tasks, variants and code path at a
     # few episodes and updates, with 10-step samplers (a documented option); about 10 minutes, numbers mean nothing
     "quick": {"episodes": 2, "val_episodes": 1, "frames": 40, "clips_per_episode": 6, "stage1_steps": 160,
               "stage2_steps": 40, "open_loop_clips": 16, "eval_episodes": 2, "jobs": 2, "world_steps": 10,
               "action_steps": 10, "action_noise": 0.0, "human_only_tasks": "button-press-v3", "human_only_episodes": 2,
-              "variants": ",".join(HUMAN_TABLE),
+              "variants": ",".join(HUMAN_TABLE), "frame_encoder": "efficientnet-lite0",
               "overrides": ["schedule.calibration_steps=40", "schedule.world_warmup_steps=40",
                             "schedule.p_joint.steps=60", "schedule.p_sync.steps=60",
                             "schedule.p_predicted_world.steps=60", "log.val_every=40", "checkpoint.every=40"]},
@@ -70,6 +72,7 @@ PRESETS = {
              "stage2_steps": 2, "open_loop_clips": 2, "eval_episodes": 1, "jobs": 2,
              "tasks": "reach-v3", "world_steps": 2, "action_steps": 2, "refine_steps": 1,
              "max_frames": 4, "human_only_tasks": "", "human_only_episodes": 0, "variants": "full,no_affordance",
+             "frame_encoder": "none",
              "overrides": ["schedule.calibration_steps=1", "schedule.world_warmup_steps=1", "log.val_every=0",
                            "model.world.num_layers=1", "model.action.num_layers=1", "checkpoint.every=2"]},
 }
@@ -129,7 +132,7 @@ def build_args(args: argparse.Namespace) -> list[str]:
             *(["--human-only-tasks", ",".join(args.human_only_tasks)] if args.human_only_tasks else []),
             *(["--human-only-episodes", str(args.human_only_episodes)] if args.human_only_episodes else []),
             *(["--test-episodes", str(TEST_CLIP_EPISODES)] if args.split == "test" else []),
-            *(["--frame-encoder", args.frame_encoder] if getattr(args, "frame_encoder", None) else [])]
+            *(["--frame-encoder", args.frame_encoder] if getattr(args, "frame_encoder", "none") != "none" else [])]
 
 
 def build_commands(args: argparse.Namespace) -> list[tuple[list[str], dict, Path]]:

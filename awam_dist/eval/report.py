@@ -152,6 +152,7 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
                      "variants": list(args.variants), "training_threads": training_threads(args),
                      "human_only_tasks": list(getattr(args, "human_only_tasks", [])),
                      "human_only_episodes": getattr(args, "human_only_episodes", 0),
+                     "frame_encoder": getattr(args, "frame_encoder", None) or "none",
                      "overrides": args.overrides,
                      "clips": {k: len(v) for k, v in ol.get("clips", {}).items()}},
     })
