@@ -138,7 +138,8 @@ def test_a_policy_acts_through_a_frame_encoder(toy_run, toy_data, tmp_path):
     sample = read_samples(list(cfg.data.validation), "robot", cfg.model, 1, None, extra=("frames.npy",))[0]
     encoders = FrozenEncoders.with_frame_encoder(cfg.model, toy_frames(toy_data))
     encoders.save(tmp_path / "encoders")
-    policy = load_policy(toy_run, encoders=tmp_path / "encoders", sampler=SamplerConfig(world_steps=2, action_steps=2, refine_steps=2))
+    fast = SamplerConfig(world_steps=2, action_steps=2, refine_steps=2)
+    policy = load_policy(toy_run, encoders=tmp_path / "encoders", sampler=fast)
     assert isinstance(policy.encoders.vae, FrameFeatureEncoder)
     frames = sample["frames"][: cfg.model.history_frames]
     whole = encoders.encode_video(sample["frames"][None])[0, :, : cfg.model.history_slots]

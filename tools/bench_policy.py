@@ -109,8 +109,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--human-only-episodes", type=int, help="per robot task, more training placements that only "
                    "human clips cover (default: the preset's, 20)")
     p.add_argument("--frame-encoder", choices=("efficientnet-lite0", "none"), help="the data's video encoder: "
-                   "the frozen ImageNet EfficientNet-Lite0 (the bench and quick presets', chosen on dev: docs/benchmarks.md"
-                   ", \"A frozen pretrained image encoder\"), or none: the tiny random VAE (the runs before it)")
+                   "the frozen ImageNet EfficientNet-Lite0 (the bench and quick presets', chosen on dev: "
+                   "docs/benchmarks.md, \"A frozen pretrained image encoder\"), or none: the tiny random VAE (the "
+                   "runs before it)")
     p.add_argument("--stage1-steps", type=int, help="Stage I updates (default: configs/stage1_small.yaml)")
     p.add_argument("--stage2-steps", type=int, help="Stage II updates (default: configs/stage2_small.yaml)")
     p.add_argument("--seed", type=int, default=0, help="training seed (run.seed)")

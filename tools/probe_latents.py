@@ -6,8 +6,8 @@ For each data set (built by tools/build_metaworld.py): a ridge regression per ta
 latent slot to the afd peak of its first future frame, fitted on the training clips (robot and human), scored on
 the held-out val clips in pixels, beside the training clips' mean peak (awam_dist/eval/latent_probe.py). With two
 or more data sets of the same episodes (other encoders), the first is the reference: a Wilcoxon signed-rank test
-of each other's errors against it over the held-out episodes (one item per episode and camera). Writes ``OUT/latent_probe.json`` and
-``OUT/latent_probe.png``.
+of each other's errors against it over the held-out episodes (one item per episode and camera). Writes
+``OUT/latent_probe.json`` and ``OUT/latent_probe.png``.
 """
 
 from __future__ import annotations

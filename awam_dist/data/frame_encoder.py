@@ -31,8 +31,8 @@ from awam_dist.data.efficientnet_lite import EfficientNetLite0Features, imagenet
 CONFIG_FILE = "frame_encoder.json"
 WEIGHTS_FILE = "frame_encoder.safetensors"
 BACKBONES = ("efficientnet-lite0",)
-FRAMES_PER_SLOT = 4  # the Wan VAE's temporal and spatial strides, whose latents these take the place of
-STRIDE = 16
+# the Wan VAE's temporal and spatial strides, whose latents these take the place of
+FRAMES_PER_SLOT, STRIDE = 4, 16
 
 
 class NoDecoder(RuntimeError):
@@ -42,7 +42,7 @@ class NoDecoder(RuntimeError):
 @dataclass
 class FrameEncoderConfig:
     backbone: str = "efficientnet-lite0"
-    stride: int = 16
+    stride: int = STRIDE
     z_dim: int = 16
     latents_mean: list[float] = field(default_factory=list)
     latents_std: list[float] = field(default_factory=list)
@@ -111,7 +111,8 @@ class FrameFeatureEncoder(nn.Module):
         model runs in BF16, so that a policy encodes its frames as the data builder did), returned in the input's."""
         b, c, t, h, w = video.shape
         if (t - 1) % FRAMES_PER_SLOT:
-            raise ValueError(f"a video of {t} frames does not fill latent slots of {FRAMES_PER_SLOT} frames after frame 0")
+            raise ValueError(f"a video of {t} frames does not fill latent slots of {FRAMES_PER_SLOT} frames after "
+                             "frame 0")
         frames = video[:, :, ::FRAMES_PER_SLOT].transpose(1, 2).reshape(-1, c, h, w)
         f = self.features(frames.to(self.projection.dtype))
         z = torch.einsum("nfhw,zf->nzhw", f - self.feature_mean.view(1, -1, 1, 1), self.projection)
