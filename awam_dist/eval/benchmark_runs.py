@@ -132,7 +132,8 @@ def build_args(args: argparse.Namespace) -> list[str]:
             *(["--human-only-tasks", ",".join(args.human_only_tasks)] if args.human_only_tasks else []),
             *(["--human-only-episodes", str(args.human_only_episodes)] if args.human_only_episodes else []),
             *(["--test-episodes", str(TEST_CLIP_EPISODES)] if args.split == "test" else []),
-            *(["--frame-encoder", args.frame_encoder] if getattr(args, "frame_encoder", "none") != "none" else [])]
+            *(["--frame-encoder", args.frame_encoder] if getattr(args, "frame_encoder", None) not in (None, "none")
+              else [])]
 
 
 def build_commands(args: argparse.Namespace) -> list[tuple[list[str], dict, Path]]:
