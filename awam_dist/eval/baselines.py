@@ -74,22 +74,12 @@ class Ridge:
             with np.load(kept, allow_pickle=False) as saved:
                 self.lam, self.w = float(saved["lam"]), saved["w"]
             return
-        present = np.unique(folds)  # fewer episodes than folds: the empty folds score nothing
-        if lam is None and len(present) < 2:
-            lam = 1.0  # one episode: nothing to hold out
-        if lam is None:
-            errors = {}
-            for candidate in RIDGE_LAMBDAS:
-                errors[candidate] = np.mean([np.mean((x[folds == k] @ self.solve(x[folds != k], y[folds != k],
-                                                                                 candidate) - y[folds == k]) ** 2)
-                                             for k in present])
-            lam = min(errors, key=errors.get)
-        self.lam = lam
-        self.w = self.solve(x, y, lam)
+        self.lam = cross_validated_penalty(x, y, folds) if lam is None else lam
+        self.w = self.solve(x, y, self.lam)
         if kept is not None:  # a new file, renamed into place: a hard-linked copy of the data set keeps its own
             kept.parent.mkdir(parents=True, exist_ok=True)
             buffer = io.BytesIO()
-            np.savez(buffer, lam=np.float64(lam), w=self.w)
+            np.savez(buffer, lam=np.float64(self.lam), w=self.w)
             write_bytes_atomically(kept, buffer.getvalue())
 
     @staticmethod
@@ -105,6 +95,19 @@ class Ridge:
         """The chunk for one observation: normalised state, task and (with ``history``) RGB latents [C, S, h, w]."""
         read = np.asarray(latents)[None, :, :self.history] if self.history else None
         return (feature_rows(np.asarray(state)[None], [task], self.tasks, read) @ self.w).reshape(self.shape)
+
+
+def cross_validated_penalty(x: np.ndarray, y: np.ndarray, folds: np.ndarray, candidates=RIDGE_LAMBDAS,
+                            error=lambda predicted, target: np.mean((predicted - target) ** 2)) -> float:
+    """The ridge penalty of ``candidates`` whose fits on the other folds have the lowest mean ``error`` on each held-out
+    fold (:meth:`Ridge.solve`, the last column of ``x`` the unpenalised bias); 1.0 when fewer than two folds hold
+    rows (one episode: nothing to hold out; the empty folds of fewer episodes than folds score nothing)."""
+    present = np.unique(folds)
+    if len(present) < 2:
+        return 1.0
+    errors = {c: np.mean([error(x[folds == k] @ Ridge.solve(x[folds != k], y[folds != k], c), y[folds == k])
+                          for k in present]) for c in candidates}
+    return min(errors, key=errors.get)
 
 
 def task_means(samples: list[dict], tasks: list[str]) -> dict[str, np.ndarray]:

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from awam_dist.eval.baselines import RIDGE_FOLDS, RIDGE_LAMBDAS, Ridge, episode_folds
+from awam_dist.eval.baselines import RIDGE_FOLDS, RIDGE_LAMBDAS, Ridge, cross_validated_penalty, episode_folds
 from awam_dist.eval.metrics import episode_of, task_of, wilcoxon_paired
 
 EXTRA_PENALTIES = (1e4, 1e5)  # beyond the action ridges' RIDGE_LAMBDAS: thousands of latent inputs per clip
@@ -38,14 +38,8 @@ def fit_probe(x: np.ndarray, y: np.ndarray, samples: list[dict]) -> tuple[np.nda
     penalty chosen by cross-validation over the training episodes (mean distance of the held-out fold)."""
     mean, std = x.mean(0), x.std(0) + 1e-6
     z = np.c_[(x - mean) / std, np.ones(len(x))]
-    folds = episode_folds(samples, RIDGE_FOLDS)
-    present = np.unique(folds)
-    lam = 1.0
-    if len(present) > 1:
-        errors = {c: np.mean([np.linalg.norm(z[folds == k] @ Ridge.solve(z[folds != k], y[folds != k], c)
-                                             - y[folds == k], axis=1).mean() for k in present])
-                  for c in (*RIDGE_LAMBDAS, *EXTRA_PENALTIES)}
-        lam = min(errors, key=errors.get)
+    lam = cross_validated_penalty(z, y, episode_folds(samples, RIDGE_FOLDS), (*RIDGE_LAMBDAS, *EXTRA_PENALTIES),
+                                  error=lambda predicted, target: np.linalg.norm(predicted - target, axis=1).mean())
     return mean, std, Ridge.solve(z, y, lam), lam
 
 
