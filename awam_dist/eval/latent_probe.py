@@ -1,8 +1,8 @@
 """How much of the task's target position a data set's frozen latents carry: a linear probe.
 
 For every clip, the input is the latent slot of its current frame (RGB slot ``history_slots - 1``) and the target
-is the peak (row, column, in pixels) of its first future frame's afd field: the task object's or goal's position
-that the World has to predict and the Action Expert to reach. A ridge regression per task, fitted on the training
+is the peak (x, y, in pixels: :func:`awam_dist.data.targets.peak_positions`) of its first future frame's afd
+field: the task object's or goal's position that the World has to predict and the Action Expert to reach. A ridge regression per task, fitted on the training
 clips (robot and human) with its penalty chosen by cross-validation over training episodes, is scored on the
 held-out ``val`` clips as the mean distance to the true peak, beside the per-task mean peak of the training clips.
 Robot and human clips come from different cameras, so each (task, source) pair is probed on its own.
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from awam_dist.data.targets import peak_positions
 from awam_dist.eval.baselines import RIDGE_FOLDS, RIDGE_LAMBDAS, Ridge, cross_validated_penalty, episode_folds
 from awam_dist.eval.metrics import episode_of, task_of, wilcoxon_paired
 
@@ -23,13 +24,10 @@ EXTRA_PENALTIES = (1e4, 1e5)  # beyond the action ridges' RIDGE_LAMBDAS: thousan
 
 
 def probe_rows(samples: list[dict], slot: int) -> tuple[np.ndarray, np.ndarray, list[dict]]:
-    """(latents [N, C * h * w], peaks [N, 2], the samples kept): clips whose first future frame has a field."""
+    """(latents [N, C * h * w], peaks [N, 2] (x, y), the samples kept): clips whose first future frame has a field."""
     kept = [s for s in samples if "afd" in s and bool(s["meta"]["afd_valid"][0])]
     x = np.stack([s["rgb"][:, slot].float().numpy().ravel() for s in kept]) if kept else np.zeros((0, 0))
-    peaks = []
-    for s in kept:
-        field = s["afd"][0].float().numpy()
-        peaks.append(np.unravel_index(int(field.argmax()), field.shape))
+    peaks = [peak_positions(s["afd"][:1].float().numpy())[0] for s in kept]
     return x, np.asarray(peaks, np.float64).reshape(-1, 2), kept
 
 
