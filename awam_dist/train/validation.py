@@ -175,14 +175,14 @@ class Validator:
             log.info("validation set: %s", ", ".join(f"{part} {n} clips" for part, n in self.clips.items()))
         self.decoder = None
         vae = Path(cfg.log.encoders) if cfg.log.encoders else find_vae(Path(self.preview_clip.path).parent)
+        if vae is not None and (vae / "vae").is_dir():
+            vae = vae / "vae"
         if cfg.log.preview_every and self.is_main:
-            if vae is not None and is_frame_encoder(vae / "vae" if (vae / "vae").is_dir() else vae):
-                vae = None  # log.encoders names a frame encoder
-            if vae is None:
+            if vae is None or is_frame_encoder(vae):  # a frame encoder (log.encoders may name one) cannot decode
                 log.warning("no VAE that decodes found for the previews (log.encoders; a frame encoder has no "
                             "decoder); they show the afd fields only")
             else:
-                self.decoder = VideoDecoder(vae / "vae" if (vae / "vae").is_dir() else vae, cfg.model)
+                self.decoder = VideoDecoder(vae, cfg.model)
 
     def _decode(self, clip: ValClip, members: dict | None, error: str | None, extra: tuple[str, ...] = ()):
         """A clip's sample as training reads it (normalised robot state and action), or None (logged) if bad."""
