@@ -3,9 +3,6 @@ the calibrated projection, saving and loading through FrozenEncoders, and the bu
 
 from __future__ import annotations
 
-import io
-import tarfile
-
 import numpy as np
 import pytest
 import torch
@@ -15,19 +12,19 @@ from awam_dist.config import load_config
 from awam_dist.data.efficientnet_lite import EfficientNetLite0Features, SameConv2d, imagenet_weights, stage_blocks
 from awam_dist.data.encoders import FrozenEncoders, VideoDecoder
 from awam_dist.data.frame_encoder import FrameEncoderConfig, FrameFeatureEncoder, NoDecoder, is_frame_encoder
+from awam_dist.data.shards import read_samples
+from awam_dist.shapes import clip_frames
 from tests.launch import REPO
 
 SMALL = load_config(REPO / "configs" / "stage1_small.yaml").model
+TOY = load_config(REPO / "configs" / "stage1_toy.yaml").model
 
 
 def toy_frames(toy_data, n: int = 24) -> np.ndarray:
-    """MetaWorld frames of the toy data set (its random encoders keep them in every clip)."""
-    frames = []
-    with tarfile.open(sorted((toy_data / "robot").glob("*.tar"))[0]) as tar:
-        for member in tar.getmembers():
-            if member.name.endswith(".frames.npy"):
-                frames.append(np.load(io.BytesIO(tar.extractfile(member).read()), allow_pickle=False))
-    return np.concatenate(frames)[:n]
+    """The first ``n`` MetaWorld frames of the toy data set's robot clips (its random encoders keep them in each)."""
+    source = {"name": "robot", "kind": "robot", "shards": [str(toy_data / "robot" / "*.tar")]}
+    clips = read_samples([source], "robot", TOY, -(-n // clip_frames(TOY)), extra=("frames.npy",))
+    return np.concatenate([clip["frames"] for clip in clips])[:n]
 
 
 def test_same_padding_is_tensorflows():
@@ -130,7 +127,6 @@ def test_builder_option(tmp_path, capsys):
 def test_a_policy_acts_through_a_frame_encoder(toy_run, toy_data, tmp_path):
     """The inference path takes a frame-encoder folder as it takes a VAE's: the 5 observed frames encode to the
     history slots of the whole clip's encoding (one frame per slot, no temporal context), and the chunk comes out."""
-    from awam_dist.data.shards import read_samples
     from awam_dist.infer.policy import load_policy
     from awam_dist.infer.sampler import SamplerConfig
 
