@@ -1,6 +1,7 @@
 # Stage II of the policy benchmark's CPU-scale model: the Action Expert adapts on the robot clips with the
-# World (and its afd codec) frozen, from the Stage I run's newest checkpoint. tools/bench_policy.py passes
-# its data layer, run directories and step counts.
+# World (and its afd codec) frozen, from the Stage I run's checkpoints/best. tools/bench_policy.py passes
+# its data layer, run directories and step counts (its bench preset: 2,500 Stage II updates, chosen on dev;
+# docs/benchmarks.md, "Stage II 2.5 times as long").
 defaults: [model/small.yaml]
 run:
   dir: runs/stage2_small

@@ -113,7 +113,8 @@ def parse(argv=None) -> argparse.Namespace:
                    "docs/benchmarks.md, \"A frozen pretrained image encoder\"), or none: the tiny random VAE (the "
                    "runs before it)")
     p.add_argument("--stage1-steps", type=int, help="Stage I updates (default: configs/stage1_small.yaml)")
-    p.add_argument("--stage2-steps", type=int, help="Stage II updates (default: configs/stage2_small.yaml)")
+    p.add_argument("--stage2-steps", type=int, help="Stage II updates (default: the preset's; bench 2500, chosen on "
+                   "dev: docs/benchmarks.md, \"Stage II 2.5 times as long\")")
     p.add_argument("--seed", type=int, default=0, help="training seed (run.seed)")
     p.add_argument("--open-loop-clips", type=int, help="training clips scored open loop (held-out: all)")
     p.add_argument("--eval-episodes", type=int, help="closed-loop episodes per task")

@@ -53,9 +53,11 @@ PRESETS = {
     # The chunk's flow starts from zero noise (the paper's sampler draws it from N(0, 1); --action-noise 1): chosen
     # on dev, 15/40 against 5/40 (McNemar p = 0.002; docs/benchmarks.md, "The sampler's action noise"). The video
     # encoder is the frozen ImageNet EfficientNet-Lite0, chosen on dev (docs/benchmarks.md, "A frozen pretrained
-    # image encoder"); "none" is the tiny random VAE of the runs before it.
+    # image encoder"); "none" is the tiny random VAE of the runs before it. Stage II runs 2,500 updates where
+    # configs/stage2_small.yaml has 1,000: chosen on dev, 22/40 against 16/40 (docs/benchmarks.md, "Stage II 2.5
+    # times as long").
     "bench": {"episodes": 20, "val_episodes": 2, "frames": 40, "clips_per_episode": 15, "stage1_steps": None,
-              "stage2_steps": None, "open_loop_clips": 48, "eval_episodes": 10, "jobs": 2,
+              "stage2_steps": 2500, "open_loop_clips": 48, "eval_episodes": 10, "jobs": 2,
               "human_only_tasks": "button-press-v3", "human_only_episodes": 20, "variants": ",".join(HUMAN_TABLE),
               "action_noise": 0.0, "frame_encoder": "efficientnet-lite0"},
     # a smoke check of a whole run (--quick): the bench's model, data shapes, tasks, variants and code path at a
