@@ -89,6 +89,7 @@ def test_the_default_recipe_is_the_human_x_affordance_table():
     tiny = bp.parse(["--preset", "tiny"])
     assert (tiny.variants, tiny.human_only_tasks, tiny.human_only_episodes) == (["full", "no_affordance"], [], 0)
     assert bp.parse(["--quick"]).variants == list(runs.HUMAN_TABLE)
+    assert default.stage2_steps == 2500 and bp.parse(["--stage2-steps", "1000"]).stage2_steps == 1000  # chosen on dev
 
 
 # ------------------------------------------------------------------ (d) parallel builds, one thread each
@@ -397,6 +398,8 @@ def test_end_to_end_tiny(tmp_path):
     assert report["full"]["val_mse"] >= 0 and 0 <= saved["scripted"]["success"] <= 1
     assert (tmp_path / "full" / "stage2" / "metrics.jsonl").is_file()
     assert json.loads((tmp_path / "data" / "build.json").read_text())["frames"] == saved["settings"]["frames"] == 20
+    updates = saved["settings"]["updates"]  # what each scored checkpoint trained, from its runs (the tiny preset's 3 + 2)
+    assert updates["full"] == {"stage1": 3, "stage2": 2} and updates["no_affordance"]["stage2"] == 2
     scores = json.loads((tmp_path / "data" / benchmark.RIDGE_SCORES).read_text())  # kept for the next run on this data
     assert (sorted(bench_report.rate(r["overall"]) for r in scores.values())
             == sorted(saved[n]["success"] for n in baselines.RIDGES))

@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from awam_dist.eval.baselines import RIDGES
-from awam_dist.eval.benchmark_runs import HUMAN_TABLE, VARIANTS, held_out_split, source_commit, training_threads
+from awam_dist.eval.benchmark_runs import (HUMAN_TABLE, VARIANTS, held_out_split, last_step, source_commit,
+                                           training_threads)
 from awam_dist.eval.metaworld_loop import OVERFIT_SPLIT
 from awam_dist.eval.metrics import (episode_of, mcnemar_exact, paired_by_key, paired_outcomes, success_interval,
                                     wilcoxon_paired)
@@ -113,6 +114,16 @@ def closest(row: dict) -> float | None:
     return row.get("closest_cm")
 
 
+def trained_updates(args: argparse.Namespace) -> dict:
+    """Each variant's Stage I and Stage II update counts, read from its runs' metrics (a lever study changes them,
+    and the checkpoints scored are the record); empty where the report has no run directory."""
+    out = getattr(args, "out", None)
+    if out is None:
+        return {}
+    return {v: {"stage1": last_step(Path(out) / v / "stage1"), "stage2": last_step(Path(out) / v / "stage2")}
+            for v in args.variants}
+
+
 def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) -> dict:
     report = {}
     for variant in args.variants:
@@ -153,6 +164,7 @@ def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) ->
                      "human_only_tasks": list(getattr(args, "human_only_tasks", [])),
                      "human_only_episodes": getattr(args, "human_only_episodes", 0),
                      "frame_encoder": getattr(args, "frame_encoder", None) or "none",
+                     "updates": trained_updates(args),
                      "overrides": args.overrides,
                      "clips": {k: len(v) for k, v in ol.get("clips", {}).items()}},
     })
