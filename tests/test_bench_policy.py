@@ -398,7 +398,7 @@ def test_end_to_end_tiny(tmp_path):
     assert report["full"]["val_mse"] >= 0 and 0 <= saved["scripted"]["success"] <= 1
     assert (tmp_path / "full" / "stage2" / "metrics.jsonl").is_file()
     assert json.loads((tmp_path / "data" / "build.json").read_text())["frames"] == saved["settings"]["frames"] == 20
-    updates = saved["settings"]["updates"]  # what each scored checkpoint trained, from its runs (the tiny preset's 3 + 2)
+    updates = saved["settings"]["updates"]  # what each scored checkpoint trained, from its runs (tiny preset: 3 + 2)
     assert updates["full"] == {"stage1": 3, "stage2": 2} and updates["no_affordance"]["stage2"] == 2
     scores = json.loads((tmp_path / "data" / benchmark.RIDGE_SCORES).read_text())  # kept for the next run on this data
     assert (sorted(bench_report.rate(r["overall"]) for r in scores.values())
