@@ -52,9 +52,9 @@ demo: setup data
 	$(LAUNCH) launch/stage2.py --config configs/stage2_toy.yaml run.dir=$(DEMO)/stage2 run.init_from=$(DEMO)/stage1
 	$(PY) tools/plot_metrics.py $(DEMO)/stage1 $(DEMO)/stage2 --out $(DEMO)/curves.png
 
-# The policy benchmark (issue 13; about 50 minutes on 2 cores): MetaWorld data set, Stage I + II of the CPU-scale
-# model (configs/stage*_small.yaml) and of its no_affordance ablation, open- and closed-loop evaluation beside
-# baselines; BENCH_OUT/report.json, BENCH_OUT/bench.png and a table. Rerunning resumes (rm -rf BENCH_OUT to redo).
+# The policy benchmark (issue 29; docs/benchmarks.md, "Policy benchmark"): MetaWorld data set, Stage I + II of the
+# CPU-scale model (configs/stage*_small.yaml) and of its three ablations of the paper's human x affordance table,
+# open- and closed-loop evaluation on dev beside baselines; BENCH_OUT/report.json, BENCH_OUT/bench.png and a table. Rerunning resumes (rm -rf BENCH_OUT to redo).
 # BENCH_ARGS passes options, e.g. BENCH_ARGS="--seed 1" for the second training seed.
 BENCH_OUT ?= runs/bench-policy
 BENCH_ARGS ?=
