@@ -2,7 +2,7 @@
 ablations of the paper's human x affordance table (no_human, no_human_no_affordance, no_affordance) through Stage I
 and Stage II, and compare them with simple baselines, open and closed loop.
 
-    python tools/bench_policy.py --out runs/bench-policy            # the benchmark (about 68 minutes on 2 idle cores)
+    python tools/bench_policy.py --out runs/bench-policy            # the benchmark (about 75 minutes on 2 idle cores)
     python tools/bench_policy.py --quick                            # a whole run's smoke check (about 10 minutes)
     python tools/bench_policy.py --out /tmp/bp --preset tiny        # the same pipeline in about a minute (tests)
     python tools/bench_policy.py --out runs/bench-policy --only eval --world-steps 10 --action-steps 10
