@@ -54,7 +54,8 @@ demo: setup data
 
 # The policy benchmark (issue 29; docs/benchmarks.md, "Policy benchmark"): MetaWorld data set, Stage I + II of the
 # CPU-scale model (configs/stage*_small.yaml) and of its three ablations of the paper's human x affordance table,
-# open- and closed-loop evaluation on dev beside baselines; BENCH_OUT/report.json, BENCH_OUT/bench.png and a table. Rerunning resumes (rm -rf BENCH_OUT to redo).
+# open- and closed-loop evaluation on dev beside baselines; BENCH_OUT/report.json, BENCH_OUT/bench.png and a table.
+# Rerunning resumes (rm -rf BENCH_OUT to redo).
 # BENCH_ARGS passes options, e.g. BENCH_ARGS="--seed 1" for the second training seed.
 BENCH_OUT ?= runs/bench-policy
 BENCH_ARGS ?=
