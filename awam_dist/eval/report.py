@@ -120,8 +120,7 @@ def trained_updates(args: argparse.Namespace) -> dict:
     out = getattr(args, "out", None)
     if out is None:
         return {}
-    return {v: {"stage1": last_step(Path(out) / v / "stage1"), "stage2": last_step(Path(out) / v / "stage2")}
-            for v in args.variants}
+    return {v: {stage: last_step(out / v / stage) for stage in ("stage1", "stage2")} for v in args.variants}
 
 
 def make_report(args: argparse.Namespace, ol: dict, cl: dict, seconds: float) -> dict:
